@@ -1,0 +1,79 @@
+"""The error model: every failure is ``{"error": {"code", "message", "details"}}`` with a fitting status."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.core.errors import CoreError, MeshTooLarge, Unreachable
+
+log = logging.getLogger("service.api")
+
+HTTP_CODES = {
+    400: "bad_request",
+    404: "not_found",
+    405: "method_not_allowed",
+    409: "conflict",
+    413: "payload_too_large",
+    415: "unsupported_media_type",
+    422: "invalid_request",
+    429: "too_many_requests",
+    503: "unavailable",
+}
+
+
+def error_response(status: int, code: str, message: str, details: object = None,
+                   headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(status_code=status, content={"error": {"code": code, "message": message,
+                                                               "details": details}}, headers=headers)
+
+
+def field_path(loc: tuple) -> str:
+    """``("body", "object", "mesh", "vertices", 3)`` → ``"object.mesh.vertices[3]"``."""
+    out = ""
+    for part in loc[1:] if loc and loc[0] == "body" else loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "body"
+
+
+async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+    errors = exc.errors()
+    if any(e.get("type") == "json_invalid" for e in errors):
+        return error_response(400, "malformed_json", "request body is not valid JSON",
+                              [{"message": e.get("msg"), "position": e.get("ctx", {}).get("error")}
+                               for e in errors])
+    details = [{"field": field_path(tuple(e.get("loc", ()))), "message": e.get("msg"), "type": e.get("type")}
+               for e in errors]
+    first = details[0] if details else {"field": "body", "message": "invalid"}
+    return error_response(422, "invalid_request", f"{first['field']}: {first['message']}", details)
+
+
+async def _core(request: Request, exc: CoreError) -> JSONResponse:
+    status = 413 if isinstance(exc, MeshTooLarge) else 422
+    return error_response(status, exc.code, exc.message, exc.details or None)
+
+
+async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    code = HTTP_CODES.get(exc.status_code, "error")
+    message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
+    return error_response(exc.status_code, code, message, headers=getattr(exc, "headers", None))
+
+
+async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    log.exception("unhandled error on %s %s", request.method, request.url.path)
+    return error_response(500, "internal_error", "internal server error")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(RequestValidationError, _validation)
+    app.add_exception_handler(Unreachable, _core)
+    app.add_exception_handler(CoreError, _core)
+    app.add_exception_handler(StarletteHTTPException, _http)
+    app.add_exception_handler(Exception, _unexpected)

@@ -1,0 +1,32 @@
+"""Liveness, readiness and the list of loaded models."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import JSONResponse
+
+from service import __version__
+from service.api.deps import get_bundle
+from service.core.bundle import ModelBundle
+
+router = APIRouter(tags=["health"])
+models_router = APIRouter(tags=["models"])
+
+
+@router.get("/healthz", summary="Process is alive")
+def healthz() -> dict:
+    return {"status": "ok", "version": __version__}
+
+
+@router.get("/readyz", summary="Models loaded and geometry engine available",
+            responses={503: {"description": "Not ready"}})
+def readyz(bundle: ModelBundle = Depends(get_bundle)) -> JSONResponse:
+    checks = bundle.readiness()
+    ready = all(checks.values())
+    return JSONResponse(status_code=200 if ready else 503,
+                        content={"status": "ready" if ready else "not_ready", "checks": checks})
+
+
+@models_router.get("/models", summary="Loaded assets with ids, provenance and checksums")
+def models(bundle: ModelBundle = Depends(get_bundle)) -> dict:
+    return {"models": bundle.describe(), "device": bundle.device}

@@ -1,0 +1,75 @@
+"""From request JSON to core geometry: decode, validate, repair and pose meshes; reuse cached obstacle scenes."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from service.api.schemas.common import MeshIn, ObjectIn, ReceptacleIn
+from service.core.geometry import mesh as meshes
+from service.core.geometry.mesh import MeshLimits, RepairReport
+from service.core.geometry.scene import ObstacleScene, SceneCache
+
+
+@dataclass
+class PreparedObject:
+    mesh: trimesh.Trimesh  # repaired and posed into the world frame
+    repairs: RepairReport
+
+
+def mesh_arrays(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[np.ndarray, np.ndarray]:
+    """Validated (V,3) float64 vertices and (F,3) int64 faces of a ``MeshIn``."""
+    if m.data is not None:
+        return meshes.decode_mesh_bytes(m.data, m.format or "", field=field, limits=limits)
+    return meshes.validate_arrays(m.vertices, m.faces, field=field, limits=limits)
+
+
+def prepare_object(obj: ObjectIn, *, limits: MeshLimits, field: str = "object") -> PreparedObject:
+    v, f = mesh_arrays(obj.mesh, field=f"{field}.mesh", limits=limits)
+    mesh, report = meshes.repair(v, f, field=f"{field}.mesh")
+    meshes.check_scale(mesh, field=f"{field}.mesh", extent_range=meshes.OBJECT_EXTENT_M)
+    if obj.pose is not None:
+        t = np.asarray(obj.pose.translation, dtype=np.float64)
+        if not np.isfinite(t).all():
+            raise meshes.MeshError(f"{field}.pose.translation must be finite", field=f"{field}.pose.translation",
+                                   code="invalid_pose")
+        r = meshes.validate_rotation(obj.pose.rotation, field=f"{field}.pose.rotation")
+        mesh = meshes.pose_mesh(mesh, r, t)
+    return PreparedObject(mesh=mesh, repairs=report)
+
+
+def prepare_obstacles(cache: SceneCache, receptacle: ReceptacleIn | None, obstacles: Sequence[MeshIn], *,
+                      limits: MeshLimits) -> tuple[ObstacleScene, bool]:
+    """The obstacle scene of receptacle + obstacles, from the cache when the same meshes were sent before."""
+    named: list[tuple[str, MeshIn]] = []
+    if receptacle is not None:
+        named.append(("receptacle.mesh", receptacle.mesh))
+    named += [(f"obstacles[{i}]", m) for i, m in enumerate(obstacles)]
+    arrays = [(name, *mesh_arrays(m, field=name, limits=limits)) for name, m in named]
+    key = hashlib.blake2b("|".join(f"{name}:{meshes.content_hash(v, f)}" for name, v, f in arrays).encode(),
+                          digest_size=16).hexdigest()
+
+    def build() -> ObstacleScene:
+        parts, reports = [], []
+        for name, v, f in arrays:
+            mesh, report = meshes.repair(v, f, field=name)
+            meshes.check_scale(mesh, field=name, extent_range=meshes.SCENE_EXTENT_M)
+            parts.append(mesh)
+            reports.append(report)
+        return ObstacleScene.from_meshes(parts, reports, key=key)
+
+    return cache.get_or_build(key, build)
+
+
+def repair_stats(obj: PreparedObject, scene: ObstacleScene, receptacle_given: bool) -> dict:
+    """Per-mesh repair reports for the response ``stats``."""
+    out: dict = {"object": obj.repairs.as_dict()}
+    reports = list(scene.repairs)
+    if receptacle_given and reports:
+        out["receptacle"] = reports.pop(0).as_dict()
+    out["obstacles"] = [r.as_dict() for r in reports]
+    return out

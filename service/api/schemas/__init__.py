@@ -1,0 +1,1 @@
+"""Typed request and response schemas of the HTTP API."""

@@ -1,0 +1,68 @@
+"""The ``grasp-service`` command."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from service.settings import Settings
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="grasp-service")
+def main() -> None:
+    """Whole-body grasp synthesis service (CWGrasp)."""
+
+
+@main.command()
+@click.option("--host", default=None, help="Bind address (default GRASP_HOST, 127.0.0.1).")
+@click.option("--port", default=None, type=int, help="Port (default GRASP_PORT, 8000).")
+def serve(host: str | None, port: int | None) -> None:
+    """Run the HTTP service with uvicorn."""
+    import uvicorn
+
+    from service.api.app import create_app
+
+    settings = Settings()
+    app = create_app(settings)
+    uvicorn.run(app, host=host or settings.host, port=port or settings.port, log_level=settings.log_level)
+
+
+@main.command()
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write to this file instead of standard output.")
+def openapi(out: Path | None) -> None:
+    """Print (or write) the OpenAPI document the app serves."""
+    from service.api.app import create_app
+
+    text = json.dumps(create_app(Settings()).openapi(), indent=2, sort_keys=True) + "\n"
+    if out is None:
+        click.echo(text, nl=False)
+    else:
+        out.write_text(text)
+        click.echo(f"wrote {out}")
+
+
+@main.group()
+def bench() -> None:
+    """Benchmarks that print figures and side-by-side ratios."""
+
+
+@bench.command("reaching-field")
+@click.option("--repeats", default=30, show_default=True, help="Timed fields per configuration.")
+@click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the results as JSON.")
+def bench_reaching_field(repeats: int, json_out: Path | None) -> None:
+    """ReachingField time per field: cached scene vs the reference's rebuild-per-cast, rays vs volumetric."""
+    from service.benchmarks.reaching_field import format_table, run
+
+    results = run(repeats=repeats)
+    click.echo(format_table(results))
+    if json_out is not None:
+        json_out.write_text(json.dumps(results, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

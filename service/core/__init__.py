@@ -1,0 +1,1 @@
+"""The method without HTTP: geometry, bodies, reaching field, networks, optimisation, metrics."""

@@ -1,0 +1,43 @@
+"""The one settings object of the service: every ``GRASP_*`` environment variable, typed and documented."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Service configuration read from ``GRASP_*`` environment variables (and an optional ``.env`` file)."""
+
+    model_config = SettingsConfigDict(env_prefix="GRASP_", env_file=".env", extra="ignore")
+
+    host: str = Field("127.0.0.1", description="Address `grasp-service serve` binds to.")
+    port: int = Field(8000, ge=1, le=65535, description="Port `grasp-service serve` listens on.")
+    device: str = Field("cpu", description="Torch device for networks and optimisation (`cpu`, `cuda`, `cuda:0`).")
+    model_dir: Path | None = Field(
+        None, description="Directory with user-supplied official SMPL-X/MANO files and released checkpoints."
+    )
+    data_dir: Path = Field(Path("data"), description="Where job records and results are stored.")
+    log_level: str = Field("info", description="Log level of the service and uvicorn.")
+
+    max_request_bytes: int = Field(
+        64 * 1024 * 1024, ge=1024, description="Largest accepted request body; larger bodies get HTTP 413."
+    )
+    max_mesh_vertices: int = Field(1_000_000, ge=3, description="Most vertices accepted in one mesh (HTTP 413).")
+    max_mesh_faces: int = Field(2_000_000, ge=1, description="Most faces accepted in one mesh (HTTP 413).")
+    max_mesh_bytes: int = Field(
+        48 * 1024 * 1024, ge=64, description="Largest decoded base64 mesh file accepted (HTTP 413)."
+    )
+    max_samples: int = Field(1024, ge=1, description="Most samples one request may ask for.")
+    mesh_cache_size: int = Field(
+        32, ge=0, description="Receptacle/obstacle meshes kept with their ray and collision structures (LRU)."
+    )
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """Settings read once per process from the environment."""
+    return Settings()
