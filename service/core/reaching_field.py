@@ -130,7 +130,7 @@ def rotate_about_z(vectors: np.ndarray, angles: np.ndarray) -> np.ndarray:
     """Rotate (..., 3) vectors by each angle (radians, counter-clockwise seen from +z): result (..., A, 3)."""
     c, s = np.cos(angles), np.sin(angles)
     x, y, z = vectors[..., 0:1], vectors[..., 1:2], vectors[..., 2:3]
-    return np.stack([x * c - y * s, x * s + y * c, np.broadcast_to(z, x.shape[:-1] + (len(angles),))], axis=-1)
+    return np.stack([x * c - y * s, x * s + y * c, np.broadcast_to(z, (*x.shape[:-1], len(angles)))], axis=-1)
 
 
 def wiggle_angles(hand: Hand, config: ReachingFieldConfig) -> np.ndarray:
