@@ -20,7 +20,6 @@ class Settings(BaseSettings):
     model_dir: Path | None = Field(
         None, description="Directory with user-supplied official SMPL-X/MANO files and released checkpoints."
     )
-    data_dir: Path = Field(Path("data"), description="Where job records and results are stored.")
     log_level: str = Field("info", description="Log level of the service and uvicorn.")
 
     max_request_bytes: int = Field(

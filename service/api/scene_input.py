@@ -42,6 +42,15 @@ def prepare_object(obj: ObjectIn, *, limits: MeshLimits, field: str = "object") 
     return PreparedObject(mesh=mesh, repairs=report)
 
 
+def _mesh_key(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[str, tuple[np.ndarray, np.ndarray] | None]:
+    """Content key of a mesh as sent; encoded files are keyed by their bytes, so a cache hit skips decoding."""
+    if m.data is not None:
+        digest = hashlib.blake2b(f"{m.format}:".encode() + m.data.encode(), digest_size=16).hexdigest()
+        return f"file:{digest}", None
+    arrays = mesh_arrays(m, field=field, limits=limits)
+    return f"arrays:{meshes.content_hash(*arrays)}", arrays
+
+
 def prepare_obstacles(cache: SceneCache, receptacle: ReceptacleIn | None, obstacles: Sequence[MeshIn], *,
                       limits: MeshLimits) -> tuple[ObstacleScene, bool]:
     """The obstacle scene of receptacle + obstacles, from the cache when the same meshes were sent before."""
@@ -49,13 +58,13 @@ def prepare_obstacles(cache: SceneCache, receptacle: ReceptacleIn | None, obstac
     if receptacle is not None:
         named.append(("receptacle.mesh", receptacle.mesh))
     named += [(f"obstacles[{i}]", m) for i, m in enumerate(obstacles)]
-    arrays = [(name, *mesh_arrays(m, field=name, limits=limits)) for name, m in named]
-    key = hashlib.blake2b("|".join(f"{name}:{meshes.content_hash(v, f)}" for name, v, f in arrays).encode(),
-                          digest_size=16).hexdigest()
+    keyed = [(name, m, *_mesh_key(m, field=name, limits=limits)) for name, m in named]
+    key = hashlib.blake2b("|".join(f"{name}={k}" for name, _, k, _ in keyed).encode(), digest_size=16).hexdigest()
 
     def build() -> ObstacleScene:
         parts, reports = [], []
-        for name, v, f in arrays:
+        for name, m, _, arrays in keyed:
+            v, f = arrays if arrays is not None else mesh_arrays(m, field=name, limits=limits)
             mesh, report = meshes.repair(v, f, field=name)
             meshes.check_scale(mesh, field=name, extent_range=meshes.SCENE_EXTENT_M)
             parts.append(mesh)

@@ -57,8 +57,12 @@ def table(width: float = 1.2, depth: float = 0.7, height: float = 0.75, top: flo
 
 
 def drawer_cabinet(width: float = 0.6, depth: float = 0.5, height: float = 0.8, drawer_top: float = 0.55,
-                   drawer_height: float = 0.15, pull_out: float = 0.35, wall: float = 0.015) -> trimesh.Trimesh:
-    """A cabinet (front towards −y) with one open drawer pulled out by ``pull_out``; the drawer is an open box."""
+                   drawer_height: float = 0.15, pull_out: float = 0.35, wall: float = 0.015,
+                   front_slit: tuple[float, float] | None = None) -> trimesh.Trimesh:
+    """A cabinet (front towards −y) with one open drawer pulled out by ``pull_out``; the drawer is an open box.
+
+    ``front_slit`` = (x0, x1) cuts a vertical gap through the drawer's front wall between those x positions.
+    """
     w, d = width, depth
     bottom = drawer_top - drawer_height
     carcass = [
@@ -74,9 +78,15 @@ def drawer_cabinet(width: float = 0.6, depth: float = 0.5, height: float = 0.8, 
         box((iw, idp, wall), (0, y0, z0 + wall / 2)),
         box((wall, idp, ih), (-iw / 2 + wall / 2, y0, z0 + ih / 2)),
         box((wall, idp, ih), (iw / 2 - wall / 2, y0, z0 + ih / 2)),
-        box((iw, wall, ih), (0, y0 - idp / 2 + wall / 2, z0 + ih / 2)),
         box((iw, wall, ih), (0, y0 + idp / 2 - wall / 2, z0 + ih / 2)),
     ]
+    front_y = y0 - idp / 2 + wall / 2
+    if front_slit is None:
+        drawer.append(box((iw, wall, ih), (0, front_y, z0 + ih / 2)))
+    else:
+        x0, x1 = front_slit
+        for lo, hi in ((-iw / 2, x0), (x1, iw / 2)):
+            drawer.append(box((hi - lo, wall, ih), ((lo + hi) / 2, front_y, z0 + ih / 2)))
     return union_of_boxes(carcass + drawer)
 
 

@@ -141,7 +141,9 @@ def decode_mesh_bytes(data: str, fmt: str, *, field: str,
         raise MeshError(f"{field}.data is not valid base64", field=f"{field}.data",
                         code="undecodable_mesh") from exc
     try:
-        loaded = trimesh.load(io.BytesIO(raw), file_type=fmt, force="mesh", process=False)
+        loaded = trimesh.load(io.BytesIO(raw), file_type=fmt, process=False)
+        if isinstance(loaded, trimesh.Scene):  # GLB/OBJ files with several parts: one mesh in world placement
+            loaded = loaded.to_mesh() if loaded.geometry else None
     except Exception as exc:  # trimesh's loaders raise anything from ValueError to struct.error on bad bytes
         raise MeshError(f"{field}.data could not be read as {fmt.upper()}: {exc}", field=f"{field}.data",
                         code="undecodable_mesh") from exc

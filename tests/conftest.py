@@ -1,0 +1,34 @@
+"""Shared fixtures: an in-process app client, mesh-to-JSON helpers, constructed scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from fastapi.testclient import TestClient
+
+from service.api.app import create_app
+from service.settings import Settings
+
+
+def mesh_json(mesh: trimesh.Trimesh) -> dict:
+    """A MeshIn with inline arrays."""
+    return {"vertices": np.asarray(mesh.vertices).tolist(), "faces": np.asarray(mesh.faces).tolist()}
+
+
+def field_request(obj: trimesh.Trimesh, receptacle: trimesh.Trimesh | None = None, **extra) -> dict:
+    body: dict = {"object": {"mesh": mesh_json(obj)}}
+    if receptacle is not None:
+        body["receptacle"] = {"mesh": mesh_json(receptacle)}
+    body.update(extra)
+    return body
+
+
+def make_client(**settings) -> TestClient:
+    return TestClient(create_app(Settings(**settings)))
+
+
+@pytest.fixture(scope="module")
+def client():
+    with make_client() as c:
+        yield c
