@@ -54,10 +54,15 @@ def bench() -> None:
 @click.option("--repeats", default=30, show_default=True, help="Timed fields per configuration.")
 @click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Also write the results as JSON.")
-def bench_reaching_field(repeats: int, json_out: Path | None) -> None:
+@click.option("--preview", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Also render PNG previews of fields on the benchmark scenes into this folder.")
+def bench_reaching_field(repeats: int, json_out: Path | None, preview: Path | None) -> None:
     """ReachingField time per field: cached scene vs the reference's rebuild-per-cast, rays vs volumetric."""
-    from service.benchmarks.reaching_field import format_table, run
+    from service.benchmarks.reaching_field import format_table, render_previews, run
 
+    if preview is not None:
+        for path in render_previews(preview):
+            click.echo(f"wrote {path}")
     results = run(repeats=repeats)
     click.echo(format_table(results))
     if json_out is not None:

@@ -162,3 +162,48 @@ def format_table(results: dict) -> str:
                          f"{a['total_ms']:.2f} | "
                          f"{a['field_ms']:.2f} | {a['roundtrip_ms']:.1f} |")
     return "\n".join(lines)
+
+
+def _stick(start: np.ndarray, end: np.ndarray, radius: float) -> trimesh.Trimesh:
+    return trimesh.creation.cylinder(radius=radius, segment=np.stack([start, end]), sections=6)
+
+
+def field_preview_meshes(field, obj: trimesh.Trimesh, receptacle: trimesh.Trimesh, length: float = 0.45) -> list:
+    """Meshes that show a field: object, receptacle, one stick per direction (red = likely, yellow = unlikely)
+    and green discs at the standing places of the directions' floor projections."""
+    from service.core.render import PALETTE, MeshItem
+
+    items = [MeshItem(receptacle.vertices, receptacle.faces, PALETTE["receptacle"]),
+             MeshItem(obj.vertices, obj.faces, PALETTE["object"])]
+    p = field.probabilities / field.probabilities.max()
+    for d, w in zip(field.directions, p, strict=True):
+        s = _stick(field.centre + 0.05 * d, field.centre + length * d, 0.004)
+        items.append(MeshItem(s.vertices, s.faces, (0.95, 0.85 - 0.75 * w, 0.1)))
+    for h in np.unique(np.round(field.horizontal_directions, 6), axis=0):
+        spot = field.centre + 0.6 * h
+        disc = trimesh.creation.cylinder(radius=0.025, height=0.004, sections=10)
+        disc.apply_translation((spot[0], spot[1], 0.002))
+        items.append(MeshItem(disc.vertices, disc.faces, (0.2, 0.7, 0.3)))
+    return items
+
+
+def render_previews(out_dir) -> list:
+    """PNG previews of fields on the shelf (mid, top), an open table and an open drawer."""
+    from pathlib import Path
+
+    from service.core.render import render_png
+
+    cases = {
+        "shelf_mid": (scenes.shelf_scene("mid").object, scenes.shelf_unit()),
+        "shelf_top": (scenes.shelf_scene("top").object, scenes.shelf_unit()),
+        "table": (scenes.place(scenes.cup(), 0.0, -0.2, 0.75), scenes.table(width=1.0)),
+        "drawer": (scenes.place(scenes.cup(radius=0.03, height=0.05), 0.0, -0.35, 0.42), scenes.drawer_cabinet()),
+    }
+    paths = []
+    for name, (obj, rec) in cases.items():
+        field = compute_reaching_field(obj.vertices, ObstacleScene.from_meshes([rec]), "right")
+        path = Path(out_dir) / f"reaching_field_{name}.png"
+        render_png(field_preview_meshes(field, obj, rec), path, up="z", size=360,
+                   views=("front", "front_right", "top"))
+        paths.append(path)
+    return paths
