@@ -16,7 +16,9 @@ class Settings(BaseSettings):
 
     host: str = Field("127.0.0.1", description="Address `grasp-service serve` binds to.")
     port: int = Field(8000, ge=1, le=65535, description="Port `grasp-service serve` listens on.")
-    device: str = Field("cpu", description="Torch device for networks and optimisation (`cpu`, `cuda`, `cuda:0`).")
+    device: str = Field(
+        "auto", description="Torch device for networks and optimisation: `auto` (a CUDA GPU when present, else the "
+        "CPU), `cpu`, `cuda`, `cuda:0`.")
     model_dir: Path | None = Field(
         None, description="Directory with user-supplied official SMPL-X/MANO files and released checkpoints."
     )

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from service.core.device import resolve_device
 from service.core.geometry.raycast import RayCaster
 from service.core.geometry.scene import SceneCache
 
@@ -48,9 +49,10 @@ class ModelBundle:
     loaded: bool = False
 
     @classmethod
-    def load(cls, *, device: str = "cpu", model_dir: Path | None = None, cache_size: int = 32) -> ModelBundle:
+    def load(cls, *, device: str = "auto", model_dir: Path | None = None, cache_size: int = 32) -> ModelBundle:
         """Load every shipped asset (and the official ones in ``model_dir``) for use on ``device``."""
-        return cls(device=device, model_dir=model_dir, scene_cache=SceneCache(cache_size), loaded=True)
+        return cls(device=str(resolve_device(device)), model_dir=model_dir, scene_cache=SceneCache(cache_size),
+                   loaded=True)
 
     def readiness(self) -> dict[str, bool]:
         """Named readiness checks; the service is ready when all are true."""
