@@ -1,0 +1,1 @@
+"""Data synthesis and training of the shipped networks: procedural objects, grasp and reach synthesis, trainers."""
