@@ -31,6 +31,24 @@ def serve(host: str | None, port: int | None) -> None:
 
 
 @main.command()
+def worker() -> None:
+    """Run one job worker in the foreground against GRASP_DATA_DIR (next to, or instead of, embedded workers)."""
+    import logging
+
+    from service.jobs.embedded import bundle_loader
+    from service.jobs.kinds import JOB_KINDS
+    from service.jobs.worker import run_worker
+
+    settings = Settings()
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not JOB_KINDS:
+        raise click.ClickException("this version of the service defines no job kinds yet")
+    run_worker(settings.data_dir / "jobs.sqlite3", JOB_KINDS,
+               bundle_factory=bundle_loader(settings.device, str(settings.model_dir) if settings.model_dir else None,
+                                             settings.mesh_cache_size))
+
+
+@main.command()
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write to this file instead of standard output.")
 def openapi(out: Path | None) -> None:
@@ -43,6 +61,28 @@ def openapi(out: Path | None) -> None:
     else:
         out.write_text(text)
         click.echo(f"wrote {out}")
+
+
+@main.command("build-assets")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output directory (default models/bodies/standin in the source tree).")
+@click.option("--seed", default=None, type=int, help="Seed of the phenotype sampling (default: the shipped one).")
+@click.option("--samples", default=None, type=int, help="Adults sampled per gender for the shape space.")
+@click.option("--previews/--no-previews", default=True, show_default=True, help="Also render the preview PNGs.")
+def build_assets(out: Path | None, seed: int | None, samples: int | None, previews: bool) -> None:
+    """Build the free stand-in SMPL-X body and MANO hands from Anny (needs the `assets` extra)."""
+    try:
+        import anny  # noqa: F401
+    except ImportError as exc:
+        raise click.ClickException('build-assets needs the assets extra: pip install -e ".[assets]"') from exc
+    from service.assets.standin import BuildConfig, build, default_out_dir
+
+    cfg = BuildConfig(out_dir=out or default_out_dir(), previews=previews)
+    if seed is not None:
+        cfg.seed = seed
+    if samples is not None:
+        cfg.samples = samples
+    build(cfg, log=click.echo)
 
 
 @main.group()

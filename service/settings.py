@@ -23,6 +23,14 @@ class Settings(BaseSettings):
         None, description="Directory with user-supplied official SMPL-X/MANO files and released checkpoints."
     )
     log_level: str = Field("info", description="Log level of the service and uvicorn.")
+    data_dir: Path = Field(Path("data"), description="Where job records and results live (`jobs.sqlite3`).")
+    workers: int = Field(1, ge=0, description="Worker processes the service starts for jobs (0: only external "
+                         "`grasp-service worker` processes run them).")
+    queue_limit: int = Field(64, ge=1, description="Most jobs queued or running at once; more get HTTP 429.")
+    result_ttl_s: float = Field(86400.0, gt=0, description="Finished jobs and their results are kept this long.")
+    job_max_attempts: int = Field(3, ge=1, description="Attempts a job gets when its worker dies before it fails.")
+    job_heartbeat_timeout_s: float = Field(
+        30.0, gt=0, description="A running job whose worker is silent this long is re-queued.")
 
     max_request_bytes: int = Field(
         64 * 1024 * 1024, ge=1024, description="Largest accepted request body; larger bodies get HTTP 413."

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import tempfile
+
 import numpy as np
 import pytest
 import trimesh
@@ -25,6 +27,8 @@ def field_request(obj: trimesh.Trimesh, receptacle: trimesh.Trimesh | None = Non
 
 
 def make_client(**settings) -> TestClient:
+    """An in-process client of a fresh app; job records go to a temporary folder unless ``data_dir`` is given."""
+    settings.setdefault("data_dir", tempfile.mkdtemp(prefix="grasp-test-"))
     return TestClient(create_app(Settings(**settings)))
 
 

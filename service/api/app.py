@@ -9,11 +9,25 @@ from fastapi import APIRouter, FastAPI
 from service import __version__
 from service.api.errors import install_error_handlers
 from service.api.limits import BodySizeLimit
-from service.api.routers import health, reaching_field
+from service.api.routers import health, jobs, reaching_field
 from service.core.bundle import ModelBundle
+from service.jobs.backend import JobBackend
+from service.jobs.embedded import EmbeddedBackend
+from service.jobs.kinds import JOB_KINDS
 from service.settings import Settings
 
-V1_ROUTERS: list[APIRouter] = [health.models_router, reaching_field.router]
+V1_ROUTERS: list[APIRouter] = [health.models_router, reaching_field.router, jobs.router]
+
+
+def embedded_backend(settings: Settings, handler_specs: dict[str, str] | None = None) -> EmbeddedBackend:
+    """The embedded job backend configured from settings (job kinds default to the service's own)."""
+    return EmbeddedBackend(
+        settings.data_dir, JOB_KINDS if handler_specs is None else handler_specs, workers=settings.workers,
+        queue_limit=settings.queue_limit, max_attempts=settings.job_max_attempts,
+        result_ttl_s=settings.result_ttl_s, heartbeat_timeout_s=settings.job_heartbeat_timeout_s,
+        bundle_args=(settings.device, str(settings.model_dir) if settings.model_dir else None,
+                     settings.mesh_cache_size),
+    )
 
 DESCRIPTION = """On-demand 3D whole-body grasp synthesis (CWGrasp, 3DV 2025).
 
@@ -22,8 +36,9 @@ also served at its unversioned path (`/reaching-field`, ...) as an alias of the 
 """
 
 
-def create_app(settings: Settings | None = None, bundle: ModelBundle | None = None) -> FastAPI:
-    """Build the app; models load at startup unless a ready ``bundle`` is given (tests, workers)."""
+def create_app(settings: Settings | None = None, bundle: ModelBundle | None = None,
+               jobs_backend: JobBackend | None = None) -> FastAPI:
+    """Build the app; models load and the job backend starts at startup unless given ready (tests, workers)."""
     settings = settings or Settings()
 
     @asynccontextmanager
@@ -31,12 +46,19 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
         if app.state.bundle is None:
             app.state.bundle = ModelBundle.load(device=settings.device, model_dir=settings.model_dir,
                                                 cache_size=settings.mesh_cache_size)
-        yield
+        if app.state.jobs is None:
+            app.state.jobs = embedded_backend(settings)
+        app.state.jobs.start()
+        try:
+            yield
+        finally:
+            app.state.jobs.stop()
 
     app = FastAPI(title="Whole-body grasp service", version=__version__, description=DESCRIPTION,
                   lifespan=lifespan)
     app.state.settings = settings
     app.state.bundle = bundle
+    app.state.jobs = jobs_backend
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_request_bytes)
     app.include_router(health.router)

@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.core.errors import CoreError, MeshTooLarge, Unreachable
+from service.jobs.backend import IdempotencyConflict, JobError, JobFinished, JobNotFound, QueueFull
 
 log = logging.getLogger("service.api")
 
@@ -66,6 +67,21 @@ async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
     return error_response(exc.status_code, code, message, headers=getattr(exc, "headers", None))
 
 
+async def _job(request: Request, exc: JobError) -> JSONResponse:
+    if isinstance(exc, JobNotFound):
+        return error_response(404, "job_not_found", f"no job {exc} (unknown, or its retention expired)")
+    if isinstance(exc, JobFinished):
+        return error_response(409, "job_finished", f"job {exc} already finished; it cannot be cancelled")
+    if isinstance(exc, IdempotencyConflict):
+        return error_response(409, "idempotency_conflict",
+                              "this Idempotency-Key was used with a different request", {"key": str(exc)})
+    if isinstance(exc, QueueFull):
+        return error_response(429, "queue_full", f"{exc}; retry later",
+                              {"depth": exc.depth, "limit": exc.limit, "retry_after_s": exc.retry_after_s},
+                              headers={"Retry-After": str(exc.retry_after_s)})
+    return error_response(503, "unavailable", str(exc))
+
+
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unhandled error on %s %s", request.method, request.url.path)
     return error_response(500, "internal_error", "internal server error")
@@ -75,5 +91,6 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, _validation)
     app.add_exception_handler(Unreachable, _core)
     app.add_exception_handler(CoreError, _core)
+    app.add_exception_handler(JobError, _job)
     app.add_exception_handler(StarletteHTTPException, _http)
     app.add_exception_handler(Exception, _unexpected)

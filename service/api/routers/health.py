@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse
 
 from service import __version__
@@ -20,8 +20,8 @@ def healthz() -> dict:
 
 @router.get("/readyz", summary="Models loaded and geometry engine available",
             responses={503: {"description": "Not ready"}})
-def readyz(bundle: ModelBundle = Depends(get_bundle)) -> JSONResponse:
-    checks = bundle.readiness()
+def readyz(request: Request, bundle: ModelBundle = Depends(get_bundle)) -> JSONResponse:
+    checks = {**bundle.readiness(), "queue": request.app.state.jobs.ready()}
     ready = all(checks.values())
     return JSONResponse(status_code=200 if ready else 503,
                         content={"status": "ready" if ready else "not_ready", "checks": checks})

@@ -1,0 +1,1 @@
+"""Job queue: the interface every backend implements, and the embedded backend (SQLite + worker processes)."""

@@ -1,0 +1,128 @@
+"""The worker loop: claim a queued job, run its handler with progress and cancellation, store the outcome.
+
+Handlers are named ``"module:function"`` so that worker processes (spawned, or `grasp-service worker`) import them
+themselves; each is called as ``handler(request, ctx)`` and returns a JSON-able result.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import socket
+import threading
+import time
+import traceback
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from service.core.errors import CoreError
+from service.jobs.backend import Progress
+from service.jobs.states import JobStatus
+from service.jobs.store import JobStore, as_json
+
+log = logging.getLogger("service.jobs")
+
+Handler = Callable[[dict, "JobContext"], Any]
+
+
+class JobCancelled(Exception):
+    """Raised inside a handler (by :meth:`JobContext.progress`) when the job was cancelled."""
+
+
+def worker_name() -> str:
+    """``host:pid:nonce`` — the host and pid let a supervisor tell whether the worker is still alive."""
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+
+
+def load_handler(spec: str) -> Handler:
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+@dataclass
+class JobContext:
+    """What a handler gets besides its request: the process's models, progress reporting, cancellation."""
+
+    job_id: str
+    kind: str
+    attempt: int
+    bundle: Any
+    store: JobStore
+    worker: str
+    min_interval_s: float = 0.2
+    _last_write: float = field(default=0.0, repr=False)
+    _last_stage: str = field(default="", repr=False)
+
+    def progress(self, stage: str, iteration: int, total: int) -> None:
+        """Report progress (written at most every ``min_interval_s`` unless the stage changes); raises
+        :class:`JobCancelled` when the job was cancelled."""
+        now = time.monotonic()
+        if stage != self._last_stage or iteration >= total or now - self._last_write >= self.min_interval_s:
+            fraction = min(1.0, iteration / total) if total else 0.0
+            cancelled = self.store.progress(self.job_id, Progress(stage, iteration, total, fraction), self.worker)
+            self._last_write, self._last_stage = now, stage
+        else:
+            cancelled = self.store.cancel_requested(self.job_id)
+        if cancelled:
+            raise JobCancelled(self.job_id)
+
+
+def _heartbeat(store_path: Path, job_id: str, worker: str, done: threading.Event, parent: int,
+               interval_s: float) -> None:
+    store = JobStore(store_path)
+    while not done.wait(interval_s):
+        if parent and os.getppid() != parent:
+            # The service that started this worker is gone: stop here, the next service re-queues the job.
+            os._exit(3)
+        store.heartbeat(job_id, worker)
+    store.close()
+
+
+def run_one(store: JobStore, handlers: dict[str, Handler], bundle: Any, worker: str, *,
+            parent_pid: int = 0, heartbeat_s: float = 1.0) -> bool:
+    """Claim and run one job; returns False when the queue had nothing for this worker."""
+    job = store.claim(worker, list(handlers))
+    if job is None:
+        return False
+    ctx = JobContext(job.job_id, job.kind, job.attempts, bundle, store, worker)
+    done = threading.Event()
+    beat = threading.Thread(target=_heartbeat, args=(store.path, job.job_id, worker, done, parent_pid, heartbeat_s),
+                            daemon=True)
+    beat.start()
+    try:
+        result = handlers[job.kind](job.request, ctx)
+        store.finish(job.job_id, worker, JobStatus.SUCCEEDED, result=as_json(result))
+    except JobCancelled:
+        store.finish(job.job_id, worker, JobStatus.CANCELLED)
+    except CoreError as exc:
+        store.finish(job.job_id, worker, JobStatus.FAILED,
+                     error={"code": exc.code, "message": exc.message, "details": exc.details or None})
+    except Exception as exc:
+        log.exception("job %s (%s) failed", job.job_id, job.kind)
+        store.finish(job.job_id, worker, JobStatus.FAILED,
+                     error={"code": "internal_error", "message": f"{type(exc).__name__}: {exc}",
+                            "details": {"traceback": traceback.format_exc(limit=5)}})
+    finally:
+        done.set()
+        beat.join(timeout=5)
+    return True
+
+
+def run_worker(db_path: str | Path, handler_specs: dict[str, str], *, bundle_factory: Callable[[], Any],
+               stop: Any = None, poll_s: float = 0.1, parent_pid: int = 0) -> None:
+    """Serve jobs until ``stop`` (an Event) is set or, when ``parent_pid`` is given, that parent dies."""
+    store = JobStore(db_path)
+    handlers = {kind: load_handler(spec) for kind, spec in handler_specs.items()}
+    bundle = bundle_factory()  # models load once per worker process
+    worker = worker_name()
+    log.info("worker %s serving %s", worker, ", ".join(handlers) or "nothing")
+    while stop is None or not stop.is_set():
+        if parent_pid and os.getppid() != parent_pid:
+            break
+        if not run_one(store, handlers, bundle, worker, parent_pid=parent_pid):
+            time.sleep(poll_s)
+    store.close()
