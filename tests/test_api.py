@@ -248,3 +248,16 @@ def test_readme_documents_every_setting():
     readme = (ROOT / "README.md").read_text()
     for name in Settings.model_fields:
         assert f"`GRASP_{name.upper()}`" in readme, f"README's configuration table lacks GRASP_{name.upper()}"
+
+
+def test_prometheus_metrics_count_requests_by_route():
+    with make_client() as c:
+        c.post("/v1/reaching-field", json=EXAMPLE)
+        c.post("/v1/reaching-field", json=EXAMPLE)
+        c.get("/v1/no-such-thing")
+        text = c.get("/metrics").text
+    assert 'grasp_http_requests_total{method="POST",route="/v1/reaching-field",status="200"} 2.0' in text
+    assert 'route="unmatched",status="404"' in text
+    assert 'grasp_http_request_duration_seconds_bucket{le="0.5",method="POST",route="/v1/reaching-field"}' in text
+    assert 'grasp_mesh_cache{what="hits"} 1.0' in text
+    assert 'grasp_jobs{status="queued"} 0.0' in text

@@ -7,8 +7,10 @@ from contextlib import asynccontextmanager
 from fastapi import APIRouter, FastAPI
 
 from service import __version__
+from service.api import metrics
 from service.api.errors import install_error_handlers
 from service.api.limits import BodySizeLimit
+from service.api.metrics import Metrics, MetricsMiddleware
 from service.api.routers import health, jobs, reaching_field
 from service.core.bundle import ModelBundle
 from service.jobs.backend import JobBackend
@@ -59,9 +61,12 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
     app.state.settings = settings
     app.state.bundle = bundle
     app.state.jobs = jobs_backend
+    app.state.metrics = Metrics(app)
     install_error_handlers(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_request_bytes)
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.include_router(health.router)
+    app.include_router(metrics.router)
     for router in V1_ROUTERS:
         app.include_router(router, prefix="/v1")
         app.include_router(router, include_in_schema=False)

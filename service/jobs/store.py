@@ -124,6 +124,10 @@ class JobStore:
                                       (str(status), limit)).fetchall()
         return [self._record(r) for r in rows]
 
+    def counts(self) -> dict[str, int]:
+        """Number of jobs in each status."""
+        return dict(self._db().execute("SELECT status, COUNT(*) FROM jobs GROUP BY status").fetchall())
+
     def depth(self) -> int:
         """Jobs waiting or running."""
         return self._db().execute("SELECT COUNT(*) FROM jobs WHERE status IN ('queued', 'running')").fetchone()[0]
