@@ -36,7 +36,7 @@ def test_box_signed_distance_is_exact(box, points):
 
 def test_fine_mesh_fast_winding_matches_exact(points):
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.06)
-    fast = MeshSDF(sphere.vertices, sphere.faces)
+    fast = MeshSDF(sphere.vertices, sphere.faces, inside="winding")
     exact = MeshSDF(sphere.vertices, sphere.faces, exact=True)
     assert fast.report.method == "fast_winding_number" and exact.report.method == "winding_number"
     w_fast, w_exact = fast.winding_number(points), exact.winding_number(points[:300])
@@ -99,3 +99,16 @@ def test_duplicate_sheets_and_two_components():
 def test_empty_mesh_is_refused():
     with pytest.raises(ValueError):
         MeshSDF(np.zeros((3, 3)), np.zeros((0, 3), dtype=int))
+
+
+def test_inside_method_is_chosen_by_watertightness_and_methods_agree(box, points):
+    closed = MeshSDF(box.vertices, box.faces)
+    assert closed.report.method == "ray_parity"
+    winding = MeshSDF(box.vertices, box.faces, inside="winding")
+    assert winding.report.method == "fast_winding_number"
+    assert np.array_equal(closed.contains(points), winding.contains(points))
+    assert np.array_equal(closed.contains(points), box_sdf(points) < 0)
+    open_box = MeshSDF(box.vertices, box.faces[1:])
+    assert open_box.report.method == "fast_winding_number" and not open_box.report.watertight
+    with pytest.raises(ValueError):
+        MeshSDF(box.vertices, box.faces, inside="magic")

@@ -87,12 +87,19 @@ def penetration_depth_along(hand_vertices, approach_direction, object_sdf: MeshS
     v = _np(hand_vertices).reshape(-1, 3)
     a = _unit(_np(approach_direction).reshape(3))
     t = 0.0
+    # Signed distance is 1-Lipschitz: a vertex last seen outside with margin m at t0 cannot be inside before
+    # t0 + m, so only vertices whose margin may have run out are evaluated again.
+    margin = np.full(len(v), -np.inf)
+    t_seen = np.zeros(len(v))
     for it in range(max_iterations):
-        sd = object_sdf.signed_distance(v + t * a)
-        inside = sd < 0.0
+        stale = margin - (t - t_seen) <= 0.0
+        if stale.any():
+            margin[stale] = object_sdf.signed_distance(v[stale] + t * a)
+            t_seen[stale] = t
+        inside = stale & (margin < 0.0)
         if not inside.any():
             return DepthResult(depth_mm=t * 1000.0, iterations=it, converged=True)
-        step = float(-sd[inside].min())
+        step = float(-margin[inside].min())
         if step <= tolerance:
             return DepthResult(depth_mm=(t + step) * 1000.0, iterations=it + 1, converged=True)
         t += step

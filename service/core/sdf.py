@@ -6,10 +6,13 @@ Oosterom–Strackee); p is inside where w > 0.5. For a closed, outward-oriented 
 outside; for meshes with holes, cracks or duplicated sheets it degrades gracefully (a small hole moves w only near
 the hole), which ray-parity tests do not. Negative inside (DESIGN §7).
 
-Speed: triangles are grouped into spatially coherent clusters (Morton order of centroids, ``cluster_size`` each).
-A cluster far from p (distance > ``beta`` × its radius) contributes its dipole term — area-weighted normal sum over
-distance² — to w (the first-order term of Barill et al.'s fast winding numbers); near clusters are summed exactly.
-For distances, a cluster is only visited when its bounding sphere can hold a point closer than p's nearest vertex.
+Speed: triangles are grouped into compact clusters of ``cluster_size`` (kd-tree median splits of the centroids,
+after sorting them into size classes), and runs of ``group_size`` clusters into groups: a two-level hierarchy.
+A group or cluster far from p (distance > ``beta`` × its radius) contributes its dipole term — area-weighted normal
+sum over distance² — to w (the first-order term of Barill et al.'s fast winding numbers); only near clusters are
+summed exactly. For distances, a cluster is only visited when its bounding sphere can hold a point closer than the
+best distance known (nearest vertex, then the nearest cluster's exact distance). For watertight meshes the inside
+test defaults to Embree ray parity (exact there, far cheaper).
 
 Orientation is repaired when cheap (inconsistent winding fixed, inverted meshes flipped) and every repair, plus
 whether the mesh was watertight, is reported in :class:`SDFReport` so API responses can say what was used.
@@ -43,16 +46,6 @@ class SDFReport:
         d = asdict(self)
         d["repairs"] = list(self.repairs)
         return d
-
-
-def _morton_codes(points: np.ndarray, bits: int = 10) -> np.ndarray:
-    lo, hi = points.min(0), points.max(0)
-    q = ((points - lo) / np.maximum(hi - lo, 1e-12) * (2**bits - 1)).astype(np.uint64)
-    code = np.zeros(len(points), dtype=np.uint64)
-    for b in range(bits):
-        for axis in range(3):
-            code |= ((q[:, axis] >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b + (2 - axis))
-    return code
 
 
 def _point_triangle_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
@@ -94,11 +87,61 @@ def _solid_angle(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Ten
     return 2.0 * torch.atan2(num, den)
 
 
-class MeshSDF:
-    """Signed distances, winding numbers and inside tests against one mesh; build once, query many times."""
+def _kd_leaves(points: np.ndarray, size: int) -> np.ndarray:
+    """Split points into leaves of ``size`` by repeated median cuts along each node's longest axis (vectorised
+    over all nodes of a level); → [n_leaves, size] indices, −1 for padding."""
+    n = len(points)
+    levels = max(0, math.ceil(math.log2(max(n / size, 1.0))))
+    total = size * 2**levels
+    nodes = np.concatenate([np.arange(n), np.full(total - n, -1)]).reshape(1, total)
+    for _ in range(levels):
+        valid = nodes >= 0
+        c = points[np.maximum(nodes, 0)]
+        hi = np.where(valid[..., None], c, -np.inf).max(1)
+        lo = np.where(valid[..., None], c, np.inf).min(1)
+        with np.errstate(invalid="ignore"):
+            axis = np.nan_to_num(hi - lo, nan=0.0, posinf=0.0, neginf=0.0).argmax(1)
+        key = np.take_along_axis(c, axis[:, None, None], 2)[..., 0]
+        key = np.where(valid, key, np.inf)
+        order = np.argsort(key, axis=1, kind="stable")
+        nodes = np.take_along_axis(nodes, order, 1).reshape(-1, nodes.shape[1] // 2)
+    return nodes[(nodes >= 0).any(1)]
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, cluster_size: int = 8, beta: float = 2.5,
-                 repair: bool = True, exact: bool = False, chunk: int = 1024) -> None:
+
+def _cluster_triangles(tris: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Group triangles [F,3,3] into compact clusters [K,size,3,3] (+ validity mask): first by size class (powers of
+    two of the centroid-to-vertex radius), so a few long slivers cannot inflate the bounding spheres of many
+    small-triangle clusters, then by kd-tree median splits of the centroids (consecutive clusters stay close, so
+    runs of them form the second level)."""
+    centroid = tris.mean(1)
+    rho = np.linalg.norm(tris - centroid[:, None], axis=-1).max(1)
+    ref = max(float(np.median(rho)), 1e-12)
+    size_class = np.clip(np.floor(np.log2(np.maximum(rho, 1e-30) / ref)), 0, 30).astype(np.int64)
+    leaves = []
+    for c in np.unique(size_class):
+        idx = np.where(size_class == c)[0]
+        leaf = _kd_leaves(centroid[idx], size)
+        leaves.append(np.where(leaf >= 0, idx[np.maximum(leaf, 0)], -1))
+    leaf = np.concatenate(leaves)
+    mask = leaf >= 0
+    filler = leaf[np.arange(len(leaf)), mask.argmax(1)]  # a valid triangle of the same leaf
+    leaf = np.where(mask, leaf, filler[:, None])
+    return tris[leaf], mask
+
+
+class MeshSDF:
+    """Signed distances, winding numbers and inside tests against one mesh; build once, query many times.
+
+    ``inside``: "auto" (default) uses Embree ray parity when the mesh is watertight and consistently wound — exact
+    there, and about 50x faster — and the fast winding number otherwise; "winding" always uses winding numbers;
+    "ray" forces ray parity. ``exact=True`` sums every triangle exactly (slow; for tests and references).
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, cluster_size: int = 8, group_size: int = 8,
+                 beta: float = 2.5, repair: bool = True, exact: bool = False, inside: str = "auto",
+                 chunk: int = 1024) -> None:
+        if inside not in ("auto", "winding", "ray"):
+            raise ValueError("inside must be 'auto', 'winding' or 'ray'")
         mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64),
                                process=True)
         if len(mesh.faces) == 0:
@@ -119,35 +162,43 @@ class MeshSDF:
         self._vertex_tree = cKDTree(mesh.vertices)
         tris = np.asarray(mesh.triangles, dtype=np.float64)  # [F, 3, 3]
         n_faces = len(tris)
-        s = max(1, min(int(cluster_size), n_faces))
-        if exact:
-            s = n_faces  # one cluster holding every triangle → never far → exact sums
-        order = np.argsort(_morton_codes(tris.mean(1)), kind="stable")
-        tris = tris[order]
-        k = math.ceil(n_faces / s)
-        pad = k * s - n_faces
-        mask = np.ones(k * s, dtype=bool)
-        if pad:
-            tris = np.concatenate([tris, np.repeat(tris[-1:], pad, axis=0)])
-            mask[n_faces:] = False
-        tris = tris.reshape(k, s, 3, 3)
-        mask = mask.reshape(k, s)
+        s = n_faces if exact else max(1, min(int(cluster_size), n_faces))
+        tris, mask = _cluster_triangles(tris, s)
+        k = len(tris)
         cross = np.cross(tris[:, :, 1] - tris[:, :, 0], tris[:, :, 2] - tris[:, :, 0]) * 0.5 * mask[..., None]
         area = np.linalg.norm(cross, axis=-1)
         centroid = tris.mean(2)
         w = np.where(area.sum(1, keepdims=True) > 0, area, mask.astype(float))
         center = (centroid * w[..., None]).sum(1) / np.maximum(w.sum(1), 1e-30)[:, None]
         radius = np.linalg.norm(tris - center[:, None, None, :], axis=-1).reshape(k, -1).max(1)
+        normal_sum = cross.sum(1)
+        # second level: consecutive clusters (Morton order) grouped in ``group_size``
+        g = 1 if exact else max(1, int(group_size))
+        n_groups = math.ceil(k / g)
+        gid = np.arange(k) // g
+        c_area = np.maximum(area.sum(1), 1e-30)
+        g_center = np.stack([np.bincount(gid, c_area * center[:, i], n_groups) for i in range(3)], 1)
+        g_center /= np.bincount(gid, c_area, n_groups)[:, None]
+        g_radius = np.zeros(n_groups)
+        np.maximum.at(g_radius, gid, np.linalg.norm(center - g_center[gid], axis=1) + radius)
+        g_normal = np.stack([np.bincount(gid, normal_sum[:, i], n_groups) for i in range(3)], 1)
+        self._g = g
         self._tris = torch.from_numpy(tris)
         self._mask = torch.from_numpy(mask)
         self._center = torch.from_numpy(center)
         self._radius = torch.from_numpy(radius)
-        self._normal_sum = torch.from_numpy(cross.sum(1))
-        self.report = SDFReport(method="winding_number" if exact or k == 1 else "fast_winding_number",
-                                watertight=watertight, winding_consistent=consistent, repairs=tuple(repairs),
-                                n_faces=n_faces)
+        self._normal_sum = torch.from_numpy(normal_sum)
+        self._g_center = torch.from_numpy(g_center)
+        self._g_radius = torch.from_numpy(g_radius)
+        self._g_normal = torch.from_numpy(g_normal)
+        use_ray = inside == "ray" or (inside == "auto" and not exact and watertight)  # parity ignores orientation
+        winding = "winding_number" if exact or k == 1 else "fast_winding_number"
+        method = "ray_parity" if use_ray else winding
+        self._use_ray = use_ray
+        self.report = SDFReport(method=method, watertight=watertight, winding_consistent=consistent,
+                                repairs=tuple(repairs), n_faces=n_faces)
 
-    # -- queries ------------------------------------------------------------------------------------------------
+    # -- internals ------------------------------------------------------------------------------------------------
 
     def _pair_step(self) -> int:
         # (point, cluster) pairs per batch, so one batch touches about 2^17 triangles
@@ -163,58 +214,78 @@ class MeshSDF:
             out[s:s + step] = torch.where(self._mask[k[s:s + step]], d, torch.full_like(d, math.inf)).amin(1)
         return out
 
-    def _pairs(self, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        qi, ki = torch.nonzero(mask, as_tuple=True)
-        return qi, ki
+    def _expand(self, qi: torch.Tensor, gi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # (point, group) pairs → (point, cluster) pairs for the clusters of each group
+        ki = (gi[:, None] * self._g + torch.arange(self._g)[None]).reshape(-1)
+        qi = qi[:, None].expand(-1, self._g).reshape(-1)
+        keep = ki < len(self._center)
+        return qi[keep], ki[keep]
+
+    # -- queries ------------------------------------------------------------------------------------------------
 
     def winding_number(self, points: np.ndarray) -> np.ndarray:
         """Generalised winding number of each point [N, 3] → [N] (≈1 inside, ≈0 outside)."""
-        p_all = torch.as_tensor(np.asarray(points, dtype=np.float64))
+        p_all = torch.as_tensor(np.asarray(points, dtype=np.float64).reshape(-1, 3))
         out = torch.zeros(len(p_all), dtype=torch.float64)
+        four_pi = 4 * math.pi
         for start in range(0, len(p_all), self.chunk):
             p = p_all[start:start + self.chunk]
-            diff = self._center[None] - p[:, None]  # [q, K, 3]
+            diff = self._g_center[None] - p[:, None]  # [q, G, 3]
             dist = diff.norm(dim=-1)
-            far = dist > self.beta * self._radius[None]
-            dip = (self._normal_sum[None] * diff).sum(-1) / dist.clamp_min(1e-12) ** 3
-            w = torch.where(far, dip, torch.zeros_like(dip)).sum(1) / (4 * math.pi)
-            qi, ki = self._pairs(~far)
+            far = dist > self.beta * self._g_radius[None]
+            dip = (self._g_normal[None] * diff).sum(-1) / dist.clamp_min(1e-12) ** 3
+            w = torch.where(far, dip, torch.zeros_like(dip)).sum(1) / four_pi
+            qi, ki = self._expand(*torch.nonzero(~far, as_tuple=True))
+            diff = self._center[ki] - p[qi]
+            dist = diff.norm(dim=-1)
+            cfar = dist > self.beta * self._radius[ki]
+            dip = (self._normal_sum[ki[cfar]] * diff[cfar]).sum(-1) / dist[cfar] ** 3 / four_pi
+            w.index_add_(0, qi[cfar], dip)
+            qi, ki = qi[~cfar], ki[~cfar]
             step = self._pair_step()
             for s in range(0, len(qi), step):
                 q, k = qi[s:s + step], ki[s:s + step]
                 t = self._tris[k]  # [m, S, 3, 3]
                 om = _solid_angle(p[q][:, None], t[:, :, 0], t[:, :, 1], t[:, :, 2])
-                om = (om * self._mask[k]).sum(1) / (4 * math.pi)
-                w.index_add_(0, q, om)
+                w.index_add_(0, q, (om * self._mask[k]).sum(1) / four_pi)
             out[start:start + len(p)] = w
         return out.numpy()
 
     def contains(self, points: np.ndarray) -> np.ndarray:
-        """Inside test by winding number > 0.5 → bool [N]."""
-        return self.winding_number(points) > 0.5
+        """Inside test → bool [N]: ray parity for watertight meshes, winding number > 0.5 otherwise (see report)."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if self._use_ray:
+            return np.asarray(self.mesh.ray.contains_points(pts), dtype=bool)
+        return self.winding_number(pts) > 0.5
 
     def unsigned_distance(self, points: np.ndarray) -> np.ndarray:
         """Exact distance of each point [N, 3] to the nearest point of the surface → [N]."""
-        pts = np.asarray(points, dtype=np.float64)
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         ub_np, _ = self._vertex_tree.query(pts, k=1)  # a vertex is on the surface: an upper bound
         p_all = torch.as_tensor(pts)
         ub_all = torch.as_tensor(ub_np) * (1 + 1e-9) + 1e-12
         out = torch.empty(len(p_all), dtype=torch.float64)
         for start in range(0, len(p_all), self.chunk):
             p = p_all[start:start + self.chunk]
-            ub = ub_all[start:start + self.chunk]
-            dist = (self._center[None] - p[:, None]).norm(dim=-1)
-            lower = dist - self._radius[None]
-            # tighten the bound with the exact distance to the most promising cluster
-            first = lower.argmin(1)
-            best = torch.minimum(ub, self._cluster_distance(p, first))
-            qi, ki = self._pairs(lower <= best[:, None] * (1 + 1e-9) + 1e-12)
-            best.scatter_reduce_(0, qi, self._cluster_distance(p[qi], ki), reduce="amin")
+            best = ub_all[start:start + self.chunk].clone()
+            dist = (self._g_center[None] - p[:, None]).norm(dim=-1)
+            qi, ki = self._expand(*torch.nonzero(dist - self._g_radius[None] <= best[:, None], as_tuple=True))
+            lower = (self._center[ki] - p[qi]).norm(dim=-1) - self._radius[ki]
+            keep = lower <= best[qi]
+            qi, ki, lower = qi[keep], ki[keep], lower[keep]
+            # visit clusters nearest-first per point: the first exact distances tighten the bound for the rest
+            first = torch.full((len(p),), math.inf, dtype=torch.float64).scatter_reduce(0, qi, lower, reduce="amin")
+            is_first = lower <= first[qi]
+            best.scatter_reduce_(0, qi[is_first], self._cluster_distance(p[qi[is_first]], ki[is_first]),
+                                 reduce="amin")
+            rest = ~is_first & (lower <= best[qi])
+            if rest.any():
+                best.scatter_reduce_(0, qi[rest], self._cluster_distance(p[qi[rest]], ki[rest]), reduce="amin")
             out[start:start + len(p)] = best
         return out.numpy()
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """Signed distance [N]: negative inside (winding number > 0.5), positive outside."""
+        """Signed distance [N]: negative inside, positive outside (inside test as in :meth:`contains`)."""
         d = self.unsigned_distance(points)
         return np.where(self.contains(points), -d, d)
 

@@ -27,6 +27,7 @@ import trimesh
 MIN_EXTENT_M = 0.03
 MAX_EXTENT_M = 0.30
 MIN_VERTICES = 2500
+TARGET_VERTICES = 6000
 MAX_VERTICES = 60_000
 SEGMENTS = 48
 SPLITS = ("train", "val", "test")
@@ -321,6 +322,9 @@ def _to_trimesh(shape: Shape) -> trimesh.Trimesh:
         return shape
     if shape.is_empty():
         raise ObjectGenerationError("family produced an empty solid")
+    # near-uniform edges (~TARGET_VERTICES vertices): BPS samples vertices, so caps and sides must be populated
+    edge = float(np.sqrt(4.0 * shape.surface_area() / (np.sqrt(3.0) * TARGET_VERTICES)))
+    shape = shape.refine_to_length(edge)
     while shape.num_vert() < MIN_VERTICES:
         shape = shape.refine(2)
     m = shape.to_mesh64()
