@@ -108,3 +108,16 @@ def test_encode_mesh_of_a_sphere():
     expected = np.abs(np.linalg.norm(basis, axis=1) - 0.05)  # distance to the sphere surface
     assert np.all(feat >= expected - 1e-9)
     assert np.median(feat - expected) < 0.004  # 2048 of 2562 vertices: close to the surface distance
+
+
+def test_surface_sampling_option():
+    box = trimesh.creation.box((0.1, 0.06, 0.04))  # 8 vertices: Loop subdivision would round it off
+    p = bps.prepare_object_points(box.vertices, box.faces, sampling="surface")
+    assert p.points.shape == (2048, 3) and p.n_subdivisions == 0
+    # every sample lies on the box surface: at least one coordinate at its half-extent
+    on_face = np.isclose(np.abs(p.points), [0.05, 0.03, 0.02], atol=1e-9).any(1)
+    assert on_face.all()
+    again = bps.prepare_object_points(box.vertices, box.faces, sampling="surface")
+    np.testing.assert_array_equal(p.points, again.points)
+    with pytest.raises(ValueError):
+        bps.prepare_object_points(box.vertices, box.faces, sampling="poisson")

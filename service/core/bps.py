@@ -104,13 +104,17 @@ class PreparedObject:
 
 def prepare_object_points(vertices: np.ndarray, faces: np.ndarray, *, rotation: np.ndarray | None = None,
                           mirror: bool = False, n_points: int = N_OBJECT_POINTS, seed: int = OBJECT_SAMPLE_SEED,
-                          cgrasp_rescale: bool = False) -> PreparedObject:
+                          cgrasp_rescale: bool = False, sampling: str = "vertices") -> PreparedObject:
     """CGrasp's ``load_obj_verts``: mirror x (left), bbox-centre, rotate (v → R·v), Loop-subdivide to ≥ n vertices,
     draw n vertices without replacement with ``RandomState(seed)``.
 
     ``cgrasp_rescale`` applies CGrasp's rule for big meshes (max raw vertex norm > 0.3 m → scale it to 0.08 m); off
-    by default because the service takes metric objects at their true size.
+    by default because the service takes metric objects at their true size. ``sampling="surface"`` draws n
+    area-weighted surface points (seeded) instead of vertices — an alternative for coarse meshes, not what the
+    released networks saw.
     """
+    if sampling not in ("vertices", "surface"):
+        raise ValueError("sampling must be 'vertices' or 'surface'")
     v = np.asarray(vertices, dtype=np.float64).copy()
     f = np.asarray(faces, dtype=np.int64)
     scale = 1.0
@@ -127,6 +131,10 @@ def prepare_object_points(vertices: np.ndarray, faces: np.ndarray, *, rotation: 
     if rotation is not None:
         v = v @ np.asarray(rotation, dtype=np.float64).T
     mesh = trimesh.Trimesh(v, f, process=False)
+    if sampling == "surface":
+        pts, _ = trimesh.sample.sample_surface(mesh, n_points, seed=seed)
+        return PreparedObject(points=np.asarray(pts, dtype=np.float64), bbox_center=center, scale=scale,
+                              n_subdivisions=0)
     n_sub = 0
     while len(mesh.vertices) < n_points:
         if len(mesh.faces) == 0:
