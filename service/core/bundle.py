@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from service.core.bodies import registry as body_registry
+from service.core.bodies.registry import BodyModels
 from service.core.device import resolve_device
 from service.core.geometry.raycast import RayCaster
 from service.core.geometry.scene import SceneCache
@@ -47,12 +49,18 @@ class ModelBundle:
     scene_cache: SceneCache = field(default_factory=SceneCache)
     assets: list[AssetInfo] = field(default_factory=list)
     loaded: bool = False
+    bodies: BodyModels | None = None  # SMPL-X / MANO models by asset id, built on first use
 
     @classmethod
     def load(cls, *, device: str = "auto", model_dir: Path | None = None, cache_size: int = 32) -> ModelBundle:
         """Load every shipped asset (and the official ones in ``model_dir``) for use on ``device``."""
-        return cls(device=str(resolve_device(device)), model_dir=model_dir, scene_cache=SceneCache(cache_size),
-                   loaded=True)
+        bundle = cls(device=str(resolve_device(device)), model_dir=model_dir, scene_cache=SceneCache(cache_size),
+                     loaded=True)
+        bundle.bodies = BodyModels(model_dir=model_dir, device=bundle.device)
+        for asset in bundle.bodies.assets.values():  # cheap: files are hashed, no torch model is built here
+            d = body_registry.describe(asset)
+            bundle.assets.append(AssetInfo(d["id"], d["kind"], d["provenance"], d["path"], d["sha256"], d["licence"]))
+        return bundle
 
     def readiness(self) -> dict[str, bool]:
         """Named readiness checks; the service is ready when all are true."""

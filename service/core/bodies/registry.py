@@ -1,0 +1,75 @@
+"""The body assets a process has: their ``GET /v1/models`` descriptions and their torch models, built on first use."""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from functools import lru_cache
+from pathlib import Path
+
+from service.core.bodies import assets as body_assets
+from service.core.bodies.assets import BodyAsset
+
+
+@lru_cache(maxsize=64)
+def _sha256(path: str, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file, computed once per process for each (path, size, mtime)."""
+    st = path.stat()
+    return _sha256(str(path), st.st_size, st.st_mtime_ns)
+
+
+def describe(asset: BodyAsset) -> dict:
+    """What ``GET /v1/models`` lists for one body asset."""
+    return {
+        "id": asset.id,
+        "kind": f"body:{asset.kind}",
+        "provenance": asset.provenance,
+        "path": str(asset.path),
+        "sha256": {p.name: file_sha256(p) for p in asset.files if p.is_file()},
+        "licence": asset.licence,
+    }
+
+
+class BodyModels:
+    """Asset id -> SmplxBody / ManoHand, each constructed once (thread-safe), on first use."""
+
+    def __init__(self, model_dir: Path | None = None, device: str = "cpu",
+                 standin_dir: Path = body_assets.STANDIN_DIR) -> None:
+        self.model_dir = model_dir
+        self.device = device
+        self.standin_dir = standin_dir
+        self.assets = {a.id: a for a in body_assets.discover(model_dir, standin_dir)}
+        self._models: dict[str, object] = {}
+        self._lock = threading.Lock()
+
+    def ids(self) -> list[str]:
+        return list(self.assets)
+
+    def asset(self, asset_id: str) -> BodyAsset:
+        if asset_id not in self.assets:
+            raise body_assets.UnknownAsset(f"unknown body asset {asset_id!r}; available: {self.ids()}")
+        return self.assets[asset_id]
+
+    def get(self, asset_id: str):
+        from service.core.bodies.models import ManoHand, SmplxBody
+
+        asset = self.asset(asset_id)
+        with self._lock:
+            if asset_id not in self._models:
+                if asset.kind == "smplx":
+                    self._models[asset_id] = SmplxBody(asset, device=self.device)
+                else:
+                    right = self.assets.get(f"{asset.provenance}-mano-right")
+                    self._models[asset_id] = ManoHand(asset, device=self.device, right_asset=right)
+            return self._models[asset_id]
+
+    def annotations(self, asset_id: str) -> dict:
+        return body_assets.load_annotations(self.asset(asset_id))
