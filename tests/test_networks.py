@@ -14,7 +14,7 @@ import torch
 
 from service.core import rotations
 from service.core.cgrasp import CGrasp, hand_direction, interaction_field, load_cgrasp
-from service.core.checkpoints import CheckpointError, load_strict
+from service.core.checkpoints import CheckpointError, load_strict, save_checkpoint
 from service.core.creach import CReach, decoder_input, encoder_input, load_creach, split_fullpose
 from service.core.refinenet import RefineNet, load_refinenet
 
@@ -335,3 +335,17 @@ def test_load_cgrasp_from_official_layout_file(tmp_path):
     torch.save(official_state_dict(CGRASP_TABLE), path)
     net, report = load_cgrasp(path)
     assert report.n_tensors == 89 and not net.training
+
+
+def test_our_checkpoints_round_trip_in_the_official_format(tmp_path):
+    torch.manual_seed(3)
+    net = CReach()
+    net(torch.randn(8, 347), {"wrist_height": torch.rand(8), "direction": torch.randn(8, 3),
+                              "betas": torch.randn(8, 10), "grasp_type": torch.ones(8)})  # moves BN statistics
+    sha = save_checkpoint(net, tmp_path / "ours.pt")
+    raw = torch.load(tmp_path / "ours.pt", weights_only=True)
+    assert list(raw) == [k for k, _, _ in _shapes(CREACH_TABLE)]  # plain state_dict, official key order
+    loaded, report = load_creach(tmp_path / "ours.pt")
+    assert len(sha) == 64 and report.notes == []
+    for k, v in net.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v)

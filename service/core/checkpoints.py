@@ -8,6 +8,7 @@ mislabelled file then "loads" with nothing in it. Here every key and shape is ch
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -101,3 +102,12 @@ def load_strict(module: nn.Module, source: str | Path | Mapping[str, torch.Tenso
     module.load_state_dict(state, strict=True)
     src = str(source) if isinstance(source, (str, Path)) else "<state_dict>"
     return LoadReport(source=src, n_tensors=len(state), ignored=ignored, notes=notes)
+
+
+def save_checkpoint(module: nn.Module, path: str | Path) -> str:
+    """Write ``module``'s state_dict exactly as the released files are (a plain mapping of CPU tensors, no wrapper,
+    no ``module.`` prefix), so ours and the official ones load the same way; returns the file's sha256."""
+    state = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    torch.save(state, str(path))
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
