@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from service.core import rotations
-from service.core.cgrasp import CGrasp, hand_direction, interaction_field, load_cgrasp
+from service.core.cgrasp import CGrasp, direction_condition, hand_direction, interaction_field, load_cgrasp
 from service.core.checkpoints import CheckpointError, load_strict, save_checkpoint
 from service.core.creach import CReach, decoder_input, encoder_input, load_creach, split_fullpose
 from service.core.refinenet import RefineNet, load_refinenet
@@ -349,3 +349,11 @@ def test_our_checkpoints_round_trip_in_the_official_format(tmp_path):
     assert len(sha) == 64 and report.notes == []
     for k, v in net.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v)
+
+
+def test_direction_condition_negates_and_mirrors():
+    a = torch.tensor([[0.0, 3.0, 4.0], [1.0, 0.0, 0.0]])
+    assert torch.allclose(direction_condition(a), torch.tensor([[0.0, -0.6, -0.8], [-1.0, 0.0, 0.0]]))
+    assert torch.allclose(direction_condition(a, "left"), torch.tensor([[0.0, -0.6, -0.8], [1.0, 0.0, 0.0]]))
+    with pytest.raises(ValueError):
+        direction_condition(a, "both")

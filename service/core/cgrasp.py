@@ -75,6 +75,17 @@ def hand_direction(hand_vertices: torch.Tensor) -> torch.Tensor:
     return d / (d.norm(dim=-1, keepdim=True) + 1e-8)
 
 
+def direction_condition(approach_direction: torch.Tensor, side: str = "right") -> torch.Tensor:
+    """CGrasp's ``dir_hand`` for an API approach direction [B, 3] (object → where the hand comes from, in the
+    frame of the prepared object points): its negation (CWGrasp passes −ray), x-mirrored for a left hand."""
+    if side not in ("right", "left"):
+        raise ValueError("side must be 'right' or 'left'")
+    d = -approach_direction / approach_direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    if side == "left":
+        d = d * torch.tensor([-1.0, 1.0, 1.0], dtype=d.dtype, device=d.device)
+    return d
+
+
 class CGrasp(nn.Module):
     """The CGrasp cVAE with the released layout; ``encode``/``decode``/``forward``/``sample`` as in the paper."""
 
