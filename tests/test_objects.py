@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+import trimesh
 
 from service.training import objects as O
 
@@ -118,3 +121,14 @@ def test_generate_split_builds_only_that_split():
     assert all(o.spec.object_id.startswith(("box-", "sphere-")) for o in objs)
     with pytest.raises(ValueError):
         O.generate_split("holdout")
+
+
+def test_write_objects_round_trips(tmp_path):
+    objs = [O.generate(s) for s in O.list_objects(2, families=["mug", "toy"])]
+    manifest = json.loads(O.write_objects(objs, tmp_path).read_text())["objects"]
+    assert [e["object_id"] for e in manifest] == [o.spec.object_id for o in objs]
+    for e, o in zip(manifest, objs, strict=True):
+        mesh = trimesh.load(tmp_path / e["path"], process=False)
+        assert mesh.is_watertight and len(mesh.faces) == e["n_faces"]
+        np.testing.assert_allclose(mesh.vertices, o.mesh.vertices, atol=1e-6)
+        assert e["split"] in O.SPLITS and (e["family"] != "mug" or e["split"] == "test")

@@ -16,9 +16,11 @@ train/val/test.
 from __future__ import annotations
 
 import hashlib
+import json
 import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import manifold3d as mf
 import numpy as np
@@ -430,3 +432,20 @@ def generate_split(split: str, n_per_family: int = 50, **kwargs) -> list[Procedu
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}")
     return [generate(s) for s in list_objects(n_per_family, **kwargs) if s.split == split]
+
+
+def write_objects(objects: Sequence[ProceduralObject], out_dir: str | Path) -> Path:
+    """Write each object as ``<out_dir>/<split>/<object_id>.ply`` plus ``manifest.json`` (spec, params, extent,
+    vertex/face counts, content hash); returns the manifest path."""
+    out = Path(out_dir)
+    entries = []
+    for obj in objects:
+        rel = Path(obj.spec.split or "unsplit") / f"{obj.spec.object_id}.ply"
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+        obj.mesh.export(out / rel)
+        entries.append({**asdict(obj.spec), "path": str(rel), "params": obj.params, "extent_m": obj.extent,
+                        "n_vertices": len(obj.mesh.vertices), "n_faces": len(obj.mesh.faces),
+                        "content_sha256": obj.content_hash()})
+    manifest = out / "manifest.json"
+    manifest.write_text(json.dumps({"objects": entries}, indent=1) + "\n")
+    return manifest
