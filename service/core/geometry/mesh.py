@@ -69,46 +69,37 @@ def content_hash(vertices: np.ndarray, faces: np.ndarray) -> str:
     return h.hexdigest()
 
 
+def _triples(raw: object, dtype: type | None, *, field: str, noun: str, example: str, limit: int) -> np.ndarray:
+    """``raw`` as an (N, 3) array, or a MeshError/MeshTooLarge naming ``field`` (``noun`` = "vertices"/"faces")."""
+    code = f"malformed_{noun}"
+    try:
+        a = np.asarray(raw, dtype=dtype)
+    except (TypeError, ValueError) as exc:
+        raise MeshError(f"{field} must be a list of {example}", field=field, code=code) from exc
+    if a.size == 0:
+        raise MeshError(f"{field.rsplit('.', 1)[0]} has no {noun}", field=field, code=f"no_{noun}")
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise MeshError(f"{field} must have shape (N, 3), got {a.shape}", field=field, code=code)
+    if len(a) > limit:
+        raise MeshTooLarge(f"{field.rsplit('.', 1)[0]} has {len(a)} {noun}; the limit is {limit}", field=field,
+                           details={"limit": limit, "value": len(a)})
+    return a
+
+
 def validate_arrays(vertices: object, faces: object, *, field: str,
                     limits: MeshLimits = MeshLimits()) -> tuple[np.ndarray, np.ndarray]:
     """Check raw vertex/face arrays and return them as float64 (V,3) and int64 (F,3) numpy arrays."""
-    try:
-        v = np.asarray(vertices, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise MeshError(f"{field}.vertices must be a list of [x, y, z] numbers", field=f"{field}.vertices",
-                        code="malformed_vertices") from exc
-    if v.size == 0:
-        raise MeshError(f"{field} has no vertices", field=f"{field}.vertices", code="no_vertices")
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise MeshError(f"{field}.vertices must have shape (V, 3), got {v.shape}", field=f"{field}.vertices",
-                        code="malformed_vertices")
-    if len(v) > limits.max_vertices:
-        raise MeshTooLarge(f"{field} has {len(v)} vertices; the limit is {limits.max_vertices}",
-                           field=f"{field}.vertices", details={"limit": limits.max_vertices, "value": len(v)})
+    v = _triples(vertices, np.float64, field=f"{field}.vertices", noun="vertices", example="[x, y, z] numbers",
+                 limit=limits.max_vertices)
     bad = ~np.isfinite(v).all(axis=1)
     if bad.any():
         i = int(np.argmax(bad))
         raise MeshError(f"{field}.vertices[{i}] has a non-finite coordinate", field=f"{field}.vertices[{i}]",
                         code="non_finite")
-
-    try:
-        f_raw = np.asarray(faces)
-    except (TypeError, ValueError) as exc:
-        raise MeshError(f"{field}.faces must be a list of [i, j, k] vertex indices", field=f"{field}.faces",
-                        code="malformed_faces") from exc
-    if f_raw.size == 0:
-        raise MeshError(f"{field} has no faces", field=f"{field}.faces", code="no_faces")
-    if f_raw.ndim != 2 or f_raw.shape[1] != 3:
-        raise MeshError(f"{field}.faces must have shape (F, 3) (triangles), got {f_raw.shape}",
-                        field=f"{field}.faces", code="malformed_faces")
-    if len(f_raw) > limits.max_faces:
-        raise MeshTooLarge(f"{field} has {len(f_raw)} faces; the limit is {limits.max_faces}",
-                           field=f"{field}.faces", details={"limit": limits.max_faces, "value": len(f_raw)})
-    if f_raw.dtype.kind == "f":
-        if not np.all(np.isfinite(f_raw)) or np.any(f_raw != np.round(f_raw)):
-            raise MeshError(f"{field}.faces must hold integer vertex indices", field=f"{field}.faces",
-                            code="malformed_faces")
-    elif f_raw.dtype.kind not in "iu":
+    f_raw = _triples(faces, None, field=f"{field}.faces", noun="faces", example="[i, j, k] vertex indices",
+                     limit=limits.max_faces)
+    whole_floats = f_raw.dtype.kind == "f" and np.isfinite(f_raw).all() and (f_raw == np.round(f_raw)).all()
+    if f_raw.dtype.kind not in "iu" and not whole_floats:
         raise MeshError(f"{field}.faces must hold integer vertex indices", field=f"{field}.faces",
                         code="malformed_faces")
     f = f_raw.astype(np.int64)
