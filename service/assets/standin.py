@@ -176,7 +176,8 @@ def fit_joint_regressor(verts: np.ndarray, joints: np.ndarray, candidates: list[
         else:
             reg[j] = row
             reg[perm[j]] = mrow
-    pred = np.einsum("jv,svc->sjc", reg, verts)
+    pred = (reg @ verts.transpose(1, 0, 2).reshape(n_vert, -1)).reshape(NUM_SMPLX_JOINTS, n_samples, 3)
+    pred = pred.transpose(1, 0, 2)
     rms = float(np.sqrt(np.mean(np.sum((pred - joints) ** 2, -1))))
     return reg, rms
 
@@ -221,7 +222,12 @@ def shape_space(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     n = len(verts)
     x = verts.reshape(n, -1)
     mean = x.mean(0)
-    _, s, vt = np.linalg.svd(x - mean, full_matrices=False)
+    xc = x - mean
+    # the SVD through the small sample Gram matrix (N x N): much faster than an SVD of the N x 3V matrix
+    evals, evecs = np.linalg.eigh(xc @ xc.T)
+    order = np.argsort(evals)[::-1]
+    s = np.sqrt(np.clip(evals[order], 0.0, None))
+    vt = (evecs[:, order[:NUM_BETAS]].T @ xc) / s[:NUM_BETAS, None]
     std = s[:NUM_BETAS] / np.sqrt(n - 1)
     dirs = vt[:NUM_BETAS] * std[:, None]
     # deterministic signs: +beta1 makes the body taller, the others have their largest entry positive

@@ -142,7 +142,9 @@ _ALLOWED = {
     ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
     ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
     ("numpy._core.multiarray", "scalar"), ("copy_reg", "_reconstructor"), ("copyreg", "_reconstructor"),
-    ("__builtin__", "object"), ("builtins", "object"),
+    ("_codecs", "encode"),
+    *((mod, name) for mod in ("__builtin__", "builtins")
+      for name in ("object", "set", "frozenset", "slice", "complex", "bytearray")),
 }
 
 
@@ -163,7 +165,13 @@ class _MANOUnpickler(pickle.Unpickler):
 
                 return copyreg._reconstructor
             if module in ("__builtin__", "builtins"):
-                return object
+                import builtins
+
+                return getattr(builtins, name)
+            if module == "_codecs":
+                import codecs
+
+                return codecs.encode
             import importlib
 
             try:
