@@ -48,42 +48,71 @@ class SDFReport:
         return d
 
 
-def _point_triangle_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """Exact distance from points p to triangles (a, b, c), all broadcastable [..., 3] (Ericson's region tests)."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = (ab * ap).sum(-1), (ac * ap).sum(-1)
-    bp = p - b
-    d3, d4 = (ab * bp).sum(-1), (ac * bp).sum(-1)
-    cp = p - c
-    d5, d6 = (ab * cp).sum(-1), (ac * cp).sum(-1)
+def _dot(u: tuple[torch.Tensor, ...], v: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _sub(u: tuple[torch.Tensor, ...], v: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+    return u[0] - v[0], u[1] - v[1], u[2] - v[2]
+
+
+Vec = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def _point_triangle_distance(p_: Vec, tri: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """Exact distance from points p to triangles, (x, y, z) component tensors broadcastable against the triangle
+    data ``tri`` = (a.xyz, ab.xyz, ac.xyz, |ab|², ab·ac, |ac|²) (Ericson's region tests).
+
+    Only two dot products depend on p: with ap = p − a, d1 = ab·ap and d2 = ac·ap, the other four of the
+    reference algorithm follow from the per-triangle constants. The closest point is a + s·ab + t·ac with (s, t)
+    picked region by region.
+    """
+    a_, ab, ac = tri[0:3], tri[3:6], tri[6:9]
+    abab, abac, acac = tri[9], tri[10], tri[11]
+    ap = _sub(p_, a_)
+    d1, d2 = _dot(ab, ap), _dot(ac, ap)
+    d3, d4 = d1 - abab, d2 - abac
+    d5, d6 = d1 - abac, d2 - acac
     va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
 
     def safe(x: torch.Tensor) -> torch.Tensor:
         return torch.where(x.abs() < _EPS, torch.full_like(x, _EPS), x)
 
     denom = safe(va + vb + vc)
-    v_face, w_face = vb / denom, vc / denom
-    closest = a + ab * v_face[..., None] + ac * w_face[..., None]
-    # Later assignments have priority; the order mirrors the if-chain of the reference algorithm reversed.
-    bc_w = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
-    closest = torch.where(((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0))[..., None], b + (c - b) * bc_w[..., None],
-                          closest)
-    ac_w = d2 / safe(d2 - d6)
-    closest = torch.where(((vb <= 0) & (d2 >= 0) & (d6 <= 0))[..., None], a + ac * ac_w[..., None], closest)
-    closest = torch.where(((d6 >= 0) & (d5 <= d6))[..., None], c, closest)
-    ab_v = d1 / safe(d1 - d3)
-    closest = torch.where(((vc <= 0) & (d1 >= 0) & (d3 <= 0))[..., None], a + ab * ab_v[..., None], closest)
-    closest = torch.where(((d3 >= 0) & (d4 <= d3))[..., None], b, closest)
-    closest = torch.where(((d1 <= 0) & (d2 <= 0))[..., None], a, closest)
-    return (p - closest).norm(dim=-1)
+    s, t = vb / denom, vc / denom  # inside the face
+    zero, one = torch.zeros_like(s), torch.ones_like(s)
+    # Later assignments have priority: the reverse of the reference algorithm's if-chain.
+    w = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
+    m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)  # edge BC
+    s, t = torch.where(m, 1 - w, s), torch.where(m, w, t)
+    w = d2 / safe(d2 - d6)
+    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)  # edge AC
+    s, t = torch.where(m, zero, s), torch.where(m, w, t)
+    m = (d6 >= 0) & (d5 <= d6)  # vertex C
+    s, t = torch.where(m, zero, s), torch.where(m, one, t)
+    w = d1 / safe(d1 - d3)
+    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)  # edge AB
+    s, t = torch.where(m, w, s), torch.where(m, zero, t)
+    m = (d3 >= 0) & (d4 <= d3)  # vertex B
+    s, t = torch.where(m, one, s), torch.where(m, zero, t)
+    m = (d1 <= 0) & (d2 <= 0)  # vertex A
+    s, t = torch.where(m, zero, s), torch.where(m, zero, t)
+    dx = ap[0] - s * ab[0] - t * ac[0]
+    dy = ap[1] - s * ab[1] - t * ac[1]
+    dz = ap[2] - s * ab[2] - t * ac[2]
+    return torch.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-def _solid_angle(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """Signed solid angle of triangles (a, b, c) seen from p (Van Oosterom–Strackee), broadcastable [..., 3]."""
-    x, y, z = a - p, b - p, c - p
-    lx, ly, lz = x.norm(dim=-1), y.norm(dim=-1), z.norm(dim=-1)
-    num = (x * torch.linalg.cross(y, z, dim=-1)).sum(-1)
-    den = lx * ly * lz + (x * y).sum(-1) * lz + (x * z).sum(-1) * ly + (y * z).sum(-1) * lx
+def _solid_angle(p_: Vec, tri: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    """Signed solid angle of triangles seen from p (Van Oosterom–Strackee); same inputs as the distance."""
+    a_, ab, ac = tri[0:3], tri[3:6], tri[6:9]
+    x = _sub(a_, p_)
+    y = (x[0] + ab[0], x[1] + ab[1], x[2] + ab[2])
+    z = (x[0] + ac[0], x[1] + ac[1], x[2] + ac[2])
+    lx, ly, lz = torch.sqrt(_dot(x, x)), torch.sqrt(_dot(y, y)), torch.sqrt(_dot(z, z))
+    cross = (y[1] * z[2] - y[2] * z[1], y[2] * z[0] - y[0] * z[2], y[0] * z[1] - y[1] * z[0])
+    num = _dot(x, cross)
+    den = lx * ly * lz + _dot(x, y) * lz + _dot(x, z) * ly + _dot(y, z) * lx
     return 2.0 * torch.atan2(num, den)
 
 
@@ -184,6 +213,11 @@ class MeshSDF:
         g_normal = np.stack([np.bincount(gid, normal_sum[:, i], n_groups) for i in range(3)], 1)
         self._g = g
         self._tris = torch.from_numpy(tris)
+        # component-major copy [9, K, S] (a.xyz, b.xyz, c.xyz): gathers give contiguous per-component slices
+        ta, tab, tac = tris[:, :, 0], tris[:, :, 1] - tris[:, :, 0], tris[:, :, 2] - tris[:, :, 0]
+        comps = [ta[..., i] for i in range(3)] + [tab[..., i] for i in range(3)] + [tac[..., i] for i in range(3)]
+        comps += [(tab * tab).sum(-1), (tab * tac).sum(-1), (tac * tac).sum(-1)]
+        self._tc = torch.from_numpy(np.ascontiguousarray(np.stack(comps)))  # [12, K, S]
         self._mask = torch.from_numpy(mask)
         self._center = torch.from_numpy(center)
         self._radius = torch.from_numpy(radius)
@@ -191,6 +225,9 @@ class MeshSDF:
         self._g_center = torch.from_numpy(g_center)
         self._g_radius = torch.from_numpy(g_radius)
         self._g_normal = torch.from_numpy(g_normal)
+        self._g_nc = (self._g_normal * self._g_center).sum(1)
+        self._c3 = self._center.T.contiguous()
+        self._n3 = self._normal_sum.T.contiguous()
         use_ray = inside == "ray" or (inside == "auto" and not exact and watertight)  # parity ignores orientation
         winding = "winding_number" if exact or k == 1 else "fast_winding_number"
         method = "ray_parity" if use_ray else winding
@@ -209,10 +246,13 @@ class MeshSDF:
         out = torch.empty(len(k), dtype=torch.float64)
         step = self._pair_step()
         for s in range(0, len(k), step):
-            t = self._tris[k[s:s + step]]
-            d = _point_triangle_distance(p[s:s + step, None], t[:, :, 0], t[:, :, 1], t[:, :, 2])
+            q = p[s:s + step]
+            d = _point_triangle_distance((q[:, 0:1], q[:, 1:2], q[:, 2:3]), self._gather(k[s:s + step]))
             out[s:s + step] = torch.where(self._mask[k[s:s + step]], d, torch.full_like(d, math.inf)).amin(1)
         return out
+
+    def _gather(self, k: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(self._tc.index_select(1, k).unbind(0))  # 12 x [m, S]
 
     def _expand(self, qi: torch.Tensor, gi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # (point, group) pairs → (point, cluster) pairs for the clusters of each group
@@ -230,23 +270,26 @@ class MeshSDF:
         four_pi = 4 * math.pi
         for start in range(0, len(p_all), self.chunk):
             p = p_all[start:start + self.chunk]
-            diff = self._g_center[None] - p[:, None]  # [q, G, 3]
-            dist = diff.norm(dim=-1)
+            # groups: dense, as matrix products; n·(c − p) = n·c − p·n
+            dist = torch.cdist(p, self._g_center, compute_mode="donot_use_mm_for_euclid_dist")
             far = dist > self.beta * self._g_radius[None]
-            dip = (self._g_normal[None] * diff).sum(-1) / dist.clamp_min(1e-12) ** 3
+            dip = (self._g_nc[None] - p @ self._g_normal.T) / dist.clamp_min(1e-12) ** 3
             w = torch.where(far, dip, torch.zeros_like(dip)).sum(1) / four_pi
+            # clusters of the near groups: dipoles for the far ones
             qi, ki = self._expand(*torch.nonzero(~far, as_tuple=True))
-            diff = self._center[ki] - p[qi]
-            dist = diff.norm(dim=-1)
+            px, py, pz = p[qi, 0], p[qi, 1], p[qi, 2]
+            cx, cy, cz = self._c3[0, ki] - px, self._c3[1, ki] - py, self._c3[2, ki] - pz
+            dist = torch.sqrt(cx * cx + cy * cy + cz * cz)
             cfar = dist > self.beta * self._radius[ki]
-            dip = (self._normal_sum[ki[cfar]] * diff[cfar]).sum(-1) / dist[cfar] ** 3 / four_pi
-            w.index_add_(0, qi[cfar], dip)
+            nd = self._n3[0, ki] * cx + self._n3[1, ki] * cy + self._n3[2, ki] * cz
+            dip = torch.where(cfar, nd / dist.clamp_min(1e-12) ** 3, torch.zeros_like(nd)) / four_pi
+            w.index_add_(0, qi, dip)
             qi, ki = qi[~cfar], ki[~cfar]
             step = self._pair_step()
             for s in range(0, len(qi), step):
                 q, k = qi[s:s + step], ki[s:s + step]
-                t = self._tris[k]  # [m, S, 3, 3]
-                om = _solid_angle(p[q][:, None], t[:, :, 0], t[:, :, 1], t[:, :, 2])
+                pq = p[q]
+                om = _solid_angle((pq[:, 0:1], pq[:, 1:2], pq[:, 2:3]), self._gather(k))
                 w.index_add_(0, q, (om * self._mask[k]).sum(1) / four_pi)
             out[start:start + len(p)] = w
         return out.numpy()
@@ -268,9 +311,10 @@ class MeshSDF:
         for start in range(0, len(p_all), self.chunk):
             p = p_all[start:start + self.chunk]
             best = ub_all[start:start + self.chunk].clone()
-            dist = (self._g_center[None] - p[:, None]).norm(dim=-1)
+            dist = torch.cdist(p, self._g_center, compute_mode="donot_use_mm_for_euclid_dist")
             qi, ki = self._expand(*torch.nonzero(dist - self._g_radius[None] <= best[:, None], as_tuple=True))
-            lower = (self._center[ki] - p[qi]).norm(dim=-1) - self._radius[ki]
+            cx, cy, cz = self._c3[0, ki] - p[qi, 0], self._c3[1, ki] - p[qi, 1], self._c3[2, ki] - p[qi, 2]
+            lower = torch.sqrt(cx * cx + cy * cy + cz * cz) - self._radius[ki]
             keep = lower <= best[qi]
             qi, ki, lower = qi[keep], ki[keep], lower[keep]
             # visit clusters nearest-first per point: the first exact distances tighten the bound for the rest
