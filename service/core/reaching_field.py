@@ -257,7 +257,7 @@ def compute_reaching_field(object_vertices: np.ndarray, scene: ObstacleScene, ha
     else:
         hor_free = np.stack([results[g] for g in g_h], axis=1)
     if not volumetric:
-        stand_free = results[-1 if config.fuse_casts else g_v].reshape(stands.shape[:3])
+        stand_free = results[g_v].reshape(stands.shape[:3])
 
     hor_free, stand_free = hor_free[inverse], stand_free[inverse]
     body_free = hor_free[:, 0]
