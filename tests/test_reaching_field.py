@@ -275,3 +275,14 @@ def test_no_returned_direction_hits_the_receptacle_or_an_obstacle(case):
     assert np.isfinite(f.probabilities).all() and f.probabilities.sum() == pytest.approx(1.0)
     np.testing.assert_allclose(np.linalg.norm(f.directions, axis=1), 1.0)
     np.testing.assert_allclose(f.horizontal_directions[:, 2], 0.0)
+
+
+def test_capsule_rotations_take_z_onto_each_direction():
+    from service.core.geometry.collision import rotations_z_to
+
+    d = np.vstack([sphere_grid(), [[0.0, 0.0, -1.0], [1e-9, 0.0, -1.0]]])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = rotations_z_to(d)
+    np.testing.assert_allclose(r[:, :, 2], d, atol=1e-6)
+    np.testing.assert_allclose(r @ r.transpose(0, 2, 1), np.broadcast_to(np.eye(3), r.shape), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-6)

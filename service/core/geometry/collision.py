@@ -10,20 +10,17 @@ import numpy as np
 import trimesh
 
 
-def _rotation_z_to(direction: np.ndarray) -> np.ndarray:
-    """Rotation matrix taking +z onto the unit vector ``direction`` (fcl capsules lie along their local z)."""
-    z = np.array([0.0, 0.0, 1.0])
-    d = direction / np.linalg.norm(direction)
-    c = float(z @ d)
-    if c > 1.0 - 1e-12:
-        return np.eye(3)
-    if c < -1.0 + 1e-12:
-        return np.diag([1.0, -1.0, -1.0])
-    axis = np.cross(z, d)
-    s = np.linalg.norm(axis)
-    k = axis / s
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * kx + (1 - c) * (kx @ kx)
+def rotations_z_to(directions: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations taking +z onto each unit direction (fcl capsules and cylinders lie along local z)."""
+    d = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    c = d[:, 2]
+    # Rodrigues about k = z × d = (-dy, dx, 0): R = I + [k]x + [k]x² / (1 + c), singular only at d = −z
+    kx = np.zeros((len(d), 3, 3))
+    kx[:, 0, 2], kx[:, 1, 2] = d[:, 0], d[:, 1]
+    kx[:, 2, 0], kx[:, 2, 1] = -d[:, 0], -d[:, 1]
+    out = np.eye(3) + kx + (kx @ kx) / np.maximum(1.0 + c, 1e-12)[:, None, None]
+    out[c < -1.0 + 1e-12] = np.diag([1.0, -1.0, -1.0])
+    return out
 
 
 class Collider:
@@ -68,13 +65,17 @@ class Collider:
             return hits
         lo = np.minimum(starts, ends) - radius
         hi = np.maximum(starts, ends) + radius
-        near = ((hi >= self._lo) & (lo <= self._hi)).all(axis=1)
-        for i in np.flatnonzero(near):
-            axis = ends[i] - starts[i]
-            length = float(np.linalg.norm(axis))
-            shape = fcl.CollisionObject(
-                fcl.Capsule(radius, length),
-                fcl.Transform(_rotation_z_to(axis), 0.5 * (starts[i] + ends[i])),
-            )
+        near = np.flatnonzero(((hi >= self._lo) & (lo <= self._hi)).all(axis=1))
+        axes = ends[near] - starts[near]
+        lengths = np.linalg.norm(axes, axis=1)
+        rotations = rotations_z_to(axes)
+        centres = 0.5 * (starts[near] + ends[near])
+        shapes: dict[float, fcl.CollisionObject] = {}
+        for k, i in enumerate(near):
+            length = round(float(lengths[k]), 9)
+            shape = shapes.get(length)
+            if shape is None:
+                shape = shapes[length] = fcl.CollisionObject(fcl.Capsule(radius, length), fcl.Transform())
+            shape.setTransform(fcl.Transform(rotations[k], centres[k]))
             hits[i] = self._collides(shape)
         return hits
