@@ -112,3 +112,22 @@ def test_inside_method_is_chosen_by_watertightness_and_methods_agree(box, points
     assert open_box.report.method == "fast_winding_number" and not open_box.report.watertight
     with pytest.raises(ValueError):
         MeshSDF(box.vertices, box.faces, inside="magic")
+
+
+def test_max_distance_caps_far_values_only(box, points):
+    sdf = MeshSDF(box.vertices, box.faces)
+    capped = sdf.signed_distance(points, max_distance=0.01)
+    exact = box_sdf(points)
+    near = np.abs(exact) <= 0.01
+    np.testing.assert_allclose(capped[near], exact[near], atol=1e-12)
+    np.testing.assert_allclose(capped[~near], 0.01 * np.sign(exact[~near]), atol=1e-12)
+
+
+def test_max_distance_skips_far_points_exactly():
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    sdf = MeshSDF(sphere.vertices, sphere.faces)
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform(-0.06, 0.06, (300, 3)), rng.uniform(0.2, 0.5, (300, 3))])
+    full = sdf.signed_distance(pts)
+    capped = sdf.signed_distance(pts, max_distance=0.005)
+    np.testing.assert_allclose(capped, np.clip(full, -0.005, 0.005), atol=1e-12)

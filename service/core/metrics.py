@@ -94,7 +94,8 @@ def penetration_depth_along(hand_vertices, approach_direction, object_sdf: MeshS
     for it in range(max_iterations):
         stale = margin - (t - t_seen) <= 0.0
         if stale.any():
-            margin[stale] = object_sdf.signed_distance(v[stale] + t * a)
+            # capped distances never exceed the true ones, so steps and margins stay conservative
+            margin[stale] = object_sdf.signed_distance(v[stale] + t * a, max_distance=0.02)
             t_seen[stale] = t
         inside = stale & (margin < 0.0)
         if not inside.any():

@@ -189,6 +189,7 @@ class MeshSDF:
         self.beta = float(beta)
         self.chunk = int(chunk)
         self._vertex_tree = cKDTree(mesh.vertices)
+        self._max_edge = float(mesh.edges_unique_length.max())
         tris = np.asarray(mesh.triangles, dtype=np.float64)  # [F, 3, 3]
         n_faces = len(tris)
         s = n_faces if exact else max(1, min(int(cluster_size), n_faces))
@@ -301,12 +302,27 @@ class MeshSDF:
             return np.asarray(self.mesh.ray.contains_points(pts), dtype=bool)
         return self.winding_number(pts) > 0.5
 
-    def unsigned_distance(self, points: np.ndarray) -> np.ndarray:
-        """Exact distance of each point [N, 3] to the nearest point of the surface → [N]."""
+    def unsigned_distance(self, points: np.ndarray, max_distance: float | None = None) -> np.ndarray:
+        """Exact distance of each point [N, 3] to the nearest point of the surface → [N].
+
+        With ``max_distance``, distances beyond it come back as ``max_distance`` (never more than the true value),
+        which skips nearly all work for far points — use it when only near-surface values matter (contact,
+        penetration thresholds of a body against a large receptacle).
+        """
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         ub_np, _ = self._vertex_tree.query(pts, k=1)  # a vertex is on the surface: an upper bound
         p_all = torch.as_tensor(pts)
         ub_all = torch.as_tensor(ub_np) * (1 + 1e-9) + 1e-12
+        if max_distance is not None:
+            ub_all = ub_all.clamp_max(float(max_distance))
+            # every surface point lies within the longest edge of a vertex: farther points cannot be nearer than cap
+            active = np.nonzero(ub_np - self._max_edge <= float(max_distance))[0]
+            out = ub_all.clone()
+            if len(active) and len(active) < len(pts):
+                out[torch.as_tensor(active)] = torch.as_tensor(self.unsigned_distance(pts[active], max_distance))
+                return out.numpy()
+            if not len(active):
+                return out.numpy()
         out = torch.empty(len(p_all), dtype=torch.float64)
         for start in range(0, len(p_all), self.chunk):
             p = p_all[start:start + self.chunk]
@@ -328,9 +344,10 @@ class MeshSDF:
             out[start:start + len(p)] = best
         return out.numpy()
 
-    def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """Signed distance [N]: negative inside, positive outside (inside test as in :meth:`contains`)."""
-        d = self.unsigned_distance(points)
+    def signed_distance(self, points: np.ndarray, max_distance: float | None = None) -> np.ndarray:
+        """Signed distance [N]: negative inside, positive outside (inside test as in :meth:`contains`); magnitudes
+        capped at ``max_distance`` when given (see :meth:`unsigned_distance`)."""
+        d = self.unsigned_distance(points, max_distance)
         return np.where(self.contains(points), -d, d)
 
 
