@@ -90,6 +90,16 @@ def bench() -> None:
     """Benchmarks that print figures and side-by-side ratios."""
 
 
+@bench.command("bodies")
+@click.option("--repeats", default=100, show_default=True, help="Timed iterations per configuration.")
+@click.option("--batch", "batches", multiple=True, type=int, default=(1, 16), show_default=True)
+def bench_bodies(repeats: int, batches: tuple[int, ...]) -> None:
+    """SMPL-X / MANO forward and forward+backward time per iteration (stand-in assets)."""
+    from service.benchmarks.bodies import format_table, run
+
+    click.echo(format_table(run(batches=batches, repeats=repeats)))
+
+
 @bench.command("reaching-field")
 @click.option("--repeats", default=30, show_default=True, help="Timed fields per configuration.")
 @click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None,

@@ -352,6 +352,14 @@ def test_wrist_ring_and_fingertips(hands, ann):
     assert len(ring) >= 12
     # the ring is the opening at the wrist: all its vertices near the wrist joint plane (the MANO origin)
     assert np.all(np.abs(v[ring, 0]) < 0.03)
+    # the cap closes the opening: hand + cap is watertight with outward normals (positive volume), both sides
+    import trimesh
+
+    cap = np.array(ann["mano"]["wrist_cap_faces"])
+    for side, winding in (("right", [0, 1, 2]), ("left", [0, 2, 1])):
+        h = hands[side]
+        closed = trimesh.Trimesh(_np(h().vertices[0]), np.concatenate([h.faces, cap[:, winding]]), process=False)
+        assert closed.is_watertight and closed.volume > 2e-4  # a hand is a few hundred cm^3
     tips = ann["mano"]["fingertips"]
     assert set(tips) == {"thumb", "index", "middle", "ring", "pinky"}
     assert v[tips["middle"], 0] < v[tips["pinky"], 0] < -0.12  # right hand: fingers along -x, middle the longest

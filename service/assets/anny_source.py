@@ -46,6 +46,7 @@ FOOT_JOINT_AT = "mean of the heads of toe1-1 ... toe5-1 (the ball of the foot)"
 # The jaw has no Anny bone: it is placed at a fixed offset from the head joint (SMPL-X frame, metres) and gets no
 # skinning weight, so jaw rotations do nothing on the stand-in.
 JAW_OFFSET_FROM_HEAD = np.array([0.0, -0.025, 0.035])
+THUMB_LIFT = 0.5  # fraction of the rest thumb's drop below the palm plane that the T-pose removes
 
 
 def joint_groups() -> dict[str, list[str]]:
@@ -151,7 +152,8 @@ def tpose_world_rotations(labels: list[str], heads: np.ndarray, rest_rot: np.nda
     Arms: the upper arm takes the smallest rotation onto ±x; the elbow straightens; the hand frame (towards the
     middle-finger base, across towards the index) goes to (±x, −y), palm down, thumb forward; the forearm twist is
     shared between its two bones. Fingers 2–5 go straight, each along its proximal phalanx projected into the palm
-    plane. The thumb keeps its rest angles to the hand. Everything else keeps its rest orientation."""
+    plane. The thumb turns with the hand and is lifted halfway towards the palm plane. Everything else keeps its rest
+    orientation."""
     idx = {name: i for i, name in enumerate(labels)}
     G = np.tile(np.eye(3), (len(labels), 1, 1))
     y_axis = rest_rot[:, :, 1]  # Anny bones point along their local y axis
@@ -182,8 +184,11 @@ def tpose_world_rotations(labels: list[str], heads: np.ndarray, rest_rot: np.nda
             for k in (1, 2, 3):
                 b = idx[f"finger{finger}-{k}.{s}"]
                 G[b] = _min_rotation(g_hand @ y_axis[b], target) @ g_hand
+        # the thumb: rigidly lifted halfway towards the palm plane (Anny's rest thumb hangs well below the palm)
+        t1 = g_hand @ y_axis[idx[f"finger1-1.{s}"]]
+        lift = _min_rotation(t1, _unit(t1 - np.array([0.0, 0.0, THUMB_LIFT * t1[2]])))
         for k in (1, 2, 3):
-            G[idx[f"finger1-{k}.{s}"]] = g_hand
+            G[idx[f"finger1-{k}.{s}"]] = lift @ g_hand
     return G
 
 

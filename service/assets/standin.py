@@ -269,6 +269,29 @@ def _boundary_vertices(faces: np.ndarray) -> np.ndarray:
     return np.unique(uniq[counts == 1])
 
 
+def wrist_cap(faces: np.ndarray) -> np.ndarray:
+    """Triangles that close the hand's single wrist opening, wound like the rest of the surface (a fan from one
+    ring vertex, no new vertices), so hand + cap is watertight and its normals point outwards."""
+    directed = {(int(a), int(b)) for f in faces for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
+    nxt = {}
+    for a, b in directed:
+        if (b, a) not in directed:
+            nxt[a] = b
+    if not nxt:
+        return np.zeros((0, 3), np.int64)
+    start = min(nxt)
+    loop = [start]
+    while nxt[loop[-1]] != start:
+        loop.append(nxt[loop[-1]])
+        if len(loop) > len(nxt):
+            raise RuntimeError("the hand's boundary is not one loop")
+    if len(loop) != len(nxt):
+        raise RuntimeError("the hand has more than one opening")
+    # boundary half-edges run l_i -> l_i+1 in the hand's faces; cap faces must contain l_i+1 -> l_i
+    cap = [(loop[0], loop[i + 1], loop[i]) for i in range(1, len(loop) - 1)]
+    return np.array(cap, dtype=np.int64)
+
+
 def simplified_body(v: np.ndarray, faces: np.ndarray, allowed: np.ndarray, k: int = 600):
     """~k well-spread vertices and the adjacency of their geodesic Voronoi cells on the mesh."""
     ids = np.nonzero(allowed)[0]
@@ -318,6 +341,7 @@ def build_annotations(v: np.ndarray, faces: np.ndarray, weights: np.ndarray, joi
         axis /= np.linalg.norm(axis)
         tips[finger] = int(distal[np.argmax((hv[distal] - joints[j3]) @ axis)])
     ring = _boundary_vertices(mano_faces)
+    cap = wrist_cap(mano_faces)
 
     # head: gaze from the back of the head to between the eyes, at eye height on the midline
     eyes_y = 0.5 * (joints[23, 1] + joints[24, 1])
@@ -360,6 +384,7 @@ def build_annotations(v: np.ndarray, faces: np.ndarray, weights: np.ndarray, joi
             "palm_direction_vertices": [int(a), int(b)],
             "interaction_vertices": [int(i) for i in inter],
             "wrist_ring": [int(i) for i in ring],
+            "wrist_cap_faces": cap.tolist(),
             "fingertips": {k: int(i) for k, i in tips.items()},
             "num_vertices": len(hand_right),
         },
@@ -379,6 +404,8 @@ def build_annotations(v: np.ndarray, faces: np.ndarray, weights: np.ndarray, joi
             "left_hand": "left_hand_vertices[i] matches vertex i of MANO_LEFT, the x-mirror of MANO_RIGHT vertex i; "
                          "the mano ids are the same for both hands",
             "gaze": "unit(v[between_eyes] - v[back_of_head]) points forward (+z) at rest",
+            "wrist_cap_faces": "triangles closing the wrist opening of MANO_RIGHT (watertight with its faces); "
+                               "for MANO_LEFT swap the last two columns, as for its faces",
             "simplified": "farthest-point samples of the body surface; adjacency = neighbouring geodesic cells",
         },
     }
