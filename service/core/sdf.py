@@ -103,6 +103,16 @@ def _point_triangle_distance(p_: Vec, tri: tuple[torch.Tensor, ...]) -> torch.Te
     return torch.sqrt(dx * dx + dy * dy + dz * dz)
 
 
+def distance_to_triangles(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Exact distance from each point [N, 3] to its own triangle [N, 3, 3] (row by row) → [N]."""
+    p = torch.as_tensor(np.asarray(points, dtype=np.float64))
+    t = torch.as_tensor(np.asarray(triangles, dtype=np.float64))
+    a, ab, ac = t[:, 0], t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    tri = (a[:, 0], a[:, 1], a[:, 2], ab[:, 0], ab[:, 1], ab[:, 2], ac[:, 0], ac[:, 1], ac[:, 2],
+           (ab * ab).sum(1), (ab * ac).sum(1), (ac * ac).sum(1))
+    return _point_triangle_distance((p[:, 0], p[:, 1], p[:, 2]), tri).numpy()
+
+
 def _solid_angle(p_: Vec, tri: tuple[torch.Tensor, ...]) -> torch.Tensor:
     """Signed solid angle of triangles seen from p (Van Oosterom–Strackee); same inputs as the distance."""
     a_, ab, ac = tri[0:3], tri[3:6], tri[6:9]

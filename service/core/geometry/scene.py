@@ -1,4 +1,4 @@
-"""Obstacle scenes: the receptacle plus extra obstacles as one mesh with its ray and collision structures,
+"""Obstacle scenes: the receptacle plus extra obstacles as one mesh with its ray, collision and distance structures,
 kept in an LRU cache keyed by the content hash of the meshes as sent."""
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import trimesh
 
 from service.core.geometry.collision import Collider
+from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.mesh import RepairReport
 from service.core.geometry.raycast import RayCaster
 
@@ -26,6 +27,7 @@ class ObstacleScene:
     def __post_init__(self) -> None:
         self.caster = RayCaster(self.mesh)
         self._collider: Collider | None = None
+        self._field: ReceptacleDistanceField | None = None
         self._lock = threading.Lock()
 
     @classmethod
@@ -42,6 +44,14 @@ class ObstacleScene:
     @property
     def face_count(self) -> int:
         return 0 if self.mesh is None else len(self.mesh.faces)
+
+    @property
+    def distance_field(self) -> ReceptacleDistanceField | None:
+        """The signed-distance grid for optimisation losses, built on first use; None when nothing blocks."""
+        with self._lock:
+            if self._field is None and self.mesh is not None:
+                self._field = ReceptacleDistanceField(self.mesh)
+            return self._field
 
     @property
     def collider(self) -> Collider:

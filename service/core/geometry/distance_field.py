@@ -1,0 +1,172 @@
+"""A receptacle's signed distance on a regular grid: built once per mesh, sampled trilinearly and differentiably in
+torch, so an optimiser can push hundreds of body vertices out of furniture at every iteration on a CPU.
+
+Real receptacles are rarely watertight: a shelf unit is many boxes that overlap at the joints, meshes have cracks
+at T-junctions, scanned furniture has open sheets. So the inside is decided on voxels, not on the mesh:
+
+1. distance ``d`` of every grid node to the surface (dense surface samples and a distance transform, see below);
+2. **surface** nodes: ``d ≤ resolution`` — a closed voxel shell around every closed part, sealing cracks smaller
+   than a cell;
+3. **inside**: nodes enclosed by the surface shell (``scipy.ndimage.binary_fill_holes``), i.e. the interiors of
+   closed parts (and of closed cabinets: a body cannot be in there either);
+4. signed distance: ``−d`` inside, ``+d`` outside; on the surface shell the sign comes from the outward normal of
+   the nearest face where that face bounds a solid (:func:`closed_faces`), and open sheets count as
+   ``2 · shell_half_thickness`` thick: ``d − shell_half_thickness``.
+
+Values are clamped to ``±band`` (far from the surface only the sign matters to a penetration loss). They carry
+an error of about half the sample spacing plus trilinear interpolation, and, within one cell of convex edges, the
+sign of the nearest sample's face; reported metrics use exact distances instead (:mod:`service.core.sdf`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import trimesh
+from scipy import ndimage
+
+from service.core.sdf import distance_to_triangles
+
+
+@dataclass(frozen=True)
+class DistanceFieldReport:
+    resolution_m: float
+    shape: tuple[int, int, int]  # nodes along x, y, z
+    parts: int  # connected parts of the mesh (-1: not counted, very large mesh)
+    inside_cells: int
+    samples: int
+    solid_faces: int
+    open_faces: int
+    band_m: float
+    build_ms: float
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def surface_points(mesh: trimesh.Trimesh, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic surface samples at most about ``spacing`` apart: on every triangle a lattice along its two
+    edges from vertex a (as many steps as each edge needs), plus points along the third edge. Returns the points
+    and the index of the face each lies on."""
+    tris = np.asarray(mesh.triangles)
+    ab, ac, bc = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0], tris[:, 2] - tris[:, 1]
+    n1 = np.maximum(np.ceil(np.linalg.norm(ab, axis=1) / spacing).astype(int), 1)
+    n2 = np.maximum(np.ceil(np.linalg.norm(ac, axis=1) / spacing).astype(int), 1)
+    n3 = np.maximum(np.ceil(np.linalg.norm(bc, axis=1) / spacing).astype(int), 1)
+    points, faces = [], []
+    for a, b in np.unique(np.stack([n1, n2], 1), axis=0):
+        idx = np.flatnonzero((n1 == a) & (n2 == b))
+        u, v = np.meshgrid(np.arange(a + 1) / a, np.arange(b + 1) / b, indexing="ij")
+        keep = (u + v) <= 1.0 + 1e-9
+        u, v = u[keep], v[keep]
+        pts = tris[idx, None, 0] + u[None, :, None] * ab[idx, None] + v[None, :, None] * ac[idx, None]
+        points.append(pts.reshape(-1, 3))
+        faces.append(np.repeat(idx, len(u)))
+    for c in np.unique(n3):  # the edge b→c, which the lattice only touches at its ends
+        idx = np.flatnonzero(n3 == c)
+        w = np.arange(1, c) / c
+        if len(w):
+            points.append((tris[idx, None, 1] + w[None, :, None] * bc[idx, None]).reshape(-1, 3))
+            faces.append(np.repeat(idx, len(w)))
+    return np.vstack(points), np.concatenate(faces)
+
+
+def closed_faces(mesh: trimesh.Trimesh, max_thickness: float = 1.0) -> np.ndarray:
+    """True for faces taken to bound a solid: faces of a watertight connected part, and faces with geometry
+    behind them (a ray from the face against its normal hits the mesh within ``max_thickness``) — a part cracked
+    by T-junctions or overlapping its neighbours still has its other side there. Open sheets see nothing behind.
+
+    (Counting entries and exits along the ray would be exact for clean meshes, but overlapping parts share
+    coplanar faces that a ray engine reports once, which breaks the count.)"""
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    out = np.zeros(len(mesh.faces), dtype=bool)
+    for label in np.unique(labels):
+        idx = np.flatnonzero(labels == label)
+        if mesh.submesh([idx], append=True).is_watertight:
+            out[idx] = True
+    rest = np.flatnonzero(~out)
+    if len(rest):
+        n = mesh.face_normals[rest]
+        origins = mesh.triangles_center[rest] - 1e-6 * n
+        _, ray, loc = mesh.ray.intersects_id(origins, -n, multiple_hits=False, return_locations=True)
+        near = np.linalg.norm(loc - origins[ray], axis=1) <= max_thickness
+        out[rest[ray[near]]] = True
+    return out
+
+
+class ReceptacleDistanceField:
+    """Signed distance to a mesh on a grid covering its bounds plus ``band`` (cropped to ``region`` if given)."""
+
+    def __init__(self, mesh: trimesh.Trimesh, *, resolution: float = 0.01, band: float = 0.10,
+                 shell_half_thickness: float = 0.01, region: tuple[np.ndarray, np.ndarray] | None = None,
+                 max_cells: int = 12_000_000) -> None:
+        t0 = time.perf_counter()
+        lo = np.asarray(mesh.bounds[0], dtype=np.float64) - band
+        hi = np.asarray(mesh.bounds[1], dtype=np.float64) + band
+        if region is not None:
+            lo, hi = np.maximum(lo, region[0]), np.minimum(hi, region[1])
+            if np.any(hi <= lo):
+                raise ValueError("the region does not overlap the mesh")
+        cells = np.prod((hi - lo) / resolution)
+        if cells > max_cells:  # coarsen rather than run out of memory on a huge receptacle
+            resolution *= float((cells / max_cells) ** (1 / 3))
+        shape = np.maximum(np.ceil((hi - lo) / resolution).astype(int) + 1, 2)
+        hi = lo + (shape - 1) * resolution
+        self.lo, self.hi, self.resolution, self.band = lo, hi, resolution, band
+
+        samples, face_idx = surface_points(mesh, resolution / 2.0)
+        # Each sample votes for its nearest grid node; per node keep the closest sample as the node's surface point.
+        cell = np.clip(np.rint((samples - lo) / resolution).astype(np.int64), 0, shape - 1)
+        flat = np.ravel_multi_index(cell.T, tuple(shape))
+        d2 = ((samples - (lo + cell * resolution)) ** 2).sum(1)
+        order = np.lexsort((d2, flat))
+        first = order[np.r_[True, flat[order][1:] != flat[order][:-1]]]
+        rep = np.full(int(np.prod(shape)), -1, dtype=np.int64)
+        rep[flat[first]] = first
+        occupied = (rep >= 0).reshape(tuple(shape))
+        # Euclidean distance transform: every node's nearest occupied node; distance to that node's surface point
+        nearest_node = ndimage.distance_transform_edt(~occupied, return_distances=False, return_indices=True)
+        nearest = rep[np.ravel_multi_index(nearest_node.reshape(3, -1), tuple(shape))]
+        axes = [lo[k] + resolution * np.arange(shape[k]) for k in range(3)]
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        # the exact distance to that point's triangle: never more than to the point itself, exact off edges
+        dist = distance_to_triangles(nodes, mesh.triangles[face_idx[nearest]]).reshape(tuple(shape))
+        surface = dist <= resolution
+        inside = ndimage.binary_fill_holes(surface) & ~surface
+        face = face_idx[nearest]
+        outward = np.einsum("ij,ij->i", nodes - samples[nearest], mesh.face_normals[face]).reshape(tuple(shape))
+        solid_faces = closed_faces(mesh)
+        solid = solid_faces[face].reshape(tuple(shape))
+        # nearest face bounds a solid: sign from the voxel inside, or on the shell from its outward normal;
+        # nearest face is an open sheet: a shell 2·shell_half_thickness thick, continuous everywhere
+        inner = inside | (surface & (outward < 0))
+        grid = np.where(solid, np.where(inner, -dist, dist), dist - shell_half_thickness)
+        grid = np.clip(grid, -band, band).astype(np.float32)
+        n_inside = int(inside.sum())
+        parts = len(mesh.split(only_watertight=False)) if len(mesh.faces) < 200_000 else -1
+
+        # grid_sample wants [N, C, D, H, W] with coordinates ordered (x → W, y → H, z → D)
+        self._volume = torch.from_numpy(np.ascontiguousarray(grid.transpose(2, 1, 0)))[None, None]
+        self._lo = torch.as_tensor(lo, dtype=torch.float32)
+        self._span = torch.as_tensor(hi - lo, dtype=torch.float32)
+        self.report = DistanceFieldReport(
+            resolution_m=float(resolution), shape=tuple(int(s) for s in shape), parts=parts,
+            inside_cells=n_inside, samples=len(samples), solid_faces=int(solid_faces.sum()),
+            open_faces=int((~solid_faces).sum()), band_m=band, build_ms=1000.0 * (time.perf_counter() - t0))
+
+    def __call__(self, points: torch.Tensor) -> torch.Tensor:
+        """Signed distances [...] of points [..., 3] (metres); differentiable in the points."""
+        shape = points.shape[:-1]
+        p = points.reshape(1, 1, 1, -1, 3).to(self._volume.dtype)
+        g = 2.0 * (p - self._lo) / self._span - 1.0
+        out = torch.nn.functional.grid_sample(self._volume.to(p.device), g, mode="bilinear",
+                                              padding_mode="border", align_corners=True)
+        return out.reshape(shape).to(points.dtype)
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """NumPy convenience wrapper of :meth:`__call__`."""
+        with torch.no_grad():
+            return self(torch.as_tensor(np.asarray(points, dtype=np.float32))).numpy()
