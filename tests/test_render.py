@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from service.core.render import MeshItem, decode_png, encode_png, render_png, render_views
+from service.core.render import PALETTE, MeshItem, decode_png, encode_png, render_png, render_views, scene_items
 
 WHITE = np.array([255, 255, 255])
 
@@ -76,3 +76,13 @@ def test_bad_input():
         render_views([(np.zeros((3, 3)), np.array([[0, 1, 5]]))], size=16)
     with pytest.raises(ValueError):
         render_views([trimesh.creation.box()], up="x", size=16)
+
+
+def test_scene_items_colours():
+    table = trimesh.creation.box((1.0, 1.0, 0.05))
+    cup = trimesh.creation.cylinder(0.04, 0.1)
+    cup.apply_translation((0, 0, 0.1))
+    items = scene_items(object=cup, receptacle=table, hands=[(cup.vertices + 0.1, cup.faces)])
+    assert [it.color for it in items] == [PALETTE["receptacle"], PALETTE["object"], PALETTE["hand"]]
+    img = render_views(items, views=("top",), size=64, up="z")
+    assert img.shape == (64, 64, 3)

@@ -206,6 +206,20 @@ def render_views(
     return np.concatenate(tiles, axis=1)
 
 
+def scene_items(*, body=None, hands=(), object=None, receptacle=None, others=()) -> list[MeshItem]:
+    """MeshItems in the standard colours for a grasp scene; each argument is (vertices, faces) or a trimesh."""
+    items = []
+    for mesh, colour in ((receptacle, "receptacle"), (object, "object"), (body, "body")):
+        if mesh is not None:
+            it = _as_items([mesh])[0]
+            items.append(MeshItem(it.vertices, it.faces, PALETTE[colour]))
+    for mesh in hands:
+        it = _as_items([mesh])[0]
+        items.append(MeshItem(it.vertices, it.faces, PALETTE["hand"]))
+    items.extend(_as_items(list(others)))
+    return items
+
+
 def encode_png(rgb: np.ndarray) -> bytes:
     """Encode an uint8 RGB image [H,W,3] as PNG bytes (zlib, no filtering; deterministic)."""
     rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
