@@ -85,6 +85,19 @@ def build_assets(out: Path | None, seed: int | None, samples: int | None, previe
     build(cfg, log=click.echo)
 
 
+@main.command("build-bps")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Basis file to write (default models/bps/basis.npz); its model card goes beside it.")
+@click.option("--seed", type=int, default=None, help="Seed of the basis (default: the shipped basis's).")
+def build_bps(out: Path | None, seed: int | None) -> None:
+    """Regenerate the project's BPS basis (4096 points in a 0.15 m ball) and its model card, reproducibly."""
+    from service.core import bps
+
+    path = out or bps.DEFAULT_BASIS_PATH
+    card = bps.build_basis_file(path, bps.BASIS_SEED if seed is None else seed)
+    click.echo(f"wrote {path} (sha256 {card['sha256']})" if "sha256" in card else f"wrote {path}")
+
+
 @main.group()
 def bench() -> None:
     """Benchmarks that print figures and side-by-side ratios."""

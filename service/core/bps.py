@@ -15,7 +15,6 @@ Regenerate ours byte-identically with ``python -m service.core.bps --out models/
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import io
 import json
@@ -172,7 +171,7 @@ def model_card(sha256: str, basis: np.ndarray, seed: int = BASIS_SEED) -> dict:
         "what": "Basis point set for CGrasp/GrabNet-style object encoding: 4096 points in a ball of radius 0.15 m.",
         "file": "basis.npz", "key": "basis", "shape": list(basis.shape), "dtype": "float64", "units": "metres",
         "how_made": {
-            "command": "python -m service.core.bps --out models/bps/basis.npz",
+            "command": "grasp-service build-bps --out models/bps/basis.npz",
             "function": "service.core.bps.make_basis",
             "seed": seed, "rng": "numpy PCG64",
             "distribution": "isotropic directions (normalised Gaussians), radius 0.15*sqrt(u), u~U[0,1) "
@@ -197,17 +196,3 @@ def build_basis_file(path: str | Path = DEFAULT_BASIS_PATH, seed: int = BASIS_SE
     card = model_card(sha, basis, seed)
     Path(path).with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     return card
-
-
-def main(argv: list[str] | None = None) -> None:
-    """``python -m service.core.bps --out PATH [--seed N]``: write the basis and its model card."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default=str(DEFAULT_BASIS_PATH))
-    parser.add_argument("--seed", type=int, default=BASIS_SEED)
-    args = parser.parse_args(argv)
-    card = build_basis_file(args.out, args.seed)
-    print(json.dumps({"out": args.out, "sha256": card["sha256"]}))
-
-
-if __name__ == "__main__":
-    main()
