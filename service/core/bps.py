@@ -10,7 +10,7 @@ CGrasp) — vertices, not area-weighted samples, and the same points serve h2o d
 Our own basis (``models/bps/basis.npz``) is built from a fixed seed to match the measured statistics of the official
 file: 4096 points in a ball of radius 0.15 m, isotropic directions, radius R·sqrt(u) (density ∝ 1/r, as measured),
 stored in scipy kd-tree leaf order (spatially ordered, like the official file). The official ``bps.npz`` loads too.
-Regenerate ours byte-identically with ``python -m service.core.bps --out models/bps/basis.npz``.
+Regenerate ours byte-identically with ``grasp-service build-bps``.
 """
 
 from __future__ import annotations
