@@ -114,6 +114,15 @@ def test_chumpy_mano_pickle_loads_without_chumpy(official_dir):
     assert torch.allclose(hand(hand_pose=pose).vertices, ref(hand_pose=pose).vertices, atol=1e-6)
 
 
+@pytest.mark.parametrize("protocol", [2, 4, 5])
+def test_plain_pickles_of_any_protocol(tmp_path, protocol):
+    content = {"v_template": np.arange(6.0).reshape(2, 3), "f": np.array([[0, 1, 2]]), "bs_style": "lbs"}
+    p = tmp_path / "MANO_RIGHT.pkl"
+    p.write_bytes(pickle.dumps(content, protocol=protocol))
+    out = A.read_mano_pkl(p)
+    assert np.array_equal(out["v_template"], content["v_template"]) and out["bs_style"] == "lbs"
+
+
 def test_unpickler_refuses_anything_else(tmp_path):
     class Evil:
         def __reduce__(self):
