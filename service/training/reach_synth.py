@@ -1315,6 +1315,8 @@ def generate(count: int, out: Path, seed: int = 0, cfg: SynthConfig | None = Non
         "stopped": stopped,
         "config": asdict(cfg),
         "body_model": "standin-smplx (female, male)",
+        "body_files_sha256": {name: hashlib.sha256((body_assets.STANDIN_DIR / name).read_bytes()).hexdigest()
+                              for name in ("smplx/SMPLX_FEMALE.npz", "smplx/SMPLX_MALE.npz", "annotations.json")},
         "fields": {k: list(v) for k, v in RECORD_FIELDS.items()},
         "condition_order": ["height", "direction_x", "direction_y", "direction_z", *[f"beta{i}" for i in range(10)],
                             "grasp_type"],
