@@ -99,6 +99,47 @@ def build_bps(out: Path | None, seed: int | None) -> None:
 
 
 @main.group()
+def synth() -> None:
+    """Training-data synthesis (reaching bodies, grasps)."""
+
+
+@synth.command("grasps")
+@click.option("--objects", "n_objects", default=100, show_default=True,
+              help="Objects of the split (round-robin over the families).")
+@click.option("--per-object", default=10, show_default=True, help="Accepted grasps wanted per object (at most).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Output folder: grasps_<split>_<k>.npz shards and manifest_<split>.json.")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="train", show_default=True)
+@click.option("--seed", default=0, show_default=True, help="Seed; the same seed and arguments give the same files.")
+@click.option("--object-seed", default=0, show_default=True, help="Seed of the procedural object list.")
+@click.option("--shard-size", default=4000, show_default=True, help="Grasps per shard file.")
+@click.option("--time-limit", default=None, type=float, help="Stop starting new objects after this many minutes.")
+def synth_grasps(n_objects: int, per_object: int, out: Path, split: str, seed: int, object_seed: int,
+                 shard_size: int, time_limit: float | None) -> None:
+    """MANO grasps on procedural objects for CGrasp: pre-shape, approach, close, optimise, check (force closure)."""
+    import sys
+
+    import torch
+    from tqdm import tqdm
+
+    from service.training.grasp_synth import synthesize_dataset
+
+    torch.set_num_threads(1)
+    with tqdm(total=n_objects * per_object, unit="grasp", desc=f"grasps {split}") as bar:
+        def on_object(object_id, res) -> None:
+            bar.set_postfix_str(f"{object_id}: {len(res.grasps)}/{res.candidates}")
+            bar.update(per_object - len(res.grasps))  # the object's share of the total is done
+
+        manifest = synthesize_dataset(out, n_objects, per_object, split=split, seed=seed, object_seed=object_seed,
+                                      shard_size=shard_size, command=" ".join(["grasp-service", *sys.argv[1:]]),
+                                      progress=lambda n: bar.update(n), on_object=on_object,
+                                      time_budget_s=None if time_limit is None else time_limit * 60.0)
+    click.echo(f"wrote {manifest['count']} grasps ({split}) from {manifest['n_objects']} objects to {out}; "
+               f"acceptance {manifest['acceptance_rate']:.3f}, {manifest['timings']['accepted_per_minute']:.1f} "
+               f"grasps/min")
+
+
+@main.group()
 def bench() -> None:
     """Benchmarks that print figures and side-by-side ratios."""
 
