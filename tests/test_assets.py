@@ -17,8 +17,9 @@ import torch
 
 from service.core.bodies import assets as A
 from service.core.bodies.models import ManoHand, SmplxBody
-from service.core.bodies.registry import BodyModels, file_sha256
+from service.core.bodies.registry import BodyModels
 from service.core.bundle import ModelBundle
+from service.core.checksums import cached_sha256_file as file_sha256
 
 STANDIN = A.STANDIN_DIR
 CARD = json.loads((STANDIN / "model_card.json").read_text())

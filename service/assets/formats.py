@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import io
 import pickle
 import zipfile
@@ -34,9 +33,3 @@ def write_pkl(path: Path, content: dict[str, np.ndarray | str]) -> None:
     path.write_bytes(pickle.dumps({k: content[k] for k in sorted(content)}, protocol=4))
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()

@@ -33,7 +33,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from service.assets.formats import sha256_file, write_npz, write_pkl
+from service.assets.formats import write_npz, write_pkl
 from service.core.bodies.joints import (
     EXTRA_JOINT_KEYS,
     MANO_PARENTS,
@@ -44,6 +44,7 @@ from service.core.bodies.joints import (
     SMPLX_PARENTS,
     smplx_mirror_permutation,
 )
+from service.core.checksums import sha256_file
 
 GENDERS = ("neutral", "female", "male")
 NUM_BETAS = 10

@@ -8,13 +8,14 @@ mislabelled file then "loads" with nothing in it. Here every key and shape is ch
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from torch import nn
+
+from service.core.checksums import sha256_file
 
 # Wrapper keys some training scripts use around the state_dict; unwrapped explicitly and reported.
 _WRAPPER_KEYS = ("state_dict", "model_state_dict", "model")
@@ -110,4 +111,4 @@ def save_checkpoint(module: nn.Module, path: str | Path) -> str:
     state = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     torch.save(state, str(path))
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    return sha256_file(path)

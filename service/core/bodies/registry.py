@@ -2,28 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
 import threading
-from functools import lru_cache
 from pathlib import Path
 
 from service.core.bodies import assets as body_assets
 from service.core.bodies.assets import BodyAsset
-
-
-@lru_cache(maxsize=64)
-def _sha256(path: str, size: int, mtime_ns: int) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def file_sha256(path: Path) -> str:
-    """sha256 of a file, computed once per process for each (path, size, mtime)."""
-    st = path.stat()
-    return _sha256(str(path), st.st_size, st.st_mtime_ns)
+from service.core.checksums import cached_sha256_file
 
 
 def describe(asset: BodyAsset) -> dict:
@@ -33,7 +17,7 @@ def describe(asset: BodyAsset) -> dict:
         "kind": f"body:{asset.kind}",
         "provenance": asset.provenance,
         "path": str(asset.path),
-        "sha256": {p.name: file_sha256(p) for p in asset.files if p.is_file()},
+        "sha256": {p.name: cached_sha256_file(p) for p in asset.files if p.is_file()},
         "licence": asset.licence,
     }
 
