@@ -103,6 +103,32 @@ def synth() -> None:
     """Training-data synthesis (reaching bodies, grasps)."""
 
 
+@synth.command("reaches")
+@click.option("--count", default=50_000, show_default=True, help="Bodies to make (right reaches and their mirrors).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Output folder (shards per split and manifest.json).")
+@click.option("--seed", default=0, show_default=True, help="Seed; the same seed and count give the same files.")
+@click.option("--time-limit", default=None, type=float, help="Stop starting new batches after this many minutes.")
+@click.option("--shard-size", default=8000, show_default=True, help="Records per shard file.")
+@click.option("--preview/--no-preview", default=True, show_default=True,
+              help="Also render preview.png (random samples by height band).")
+def synth_reaches(count: int, out: Path, seed: int, time_limit: float | None, shard_size: int, preview: bool) -> None:
+    """Reaching bodies for CReach: batched IK on the stand-in SMPL-X, verified with smplx, mirrored to the left."""
+    import sys
+
+    from service.training.reach_synth import generate, load_split, render_preview
+
+    manifest = generate(count, out, seed=seed, shard_size=shard_size,
+                        time_limit_s=None if time_limit is None else time_limit * 60.0,
+                        command=" ".join(["grasp-service", *sys.argv[1:]]))
+    acc = manifest["acceptance"]
+    click.echo(f"wrote {manifest['count']} bodies to {out} ({manifest['stopped']}); candidate acceptance "
+               f"{acc['candidate_acceptance']:.2f}, targets reached {acc['target_acceptance']:.2f}, "
+               f"{manifest['timing']['bodies_per_s']:.2f} bodies/s")
+    if preview and manifest["count"]:
+        click.echo(f"wrote {render_preview(load_split(out, 'train'), out / 'preview.png', seed=seed)}")
+
+
 @synth.command("grasps")
 @click.option("--objects", "n_objects", default=100, show_default=True,
               help="Objects of the split (round-robin over the families).")
