@@ -238,3 +238,20 @@ def test_directions_lie_in_the_reachable_band():
     elev = np.degrees(np.arcsin(d[:, 1]))
     assert np.all(elev >= lo - 1e-9) and np.all(elev <= hi + 1e-9)
     assert np.all(d[:, 2] < 0.2)  # the elbow sits back towards the body, which faces +z
+
+
+def test_committed_dataset_matches_its_manifest():
+    root = ROOT / "datasets" / "reaches"
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["count"] >= 50_000
+    for info in manifest["splits"].values():
+        n = 0
+        for shard in info["shards"]:
+            with np.load(root / shard["file"]) as data:
+                k = len(data["grasp_type"])
+                assert k == shard["records"]
+                n += k
+        assert n == info["count"] and info["right"] == info["left"] == n // 2
+    assert sum(s["count"] for s in manifest["splits"].values()) == manifest["count"]
+    assert (root / "preview.png").stat().st_size > 0
+

@@ -174,6 +174,10 @@ class SynthConfig:
     torso_clearance_m: float = 0.0   # arm points may not enter the shrunk torso capsules
     threads: int = 1
     com_refresh: tuple[float, ...] = (0.5, 0.8)  # fractions of the iterations at which the COM correction updates
+    # Off for the committed datasets/reaches (made without it): when on, a kneeling style is accepted only with its
+    # kneeling knee within ``kneel_contact_m`` of the floor (about 40 % of kneel_one solves end as deep lunges).
+    require_kneel_contact: bool = False
+    kneel_contact_m: float = 0.03
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -1081,7 +1085,8 @@ def synthesise_batch(rng: np.random.Generator, cfg: SynthConfig, target_offset: 
     transl = tr.double().numpy()
     ok = np.zeros(n, dtype=bool)
     metrics = {k: np.full(n, np.nan) for k in ("wrist_error", "direction_error_deg", "com_margin", "gaze_error_deg",
-                                               "limit_excess", "torso", "height", "wrist_x", "wrist_z")}
+                                               "limit_excess", "torso", "height", "wrist_x", "wrist_z",
+                                               "kneel_gap")}
     dirs = np.zeros((n, 3))
     # only candidates the solver's own (exact-skinning) figures call close are posed and checked with smplx
     pre = ((L["wrist"].sqrt().numpy() <= 1.5 * cfg.wrist_tol_m)
@@ -1111,6 +1116,8 @@ def synthesise_batch(rng: np.random.Generator, cfg: SynthConfig, target_offset: 
         metrics["gaze_error_deg"][idx] = np.degrees(np.arccos(np.clip(cosg, -1, 1)))
         metrics["limit_excess"][idx] = _limit_excess(fp[:, 3:66])
         metrics["torso"][idx] = _torso_clearance(verts, joints, kit)
+        knee_y = np.stack([verts[:, kit.subset[kit.part_index[k]], 1].min(1) for k in ("knee_l", "knee_r")], 1)
+        metrics["kneel_gap"][idx] = (np.where(batch.kneel[idx] > 0, knee_y, 0.0)).max(1)
     checks = {
         "wrist": metrics["wrist_error"] <= cfg.wrist_tol_m,
         "direction": metrics["direction_error_deg"] <= cfg.direction_tol_deg,
@@ -1118,6 +1125,7 @@ def synthesise_batch(rng: np.random.Generator, cfg: SynthConfig, target_offset: 
         "gaze": metrics["gaze_error_deg"] <= cfg.gaze_tol_deg,
         "limits": metrics["limit_excess"] <= cfg.limit_tol_rad,
         "torso": metrics["torso"] <= cfg.torso_clearance_m,
+        "kneel": (metrics["kneel_gap"] <= cfg.kneel_contact_m) | (not cfg.require_kneel_contact),
     }
     ok = np.logical_and.reduce(list(checks.values()))
     # keep the best few passing starts per target, distinct styles first
