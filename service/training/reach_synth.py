@@ -53,6 +53,7 @@ import torch
 from service.core.bodies import assets as body_assets
 from service.core.bodies.hand_poses import curl_pose
 from service.core.bodies.joints import SMPLX_PARENTS, mirror_full_pose
+from service.core.checksums import sha256_file
 from service.core.rotations import axis_angle_to_matrix
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -1323,7 +1324,7 @@ def generate(count: int, out: Path, seed: int = 0, cfg: SynthConfig | None = Non
         "stopped": stopped,
         "config": asdict(cfg),
         "body_model": "standin-smplx (female, male)",
-        "body_files_sha256": {name: hashlib.sha256((body_assets.STANDIN_DIR / name).read_bytes()).hexdigest()
+        "body_files_sha256": {name: sha256_file(body_assets.STANDIN_DIR / name)
                               for name in ("smplx/SMPLX_FEMALE.npz", "smplx/SMPLX_MALE.npz", "annotations.json")},
         "fields": {k: list(v) for k, v in RECORD_FIELDS.items()},
         "condition_order": ["height", "direction_x", "direction_y", "direction_z", *[f"beta{i}" for i in range(10)],
