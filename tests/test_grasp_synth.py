@@ -262,3 +262,15 @@ def test_cli_has_the_synth_grasps_command():
 
     res = CliRunner().invoke(main, ["synth", "grasps", "--help"])
     assert res.exit_code == 0 and "--per-object" in res.output and "--split" in res.output
+
+
+def test_committed_datasets_load_and_match_their_manifests():
+    root = Path(__file__).resolve().parents[1] / "datasets" / "grasps"
+    if not (root / "manifest_train.json").is_file():
+        pytest.skip("no committed grasp sets")
+    for split in ("train", "val", "test"):
+        g, manifest = gs.load_grasps(root, split)  # checks every shard's sha256 and count
+        assert manifest["split"] == split and len(g["global_orient"]) == manifest["count"] > 0
+        assert all(o["split"] == split for o in manifest["objects"])
+        assert g["max_penetration_m"].max() <= gs.MAX_PENETRATION_M + 1e-6 and g["contact_fingers"][:, 4].all()
+        assert all((root / s["path"]).stat().st_size < 20_000_000 for s in manifest["shards"])
