@@ -39,7 +39,6 @@ with its object by a random rotation about z (objects stay upright) and the reco
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import time
@@ -54,6 +53,7 @@ import torch.nn.functional as F
 import trimesh
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from service.core.checksums import sha256_file
 from service.core.sdf import MeshSDF
 
 FINGERS = ("index", "middle", "pinky", "ring", "thumb")  # MANO order
@@ -1028,14 +1028,6 @@ def _stack(records: Sequence[GraspRecord]) -> dict[str, np.ndarray]:
         dtype = {"shape": np.int16, "contact_fingers": bool}.get(name, np.float32)
         out[name] = np.asarray(vals, dtype=dtype)
     return out
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def synthesize_dataset(out_dir: str | Path, n_objects: int, per_object: int, split: str = "train", seed: int = 0,
