@@ -64,7 +64,21 @@ def _fill(params: dict, spec: dict[str, int], dtype, device) -> tuple[dict[str, 
     return out, batch
 
 
-class SmplxBody(torch.nn.Module):
+class _SmplxLibraryModel(torch.nn.Module):
+    """Common ground of the wrappers: one ``smplx`` model in ``self.model``."""
+
+    model: torch.nn.Module
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.v_template.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.model.v_template.dtype
+
+
+class SmplxBody(_SmplxLibraryModel):
     """A SMPL-X body model of one asset (gender fixed by the asset)."""
 
     def __init__(self, asset: BodyAsset, device: str | torch.device = "cpu", dtype=torch.float32):
@@ -87,14 +101,6 @@ class SmplxBody(torch.nn.Module):
         self._lock = threading.Lock()
         self.faces = np.asarray(self.model.faces, dtype=np.int64)
         self.parents = SMPLX_PARENTS
-
-    @property
-    def device(self) -> torch.device:
-        return self.model.v_template.device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.model.v_template.dtype
 
     def forward(self, **params) -> BodyOutput:
         """Pose the body; every parameter optional, [B, n] or [n] (see ``SMPLX_PARAMS``)."""
@@ -120,7 +126,7 @@ def _fix_official_left_shapedirs(left, right) -> None:
         left.shapedirs[:, 0, :] *= -1
 
 
-class ManoHand(torch.nn.Module):
+class ManoHand(_SmplxLibraryModel):
     """A MANO hand model of one asset (side fixed by the asset)."""
 
     def __init__(self, asset: BodyAsset, device: str | torch.device = "cpu", dtype=torch.float32,
@@ -147,14 +153,6 @@ class ManoHand(torch.nn.Module):
         self.faces = np.asarray(self.model.faces, dtype=np.int64)
         self.parents = MANO_PARENTS
         self.side = asset.variant
-
-    @property
-    def device(self) -> torch.device:
-        return self.model.v_template.device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.model.v_template.dtype
 
     def forward(self, **params) -> BodyOutput:
         """Pose the hand; every parameter optional, [B, n] or [n] (see ``MANO_PARAMS``)."""
