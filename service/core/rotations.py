@@ -51,15 +51,18 @@ def _normalize(v: torch.Tensor) -> torch.Tensor:
 # 6D conventions
 # ----------------------------------------------------------------------------------------------------------------
 
+def _gram_schmidt(a1: torch.Tensor, a2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Orthonormal b1, b2, b3 = b1 × b2 from two 3-vectors [..., 3]."""
+    b1 = _normalize(a1)
+    b2 = _normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1)
+    return b1, b2, torch.linalg.cross(b1, b2, dim=-1)
+
+
 @_numpy_in_numpy_out
 def cgrasp_6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
     """CGrasp/RefineNet 6D [..., 6] → rotation matrices [..., 3, 3] (columns = Gram-Schmidt of the 3x2 columns)."""
     m = x.reshape(*x.shape[:-1], 3, 2)
-    a1, a2 = m[..., 0], m[..., 1]
-    b1 = _normalize(a1)
-    b2 = _normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1)
-    b3 = torch.linalg.cross(b1, b2, dim=-1)
-    return torch.stack([b1, b2, b3], dim=-1)
+    return torch.stack(_gram_schmidt(m[..., 0], m[..., 1]), dim=-1)
 
 
 @_numpy_in_numpy_out
@@ -71,11 +74,7 @@ def matrix_to_cgrasp_6d(r: torch.Tensor) -> torch.Tensor:
 @_numpy_in_numpy_out
 def creach_6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
     """CReach 6D [..., 6] → rotation matrices [..., 3, 3] (rows = Gram-Schmidt of x[:3], x[3:]; pytorch3d)."""
-    a1, a2 = x[..., :3], x[..., 3:6]
-    b1 = _normalize(a1)
-    b2 = _normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1)
-    b3 = torch.linalg.cross(b1, b2, dim=-1)
-    return torch.stack([b1, b2, b3], dim=-2)
+    return torch.stack(_gram_schmidt(x[..., :3], x[..., 3:6]), dim=-2)
 
 
 @_numpy_in_numpy_out
