@@ -35,7 +35,7 @@ from service.core.sdf import distance_to_triangles
 class DistanceFieldReport:
     resolution_m: float
     shape: tuple[int, int, int]  # nodes along x, y, z
-    parts: int  # connected parts of the mesh (-1: not counted, very large mesh)
+    parts: int  # connected parts of the mesh
     inside_cells: int
     samples: int
     solid_faces: int
@@ -74,14 +74,19 @@ def surface_points(mesh: trimesh.Trimesh, spacing: float) -> tuple[np.ndarray, n
     return np.vstack(points), np.concatenate(faces)
 
 
-def closed_faces(mesh: trimesh.Trimesh, max_thickness: float = 1.0) -> np.ndarray:
+def part_labels(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Connected-part label of every face."""
+    return trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+
+
+def closed_faces(mesh: trimesh.Trimesh, max_thickness: float = 1.0, labels: np.ndarray | None = None) -> np.ndarray:
     """True for faces taken to bound a solid: faces of a watertight connected part, and faces with geometry
     behind them (a ray from the face against its normal hits the mesh within ``max_thickness``) — a part cracked
     by T-junctions or overlapping its neighbours still has its other side there. Open sheets see nothing behind.
 
     (Counting entries and exits along the ray would be exact for clean meshes, but overlapping parts share
     coplanar faces that a ray engine reports once, which breaks the count.)"""
-    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    labels = part_labels(mesh) if labels is None else labels
     out = np.zeros(len(mesh.faces), dtype=bool)
     for label in np.unique(labels):
         idx = np.flatnonzero(labels == label)
@@ -138,7 +143,8 @@ class ReceptacleDistanceField:
         inside = ndimage.binary_fill_holes(surface) & ~surface
         face = face_idx[nearest]
         outward = np.einsum("ij,ij->i", nodes - samples[nearest], mesh.face_normals[face]).reshape(tuple(shape))
-        solid_faces = closed_faces(mesh)
+        labels = part_labels(mesh)
+        solid_faces = closed_faces(mesh, labels=labels)
         solid = solid_faces[face].reshape(tuple(shape))
         # nearest face bounds a solid: sign from the voxel inside, or on the shell from its outward normal;
         # nearest face is an open sheet: a shell 2·shell_half_thickness thick, continuous everywhere
@@ -146,7 +152,7 @@ class ReceptacleDistanceField:
         grid = np.where(solid, np.where(inner, -dist, dist), dist - shell_half_thickness)
         grid = np.clip(grid, -band, band).astype(np.float32)
         n_inside = int(inside.sum())
-        parts = len(mesh.split(only_watertight=False)) if len(mesh.faces) < 200_000 else -1
+        parts = len(np.unique(labels))
 
         # grid_sample wants [N, C, D, H, W] with coordinates ordered (x → W, y → H, z → D)
         self._volume = torch.from_numpy(np.ascontiguousarray(grid.transpose(2, 1, 0)))[None, None]
