@@ -53,7 +53,7 @@ def _mesh(m) -> dict:
     return {"vertices": np.round(m.vertices, 6).tolist(), "faces": m.faces.tolist()}
 
 
-def request_mix(seed: int = 0) -> list[tuple[str, str, str, dict | None]]:
+def request_mix() -> list[tuple[str, str, str, dict | None]]:
     """(kind, method, path, body) templates: cached and new receptacles, both hands, volumetric, bad input."""
     example = json.loads((ROOT / "openapi/examples/reaching_field_shelf.json").read_text())
     table = scenes.table(width=1.0)
@@ -86,7 +86,7 @@ def run_load(base_url: str = "http://127.0.0.1:8000", *, clients: int = 8, durat
     """Run ``clients`` threads for ``duration_s`` seconds (or the request cap), each picking from the mix."""
     import httpx
 
-    mix = request_mix(seed)
+    mix = request_mix()
     result = LoadResult(duration_s=duration_s, clients=clients)
     lock = threading.Lock()
     stop_at = time.monotonic() + duration_s
