@@ -22,6 +22,9 @@ class Settings(BaseSettings):
     model_dir: Path | None = Field(
         None, description="Directory with user-supplied official SMPL-X/MANO files and released checkpoints."
     )
+    torch_threads: int = Field(
+        1, ge=0, description="Torch intra-op threads per process (0: torch's default). One thread per process is "
+        "fastest on a small CPU shared by the API process and the workers.")
     log_level: str = Field("info", description="Log level of the service and uvicorn.")
     data_dir: Path = Field(Path("data"), description="Where job records and results live (`jobs.sqlite3`).")
     workers: int = Field(1, ge=0, description="Worker processes the service starts for jobs (0: only external "

@@ -28,7 +28,7 @@ def embedded_backend(settings: Settings, handler_specs: dict[str, str] | None = 
         queue_limit=settings.queue_limit, max_attempts=settings.job_max_attempts,
         result_ttl_s=settings.result_ttl_s, heartbeat_timeout_s=settings.job_heartbeat_timeout_s,
         bundle_args=(settings.device, str(settings.model_dir) if settings.model_dir else None,
-                     settings.mesh_cache_size),
+                     settings.mesh_cache_size, settings.torch_threads),
     )
 
 DESCRIPTION = """On-demand 3D whole-body grasp synthesis (CWGrasp, 3DV 2025).
@@ -47,7 +47,8 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
     async def lifespan(app: FastAPI):
         if app.state.bundle is None:
             app.state.bundle = ModelBundle.load(device=settings.device, model_dir=settings.model_dir,
-                                                cache_size=settings.mesh_cache_size)
+                                                cache_size=settings.mesh_cache_size,
+                                                torch_threads=settings.torch_threads)
         if app.state.jobs is None:
             app.state.jobs = embedded_backend(settings)
         app.state.jobs.start()

@@ -9,7 +9,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.core.errors import CoreError, MeshTooLarge, Unreachable
+from service.core.errors import CoreError, MeshTooLarge, ModelUnavailable, Unreachable
 from service.jobs.backend import IdempotencyConflict, JobError, JobFinished, JobNotFound, QueueFull
 
 log = logging.getLogger("service.api")
@@ -57,7 +57,7 @@ async def _validation(request: Request, exc: RequestValidationError) -> JSONResp
 
 
 async def _core(request: Request, exc: CoreError) -> JSONResponse:
-    status = 413 if isinstance(exc, MeshTooLarge) else 422
+    status = 413 if isinstance(exc, MeshTooLarge) else 503 if isinstance(exc, ModelUnavailable) else 422
     return error_response(status, exc.code, exc.message, exc.details or None)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -10,7 +11,9 @@ import trimesh
 
 from service.core.bodies import registry as body_registry
 from service.core.bodies.registry import BodyModels
+from service.core.checksums import sha256_file
 from service.core.device import resolve_device
+from service.core.errors import ModelUnavailable
 from service.core.geometry.raycast import RayCaster
 from service.core.geometry.scene import SceneCache
 
@@ -22,6 +25,26 @@ def ray_engine_works() -> bool:
         return bool(RayCaster(tri).any_hit(np.array([0.2, 0.2, 0.0]), np.array([[0.0, 0.0, 1.0]]))[0])
     except Exception:
         return False
+
+
+CHECKPOINT_DIR = Path(__file__).resolve().parents[2] / "models" / "checkpoints"
+
+# name -> (official file name in GRASP_MODEL_DIR or None, "module:loader" returning (net, LoadReport))
+NETWORKS: dict[str, tuple[str | None, str]] = {
+    "cgrasp": ("cgrasp.pt", "service.core.cgrasp:load_cgrasp"),
+    "cgrasp_baseline": (None, "service.core.cgrasp:load_cgrasp"),
+    "refinenet": ("refinenet.pt", "service.core.refinenet:load_refinenet"),
+    "creach": ("creach.pt", "service.core.creach:load_creach"),
+}
+
+
+def network_path(name: str, model_dir: Path | None = None, checkpoint_dir: Path = CHECKPOINT_DIR) -> tuple[Path,
+                                                                                                            str]:
+    """Where network ``name`` comes from: an official file in ``model_dir`` wins over the shipped checkpoint."""
+    official, _ = NETWORKS[name]
+    if model_dir is not None and official and (Path(model_dir) / official).is_file():
+        return Path(model_dir) / official, "official"
+    return checkpoint_dir / f"{name}.pt", "standin"
 
 
 @dataclass
@@ -50,17 +73,47 @@ class ModelBundle:
     assets: list[AssetInfo] = field(default_factory=list)
     loaded: bool = False
     bodies: BodyModels | None = None  # SMPL-X / MANO models by asset id, built on first use
+    checkpoint_dir: Path = CHECKPOINT_DIR
+    _networks: dict = field(default_factory=dict, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @classmethod
-    def load(cls, *, device: str = "auto", model_dir: Path | None = None, cache_size: int = 32) -> ModelBundle:
-        """Load every shipped asset (and the official ones in ``model_dir``) for use on ``device``."""
+    def load(cls, *, device: str = "auto", model_dir: Path | None = None, cache_size: int = 32,
+             torch_threads: int = 0) -> ModelBundle:
+        """Load every shipped asset (and the official ones in ``model_dir``) for use on ``device``; a positive
+        ``torch_threads`` sets this process's torch intra-op threads (``GRASP_TORCH_THREADS``)."""
+        if torch_threads > 0:
+            import torch
+
+            torch.set_num_threads(torch_threads)
         bundle = cls(device=str(resolve_device(device)), model_dir=model_dir, scene_cache=SceneCache(cache_size),
                      loaded=True)
         bundle.bodies = BodyModels(model_dir=model_dir, device=bundle.device)
         for asset in bundle.bodies.assets.values():  # cheap: files are hashed, no torch model is built here
             d = body_registry.describe(asset)
             bundle.assets.append(AssetInfo(d["id"], d["kind"], d["provenance"], d["path"], d["sha256"], d["licence"]))
+        for name in NETWORKS:
+            path, provenance = network_path(name, model_dir, bundle.checkpoint_dir)
+            if path.is_file():
+                bundle.assets.append(AssetInfo(f"{provenance}-{name.replace('_', '-')}", "network", provenance,
+                                               str(path), {path.name: sha256_file(path)}))
         return bundle
+
+    def network(self, name: str):
+        """The network ``name`` (see ``NETWORKS``), loaded strictly on first use and kept; eval mode, on the
+        bundle's device. Raises :class:`ModelUnavailable` when no checkpoint is there."""
+        with self._lock:
+            if name not in self._networks:
+                import importlib
+
+                path, _ = network_path(name, self.model_dir, self.checkpoint_dir)
+                if not path.is_file():
+                    raise ModelUnavailable(f"no checkpoint for the {name} network (looked for {path.name})",
+                                           details={"network": name})
+                module, func = NETWORKS[name][1].split(":")
+                net, _report = getattr(importlib.import_module(module), func)(path)
+                self._networks[name] = net.to(self.device).eval()
+            return self._networks[name]
 
     def readiness(self) -> dict[str, bool]:
         """Named readiness checks; the service is ready when all are true."""

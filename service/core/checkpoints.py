@@ -105,10 +105,15 @@ def load_strict(module: nn.Module, source: str | Path | Mapping[str, torch.Tenso
     return LoadReport(source=src, n_tensors=len(state), ignored=ignored, notes=notes)
 
 
-def save_checkpoint(module: nn.Module, path: str | Path) -> str:
+def save_checkpoint(module: nn.Module, path: str | Path, *, half: bool = True) -> str:
     """Write ``module``'s state_dict exactly as the released files are (a plain mapping of CPU tensors, no wrapper,
-    no ``module.`` prefix), so ours and the official ones load the same way; returns the file's sha256."""
-    state = {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+    no ``module.`` prefix), so ours and the official ones load the same way; returns the file's sha256.
+
+    ``half`` stores floating-point tensors as float16 (half the bytes; ``load_strict`` casts them back into the
+    module's float32 parameters). Eval figures on a model card must be measured on the reloaded file.
+    """
+    state = {k: (v.detach().cpu().half() if half and v.is_floating_point() else v.detach().cpu()).clone()
+             for k, v in module.state_dict().items()}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     torch.save(state, str(path))
     return sha256_file(path)

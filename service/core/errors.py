@@ -45,3 +45,9 @@ class Unreachable(CoreError):
             details={"filter": filter_name, "counts": counts},
         )
         self.filter_name = filter_name
+
+
+class ModelUnavailable(CoreError):
+    """A network the request needs has no checkpoint in this deployment (HTTP 503, not the caller's fault)."""
+
+    code = "model_unavailable"

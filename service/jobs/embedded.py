@@ -24,11 +24,11 @@ from service.jobs.store import JobStore
 log = logging.getLogger("service.jobs")
 
 
-def bundle_loader(device: str, model_dir: str | None, cache_size: int):
+def bundle_loader(device: str, model_dir: str | None, cache_size: int, torch_threads: int = 0):
     from service.core.bundle import ModelBundle
 
     return lambda: ModelBundle.load(device=device, model_dir=Path(model_dir) if model_dir else None,
-                                    cache_size=cache_size)
+                                    cache_size=cache_size, torch_threads=torch_threads)
 
 
 def _worker_process(db_path: str, handler_specs: dict[str, str], bundle_args: tuple, stop, parent_pid: int) -> None:
