@@ -13,9 +13,11 @@ import pytest
 import torch
 
 from service.core import rotations
+from service.core.bundle import ModelBundle
 from service.core.cgrasp import CGrasp, direction_condition, hand_direction, interaction_field, load_cgrasp
 from service.core.checkpoints import CheckpointError, load_strict, save_checkpoint
 from service.core.creach import CReach, decoder_input, encoder_input, load_creach, split_fullpose
+from service.core.errors import ModelUnavailable
 from service.core.refinenet import RefineNet, load_refinenet
 
 # (prefix, kind, dims): bn C | rb Fin Fout | lin Fin Fout
@@ -342,13 +344,31 @@ def test_our_checkpoints_round_trip_in_the_official_format(tmp_path):
     net = CReach()
     net(torch.randn(8, 347), {"wrist_height": torch.rand(8), "direction": torch.randn(8, 3),
                               "betas": torch.randn(8, 10), "grasp_type": torch.ones(8)})  # moves BN statistics
-    sha = save_checkpoint(net, tmp_path / "ours.pt")
+    sha = save_checkpoint(net, tmp_path / "ours.pt", half=False)
     raw = torch.load(tmp_path / "ours.pt", weights_only=True)
     assert list(raw) == [k for k, _, _ in _shapes(CREACH_TABLE)]  # plain state_dict, official key order
     loaded, report = load_creach(tmp_path / "ours.pt")
     assert len(sha) == 64 and report.notes == []
     for k, v in net.state_dict().items():
         assert torch.equal(loaded.state_dict()[k], v)
+
+
+def test_half_precision_checkpoints_load_into_float32_networks(tmp_path):
+    torch.manual_seed(4)
+    net = CReach()
+    save_checkpoint(net, tmp_path / "half.pt")
+    raw = torch.load(tmp_path / "half.pt", weights_only=True)
+    assert all(v.dtype == torch.float16 for v in raw.values() if v.is_floating_point())
+    loaded, _ = load_creach(tmp_path / "half.pt")
+    for k, v in net.state_dict().items():
+        got = loaded.state_dict()[k]
+        assert got.dtype == v.dtype
+        if v.is_floating_point():
+            assert torch.allclose(got, v, rtol=1e-3, atol=1e-4), k
+        else:
+            assert torch.equal(got, v), k
+    with pytest.raises(ModelUnavailable):
+        ModelBundle(checkpoint_dir=tmp_path / "none").network("creach")
 
 
 def test_direction_condition_negates_and_mirrors():
