@@ -166,6 +166,22 @@ def synth_grasps(n_objects: int, per_object: int, out: Path, split: str, seed: i
 
 
 @main.group()
+def train() -> None:
+    """Train the shipped networks on the project's synthetic data (checkpoint + model card under models/checkpoints)."""
+
+
+# --- train commands: creach (CReach), cgrasp / refinenet (CGrasp) ---
+
+
+@main.group("eval")
+def evaluate() -> None:
+    """Measure the paper's metrics of a stage on held-out data and print its tables."""
+
+
+# --- eval commands: creach, cgrasp, wholebody ---
+
+
+@main.group()
 def bench() -> None:
     """Benchmarks that print figures and side-by-side ratios."""
 
