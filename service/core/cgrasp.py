@@ -16,6 +16,7 @@ negation of the API's approach direction (DESIGN §3). Pass unit vectors: the ne
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -60,17 +61,23 @@ def decode_hand_6d(pose6d: torch.Tensor, transl: torch.Tensor) -> HandParams:
     return HandParams(global_orient=aa[:, :3], hand_pose=aa[:, 3:], transl=transl, rotmats=rotmats)
 
 
-def interaction_field(hand_vertices: torch.Tensor, object_points: torch.Tensor) -> torch.Tensor:
-    """The encoder's 99x3 field: for each interaction vertex, hand vertex − its nearest object point; [B,99,3]."""
-    v = hand_vertices[:, list(INTERACTION_VERTEX_IDS)]
+def interaction_field(hand_vertices: torch.Tensor, object_points: torch.Tensor,
+                      vertex_ids: Sequence[int] = INTERACTION_VERTEX_IDS) -> torch.Tensor:
+    """The encoder's 99x3 field: for each interaction vertex, hand vertex − its nearest object point; [B,99,3].
+
+    ``vertex_ids``: the hand asset's 99 interaction vertices (the licensed MANO's by default; the stand-in hand's
+    are in its annotations, ``mano.interaction_vertices``)."""
+    v = hand_vertices[:, list(vertex_ids)]
     nearest = torch.cdist(v, object_points).argmin(-1)
     picked = torch.gather(object_points, 1, nearest[..., None].expand(-1, -1, 3))
     return v - picked
 
 
-def hand_direction(hand_vertices: torch.Tensor) -> torch.Tensor:
-    """CGrasp's direction d = (v220 − v216)/‖·‖ of posed MANO vertices [B, 778, 3] → [B, 3]."""
-    i, j = DIRECTION_VERTEX_PAIR
+def hand_direction(hand_vertices: torch.Tensor,
+                   vertex_pair: tuple[int, int] = DIRECTION_VERTEX_PAIR) -> torch.Tensor:
+    """CGrasp's direction d = (v220 − v216)/‖·‖ of posed MANO vertices [B, V, 3] → [B, 3]; ``vertex_pair`` (i, j)
+    gives d ∝ v[j] − v[i] for another hand asset (the stand-in's: annotations ``mano.palm_direction_vertices``)."""
+    i, j = vertex_pair
     d = hand_vertices[:, j] - hand_vertices[:, i]
     return d / (d.norm(dim=-1, keepdim=True) + 1e-8)
 

@@ -20,7 +20,7 @@ from torch import nn
 
 from service.core import rotations
 from service.core.cgrasp import HandParams, decode_hand_6d
-from service.core.checkpoints import LoadReport, load_strict
+from service.core.checkpoints import LoadReport, load_strict, read_state_dict
 from service.core.resblock import ResBlock
 
 N_HAND_VERTS = 778
@@ -39,10 +39,12 @@ def hand_to_object_distance(hand_vertices: torch.Tensor, object_points: torch.Te
 class RefineNet(nn.Module):
     """GrabNet's RefineNet with the released layout."""
 
-    def __init__(self, in_size: int = N_HAND_VERTS + 16 * 6 + 3, h_size: int = 512, n_iters: int = 3) -> None:
+    def __init__(self, n_hand_verts: int = N_HAND_VERTS, h_size: int = 512, n_iters: int = 3) -> None:
         super().__init__()
         self.n_iters = n_iters
-        self.bn1 = nn.BatchNorm1d(N_HAND_VERTS)
+        self.n_hand_verts = n_hand_verts
+        in_size = n_hand_verts + 16 * 6 + 3  # 877 for the licensed 778-vertex MANO
+        self.bn1 = nn.BatchNorm1d(n_hand_verts)
         self.rb1 = ResBlock(in_size, h_size)
         self.rb2 = ResBlock(in_size + h_size, h_size)
         self.rb3 = ResBlock(in_size + h_size, h_size)
@@ -90,8 +92,16 @@ class RefineNet(nn.Module):
 
 
 def load_refinenet(source, *, module: RefineNet | None = None) -> tuple[RefineNet, LoadReport]:
-    """Build a RefineNet and load ours or the official ``refinenet.pt`` strictly (``rhm_train.*`` dropped, listed)."""
-    net = module if module is not None else RefineNet()
+    """Build a RefineNet and load ours or the official ``refinenet.pt`` strictly (``rhm_train.*`` dropped, listed).
+
+    Without ``module`` the network is sized from the file's ``bn1`` (one input per hand vertex: 778 for the
+    licensed MANO, 1629 for the stand-in hand), so a checkpoint only loads for the hand it was trained with."""
+    if module is None:
+        state, _ = read_state_dict(source)
+        n_verts = state["bn1.weight"].shape[0] if "bn1.weight" in state else N_HAND_VERTS
+        net = RefineNet(n_hand_verts=int(n_verts))
+    else:
+        net = module
     report = load_strict(net, source, ignore_prefixes=(RHM_PREFIX,))
     net.eval()
     return net, report
