@@ -44,6 +44,7 @@ class Settings(BaseSettings):
         48 * 1024 * 1024, ge=64, description="Largest decoded base64 mesh file accepted (HTTP 413)."
     )
     max_samples: int = Field(1024, ge=1, description="Most samples one request may ask for.")
+    max_wholebody_samples: int = Field(16, ge=1, description="Most samples (avatars) one whole-body job may ask for.")
     mesh_cache_size: int = Field(
         32, ge=0, description="Receptacle/obstacle meshes kept with their ray and collision structures (LRU)."
     )

@@ -27,8 +27,10 @@ def field_request(obj: trimesh.Trimesh, receptacle: trimesh.Trimesh | None = Non
 
 
 def make_client(**settings) -> TestClient:
-    """An in-process client of a fresh app; job records go to a temporary folder unless ``data_dir`` is given."""
+    """An in-process client of a fresh app; job records go to a temporary folder unless ``data_dir`` is given, and
+    no worker process runs unless ``workers`` is given."""
     settings.setdefault("data_dir", tempfile.mkdtemp(prefix="grasp-test-"))
+    settings.setdefault("workers", 0)  # jobs stay queued: no worker process per test module unless asked for
     return TestClient(create_app(Settings(**settings)))
 
 

@@ -42,6 +42,15 @@ def prepare_object(obj: ObjectIn, *, limits: MeshLimits, field: str = "object") 
     return PreparedObject(mesh=mesh, repairs=report)
 
 
+def prepare_scene_mesh(m: MeshIn, *, field: str, limits: MeshLimits,
+                       arrays: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[trimesh.Trimesh, RepairReport]:
+    """A receptacle or obstacle mesh, validated, repaired and checked for a plausible scale."""
+    v, f = arrays if arrays is not None else mesh_arrays(m, field=field, limits=limits)
+    mesh, report = meshes.repair(v, f, field=field)
+    meshes.check_scale(mesh, field=field, extent_range=meshes.SCENE_EXTENT_M)
+    return mesh, report
+
+
 def _mesh_key(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[str, tuple[np.ndarray, np.ndarray] | None]:
     """Content key of a mesh as sent; encoded files are keyed by their bytes, so a cache hit skips decoding."""
     if m.data is not None:
@@ -62,14 +71,8 @@ def prepare_obstacles(cache: SceneCache, receptacle: ReceptacleIn | None, obstac
     key = hashlib.blake2b("|".join(f"{name}={k}" for name, _, k, _ in keyed).encode(), digest_size=16).hexdigest()
 
     def build() -> ObstacleScene:
-        parts, reports = [], []
-        for name, m, _, arrays in keyed:
-            v, f = arrays if arrays is not None else mesh_arrays(m, field=name, limits=limits)
-            mesh, report = meshes.repair(v, f, field=name)
-            meshes.check_scale(mesh, field=name, extent_range=meshes.SCENE_EXTENT_M)
-            parts.append(mesh)
-            reports.append(report)
-        return ObstacleScene.from_meshes(parts, reports, key=key)
+        prepared = [prepare_scene_mesh(m, field=name, limits=limits, arrays=arrays) for name, m, _, arrays in keyed]
+        return ObstacleScene.from_meshes([p[0] for p in prepared], [p[1] for p in prepared], key=key)
 
     return cache.get_or_build(key, build)
 

@@ -2,4 +2,6 @@
 
 from __future__ import annotations
 
-JOB_KINDS: dict[str, str] = {}
+JOB_KINDS: dict[str, str] = {
+    "wholebody": "service.jobs.handlers:wholebody",
+}
