@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 
 from service.settings import Settings
 from tests.jobs_app import make_app
-from tests.test_e2e import free_port
+from tests.service_process import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
