@@ -219,18 +219,21 @@ def bench_reaching_field(repeats: int, json_out: Path | None, preview: Path | No
 @click.option("--url", default="http://127.0.0.1:8000", show_default=True, help="Base URL of a running service.")
 @click.option("--clients", default=8, show_default=True, help="Concurrent clients.")
 @click.option("--duration", default=60.0, show_default=True, help="Seconds of load.")
+@click.option("--max-jobs", default=8, show_default=True, help="Small whole-body jobs, spread over the run.")
 @click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None)
 @click.option("--fail-on-error/--no-fail-on-error", default=True, show_default=True,
-              help="Exit 1 on any 5xx or transport error.")
-def bench_load(url: str, clients: int, duration: float, json_out: Path | None, fail_on_error: bool) -> None:
-    """Bounded load test: concurrent clients mixing the service's endpoints; latency percentiles per kind."""
+              help="Exit 1 on any 5xx, transport error, unexpected status or job that did not succeed.")
+def bench_load(url: str, clients: int, duration: float, max_jobs: int, json_out: Path | None,
+               fail_on_error: bool) -> None:
+    """Bounded load test: concurrent clients mixing the service's endpoints and whole-body jobs; latency
+    percentiles per kind."""
     from service.benchmarks.load import format_report, run_load
 
-    result = run_load(url, clients=clients, duration_s=duration)
+    result = run_load(url, clients=clients, duration_s=duration, max_jobs=max_jobs)
     click.echo(format_report(result))
     if json_out is not None:
         json_out.write_text(json.dumps(result.as_dict(), indent=2) + "\n")
-    if fail_on_error and (result.server_errors or result.errors or not result.requests):
+    if fail_on_error and not result.ok:
         raise SystemExit(1)
 
 
