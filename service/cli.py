@@ -173,6 +173,43 @@ def train() -> None:
 # --- train commands: creach (CReach), cgrasp / refinenet (CGrasp) ---
 
 
+@train.command("creach")
+@click.option("--data", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Dataset folder from `synth reaches` (default datasets/reaches).")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Checkpoint to write (default models/checkpoints/creach.pt); the model card goes beside it.")
+@click.option("--epochs", default=300, show_default=True, help="Most epochs.")
+@click.option("--batch-size", default=256, show_default=True)
+@click.option("--lr", default=1e-3, show_default=True)
+@click.option("--kl-weight", default=1e-2, show_default=True, help="Weight of the KL term (notes: 5e-4).")
+@click.option("--patience", default=14, show_default=True, help="Early stopping: epochs without a better val score.")
+@click.option("--time-limit", default=None, type=float, help="Stop before an epoch would end past this many minutes.")
+@click.option("--seed", default=3407, show_default=True)
+def train_creach_cmd(data: Path | None, out: Path | None, epochs: int, batch_size: int, lr: float, kl_weight: float,
+                     patience: int, time_limit: float | None, seed: int) -> None:
+    """CReach on the synthetic reaching bodies: the notes' losses, prior-sample validation, early stopping."""
+    import sys
+
+    import torch
+    from tqdm import tqdm
+
+    from service.core.bundle import CHECKPOINT_DIR
+    from service.training.train_creach import DEFAULT_DATA, TrainConfig, train, write_card
+
+    torch.set_num_threads(1)
+    data = data or DEFAULT_DATA
+    out = out or CHECKPOINT_DIR / "creach.pt"
+    cfg = TrainConfig(batch_size=batch_size, lr=lr, max_epochs=epochs, kl_weight=kl_weight, patience=patience,
+                      time_limit_min=time_limit, seed=seed)
+    result = train(data, out, cfg, log=tqdm.write,
+                   epoch_bar=lambda total, epoch: tqdm(total=total, unit="batch", desc=f"epoch {epoch}",
+                                                       leave=False, mininterval=5.0))
+    card = write_card(out, result, cfg, data, " ".join(["grasp-service", *sys.argv[1:]]))
+    v = card["figures"]["validation_prior_network_only"]
+    click.echo(f"wrote {out} (best epoch {result.best_epoch} of {result.epochs}, {result.stopped}, "
+               f"{result.wall_s / 60:.1f} min): val prior {v['direction_deg']:.2f} deg, {v['wrist_cm']:.2f} cm")
+
+
 @main.group("eval")
 def evaluate() -> None:
     """Measure the paper's metrics of a stage on held-out data and print its tables."""
