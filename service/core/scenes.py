@@ -123,3 +123,12 @@ def shelf_scene(on: str = "mid") -> Scene:
     shelf = shelf_unit()
     z = {"mid": 0.90, "top": 1.80, "low": 0.45}[on]
     return Scene(name=f"cup_{on}", object=place(cup(), 0.0, -0.05, z), receptacle=shelf)
+
+
+def sample_scene(seed: int = 3) -> Scene:
+    """The bundled demo scene: a mug (the held-out mug family, instance ``seed``) near the front of the 0.90 m
+    shelf of a shelf unit standing at the origin, open side towards −y."""
+    from service.training.objects import make_object  # procedural objects (manifold3d booleans)
+
+    mug = make_object("mug", seed).mesh
+    return Scene(name="mug_on_shelf", object=place(mug, 0.05, -0.09, 0.90), receptacle=shelf_unit())
