@@ -1,0 +1,184 @@
+"""Whole-body optimisation and pipeline: subset skinning, hand matching, receptacle push-out, translate-back,
+candidate ranking, and (with checkpoints) the fast profile end to end."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from service.core import scenes
+from service.core import wholebody_opt as wo
+from service.core.bodies.hands import hand_on_body
+from service.core.bodies.subset import SubsetSmplx
+from service.core.bundle import ModelBundle
+from service.core.errors import ModelUnavailable
+from service.core.geometry.distance_field import ReceptacleDistanceField
+from service.core.sdf import MeshSDF
+from service.core.wholebody import rank_candidates, scene_meshes, synthesize_wholebody
+
+BODY = "standin-smplx-neutral"
+
+
+@pytest.fixture(scope="module")
+def bundle() -> ModelBundle:
+    torch.set_num_threads(1)
+    return ModelBundle.load()
+
+
+def standing(bundle, n: int = 1) -> dict[str, np.ndarray]:
+    """Rest-pose bodies turned z-up, facing −y, feet on the floor at the origin."""
+    body = bundle.bodies.get(BODY)
+    p = {"global_orient": np.tile([np.pi / 2, 0.0, 0.0], (n, 1)), "body_pose": np.zeros((n, 63)),
+         "transl": np.zeros((n, 3))}
+    with torch.no_grad():
+        v = body(**p).vertices
+    p["transl"][:, 2] = -v[..., 2].min(1).values.numpy()
+    return p
+
+
+def sets_for(bundle, side: str) -> wo.BodyIndexSets:
+    body = bundle.bodies.get(BODY)
+    hand = bundle.bodies.get(f"standin-mano-{side}")
+    return wo.BodyIndexSets.from_annotations(bundle.bodies.annotations(BODY), side,
+                                             hand.model.lbs_weights.numpy(), body.model.v_template.numpy())
+
+
+def guide_from_pose(bundle, params: dict, side: str) -> np.ndarray:
+    """World vertices of the MANO hand that lies on the body's ``side`` hand for ``params``."""
+    body = bundle.bodies.get(BODY)
+    hand = bundle.bodies.get(f"standin-mano-{side}")
+    mano = hand_on_body(body, hand, params, bundle.bodies.annotations(BODY))
+    with torch.no_grad():
+        return hand(**mano).vertices.numpy()
+
+
+def test_subset_skinning_equals_smplx(bundle):
+    body = bundle.bodies.get(BODY)
+    g = torch.Generator().manual_seed(0)
+    p = {k: 0.4 * torch.randn(3, n, generator=g) for k, n in
+         (("global_orient", 3), ("body_pose", 63), ("left_hand_pose", 45), ("right_hand_pose", 45),
+          ("jaw_pose", 3), ("transl", 3))}
+    betas = torch.randn(3, 10, generator=g)
+    ref = body(betas=betas, **p)
+    idx = np.arange(0, ref.vertices.shape[1], 7)
+    v, j = SubsetSmplx(body, idx, betas=betas)(**p)
+    assert torch.allclose(v, ref.vertices[:, idx], atol=1e-5)
+    assert torch.allclose(j, ref.joints[:, :55], atol=1e-5)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_hand_reaches_the_guide(bundle, side):
+    body = bundle.bodies.get(BODY)
+    start = standing(bundle)
+    target = {k: v.copy() for k, v in start.items()}
+    shoulder, elbow = (17, 19) if side == "right" else (16, 18)
+    sign = 1.0 if side == "right" else -1.0
+    target["body_pose"][0, 3 * (shoulder - 1) + 2] = -0.9 * sign  # arm down in front
+    target["body_pose"][0, 3 * (elbow - 1) + 1] = -0.7 * sign
+    guide = guide_from_pose(bundle, target, side)
+    sets = sets_for(bundle, side)
+    before = np.linalg.norm(guide_from_pose(bundle, start, side) - guide, axis=-1).mean()
+    inp = wo.OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+                               object_centre=guide.mean(1), horizontal_directions=np.array([[0.0, -1.0, 0.0]]),
+                               side=side)
+    res = wo.optimise(body, sets, inp, None, wo.PROFILES["fast"].capped(150))
+    after = np.linalg.norm(guide_from_pose(bundle, res.params, side) - guide, axis=-1).mean()
+    assert before > 0.05
+    assert after < 0.003, f"hand still {after * 1000:.1f} mm from the guide"
+    with torch.no_grad():
+        low = body(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in res.params.items()}).vertices[..., 2].min()
+    assert abs(float(low)) < 0.02
+
+
+def test_body_pushed_out_of_a_wall(bundle):
+    body = bundle.bodies.get(BODY)
+    start = standing(bundle)
+    with torch.no_grad():
+        v0 = body(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in start.items()}).vertices[0].numpy()
+    # a thick wall whose face cuts 6 cm into the body's front (the body faces −y)
+    front = v0[:, 1].min()
+    wall = scenes.box((2.0, 0.3, 2.4), (0.0, front + 0.06 - 0.15, 1.2))
+    grid = ReceptacleDistanceField(wall)
+    exact = MeshSDF(wall.vertices, wall.faces)
+    guide = guide_from_pose(bundle, start, "right")
+    guide[..., 1] += 0.10  # the guide a little behind, out of the wall
+    inp = wo.OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+                               object_centre=guide.mean(1), horizontal_directions=np.array([[0.0, 1.0, 0.0]]),
+                               side="right")
+    res = wo.optimise(body, sets_for(bundle, "right"), inp, grid,
+                      wo.PROFILES["fast"].capped(120))
+    with torch.no_grad():
+        v1 = body(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in res.params.items()}).vertices[0].numpy()
+    pen0 = (exact.signed_distance(v0) < -0.001).mean()
+    pen1 = (exact.signed_distance(v1) < -0.001).mean()
+    assert pen0 > 0.05
+    assert pen1 < 0.2 * pen0, f"penetration {pen0:.3f} -> {pen1:.3f}"
+
+
+def test_translate_back_is_decided_per_sample(bundle):
+    body = bundle.bodies.get(BODY)
+    start = standing(bundle, 2)
+    start["transl"][1, 0] += 3.0  # sample 1 stands far to the side
+    low_box = scenes.box((1.0, 1.0, 1.0), (0.0, 0.0, 0.5))  # sample 0 stands inside it
+    grid = ReceptacleDistanceField(low_box)
+    guide = np.stack([guide_from_pose(bundle, {k: v[i:i + 1] for k, v in start.items()}, "right")[0]
+                      for i in range(2)])
+    hor = np.array([[0.0, -1.0, 0.0], [0.0, -1.0, 0.0]])
+    inp = wo.OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+                               object_centre=np.array([[0.0, 0.0, 0.2]] * 2), horizontal_directions=hor,
+                               side="right")
+    res = wo.optimise(body, sets_for(bundle, "right"), inp, grid, wo.PROFILES["fast"].capped(1))
+    assert res.translated_back.tolist() == [True, False]
+    moved = res.params["transl"][:, 1] - start["transl"][:, 1]
+    assert moved[0] < -0.9 and abs(moved[1]) < 0.1
+
+
+def test_disconnected_parts_are_pulled_back():
+    # vertex 2 penetrates and cuts {3, 4} off the larger outside part {0, 1, 5, 6}
+    adjacency = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [0, 5], [5, 6]])
+    edges = wo._graph(adjacency, 7)
+    sd = torch.tensor([[0.5, 0.5, -0.01, 0.3, 0.4, 0.5, 0.5]], requires_grad=True)
+    loss = wo.penetration_terms(sd, edges)
+    loss.sum().backward()
+    g = sd.grad[0]
+    assert g[2] < 0  # the penetrating vertex is pushed out (its distance should grow)
+    assert g[3] > 0 and g[4] > 0  # the cut-off part is pulled towards the surface
+    assert g[0] == 0 and g[5] == 0  # the main part is left alone
+
+
+def test_candidate_ranking():
+    touching = np.array([False, True, True, True])
+    inside = np.array([0, 5, 0, 0])
+    err = np.array([1.0, 1.0, 9.0, 3.0])
+    assert rank_candidates(touching, inside, err).tolist() == [3, 2, 1, 0]
+
+
+def test_profiles():
+    fast, paper = wo.PROFILES["fast"], wo.PROFILES["paper"]
+    assert (paper.lr, paper.stage1_iterations, paper.stage2_iterations, paper.subset) == (0.01, 800, 700, False)
+    assert fast.subset and fast.early_stop and fast.stage1_iterations <= 300 and fast.stage2_iterations <= 200
+    assert fast.capped(5).stage1_iterations == 5
+    with pytest.raises(Exception, match="profile"):
+        wo.get_profile("slowest")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_fast_profile_stands_and_touches(bundle, side):
+    scene = scenes.sample_scene()
+    try:
+        res = synthesize_wholebody(bundle, scene.object, scene.receptacle, side, num_samples=1, seed=0)
+    except ModelUnavailable:
+        pytest.skip("no cgrasp/refinenet/creach checkpoints in this checkout")
+    s = res.samples[0]
+    assert abs(s.metrics["lowest_vertex_z_m"]) < 0.01
+    assert s.metrics["touching"]
+    assert s.metrics["body_receptacle_penetration_pct"] < 2.0
+    d = s.as_dict()
+    assert d["smplx"]["body_model"] == BODY and d["mano"]["side"] == side
+    # the returned parameters, posed again with the smplx library, give the same body
+    parts = dict(scene_meshes(bundle, d, scene.object, scene.receptacle))
+    assert isinstance(parts["body"], trimesh.Trimesh)
+    assert np.abs(np.asarray(parts["body"].vertices) - s.body_vertices).max() < 1e-4
