@@ -60,11 +60,10 @@ class SubsetSkinner(torch.nn.Module):
         """Joints of the shaped, unposed bodies [B,55,3]."""
         return self.j_template[gender] + torch.einsum("bjck,bk->bjc", self.j_shapedirs[gender], betas)
 
-    def forward(self, rotmats: torch.Tensor, betas: torch.Tensor, gender: torch.Tensor,
-                transl: torch.Tensor | None = None, vertices: bool = True
-                ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Local rotations [B,55,3,3] (fullpose order), betas [B,nb], gender indices [B] → (joints [B,55,3],
-        subset vertices [B,S,3] or None), both plus ``transl``."""
+    def fk(self, rotmats: torch.Tensor, betas: torch.Tensor, gender: torch.Tensor
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Forward kinematics without translation: (global rotations [B,55,3,3], joint positions [B,55,3],
+        rest joints [B,55,3])."""
         rest = self.rest_joints(betas, gender)
         rel = rest.clone()
         par = torch.as_tensor(self.parents[1:])
@@ -79,6 +78,14 @@ class SubsetSkinner(torch.nn.Module):
             pr = rot_all[:, p]
             rot_all[:, lv] = pr @ rotmats[:, lv]
             pos_all[:, lv] = pos_all[:, p] + (pr @ rel[:, lv, :, None])[..., 0]
+        return rot_all, pos_all, rest
+
+    def forward(self, rotmats: torch.Tensor, betas: torch.Tensor, gender: torch.Tensor,
+                transl: torch.Tensor | None = None, vertices: bool = True
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Local rotations [B,55,3,3] (fullpose order), betas [B,nb], gender indices [B] → (joints [B,55,3],
+        subset vertices [B,S,3] or None), both plus ``transl``."""
+        rot_all, pos_all, rest = self.fk(rotmats, betas, gender)
         joints = pos_all
         verts = None
         if vertices:
