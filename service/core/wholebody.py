@@ -35,6 +35,7 @@ from service.core.sdf import MeshSDF
 Progress = Callable[[str, int, int], None]
 CANDIDATES_PER_SAMPLE = 8
 OBJECT_GRID_RESOLUTION_M = 0.003
+NEAR_RECEPTACLE_M = 0.03  # metrics: vertices the grid puts farther out than this are not tested exactly
 HANDS = ("right", "left")
 
 
@@ -109,11 +110,15 @@ def index_sets(bundle, body_model: str, side: str) -> opt_mod.BodyIndexSets:
     """The optimiser's vertex sets for a body asset and grasping side (from its annotations)."""
 
     def build():
+        from service.core.grasping import hand_spec
+
         body = bundle.bodies.get(body_model)
         hand = bundle.bodies.get(hand_model_id(body_model, side))
         ann = bundle.bodies.annotations(body_model)
-        return opt_mod.BodyIndexSets.from_annotations(ann, side, hand.model.lbs_weights.detach().numpy(),
+        sets = opt_mod.BodyIndexSets.from_annotations(ann, side, hand.model.lbs_weights.detach().numpy(),
                                                       body.model.v_template.detach().numpy())
+        sets.contact = np.flatnonzero(hand_spec(bundle, body_model.split("-smplx-")[0]).inner)  # palm side
+        return sets
 
     return _derived(bundle, f"wholebody-sets:{body_model}:{side}", build)
 
@@ -176,68 +181,137 @@ def initial_bodies(bundle, reach_params: dict, body_model: str, side: str, guide
     return params
 
 
-def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
-                         num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
-                         profile: str = "fast", max_iterations: int | None = None,
-                         obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
-                         candidates: int = CANDIDATES_PER_SAMPLE, grasp_network: str = "cgrasp",
-                         directions: np.ndarray | None = None) -> WholeBodyResult:
-    """Whole-body grasps of ``object_mesh`` resting on ``receptacle_mesh`` (world frame, z-up, metres).
+@dataclass
+class _Scene:
+    scene: ObstacleScene
+    field: ReceptacleDistanceField | None
+    centre: np.ndarray  # object bounding-box centre
 
-    ``progress(stage, iteration, total)`` is called often (it may raise to cancel). ``directions`` [N, 3]
-    replaces the ReachingField draw (for evaluation); ``grasp_network`` picks the guiding-hand generator.
-    Raises :class:`CoreError` subclasses for bad or unreachable input, ``ModelUnavailable`` without checkpoints.
-    """
-    from service.core.grasping import generate_grasps
-    from service.core.reaching import reaching_bodies
 
+def _scene(bundle, object_mesh, receptacle_mesh, obstacles) -> _Scene:
+    scene = obstacle_scene(bundle, receptacle_mesh, obstacles)
+    obj_v = np.asarray(object_mesh.vertices, dtype=np.float64)
+    return _Scene(scene, scene.distance_field, 0.5 * (obj_v.min(0) + obj_v.max(0)))
+
+
+def _check(hand: str, num_samples: int) -> None:
     if hand not in HANDS:
         raise CoreError("hand must be 'right' or 'left'", field="hand", code="invalid_hand")
     if num_samples < 1:
         raise CoreError("num_samples must be at least 1", field="num_samples")
+
+
+def _grasps(bundle, object_mesh, dirs: np.ndarray, hand: str, seed: int, network: str, refine: bool, field_):
+    from service.core.grasping import generate_grasps, prepare_object
+
+    try:
+        grasps = generate_grasps(bundle, object_mesh, dirs, hand, seed=seed, refine=refine, polish=True,
+                                 network=network, receptacle_sdf=field_, with_metrics=False)
+    except ValueError as exc:
+        raise CoreError(str(exc), field="object") from exc
+    # contact and penetration of every candidate (the depth metrics of generate_grasps are not needed here)
+    gobj, _ = prepare_object(bundle, object_mesh)
+    v = np.asarray(grasps.vertices)
+    sd = gobj.signed_distance(v.reshape(-1, 3), max_distance=0.02).reshape(v.shape[:2])
+    grasps.metrics = [{"contact_ratio": metrics_mod.contact_ratio(d), "penetration_pct":
+                       metrics_mod.penetration_percentage(d), "max_depth_mm": metrics_mod.max_penetration_depth_mm(d)}
+                      for d in sd]
+    return grasps
+
+
+def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
+                         num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
+                         profile: str = "fast", max_iterations: int | None = None,
+                         obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
+                         candidates: int = CANDIDATES_PER_SAMPLE, refine: bool = True) -> WholeBodyResult:
+    """Whole-body grasps of ``object_mesh`` resting on ``receptacle_mesh`` (world frame, z-up, metres).
+
+    ``progress(stage, iteration, total)`` is called often (it may raise to cancel). Raises :class:`CoreError`
+    subclasses for bad or unreachable input (``Unreachable`` from the ReachingField), ``ModelUnavailable``
+    without checkpoints.
+    """
+    _check(hand, num_samples)
     prof = opt_mod.get_profile(profile).capped(max_iterations)
     report = progress or (lambda stage, i, total: None)
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
 
-    # 1. ReachingField
     report("reaching_field", 0, 1)
     t0 = time.perf_counter()
-    scene = obstacle_scene(bundle, receptacle_mesh, obstacles)
-    field_ = scene.distance_field
-    obj_v = np.asarray(object_mesh.vertices, dtype=np.float64)
-    centre = 0.5 * (obj_v.min(0) + obj_v.max(0))
-    rf_stats: dict = {}
-    if directions is None:
-        rf = compute_reaching_field(obj_v, scene, hand)
-        idx, _ = rf.sample(num_samples, seed)
-        dirs, hor = rf.directions[idx], rf.horizontal_directions[idx]
-        rf_stats = {"counts": rf.stats.get("counts", {}), "height_band": rf.stats.get("height_band"),
-                    "directions": len(rf.directions)}
-    else:
-        dirs = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-        dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-        num_samples = len(dirs)
-        hor = dirs * [1.0, 1.0, 0.0]
-        hor = hor / np.maximum(np.linalg.norm(hor, axis=1, keepdims=True), 1e-9)
+    sc = _scene(bundle, object_mesh, receptacle_mesh, obstacles)
+    rf = compute_reaching_field(np.asarray(object_mesh.vertices, dtype=np.float64), sc.scene, hand)
+    idx, _ = rf.sample(num_samples, seed)
+    dirs, hor = rf.directions[idx], rf.horizontal_directions[idx]
+    rf_stats = {"counts": rf.stats.get("counts", {}), "height_band": rf.stats.get("height_band"),
+                "directions": len(rf.directions)}
     timings["reaching_field"] = time.perf_counter() - t0
     report("reaching_field", 1, 1)
 
-    # 2. Guiding hands: candidates per direction, the best of each group
     report("grasp", 0, 1)
     t0 = time.perf_counter()
-    try:
-        grasps = generate_grasps(bundle, object_mesh, np.repeat(dirs, candidates, axis=0), hand, seed=seed,
-                                 refine=True, polish=True, network=grasp_network, receptacle_sdf=field_)
-    except ValueError as exc:
-        raise CoreError(str(exc), field="object") from exc
-    chosen, guide_info = choose_guides(grasps, field_, num_samples, candidates)
-    guide_mano = [grasps.mano[j] for j in chosen]
-    guide_v = np.asarray(grasps.vertices)[chosen]
+    grasps = _grasps(bundle, object_mesh, np.repeat(dirs, candidates, axis=0), hand, seed, "cgrasp", refine,
+                     sc.field)
+    chosen, guide_info = choose_guides(grasps, sc.field, num_samples, candidates)
     timings["grasp"] = time.perf_counter() - t0
     report("grasp", 1, 1)
+    return _reach_optimise_measure(bundle, sc, object_mesh, hand, dirs, hor, grasps, chosen, guide_info, gender,
+                                   betas, prof, seed, report, timings, t_start, rf_stats)
 
-    # 3. CReach bodies reaching the guides' wrists along the same directions
+
+def random_directions(n: int, rng: np.random.Generator, elevation_deg: tuple[float, float] = (-30.0, 45.0)
+                      ) -> np.ndarray:
+    """Unit directions with uniform azimuth and elevation in ``elevation_deg`` (FLEX-like initialisation)."""
+    az = rng.uniform(0.0, 2 * np.pi, n)
+    el = np.radians(rng.uniform(*elevation_deg, n))
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+
+
+def synthesize_flex_like(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
+                         num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
+                         profile: str = "fast", max_iterations: int | None = None,
+                         obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
+                         initialisations: int = CANDIDATES_PER_SAMPLE, refine: bool = True) -> WholeBodyResult:
+    """The FLEX-like baseline for the sample-efficiency comparison: no ReachingField and no direction control.
+    For each result, ``initialisations`` random directions; guiding hands from the non-controllable
+    ``cgrasp_baseline``; CReach bodies for the side each hand actually comes from (−palm direction); all are
+    optimised and the one with the lowest final objective is kept (FLEX's best-of selection)."""
+    _check(hand, num_samples)
+    prof = opt_mod.get_profile(profile).capped(max_iterations)
+    report = progress or (lambda stage, i, total: None)
+    timings: dict[str, float] = {"reaching_field": 0.0}
+    t_start = time.perf_counter()
+    sc = _scene(bundle, object_mesh, receptacle_mesh, obstacles)
+    report("grasp", 0, 1)
+    t0 = time.perf_counter()
+    m = num_samples * initialisations
+    rng = np.random.default_rng(seed)
+    grasps = _grasps(bundle, object_mesh, random_directions(m, rng), hand, seed, "cgrasp_baseline", refine,
+                     sc.field)
+    dirs = -np.asarray(grasps.palm_direction, dtype=np.float64)
+    dirs[:, 2] = np.clip(dirs[:, 2], -0.95, 0.95)  # CReach needs a facing direction
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    hor = dirs * [1.0, 1.0, 0.0]
+    hor /= np.linalg.norm(hor, axis=1, keepdims=True)
+    info = [{"candidate": 0, "candidates": 1, "direction_error_deg": float(e), **grasps.metrics[i]}
+            for i, e in enumerate(grasps.direction_error_deg)]
+    timings["grasp"] = time.perf_counter() - t0
+    report("grasp", 1, 1)
+    return _reach_optimise_measure(bundle, sc, object_mesh, hand, dirs, hor, grasps, np.arange(m), info, gender,
+                                   betas, prof, seed, report, timings, t_start, {"initialisations": initialisations},
+                                   select=initialisations)
+
+
+def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np.ndarray, hor: np.ndarray, grasps,
+                            chosen: np.ndarray, guide_info: list[dict], gender: str, betas, prof, seed: int,
+                            report: Progress, timings: dict, t_start: float, rf_stats: dict,
+                            select: int = 1) -> WholeBodyResult:
+    """CReach bodies for the chosen guides, optimisation, best-of-``select`` selection, exact metrics."""
+    from service.core.reaching import reaching_bodies
+
+    n = len(chosen)
+    guide_mano = [grasps.mano[j] for j in chosen]
+    guide_v = np.asarray(grasps.vertices)[chosen]
+
     report("reach", 0, 1)
     t0 = time.perf_counter()
     mano_model = bundle.bodies.get(guide_mano[0]["body_model"])
@@ -251,12 +325,11 @@ def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
     timings["reach"] = time.perf_counter() - t0
     report("reach", 1, 1)
 
-    # 4. Optimisation
     t0 = time.perf_counter()
     body = bundle.bodies.get(body_model)
     sets = index_sets(bundle, body_model, hand)
     inp = opt_mod.OptimisationInput(params=params0, prior_body_pose=params0["body_pose"], guide_vertices=guide_v,
-                                    object_centre=np.tile(centre, (num_samples, 1)), horizontal_directions=hor,
+                                    object_centre=np.tile(sc.centre, (n, 1)), horizontal_directions=hor,
                                     side=hand)
     contact = None
     if prof.contact_iterations > 0:
@@ -264,65 +337,71 @@ def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
 
         gobj, _ = prepare_object(bundle, object_mesh)
         contact = opt_mod.ContactField(object_grid(bundle, object_mesh), gobj.signed_distance)
-    res = opt_mod.optimise(body, sets, inp, field_, prof, object_field=contact, progress=report)
+    res = opt_mod.optimise(body, sets, inp, sc.field, prof, object_field=contact, progress=report)
+    keep = np.arange(n)
+    if select > 1:
+        keep = np.array([g * select + int(np.argmin(res.final_loss[g * select:(g + 1) * select]))
+                         for g in range(n // select)])
     timings["optimisation"] = time.perf_counter() - t0
 
-    # 5. Exact metrics
-    report("metrics", 0, num_samples)
+    k = len(keep)
+    report("metrics", 0, k)
     t0 = time.perf_counter()
-    samples = _measure(bundle, body, body_model, sets, res, scene, object_mesh, guide_v, centre, hand, report)
+    params = {key: v[keep] for key, v in res.params.items()}
+    mets, verts = _measure(bundle, body, body_model, sets, params, sc.scene, object_mesh, guide_v[keep], sc.centre,
+                           hand, report)
     timings["metrics"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
-    ms = {f"{k}_ms": 1000.0 * v for k, v in timings.items()}
-    per_sample = {k: v / num_samples for k, v in ms.items()}
-    gender_out = reach.gender
+    ms = {f"{key}_ms": 1000.0 * v for key, v in timings.items()}
+    per_sample = {key: v / k for key, v in ms.items()}
     hand_faces = np.asarray(grasps.faces)
     out = []
-    for i in range(num_samples):
-        smplx = {k: np.asarray(v[i]).tolist() for k, v in res.params.items()}
-        smplx.update(gender=gender_out, body_model=body_model)
-        m = samples[i]
+    for i, j in enumerate(keep):
+        smplx = {key: np.asarray(v[i]).tolist() for key, v in params.items()}
+        smplx.update(gender=reach.gender, body_model=body_model)
         out.append(WholeBodySample(
-            smplx=smplx, mano=dict(guide_mano[i]), approach_direction=dirs[i], metrics=m.pop("_metrics"),
-            timings=per_sample, objective=float(res.objective[i]), translated_back=bool(res.translated_back[i]),
-            body_vertices=m["body_vertices"], body_faces=body.faces, hand_vertices=guide_v[i],
-            hand_faces=hand_faces, guide=guide_info[i]))
+            smplx=smplx, mano=dict(guide_mano[j]), approach_direction=dirs[j], metrics=mets[i],
+            timings=per_sample, objective=float(res.objective[j]), translated_back=bool(res.translated_back[j]),
+            body_vertices=verts[i], body_faces=body.faces, hand_vertices=guide_v[j], hand_faces=hand_faces,
+            guide=guide_info[j]))
     return WholeBodyResult(samples=out, profile=prof.name, seed=seed, hand=hand, timings=ms,
                            reaching_field=rf_stats, iterations=res.iterations)
 
 
-def _measure(bundle, body, body_model: str, sets, res, scene: ObstacleScene, object_mesh, guide_v: np.ndarray,
-             centre: np.ndarray, hand: str, report: Progress) -> list[dict]:
-    """DESIGN §7 figures of each final body, from exact signed distances."""
+def _measure(bundle, body, body_model: str, sets, params: dict, scene: ObstacleScene, object_mesh,
+             guide_v: np.ndarray, centre: np.ndarray, hand: str, report: Progress) -> tuple[list[dict], np.ndarray]:
+    """DESIGN §7 figures of each final body, from exact signed distances; also returns the body vertices."""
     from service.core.grasping import prepare_object
 
     with torch.no_grad():
-        verts = body(**_tensor_params(res.params)).vertices.double().numpy()
+        verts = body(**_tensor_params(params)).vertices.double().numpy()
     rec_sdf = exact_scene_sdf(bundle, scene)
     gobj, _ = prepare_object(bundle, object_mesh)
-    ann = bundle.bodies.annotations(body_model)
-    corr = correspondence(ann, hand)
+    corr = correspondence(bundle.bodies.annotations(body_model), hand)
     back, front = sets.gaze
     out = []
+    grid = scene.distance_field
     for i, v in enumerate(verts):
-        sd_rec = rec_sdf.signed_distance(v, max_distance=0.01)
+        # exact distances where the grid says the surface is near; farther vertices are outside for certain
+        sd_rec = np.ones(len(v))
+        near = grid.signed_distance(v) < NEAR_RECEPTACLE_M if grid is not None else np.ones(len(v), bool)
+        if near.any():
+            sd_rec[near] = rec_sdf.signed_distance(v[near], max_distance=0.01)
         hv = v[corr]
         sd_obj = gobj.signed_distance(hv, max_distance=0.02)
-        head = v[front] - v[back]
-        to_obj = centre - v[back]
-        mets = {
+        contact = metrics_mod.contact_ratio(sd_obj)
+        out.append({
             "body_receptacle_penetration_pct": metrics_mod.penetration_percentage(sd_rec),
             "hand_object_penetration_pct": metrics_mod.penetration_percentage(sd_obj),
-            "hand_object_contact_ratio": metrics_mod.contact_ratio(sd_obj),
+            "hand_object_contact_ratio": contact,
             "hand_object_max_depth_mm": metrics_mod.max_penetration_depth_mm(sd_obj),
             "hand_match_error_mm": float(np.linalg.norm(hv - guide_v[i], axis=1).mean() * 1000.0),
             "lowest_vertex_z_m": float(v[:, 2].min()),
-            "gaze_angle_deg": float(metrics_mod.direction_error_deg(to_obj, head)),
-            "touching": bool(metrics_mod.contact_ratio(sd_obj) > 0.0),
-        }
-        out.append({"_metrics": mets, "body_vertices": v})
+            "gaze_angle_deg": float(metrics_mod.direction_error_deg(centre - v[back], v[front] - v[back])),
+            "touching": bool(contact > 0.0),
+        })
         report("metrics", i + 1, len(verts))
-    return out
+    return out, verts
 
 
 def scene_meshes(bundle, sample_dict: dict, object_mesh: trimesh.Trimesh,

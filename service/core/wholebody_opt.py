@@ -56,6 +56,8 @@ HAND_FACTOR_STAGE1 = 10.0
 WEIGHTS_STAGE2 = {"hand": 2000.0, "shoulder": 1.0, "elbow": 0.8, "wrist": 0.6}
 HAND_FACTOR_STAGE2 = 50.0
 REQUERY_EVERY = 10  # contact stage: exact object distances every this many iterations
+CONTACT_WEIGHTS = {"penetration": 30.0, "touch": 1.0, "fingers": 1e-3, "arm": 1e-2}
+TOUCH_RADIUS_M = 0.015
 HAND_DONE_M = 0.0005  # stage 2 may stop once every sample's hand is this close (RMS) to its guide
 
 
@@ -152,6 +154,7 @@ class OptimisationResult:
     objective: np.ndarray  # [N] final stage-2 objective per sample
     terms: dict[str, np.ndarray]  # final stage-1 terms per sample (unweighted)
     translated_back: np.ndarray  # [N] bool
+    final_loss: np.ndarray  # [N] stage-1 objective + stage-2 hand term of the final bodies
     iterations: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
 
@@ -294,6 +297,17 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
         params["transl"] = params["transl"] + torch.as_tensor(
             np.asarray(inp.horizontal_directions, dtype=np.float64) * back[:, None], dtype=dtype)
 
+    def stage1_terms(p: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        out = poser(p)
+        return {
+            "penetration": penetration_terms(field_fn(out["simplified"]), edges),
+            "floor": out["floor"][..., 2].min(1).values.abs(),
+            "pose_prior": ((p["body_pose"] - prior) ** 2).mean(1),
+            "hand": hand_match(out["hand"], guide, emphasis, HAND_FACTOR_STAGE1),
+            "gaze": gaze_angle(out["gaze"][:, 0], out["gaze"][:, 1], target),
+            "posture": -(h0 * posture_vector(out["joints"])).sum(1),
+        }
+
     # ---- stage 1
     free1 = ("body_pose", "global_orient", "transl")
     for k in free1:
@@ -304,15 +318,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
     terms: dict[str, torch.Tensor] = {}
     it = 0
     for it in range(total):
-        out = poser(params)
-        terms = {
-            "penetration": penetration_terms(field_fn(out["simplified"]), edges),
-            "floor": out["floor"][..., 2].min(1).values.abs(),
-            "pose_prior": ((params["body_pose"] - prior) ** 2).mean(1),
-            "hand": hand_match(out["hand"], guide, emphasis, HAND_FACTOR_STAGE1),
-            "gaze": gaze_angle(out["gaze"][:, 0], out["gaze"][:, 1], target),
-            "posture": -(h0 * posture_vector(out["joints"])).sum(1),
-        }
+        terms = stage1_terms(params)
         loss = sum(WEIGHTS_STAGE1[k] * v for k, v in terms.items())
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
@@ -322,7 +328,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
             break
     iters["stage1"] = it + 1
     timings["stage1"] = time.perf_counter() - t0
-    stage1_terms = {k: v.detach().numpy().astype(np.float64) for k, v in terms.items()}
+    stage1_values = {k: v.detach().numpy().astype(np.float64) for k, v in terms.items()}
     for k in free1:
         params[k] = params[k].detach()
 
@@ -375,10 +381,16 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
                                                  progress=report)
         timings["contact"] = time.perf_counter() - t0
 
+    with torch.no_grad():  # the whole objective at the end, for best-of-K selection
+        final = stage1_terms(params)
+        final_loss = (sum(WEIGHTS_STAGE1[k] * v for k, v in final.items())
+                      + WEIGHTS_STAGE2["hand"] * hand_match(poser(params)["hand"], guide, emphasis,
+                                                            HAND_FACTOR_STAGE2)).numpy()
     result = {k: v.detach().numpy().astype(np.float64) for k, v in params.items()}
     result["betas"] = betas.numpy().astype(np.float64)
     result["expression"] = expression.numpy().astype(np.float64)
-    return OptimisationResult(params=result, objective=objective.astype(np.float64), terms=stage1_terms,
+    return OptimisationResult(params=result, objective=objective.astype(np.float64), terms=stage1_values,
+                              final_loss=final_loss.astype(np.float64),
                               translated_back=back, iterations=iters, timings_s=timings)
 
 
@@ -407,48 +419,47 @@ class ContactField:
 
 def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyIndexSets, object_field, side: str,
                   profile: Profile, *, progress: Progress | None = None) -> tuple[dict[str, torch.Tensor], int]:
-    """Settle the grasping hand on the object: fingers and wrist only, against the object's signed distance.
+    """Settle the grasping hand on the object: the grasping arm's shoulder, elbow and wrist and that hand's
+    fingers, against the object's signed distance ``object_field(points [..., 3])`` (differentiable; a
+    :class:`ContactField` is refreshed with exact distances every ``REQUERY_EVERY`` steps).
 
-    ``object_field(points [..., 3]) -> signed distance`` must be differentiable (a grid, optionally corrected
-    with exact distances by the caller). Loss per sample: 1e4·mean(relu(−d)²) over all hand vertices (no
-    penetration), 1e2·mean(d²) over the palm-side interaction vertices within 2 cm (touch), and priors
-    keeping the fingers and wrist near the stage-2 result."""
+    Loss per sample: ``CONTACT_WEIGHTS['penetration']``·mean over hand vertices of relu(−d) (out of the object),
+    ``CONTACT_WEIGHTS['touch']``·mean |d| over the palm-side vertices that are within ``TOUCH_RADIUS_M`` (onto the
+    surface), and small priors to the stage-2 pose."""
     n = params["transl"].shape[0]
     hand_key = f"{side}_hand_pose"
-    wr = ARM_JOINTS[side][2]
+    joints = ARM_JOINTS[side]
     bp = params["body_pose"].reshape(n, 21, 3)
-    f0, w0 = params[hand_key].clone(), bp[:, wr - 1].clone()
+    f0 = params[hand_key].clone()
+    a0 = {j: bp[:, j - 1].clone() for j in joints}
     fingers = f0.clone().requires_grad_(True)
-    wrist = w0.clone().requires_grad_(True)
-    contact = torch.as_tensor(sets.contact) if len(sets.contact) else None
-    opt = torch.optim.Adam([fingers, wrist], lr=profile.contact_lr)
+    arm = {j: a0[j].clone().requires_grad_(True) for j in joints}
+    wrist = joints[2]
+    opt = torch.optim.Adam([{"params": [fingers, arm[wrist]], "lr": profile.contact_lr},
+                            {"params": [arm[j] for j in joints[:2]], "lr": profile.contact_lr * 0.2}])
+    contact = torch.zeros(poser.pos["hand"].shape[0], dtype=torch.bool)
+    contact[torch.as_tensor(sets.contact, dtype=torch.long)] = True
     total = profile.contact_iterations
 
     def assemble() -> dict[str, torch.Tensor]:
-        cols = [wrist if j == wr - 1 else bp[:, j] for j in range(21)]
+        cols = [arm[j + 1] if (j + 1) in arm else bp[:, j] for j in range(21)]
         return {**params, "body_pose": torch.stack(cols, 1).reshape(n, 63), hand_key: fingers}
 
     refresh = getattr(object_field, "refresh", None)
-    with torch.no_grad():
-        hand0 = poser(params)["hand"]
-        if refresh is not None:
-            refresh(hand0)
-        d_start = object_field(hand0)
-    near = (d_start < 0.02)
-    if contact is not None:
-        mask = torch.zeros_like(near)
-        mask[:, contact] = True
-        near = near & mask
+    near = None
     it = -1
+    w = CONTACT_WEIGHTS
     for it in range(total):
         hand_v = poser(assemble())["hand"]
-        if refresh is not None and it and it % REQUERY_EVERY == 0:
+        if refresh is not None and it % REQUERY_EVERY == 0:
             refresh(hand_v)
         d = object_field(hand_v)
-        pen = (torch.relu(-d) ** 2).mean(1)
-        touch = ((d * near) ** 2).sum(1) / near.sum(1).clamp_min(1)
-        loss = (1e4 * pen + 1e2 * touch + 1e-2 * ((fingers - f0) ** 2).mean(1)
-                + 1e-1 * ((wrist - w0) ** 2).mean(1))
+        if near is None or it % REQUERY_EVERY == 0:
+            near = ((d.detach() < TOUCH_RADIUS_M) & contact).to(d.dtype)
+        pen = torch.relu(-d).mean(1)
+        touch = (d.abs() * near).sum(1) / near.sum(1).clamp_min(1)
+        loss = (w["penetration"] * pen + w["touch"] * touch + w["fingers"] * ((fingers - f0) ** 2).mean(1)
+                + w["arm"] * sum(((arm[j] - a0[j]) ** 2).mean(1) for j in joints))
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
         opt.step()
