@@ -32,7 +32,9 @@ class ServiceProcess:
         self.port = port or free_port()
         self.command = command or [str(Path(sys.executable).parent / "grasp-service"), "serve"]
         self.env = {**os.environ, "GRASP_PORT": str(self.port), "GRASP_DATA_DIR": str(self.data_dir),
-                    "GRASP_LOG_LEVEL": "warning", "PYTHONPATH": str(ROOT), **(env or {})}
+                    "GRASP_LOG_LEVEL": "warning",
+                    "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),
+                    **(env or {})}
         self.proc: subprocess.Popen | None = None
         self.log_path = self.data_dir / "serve.log"
 

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import base64
 import json
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from service.core import scenes
 
@@ -30,7 +32,30 @@ def reaching_field_shelf() -> dict:
     }
 
 
+def _ply(m) -> dict:
+    """A mesh as base64 binary PLY (float32 vertices): compact, and recognised by its bytes in the scene cache."""
+    mesh = trimesh.Trimesh(np.asarray(m.vertices, dtype=np.float32), m.faces, process=False)
+    return {"data": base64.b64encode(trimesh.exchange.ply.export_ply(mesh, encoding="binary")).decode(),
+            "format": "ply"}
+
+
+def wholebody_shelf() -> dict:
+    """The demo scene (a mug near the front of the 0.90 m shelf of a shelf unit) as a whole-body job request."""
+    sc = scenes.sample_scene()
+    return {
+        "object": {"mesh": _ply(sc.object)},
+        "receptacle": {"mesh": _ply(sc.receptacle)},
+        "hand": "right",
+        "num_samples": 1,
+        "seed": 7,
+        "optimization": {"profile": "fast"},
+    }
+
+
+EXAMPLES = {"reaching_field_shelf.json": reaching_field_shelf, "wholebody_shelf.json": wholebody_shelf}
+
 if __name__ == "__main__":
-    path = HERE / "reaching_field_shelf.json"
-    path.write_text(json.dumps(reaching_field_shelf(), separators=(",", ":")) + "\n")
-    print(f"wrote {path}")
+    for name, make in EXAMPLES.items():
+        path = HERE / name
+        path.write_text(json.dumps(make(), separators=(",", ":")) + "\n")
+        print(f"wrote {path}")

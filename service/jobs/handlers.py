@@ -71,6 +71,7 @@ def wholebody(request: dict, ctx) -> dict:
         max_iterations=req.optimization.max_iterations, obstacles=scene.obstacles, progress=ctx.progress)
     t2 = time.perf_counter()
     samples = [s.as_dict() for s in result.samples]
-    return {"samples": samples, "seed": seed, "models": models_used(ctx.bundle, samples),
+    return {"samples": samples, "seed": seed, "profile": result.profile, "iterations": result.iterations,
+            "reaching_field": result.reaching_field, "models": models_used(ctx.bundle, samples),
             "timing_ms": {"total": 1000.0 * (time.perf_counter() - t0), "prepare": 1000.0 * (t1 - t0),
-                          "synthesis": 1000.0 * (t2 - t1)}}
+                          "synthesis": 1000.0 * (t2 - t1), **result.timings}}

@@ -12,8 +12,8 @@ from service.api.errors import error_response
 from service.api.routers.jobs import get_jobs, submit_job
 from service.api.scene_input import prepare_object, prepare_obstacles
 from service.api.schemas.common import ERROR_RESPONSES, ErrorResponse
-from service.api.schemas.jobs import JobAccepted, JobOut
-from service.api.schemas.wholebody import WholeBodyRequest
+from service.api.schemas.jobs import JobAccepted
+from service.api.schemas.wholebody import WholeBodyJobOut, WholeBodyRequest
 from service.core.bundle import ModelBundle, network_path
 from service.core.errors import CoreError, ModelUnavailable
 from service.core.geometry.mesh import MeshLimits
@@ -29,7 +29,7 @@ KIND = "wholebody"
 
 SUBMIT_RESPONSES = {
     **ERROR_RESPONSES,
-    200: {"model": JobOut, "description": "The job finished within `wait_s`"},
+    200: {"model": WholeBodyJobOut, "description": "The job finished within `wait_s`"},
     409: {"model": ErrorResponse, "description": "The Idempotency-Key was used with a different request"},
     429: {"model": ErrorResponse, "description": "The queue is full; see `Retry-After`",
           "headers": {"Retry-After": {"description": "Seconds to wait", "schema": {"type": "integer"}}}},

@@ -7,6 +7,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service.api.schemas.common import Hand, MeshIn, ObjectIn, ReceptacleIn, Vec3
+from service.api.schemas.jobs import JobOut
 
 Gender = Literal["neutral", "female", "male"]
 BETAS = 10
@@ -98,14 +99,27 @@ class WholeBodySample(BaseModel):
     approach_direction: Vec3 = Field(description="Unit vector from the object centre towards where the hand comes "
                                                  "from (the sampled ReachingField ray).")
     metrics: dict[str, Any] = Field(description="Body–receptacle and hand–object penetration %, contact ratio, hand "
-                                                "match error, |lowest vertex z|, gaze angle.")
-    timings: dict[str, Any] = Field(description="Seconds per stage.")
+                                                "match error, |lowest vertex z|, gaze angle, whether it touches.")
+    timings: dict[str, float] = Field(description="Milliseconds per stage (a batch's stages shared by its samples).")
+    objective: float = Field(description="Final value of the optimisation objective.")
+    translated_back: bool = Field(description="Whether the body was restarted 1 m back from the receptacle.")
 
 
 class WholeBodyResult(BaseModel):
     """The ``result`` of a succeeded whole-body job."""
 
+    model_config = ConfigDict(extra="allow")
+
     samples: list[WholeBodySample]
     seed: int = Field(description="The seed used (the request's, or the one the job id picked).")
+    profile: str
+    iterations: dict[str, Any] = Field(description="Optimisation iterations run per stage.")
+    reaching_field: dict[str, Any] = Field(description="Statistics of the ReachingField the directions came from.")
     models: list[dict[str, Any]] = Field(description="The networks and body assets used, with provenance.")
     timing_ms: dict[str, float]
+
+
+class WholeBodyJobOut(JobOut):
+    """A whole-body job; ``result`` once it has succeeded."""
+
+    result: WholeBodyResult | None = None
