@@ -11,15 +11,15 @@ from service.api import metrics
 from service.api.errors import install_error_handlers
 from service.api.limits import BodySizeLimit
 from service.api.metrics import Metrics, MetricsMiddleware
-from service.api.routers import health, jobs, reaching_body, reaching_field, wholebody
+from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, wholebody
 from service.core.bundle import ModelBundle
 from service.jobs.backend import JobBackend
 from service.jobs.embedded import EmbeddedBackend
 from service.jobs.kinds import JOB_KINDS
 from service.settings import Settings
 
-V1_ROUTERS: list[APIRouter] = [health.models_router, reaching_field.router, reaching_body.router, jobs.router,
-                               wholebody.router]
+V1_ROUTERS: list[APIRouter] = [health.models_router, reaching_field.router, grasp.router, reaching_body.router,
+                               jobs.router, wholebody.router]
 
 
 def embedded_backend(settings: Settings, handler_specs: dict[str, str] | None = None) -> EmbeddedBackend:

@@ -74,6 +74,8 @@ class ModelBundle:
     loaded: bool = False
     bodies: BodyModels | None = None  # SMPL-X / MANO models by asset id, built on first use
     checkpoint_dir: Path = CHECKPOINT_DIR
+    # data core modules derive once per object or asset (grasping: prepared objects, hand specs), LRU by key
+    derived: SceneCache = field(default_factory=lambda: SceneCache(64), repr=False)
     _networks: dict = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 

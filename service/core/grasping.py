@@ -1,0 +1,525 @@
+"""Grasp generation: CGrasp → MANO → RefineNet (3 iterations) → a short test-time polish, back in the world frame.
+
+Frames. The networks see the object the way CGrasp's inference prepares it (research notes §2.3, §6): centred at its
+bounding-box centre, in its world orientation (the object pose's rotation applied, as CWGrasp passes the object's
+real rotation), 2048 sampled vertices BPS-encoded. A right hand's network frame is world − origin; a left hand is
+solved as the x-mirror of that problem (DESIGN §3): object, direction and the result are mirrored, the right-hand
+networks and MANO_RIGHT run unchanged, and the result is converted to real MANO_LEFT parameters (posing the left
+model gives the mirrored mesh). The API's approach direction points from the object towards the hand; the network's
+condition is its negation (:func:`service.core.cgrasp.direction_condition`).
+
+RefineNet runs as the reference does — the h2o distances recomputed before iterations 2 and 3 — with a kd-tree over
+the 2048 object points instead of a dense [B, V, 2048] distance matrix (same values).
+
+Polish (``polish=True``, on by default because it measurably helps, see ``benchmarks/cgrasp_eval.json``): a few
+dozen batched Adam steps on each grasp's global orientation, translation and finger pose, against
+
+* penetration — squared depth of hand vertices more than 0.5 mm inside the object;
+* attraction — inner-surface (palmar) vertices that start within 2 cm of the surface are pulled onto it;
+* direction — the palm direction stays on the requested one (for the unconditioned baseline: on its own start);
+* prior — finger pose and placement stay close to the network's output;
+* receptacle (optional) — hand vertices inside the receptacle's signed distance are pushed out.
+
+The object's signed distance during the polish is point-to-plane against dense surface samples (nearest sample by
+kd-tree, re-queried every few steps), which is differentiable, exact on planes and fast on one CPU thread. Reported
+metrics use :class:`GraspObject.signed_distance`: the sign from :class:`service.core.sdf.MeshSDF`'s inside test (ray
+parity for watertight meshes, winding numbers otherwise — the report says which) and the exact distance to the
+nearest triangles of the nearest surface samples.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from service.core import bps as bps_mod
+from service.core import metrics as metrics_mod
+from service.core import rotations
+from service.core.cgrasp import decode_hand_6d, direction_condition
+from service.core.geometry.mesh import content_hash
+from service.core.sdf import MeshSDF, distance_to_triangles
+
+NETWORKS = ("cgrasp", "cgrasp_baseline")
+CONDITIONED = {"cgrasp": True, "cgrasp_baseline": False}
+MIRROR = np.array([-1.0, 1.0, 1.0])
+SAMPLE_SPACING_M = 0.0015
+# CGrasp's palm-direction pair on the licensed MANO mesh (research notes §3.1), used when an asset has no annotations
+OFFICIAL_PALM_PAIR = (216, 220)
+
+ReceptacleSDF = Callable[[torch.Tensor], torch.Tensor]
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Polish settings
+# ------------------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PolishConfig:
+    """Weights and schedule of the test-time polish (see the module docstring)."""
+
+    steps: int = 24
+    lr_orient: float = 0.01
+    lr_transl: float = 0.002
+    lr_pose: float = 0.03
+    requery_every: int = 4
+    final_lr_fraction: float = 0.05
+    pen_margin_m: float = 0.0005
+    attract_radius_m: float = 0.02
+    active_radius_m: float = 0.04
+    attract_target_m: float = 0.0002
+    pen_quadratic: float = 0.0
+    attract_mean: bool = False
+    w_pen: float = 5.0
+    w_attract: float = 1.0
+    w_dir: float = 10.0
+    w_pose_prior: float = 0.5
+    w_transl_prior: float = 100.0
+    w_receptacle: float = 5.0
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The object, prepared once per mesh (cached on the bundle)
+# ------------------------------------------------------------------------------------------------------------------
+
+class GraspObject:
+    """Object data the generator needs: network-frame points and BPS, surface samples, the inside test."""
+
+    def __init__(self, mesh: trimesh.Trimesh, basis: np.ndarray, *, rotation: np.ndarray | None = None,
+                 translation: np.ndarray | None = None, spacing: float = SAMPLE_SPACING_M) -> None:
+        v = np.asarray(mesh.vertices, dtype=np.float64)
+        f = np.asarray(mesh.faces, dtype=np.int64)
+        r = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+        t = np.zeros(3) if translation is None else np.asarray(translation, dtype=np.float64)
+        local = (v - t) @ r  # world = R·local + t
+        c_local = (local.max(0) + local.min(0)) / 2.0
+        self.origin = r @ c_local + t  # world position of the network frame's origin
+        self.rotation = r
+        self.sdf = MeshSDF(v, f)
+        self.mesh = self.sdf.mesh  # repaired (orientation) copy in the world frame
+        clean = trimesh.Trimesh(local, f, process=False)
+        clean.remove_unreferenced_vertices()
+        self.bps: dict[str, np.ndarray] = {}
+        self.points: dict[str, np.ndarray] = {}
+        for side in ("right", "left"):
+            mirror = side == "left"
+            rot = r if not mirror else rotations.MIRROR_X @ r @ rotations.MIRROR_X
+            try:
+                prep = bps_mod.prepare_object_points(clean.vertices, clean.faces, rotation=rot, mirror=mirror)
+            except (AssertionError, ValueError, FloatingPointError):  # Loop subdivision fails on broken meshes
+                prep = bps_mod.prepare_object_points(clean.vertices, clean.faces, rotation=rot, mirror=mirror,
+                                                     sampling="surface")
+            self.points[side] = prep.points.astype(np.float32)
+            self.bps[side] = bps_mod.encode(prep.points, basis).astype(np.float32)
+        self._point_trees = {s: cKDTree(p) for s, p in self.points.items()}
+        n = int(np.clip(float(self.mesh.area) / spacing ** 2, 4000, 60000))
+        samples, face_idx = trimesh.sample.sample_surface(self.mesh, n, seed=0)
+        self.samples = np.asarray(samples, dtype=np.float64)
+        self.sample_faces = np.asarray(face_idx, dtype=np.int64)
+        self.sample_normals = np.asarray(self.mesh.face_normals)[self.sample_faces]
+        self._sample_tree = cKDTree(self.samples)
+        self._triangles = np.asarray(self.mesh.triangles)
+
+    @property
+    def sdf_report(self) -> dict:
+        """How signed distances are computed (method, watertight, repairs) for API responses."""
+        return self.sdf.report.as_dict()
+
+    # -- frames -------------------------------------------------------------------------------------------------
+
+    def to_net(self, world: np.ndarray, side: str) -> np.ndarray:
+        p = np.asarray(world, dtype=np.float64) - self.origin
+        return p * MIRROR if side == "left" else p
+
+    def to_world(self, net: np.ndarray, side: str) -> np.ndarray:
+        p = np.asarray(net, dtype=np.float64)
+        return (p * MIRROR if side == "left" else p) + self.origin
+
+    def samples_net(self, side: str) -> tuple[np.ndarray, np.ndarray, cKDTree]:
+        """Surface samples, their outward normals and a kd-tree in the network frame of ``side``."""
+        key = f"_samples_{side}"
+        if not hasattr(self, key):
+            s = self.to_net(self.samples, side)
+            n = self.sample_normals * MIRROR if side == "left" else self.sample_normals
+            setattr(self, key, (s, n, cKDTree(s)))
+        return getattr(self, key)
+
+    def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
+        """Unsigned distance of network-frame points [..., 3] to the nearest of the 2048 object points (h2o)."""
+        d, _ = self._point_trees[side].query(np.asarray(net_points).reshape(-1, 3), k=1)
+        return d.reshape(np.shape(net_points)[:-1])
+
+    # -- signed distance ----------------------------------------------------------------------------------------
+
+    def unsigned_distance(self, world: np.ndarray, k: int = 4, near: float = 0.02) -> np.ndarray:
+        """Distance of world points [N, 3] to the surface. Points within ``near`` of a surface sample get the exact
+        distance to the triangles of their ``k`` nearest samples (the true distance in practice); farther points,
+        where no metric threshold lies, the distance to the nearest sample (within the sample spacing of it)."""
+        p = np.asarray(world, dtype=np.float64).reshape(-1, 3)
+        dk, idx = self._sample_tree.query(p, k=k, distance_upper_bound=near)
+        dk, idx = dk.reshape(len(p), k), idx.reshape(len(p), k)
+        out = np.empty(len(p))
+        close = np.isfinite(dk[:, 0])
+        if (~close).any():
+            out[~close], _ = self._sample_tree.query(p[~close], k=1)
+        if close.any():
+            pc, ic = p[close], idx[close]
+            valid = ic < len(self.samples)
+            ic = np.where(valid, ic, ic[:, :1])
+            tri = self._triangles[self.sample_faces[ic]]  # [M, k, 3, 3]
+            d = distance_to_triangles(np.repeat(pc, k, axis=0), tri.reshape(-1, 3, 3)).reshape(len(pc), k)
+            out[close] = d.min(1)
+        return out
+
+    def signed_distance(self, world: np.ndarray, max_distance: float | None = None) -> np.ndarray:
+        """Signed distance (negative inside) of world points [N, 3]; ``max_distance`` caps magnitudes."""
+        p = np.asarray(world, dtype=np.float64).reshape(-1, 3)
+        d = self.unsigned_distance(p)
+        if max_distance is not None:
+            d = np.minimum(d, max_distance)
+        return np.where(self.sdf.contains(p), -d, d)
+
+
+def object_key(mesh: trimesh.Trimesh, rotation: np.ndarray | None, translation: np.ndarray | None) -> str:
+    """Cache key of a prepared object: mesh content and pose."""
+    parts = [content_hash(np.asarray(mesh.vertices), np.asarray(mesh.faces))]
+    for a in (rotation, translation):
+        parts.append("-" if a is None else np.asarray(a, dtype=np.float64).round(9).tobytes().hex())
+    return "grasp-object:" + ":".join(parts)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The hand
+# ------------------------------------------------------------------------------------------------------------------
+
+@dataclass
+class HandSpec:
+    """The right and left MANO models of one asset set and what the generator derives from them."""
+
+    right: torch.nn.Module
+    left: torch.nn.Module
+    right_id: str
+    left_id: str
+    faces: dict[str, np.ndarray]  # per side, closed with the wrist cap when the asset has one
+    palm_pair: tuple[int, int]  # d = unit(v[b] − v[a]), out of the palm
+    inner: np.ndarray  # [V] bool, palmar-side vertices (polish attraction)
+    j0: dict[str, np.ndarray]  # rest root joint per side (zero betas)
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.inner)
+
+    def palm_direction(self, vertices):
+        a, b = self.palm_pair
+        d = vertices[..., b, :] - vertices[..., a, :]
+        if isinstance(d, torch.Tensor):
+            return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+
+
+def _inner_vertices(rest_v: np.ndarray, faces: np.ndarray, joints: np.ndarray, lbs: np.ndarray,
+                    palm_n: np.ndarray) -> np.ndarray:
+    """Palmar-side vertices of a rest hand: normals towards the palm side; for the thumb (joints 13–15), normals
+    towards the palm centre."""
+    normals = np.asarray(trimesh.Trimesh(rest_v, faces, process=False).vertex_normals)
+    link = lbs.argmax(1)
+    inner = normals @ palm_n > 0.35
+    centre = joints[[0, 1, 4, 7, 10]].mean(0) + 0.03 * palm_n
+    thumb = np.isin(link, (13, 14, 15))
+    to_c = centre - rest_v
+    to_c /= np.maximum(np.linalg.norm(to_c, axis=1, keepdims=True), 1e-12)
+    inner[thumb] = (normals[thumb] * to_c[thumb]).sum(1) > 0.2
+    far_from_wrist = np.linalg.norm(rest_v - joints[0], axis=1) > 0.035
+    return inner & (far_from_wrist | (link != 0))
+
+
+def hand_spec(bundle, provenance: str = "standin") -> HandSpec:
+    """The :class:`HandSpec` of the ``provenance`` MANO assets (``standin`` or ``official``), built once per bundle."""
+
+    def build() -> HandSpec:
+        rid, lid = f"{provenance}-mano-right", f"{provenance}-mano-left"
+        right, left = bundle.bodies.get(rid), bundle.bodies.get(lid)
+        try:
+            ann = bundle.bodies.annotations(rid)["mano"]
+            pair = tuple(int(i) for i in ann["palm_direction_vertices"])
+            cap = np.asarray(ann.get("wrist_cap_faces", np.zeros((0, 3))), dtype=np.int64).reshape(-1, 3)
+        except Exception:  # official assets carry no annotations: CGrasp's own constants
+            pair, cap = OFFICIAL_PALM_PAIR, np.zeros((0, 3), dtype=np.int64)
+        with torch.no_grad():
+            rr = right(betas=torch.zeros(1, 10))
+            rl = left(betas=torch.zeros(1, 10))
+        rest_v = rr.vertices[0].double().numpy()
+        joints = rr.joints[0, :16].double().numpy()
+        faces_r = np.vstack([right.faces, cap]) if len(cap) else right.faces
+        faces_l = np.asarray(left.faces, dtype=np.int64)
+        if len(cap):
+            faces_l = np.vstack([faces_l, cap[:, [0, 2, 1]]])
+        a, b = pair
+        palm_n = rest_v[b] - rest_v[a]
+        palm_n /= np.linalg.norm(palm_n)
+        lbs = right.model.lbs_weights.detach().double().numpy()
+        return HandSpec(right=right, left=left, right_id=rid, left_id=lid, faces={"right": faces_r, "left": faces_l},
+                        palm_pair=pair, inner=_inner_vertices(rest_v, right.faces, joints, lbs, palm_n),
+                        j0={"right": joints[0], "left": rl.joints[0, 0].double().numpy()})
+
+    spec, _ = bundle.derived.get_or_build(f"hand-spec:{provenance}", build)
+    return spec
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Results
+# ------------------------------------------------------------------------------------------------------------------
+
+@dataclass
+class GraspSet:
+    """N grasps of one object, in the world frame of the request."""
+
+    side: str
+    mano: list[dict]  # per grasp: global_orient[3], hand_pose[45], transl[3], betas[10], side, body_model
+    vertices: np.ndarray  # [N, V, 3] world
+    faces: np.ndarray  # [F, 3] hand faces of this side (wrist closed when the asset allows)
+    approach_direction: np.ndarray  # [N, 3] requested (API sense: object → hand)
+    palm_direction: np.ndarray  # [N, 3] achieved (out of the palm, towards the object)
+    direction_error_deg: np.ndarray  # [N] angle between palm direction and −approach direction
+    metrics: list[dict]  # per grasp: contact_ratio, penetration_pct, max_depth_mm, penetration_depth_mm
+    sdf: dict  # how signed distances were computed (method, watertight, repairs)
+    network: str
+    refined: bool
+    polished: bool
+    models: dict = field(default_factory=dict)  # network and hand asset ids used
+    timing_ms: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Steps
+# ------------------------------------------------------------------------------------------------------------------
+
+def _mano(model: torch.nn.Module, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+    return model(global_orient=go, hand_pose=hp, transl=tr, betas=torch.zeros(len(go), 10, dtype=go.dtype)).vertices
+
+
+def refine_grasps(refinenet, hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor,
+           tr: torch.Tensor, n_iters: int = 3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """RefineNet's forward (research notes §1.5) with kd-tree h2o distances: returns refined (go, hp, tr)."""
+    n_in = refinenet.bn1.num_features
+    if n_in != hand.n_vertices:
+        raise ValueError(f"RefineNet expects {n_in} hand vertices, the hand asset has {hand.n_vertices}")
+    b = len(go)
+    rot = rotations.axis_angle_to_matrix(torch.cat([go, hp], 1).reshape(b, 16, 3))
+    pose6d = rotations.matrix_to_cgrasp_6d(rot).reshape(b, 96)
+    transl = tr
+    with torch.no_grad():
+        for i in range(n_iters):
+            if i > 0:
+                p = decode_hand_6d(pose6d, transl)
+                go, hp, tr = p.global_orient, p.hand_pose, p.transl
+            verts = _mano(hand.right, go, hp, tr)
+            h2o = torch.as_tensor(obj.point_distance(verts.numpy(), side), dtype=verts.dtype)
+            pose6d, transl = refinenet.step(h2o, pose6d, transl)
+        p = decode_hand_6d(pose6d, transl)
+    return p.global_orient, p.hand_pose, p.transl
+
+
+def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
+           target_dir: torch.Tensor, *, config: PolishConfig = PolishConfig(),
+           receptacle_sdf: ReceptacleSDF | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Test-time contact/penetration polish in the network frame (see the module docstring) → (go, hp, tr)."""
+    c = config
+    samples, normals, tree = obj.samples_net(side)
+    samples_t = torch.as_tensor(samples, dtype=go.dtype)
+    normals_t = torch.as_tensor(normals, dtype=go.dtype)
+    inner = torch.as_tensor(hand.inner)
+    go0, hp0, tr0 = go.detach().clone(), hp.detach().clone(), tr.detach().clone()
+    go_, hp_, tr_ = (x.detach().clone().requires_grad_(True) for x in (go, hp, tr))
+    opt = torch.optim.Adam([{"params": [go_], "lr": c.lr_orient}, {"params": [tr_], "lr": c.lr_transl},
+                            {"params": [hp_], "lr": c.lr_pose}])
+    decay = (1.0 - c.final_lr_fraction) / max(c.steps - 1, 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - decay * k)
+    target = target_dir / target_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    mirror = torch.as_tensor(MIRROR, dtype=go.dtype)
+    origin = torch.as_tensor(obj.origin, dtype=go.dtype)
+    with torch.no_grad():  # vertices that can matter: within reach of the surface at the start
+        d0, _ = tree.query(_mano(hand.right, go, hp, tr).reshape(-1, 3).numpy(), k=1,
+                           distance_upper_bound=c.active_radius_m)
+    active = torch.as_tensor(np.isfinite(d0)).reshape(len(go), -1)
+    flat_active = active.reshape(-1)
+    idx = attract = None
+    for step in range(c.steps):
+        verts = _mano(hand.right, go_, hp_, tr_)
+        va = verts.reshape(-1, 3)[flat_active]
+        if idx is None or step % c.requery_every == 0:
+            _, ii = tree.query(va.detach().numpy(), k=1)
+            idx = torch.as_tensor(ii)
+        sd_a = ((va - samples_t[idx]) * normals_t[idx]).sum(-1)  # point-to-plane signed distance
+        sd = torch.full(verts.shape[:2], 1.0, dtype=verts.dtype).masked_scatter(active, sd_a)
+        if attract is None:
+            near = (sd.detach() < c.attract_radius_m) & (sd.detach() > -c.attract_radius_m)
+            attract = (inner[None] & active & near).to(go.dtype)
+        pen = torch.relu(-sd - c.pen_margin_m)
+        loss_pen = pen.sum(1) + c.pen_quadratic * (pen ** 2).sum(1)
+        loss_att = (attract * torch.relu(sd - c.attract_target_m)).sum(1)
+        if c.attract_mean:
+            loss_att = loss_att / attract.sum(1).clamp_min(1.0)
+        d = hand.palm_direction(verts)
+        loss_dir = 1.0 - (d * target).sum(-1)
+        loss_prior = ((hp_ - hp0) ** 2).sum(1) + ((go_ - go0) ** 2).sum(1)
+        loss_tr = ((tr_ - tr0) ** 2).sum(1)
+        loss = (c.w_pen * loss_pen + c.w_attract * loss_att + c.w_dir * loss_dir + c.w_pose_prior * loss_prior
+                + c.w_transl_prior * loss_tr)
+        if receptacle_sdf is not None:
+            world = (verts * mirror if side == "left" else verts) + origin
+            loss = loss + c.w_receptacle * torch.relu(-receptacle_sdf(world)).sum(1)
+        opt.zero_grad()
+        loss.sum().backward()
+        opt.step()
+        sched.step()
+    return go_.detach(), hp_.detach(), tr_.detach()
+
+
+def to_world_mano(hand: HandSpec, obj: GraspObject, side: str, go: np.ndarray, hp: np.ndarray,
+                  tr: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World-frame MANO parameters of the side's model from right-hand network-frame parameters [B, ·].
+
+    Right: the frame differs by a translation only. Left (DESIGN §3): rotations (x, y, z) → (x, −y, −z) and
+    transl = M·(J0ʳ + transl) − J0ˡ + origin, so that posing MANO_LEFT gives M·(right vertices) + origin."""
+    if side == "right":
+        return go, hp, tr + obj.origin
+    flip = np.array([1.0, -1.0, -1.0])
+    go_l = go * flip
+    hp_l = (hp.reshape(-1, 15, 3) * flip).reshape(-1, 45)
+    tr_l = (hand.j0["right"] + tr) * MIRROR - hand.j0["left"] + obj.origin
+    return go_l, hp_l, tr_l
+
+
+def grasp_metrics(obj: GraspObject, vertices: np.ndarray, approach: np.ndarray) -> list[dict]:
+    """DESIGN §7 per-grasp figures against the object (world frame): contact ratio, penetration %, max depth, and
+    penetration depth along the approach direction."""
+    n, v = vertices.shape[:2]
+    sd = obj.signed_distance(vertices.reshape(-1, 3)).reshape(n, v)
+    out = []
+    for i in range(n):
+        depth = (metrics_mod.penetration_depth_mm(vertices[i], approach[i], obj) if (sd[i] < 0).any() else 0.0)
+        out.append({"contact_ratio": metrics_mod.contact_ratio(sd[i]),
+                    "penetration_pct": metrics_mod.penetration_percentage(sd[i]),
+                    "max_depth_mm": metrics_mod.max_penetration_depth_mm(sd[i]),
+                    "penetration_depth_mm": float(depth)})
+    return out
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The entry point
+# ------------------------------------------------------------------------------------------------------------------
+
+def prepare_object(bundle, object_mesh: trimesh.Trimesh, object_pose: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> tuple[GraspObject, bool]:
+    """The cached :class:`GraspObject` of a world-frame mesh (and its pose, if the mesh came posed); → (obj, hit)."""
+    r, t = (None, None) if object_pose is None else object_pose
+    key = object_key(object_mesh, r, t)
+    return bundle.derived.get_or_build(key, lambda: GraspObject(object_mesh, bundle_basis(bundle), rotation=r,
+                                                                translation=t))
+
+
+def bundle_basis(bundle) -> np.ndarray:
+    """The BPS basis the networks were trained with: ours, or the official ``bps.npz`` beside official networks."""
+
+    def build():
+        if bundle.model_dir is not None:
+            from pathlib import Path
+
+            p = Path(bundle.model_dir) / "bps.npz"
+            if p.is_file() and (Path(bundle.model_dir) / "cgrasp.pt").is_file():
+                return bps_mod.load_basis(p)
+        return bps_mod.load_basis()
+
+    basis, _ = bundle.derived.get_or_build("bps-basis", build)
+    return basis
+
+
+def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: np.ndarray, hand: str = "right", *,
+                    seed: int = 0, refine: bool = True, polish: bool = True, network: str = "cgrasp",
+                    receptacle_sdf: ReceptacleSDF | None = None,
+                    object_pose: tuple[np.ndarray, np.ndarray] | None = None, with_metrics: bool = True,
+                    polish_config: PolishConfig | None = None) -> GraspSet:
+    """N grasps of ``object_mesh`` (world frame), one per approach direction [N, 3] (unit, object → hand).
+
+    ``object_pose`` (R, t) says the mesh was posed as world = R·v + t, so the network frame is centred at the
+    posed local bounding-box centre as CGrasp does it; without it the world bounding box is used. ``seed`` fixes the
+    latents. ``network``: ``cgrasp`` (direction-conditioned) or ``cgrasp_baseline`` (the same architecture trained
+    without the direction; its condition is zero). ``receptacle_sdf`` (torch world points → signed distance) adds a
+    receptacle-penetration term to the polish. Raises :class:`~service.core.errors.ModelUnavailable` when a
+    checkpoint is missing and ``ValueError`` for bad arguments.
+    """
+    if hand not in ("right", "left"):
+        raise ValueError("hand must be 'right' or 'left'")
+    if network not in NETWORKS:
+        raise ValueError(f"network must be one of {NETWORKS}")
+    a = np.asarray(approach_directions, dtype=np.float64).reshape(-1, 3)
+    norms = np.linalg.norm(a, axis=1, keepdims=True)
+    if len(a) == 0 or not np.isfinite(a).all() or np.any(norms < 1e-9):
+        raise ValueError("approach_directions must be finite, non-zero [N, 3] vectors")
+    a = a / norms
+    timing: dict[str, float] = {}
+    t0 = time.perf_counter()
+    net = bundle.network(network)
+    rnet = bundle.network("refinenet") if refine else None
+    from service.core.bundle import network_path
+
+    provenance = network_path(network, bundle.model_dir, bundle.checkpoint_dir)[1]
+    spec = hand_spec(bundle, provenance)
+    obj, hit = prepare_object(bundle, object_mesh, object_pose)
+    t1 = time.perf_counter()
+    timing["prepare"] = (t1 - t0) * 1000.0
+    timing["object_cache"] = 1.0 if hit else 0.0
+
+    n = len(a)
+    dtype = torch.float32
+    bps_t = torch.as_tensor(obj.bps[hand], dtype=dtype)[None].expand(n, -1)
+    a_net = torch.as_tensor(a, dtype=dtype)  # network-frame orientation = world orientation (mirrored for left)
+    cond = direction_condition(a_net, hand) if CONDITIONED[network] else torch.zeros(n, 3, dtype=dtype)
+    gen = torch.Generator().manual_seed(int(seed))
+    out = net.sample(bps_t, cond, generator=gen)
+    go, hp, tr = out["global_orient"], out["hand_pose"], out["transl"]
+    t2 = time.perf_counter()
+    timing["cgrasp"] = (t2 - t1) * 1000.0
+    if rnet is not None:
+        go, hp, tr = refine_grasps(rnet, spec, obj, hand, go, hp, tr)
+    t3 = time.perf_counter()
+    timing["refinenet"] = (t3 - t2) * 1000.0
+    if polish:
+        if CONDITIONED[network]:
+            target = direction_condition(a_net, hand)
+        else:
+            with torch.no_grad():
+                target = spec.palm_direction(_mano(spec.right, go, hp, tr))
+        go, hp, tr = polish_grasps(spec, obj, hand, go, hp, tr, target, receptacle_sdf=receptacle_sdf,
+                                         config=polish_config or PolishConfig())
+    t4 = time.perf_counter()
+    timing["polish"] = (t4 - t3) * 1000.0
+
+    gw, hw, tw = to_world_mano(spec, obj, hand, go.double().numpy(), hp.double().numpy(), tr.double().numpy())
+    model = spec.right if hand == "right" else spec.left
+    with torch.no_grad():
+        verts = _mano(model, torch.as_tensor(gw, dtype=dtype), torch.as_tensor(hw, dtype=dtype),
+                      torch.as_tensor(tw, dtype=dtype)).double().numpy()
+    palm = spec.palm_direction(verts)
+    err = metrics_mod.direction_error_deg(-a, palm)
+    err = np.atleast_1d(np.asarray(err, dtype=np.float64))
+    t5 = time.perf_counter()
+    timing["mano"] = (t5 - t4) * 1000.0
+    mets = grasp_metrics(obj, verts, a) if with_metrics else [{} for _ in range(n)]
+    timing["metrics"] = (time.perf_counter() - t5) * 1000.0
+    body_model = spec.right_id if hand == "right" else spec.left_id
+    mano = [{"global_orient": gw[i].tolist(), "hand_pose": hw[i].tolist(), "transl": tw[i].tolist(),
+             "betas": [0.0] * 10, "side": hand, "body_model": body_model} for i in range(n)]
+    timing["total"] = (time.perf_counter() - t0) * 1000.0
+    return GraspSet(side=hand, mano=mano, vertices=verts, faces=spec.faces[hand], approach_direction=a,
+                    palm_direction=palm, direction_error_deg=err, metrics=mets, sdf=obj.sdf_report, network=network,
+                    refined=rnet is not None, polished=polish,
+                    models={"network": f"{provenance}-{network.replace('_', '-')}",
+                            "refinenet": f"{provenance}-refinenet" if rnet is not None else None,
+                            "hand": body_model}, timing_ms=timing)

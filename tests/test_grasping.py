@@ -1,0 +1,163 @@
+"""Grasp inference (service/core/grasping.py): frames, mirroring, seeds, open meshes, distances and the polish."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from service.core import grasping
+from service.core.bundle import CHECKPOINT_DIR, ModelBundle
+from service.core.cgrasp import CGrasp
+from service.core.checkpoints import save_checkpoint
+from service.core.errors import ModelUnavailable
+from service.core.refinenet import RefineNet
+from service.core.sdf import MeshSDF
+from service.training.objects import generate, list_objects
+
+
+def random_checkpoints(directory: Path, n_hand_verts: int = 1629) -> Path:
+    """Randomly initialised cgrasp / cgrasp_baseline / refinenet checkpoints: the plumbing is the same as trained."""
+    torch.manual_seed(0)
+    save_checkpoint(CGrasp(), directory / "cgrasp.pt")
+    save_checkpoint(CGrasp(), directory / "cgrasp_baseline.pt")
+    rn = RefineNet(n_hand_verts=n_hand_verts)
+    with torch.no_grad():  # keep random corrections small so the hands stay near the object
+        rn.out_p.weight.mul_(0.01)
+        rn.out_t.weight.mul_(0.01)
+    save_checkpoint(rn, directory / "refinenet.pt")
+    return directory
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory) -> ModelBundle:
+    b = ModelBundle.load(torch_threads=1)
+    b.checkpoint_dir = random_checkpoints(tmp_path_factory.mktemp("checkpoints"))
+    return b
+
+
+@pytest.fixture(scope="module")
+def cylinder() -> trimesh.Trimesh:
+    m = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=48)
+    m.apply_translation([0.4, -0.2, 0.86])
+    return m
+
+
+def _dirs(n: int, seed: int = 0) -> np.ndarray:
+    d = np.random.default_rng(seed).standard_normal((n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def test_left_grasp_is_the_mirror_of_the_right_grasp_of_the_mirrored_object(bundle, cylinder):
+    # an asymmetric object, so mirroring matters
+    obj = trimesh.util.concatenate([cylinder, trimesh.creation.box([0.02, 0.05, 0.02]).apply_translation(
+        cylinder.centroid + np.array([0.04, 0.01, 0.02]))])
+    mirrored = trimesh.Trimesh(obj.vertices * [-1.0, 1.0, 1.0], obj.faces[:, [0, 2, 1]], process=False)
+    a = _dirs(3)
+    left = grasping.generate_grasps(bundle, obj, a, "left", seed=4, polish=False)
+    right = grasping.generate_grasps(bundle, mirrored, a * [-1.0, 1.0, 1.0], "right", seed=4, polish=False)
+    np.testing.assert_allclose(left.vertices, right.vertices * [-1.0, 1.0, 1.0], atol=1e-5)
+    np.testing.assert_allclose(left.direction_error_deg, right.direction_error_deg, atol=1e-3)
+    # the polish samples each mesh's surface on its own, so polished results agree to the sample spacing
+    left_p = grasping.generate_grasps(bundle, obj, a, "left", seed=4)
+    right_p = grasping.generate_grasps(bundle, mirrored, a * [-1.0, 1.0, 1.0], "right", seed=4)
+    assert np.abs(left_p.vertices - right_p.vertices * [-1.0, 1.0, 1.0]).max() < 0.004
+    # real MANO_LEFT parameters: posing the left model with them gives the returned (mirrored) mesh
+    hand = bundle.bodies.get("standin-mano-left")
+    assert all(m["side"] == "left" and m["body_model"] == "standin-mano-left" for m in left.mano)
+    p = {k: torch.tensor([m[k] for m in left.mano], dtype=torch.float32)
+         for k in ("global_orient", "hand_pose", "transl", "betas")}
+    np.testing.assert_allclose(hand(**p).vertices.numpy(), left.vertices, atol=1e-5)
+    p = {k: torch.tensor([m[k] for m in left_p.mano], dtype=torch.float32)
+         for k in ("global_orient", "hand_pose", "transl", "betas")}
+    np.testing.assert_allclose(hand(**p).vertices.numpy(), left_p.vertices, atol=1e-5)
+    # and the faces are wound for the left hand: the closed hand mesh has positive volume
+    assert trimesh.Trimesh(left.vertices[0], left.faces, process=False).volume > 0
+
+
+def test_world_parameters_pose_the_right_model_onto_the_returned_vertices(bundle, cylinder):
+    g = grasping.generate_grasps(bundle, cylinder, _dirs(2), "right", seed=1, polish=False)
+    hand = bundle.bodies.get("standin-mano-right")
+    p = {k: torch.tensor([m[k] for m in g.mano], dtype=torch.float32)
+         for k in ("global_orient", "hand_pose", "transl", "betas")}
+    np.testing.assert_allclose(hand(**p).vertices.numpy(), g.vertices, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(g.palm_direction, axis=1), 1.0, atol=1e-6)
+
+
+def test_object_pose_moves_the_grasps_with_the_object(bundle, cylinder):
+    local = cylinder.copy().apply_translation(-cylinder.bounds.mean(0))
+    a = _dirs(2, seed=3)
+    base = grasping.generate_grasps(bundle, local, a, seed=2, polish=False, refine=False)
+    t = np.array([0.3, 0.1, 0.9])
+    moved = grasping.generate_grasps(bundle, local.copy().apply_translation(t), a, seed=2, polish=False,
+                                     refine=False, object_pose=(np.eye(3), t))
+    np.testing.assert_allclose(moved.vertices, base.vertices + t, atol=1e-5)
+
+
+def test_seed_reproduces_and_different_seeds_differ(bundle, cylinder):
+    a = _dirs(3, seed=1)
+    g1 = grasping.generate_grasps(bundle, cylinder, a, seed=7)
+    g2 = grasping.generate_grasps(bundle, cylinder, a, seed=7)
+    g3 = grasping.generate_grasps(bundle, cylinder, a, seed=8)
+    np.testing.assert_array_equal(g1.vertices, g2.vertices)
+    assert g1.metrics == g2.metrics
+    assert np.abs(g1.vertices - g3.vertices).max() > 1e-3
+
+
+def test_open_mesh_uses_winding_numbers_and_gives_finite_metrics(bundle, cylinder):
+    # drop the top cap: the cylinder is no longer watertight
+    top = cylinder.face_normals[:, 2] > 0.9
+    open_mesh = trimesh.Trimesh(cylinder.vertices, cylinder.faces[~top], process=False)
+    assert not open_mesh.is_watertight
+    g = grasping.generate_grasps(bundle, open_mesh, _dirs(2), seed=0)
+    assert g.sdf["watertight"] is False
+    assert "winding" in g.sdf["method"]
+    for m in g.metrics:
+        assert all(np.isfinite(v) for v in m.values())
+    closed = grasping.generate_grasps(bundle, cylinder, _dirs(2), seed=0)
+    assert closed.sdf["method"] == "ray_parity" and closed.sdf["watertight"] is True
+
+
+def test_signed_distance_matches_the_exact_mesh_sdf_near_the_surface(bundle, cylinder):
+    obj, _ = grasping.prepare_object(bundle, cylinder)
+    rng = np.random.default_rng(0)
+    pts, _ = trimesh.sample.sample_surface(cylinder, 2000, seed=1)
+    pts = pts + rng.normal(scale=0.006, size=pts.shape)
+    exact = MeshSDF(cylinder.vertices, cylinder.faces, exact=True).signed_distance(pts)
+    fast = obj.signed_distance(pts)
+    near = np.abs(exact) < 0.02
+    assert near.mean() > 0.9
+    err = np.abs(fast[near] - exact[near])
+    assert np.median(err) < 1e-9  # exact nearly everywhere; near edges between large faces the nearest
+    assert np.mean(err < 5e-5) > 0.99  # samples can miss the nearest face, and the error stays well within
+    assert err.max() < grasping.SAMPLE_SPACING_M  # the sample spacing
+    assert np.array_equal(fast < 0, exact < 0)
+
+
+def test_missing_checkpoint_is_model_unavailable(tmp_path, cylinder):
+    b = ModelBundle.load()
+    b.checkpoint_dir = tmp_path
+    with pytest.raises(ModelUnavailable):
+        grasping.generate_grasps(b, cylinder, _dirs(1))
+
+
+def test_bad_arguments_are_refused(bundle, cylinder):
+    with pytest.raises(ValueError):
+        grasping.generate_grasps(bundle, cylinder, np.zeros((1, 3)))
+    with pytest.raises(ValueError):
+        grasping.generate_grasps(bundle, cylinder, _dirs(1), "both")
+    with pytest.raises(ValueError):
+        grasping.generate_grasps(bundle, cylinder, _dirs(1), network="grabnet")
+
+
+@pytest.mark.skipif(not (CHECKPOINT_DIR / "cgrasp.pt").is_file() or not (CHECKPOINT_DIR / "refinenet.pt").is_file(),
+                    reason="trained checkpoints not present")
+def test_trained_cgrasp_follows_the_requested_direction():
+    b = ModelBundle.load(torch_threads=1)
+    mug = generate(next(s for s in list_objects(2, seed=0) if s.family == "mug")).mesh
+    a = _dirs(8, seed=5)
+    g = grasping.generate_grasps(b, mug, a, seed=0)
+    assert np.median(g.direction_error_deg) < 15.0
