@@ -218,6 +218,86 @@ def evaluate() -> None:
 # --- eval commands: creach, cgrasp, wholebody ---
 
 
+@evaluate.command("creach")
+@click.option("--data", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Dataset folder with the held-out test split (default datasets/reaches).")
+@click.option("--k", "k", default=60, show_default=True, help="k-means centres of heights and of directions: k x k "
+              "pairs per arm.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the results as JSON.")
+@click.option("--preview", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also render a PNG grid of corrected bodies across heights.")
+@click.option("--card/--no-card", default=True, show_default=True,
+              help="Write the figures into models/checkpoints/creach.json when it describes the evaluated file.")
+def eval_creach_cmd(data: Path | None, k: int, seed: int, json_out: Path | None, preview: Path | None,
+                    card: bool) -> None:
+    """CReach on held-out reaches: arm-direction and wrist error, floor, diversity, time; corrected and network-only."""
+    import sys
+
+    from tqdm import tqdm
+
+    from service.core.bundle import ModelBundle, network_path
+    from service.core.checksums import sha256_file
+    from service.training.eval_creach import evaluate, format_table, render_preview, update_card
+    from service.training.train_creach import DEFAULT_DATA
+
+    settings = Settings()
+    bundle = ModelBundle.load(device="cpu", model_dir=settings.model_dir, torch_threads=settings.torch_threads)
+    with tqdm(total=4 * k * k, unit="body", desc="eval creach", mininterval=5.0) as bar:
+        results = evaluate(bundle, data or DEFAULT_DATA, k=k, seed=seed, progress=bar.update)
+    click.echo(format_table(results))
+    if json_out is not None:
+        json_out.write_text(json.dumps(results, indent=2) + "\n")
+        click.echo(f"wrote {json_out}")
+    if preview is not None:
+        click.echo(f"wrote {render_preview(bundle, preview, seed=seed)}")
+    path, _ = network_path("creach", settings.model_dir, bundle.checkpoint_dir)
+    if card and update_card(path.with_suffix(".json"), results, " ".join(["grasp-service", *sys.argv[1:]]),
+                            sha256_file(path)):
+        click.echo(f"updated {path.with_suffix('.json')}")
+
+
+@evaluate.command("wholebody")
+@click.option("--profile", "profiles", multiple=True, type=click.Choice(["fast", "paper", "flex"]),
+              default=("fast", "paper", "flex"), show_default=True, help="Configurations, run side by side.")
+@click.option("--configs", default=12, show_default=True, help="Scene configurations (spots) from the procedural set.")
+@click.option("--samples", default=2, show_default=True, help="Whole-body samples per configuration.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None)
+@click.option("--preview", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write a preview grid (one tile per configuration and profile) to this PNG.")
+@click.option("--refine/--no-refine", default=True, show_default=True, help="RefineNet pass on the guiding hands.")
+def eval_wholebody(profiles: tuple[str, ...], configs: int, samples: int, seed: int, json_out: Path | None,
+                   preview: Path | None, refine: bool) -> None:
+    """Whole-body grasps on procedural scenes (held-out objects, 0.1–1.9 m, right/left alternating): the paper's
+    table for each profile, side by side."""
+    from service.benchmarks.wholebody import format_table, render_grid, run
+
+    results = run(profiles=profiles, n_configs=configs, samples=samples, seed=seed, refine=refine, log=click.echo)
+    click.echo(format_table(results))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(results["summary_doc"], indent=1) + "\n")
+        click.echo(f"wrote {json_out}")
+    if preview is not None:
+        click.echo(f"wrote {render_grid(results, preview)}")
+
+
+@main.command()
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("demo-out"),
+              show_default=True, help="Folder for result.json, scene.glb and preview.png.")
+@click.option("--hand", type=click.Choice(["right", "left"]), default="right", show_default=True)
+@click.option("--samples", default=1, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--profile", type=click.Choice(["fast", "paper"]), default="fast", show_default=True)
+def demo(out_dir: Path, hand: str, samples: int, seed: int, profile: str) -> None:
+    """Run the bundled sample scene (a mug on a shelf unit) end to end without a server."""
+    from service.demo import run_demo
+
+    run_demo(out_dir, hand=hand, num_samples=samples, seed=seed, profile=profile, log=click.echo)
+
+
 @main.group()
 def bench() -> None:
     """Benchmarks that print figures and side-by-side ratios."""
@@ -246,6 +326,20 @@ def bench_reaching_field(repeats: int, json_out: Path | None, preview: Path | No
     if preview is not None:
         for path in render_previews(preview):
             click.echo(f"wrote {path}")
+    results = run(repeats=repeats)
+    click.echo(format_table(results))
+    if json_out is not None:
+        json_out.write_text(json.dumps(results, indent=2) + "\n")
+
+
+@bench.command("reaching-body")
+@click.option("--repeats", default=30, show_default=True, help="Timed requests per configuration.")
+@click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Also write the results as JSON.")
+def bench_reaching_body(repeats: int, json_out: Path | None) -> None:
+    """POST /v1/reaching-body server time per request: 1 and 16 bodies, with and without the correction."""
+    from service.benchmarks.reaching_body import format_table, run
+
     results = run(repeats=repeats)
     click.echo(format_table(results))
     if json_out is not None:

@@ -122,12 +122,14 @@ class CReach(nn.Module):
                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Inference in eval mode with z ~ N(0, I) drawn from ``generator``."""
         was_training = self.training
-        self.eval()
+        if was_training:  # a served network is in eval mode already: skip walking the module tree twice
+            self.eval()
         z = torch.randn(direction.shape[0], self.latent_dim, generator=generator, dtype=direction.dtype)
         try:
             out = self.decode(decoder_input(wrist_height, direction, betas, z.to(direction.device), grasp_type))
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
         out["z"] = z
         return out
 

@@ -158,26 +158,42 @@ class CorrectionConfig:
     max_step_rad: float = 0.5
 
 
-def _reach_residuals(skin: SubsetSkinner, rot: torch.Tensor, transl: torch.Tensor, betas: torch.Tensor,
-                     targets: torch.Tensor, directions: torch.Tensor, hand: str, joints_k: torch.Tensor,
-                     direction_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Residuals [B,6] (wrist − target, weighted unit-direction error) and their Jacobian [B,6,3K] in the local
-    axis-angle increments of ``joints_k``."""
-    g_rot, pos, _ = skin.fk(rot, betas, torch.zeros(len(rot), dtype=torch.long))
-    pos = pos + transl[:, None]
-    w, e = pos[:, creach.WRIST[hand]], pos[:, creach.ELBOW[hand]]
+def _chain_fk(local: torch.Tensor, rel: torch.Tensor, root: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Global rotations [B,C,3,3] and positions [B,C,3] along one kinematic chain (root first) from its local
+    rotations [B,C,3,3], the rest offsets of each joint from its parent [B,C,3] and the root position [B,3]."""
+    g, p = [local[:, 0]], [root]
+    for i in range(1, local.shape[1]):
+        p.append(p[-1] + (g[-1] @ rel[:, i, :, None])[..., 0])
+        g.append(g[-1] @ local[:, i])
+    return torch.stack(g, 1), torch.stack(p, 1)
+
+
+def _reach_residuals(local: torch.Tensor, rel: torch.Tensor, root: torch.Tensor, targets: torch.Tensor,
+                     directions: torch.Tensor, direction_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Residuals [B,6] (wrist − target, weighted unit-direction error) and their Jacobian [B,6,18] in the local
+    axis-angle increments of the chain's joints 1–6 (spine1–3, collar, shoulder, elbow); the chain ends with the
+    elbow and the wrist."""
+    g_rot, pos = _chain_fk(local, rel, root)
+    w, e = pos[:, -1], pos[:, -2]
     arm = e - w
     length = arm.norm(dim=-1, keepdim=True)
     d = arm / length
     r = torch.cat([w - targets, direction_weight * (d - directions)], dim=1)
-    axes = g_rot[:, joints_k].transpose(-1, -2)  # [B,K,3 (axis i),3]: the world axis of the local e_i
-    piv = pos[:, joints_k][:, :, None]
+    axes = g_rot[:, 1:-1].transpose(-1, -2)  # [B,K,3 (axis i),3]: the world axis of the local e_i
+    piv = pos[:, 1:-1, None]
     dw = torch.linalg.cross(axes, (w[:, None, None] - piv).expand_as(axes), dim=-1)
     de = torch.linalg.cross(axes, (e[:, None, None] - piv).expand_as(axes), dim=-1)
-    proj = torch.eye(3, dtype=rot.dtype) - d[:, :, None] * d[:, None, :]
+    proj = torch.eye(3, dtype=local.dtype) - d[:, :, None] * d[:, None, :]
     dd = torch.einsum("bij,bkaj->bkai", proj, de - dw) / length[:, None, None]
-    jac = torch.cat([dw, direction_weight * dd], dim=-1).reshape(len(rot), -1, 6).transpose(1, 2)
+    jac = torch.cat([dw, direction_weight * dd], dim=-1).reshape(len(local), -1, 6).transpose(1, 2)
     return r, jac
+
+
+def _lowest_z(skin: SubsetSkinner, rot: torch.Tensor, betas: torch.Tensor, gender: torch.Tensor,
+              transl: torch.Tensor) -> torch.Tensor:
+    """Height of each body's lowest (skinned) vertex [B]."""
+    g_rot, pos, rest = skin.fk(rot, betas, gender)
+    return skin.skin(g_rot, pos, rest, betas, gender, slice(2, 3))[..., 0].min(1).values + transl[:, 2]
 
 
 def correct_reach(skin: SubsetSkinner, rotmats: torch.Tensor, transl: torch.Tensor, betas: torch.Tensor,
@@ -189,20 +205,25 @@ def correct_reach(skin: SubsetSkinner, rotmats: torch.Tensor, transl: torch.Tens
     [B,55,3,3]. World frame, batched, no autograd; a sample's cost never rises (rejected steps are undone).
 
     A local increment δ of joint k (R_k ← R_k·exp(δ)) turns everything below k about the world axis G_k·δ through
-    the joint, so the Jacobian columns are (G_k e_i) × (x − p_k) for the wrist and elbow positions x.
+    the joint, so the Jacobian columns are (G_k e_i) × (x − p_k) for the wrist and elbow positions x. Only the
+    chain pelvis → spine1–3 → collar → shoulder → elbow → wrist is posed.
     """
     cfg = cfg or CorrectionConfig()
-    joints_k = torch.as_tensor(SPINE_JOINTS + ARM_JOINTS[hand])
-    n, k3 = len(rotmats), 3 * len(joints_k)
+    chain = torch.as_tensor((0, *SPINE_JOINTS, *ARM_JOINTS[hand], creach.WRIST[hand]))
+    n = len(rotmats)
+    rest = skin.rest_joints(betas, torch.zeros(n, dtype=torch.long))[:, chain]
+    rel = torch.cat([torch.zeros_like(rest[:, :1]), rest[:, 1:] - rest[:, :-1]], dim=1)
+    root = rest[:, 0] + transl
+    k3 = 3 * (len(chain) - 2)
     prior = torch.tensor([cfg.spine_prior] * 3 * len(SPINE_JOINTS) + [cfg.arm_prior] * 3 * len(ARM_JOINTS[hand]),
                          dtype=rotmats.dtype)
-    args = (transl, betas, targets, directions, hand, joints_k, cfg.direction_weight)
-    rot = rotmats.clone()
-    acc = torch.zeros(n, k3, dtype=rot.dtype)  # accumulated increments (the prior's argument)
-    r, jac = _reach_residuals(skin, rot, *args)
-    cost = (r * r).sum(1) + (prior * acc * acc).sum(1)
-    mu = torch.full((n, 1), cfg.damping, dtype=rot.dtype)
-    eye = torch.eye(k3, dtype=rot.dtype)
+    args = (rel, root, targets, directions, cfg.direction_weight)
+    local = rotmats[:, chain].clone()
+    acc = torch.zeros(n, k3, dtype=local.dtype)  # accumulated increments (the prior's argument)
+    r, jac = _reach_residuals(local, *args)
+    cost = (r * r).sum(1)
+    mu = torch.full((n, 1), cfg.damping, dtype=local.dtype)
+    eye = torch.eye(k3, dtype=local.dtype)
     for _ in range(cfg.steps):
         jt = jac.transpose(1, 2)
         lhs = jt @ jac + torch.diag_embed(prior.expand(n, -1)) + mu[:, :, None] * eye
@@ -210,19 +231,21 @@ def correct_reach(skin: SubsetSkinner, rotmats: torch.Tensor, transl: torch.Tens
         delta = torch.linalg.solve(lhs, rhs).reshape(n, -1, 3)
         norm = delta.norm(dim=-1, keepdim=True)
         delta = delta * (cfg.max_step_rad / norm.clamp_min(cfg.max_step_rad))
-        cand = rot.clone()
-        cand[:, joints_k] = rot[:, joints_k] @ rotations.axis_angle_to_matrix(delta)
+        cand = local.clone()
+        cand[:, 1:-1] = local[:, 1:-1] @ rotations.axis_angle_to_matrix(delta)
         cand_acc = acc + delta.reshape(n, -1)
-        r2, jac2 = _reach_residuals(skin, cand, *args)
+        r2, jac2 = _reach_residuals(cand, *args)
         cost2 = (r2 * r2).sum(1) + (prior * cand_acc * cand_acc).sum(1)
         ok = cost2 < cost
-        rot = torch.where(ok[:, None, None, None], cand, rot)
+        local = torch.where(ok[:, None, None, None], cand, local)
         acc = torch.where(ok[:, None], cand_acc, acc)
         r = torch.where(ok[:, None], r2, r)
         jac = torch.where(ok[:, None, None], jac2, jac)
         cost = torch.where(ok, cost2, cost)
         mu = torch.where(ok[:, None], mu * 0.3, mu * 10.0)
-    return rot
+    out = rotmats.clone()
+    out[:, chain] = local
+    return out
 
 
 @dataclass
@@ -255,11 +278,22 @@ class _Skinners:
         self._by_body: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._lock = threading.Lock()
 
-    def get(self, body, annotations: dict | None) -> SubsetSkinner:
+    def get(self, body, annotations: dict | None, *, full: bool = False) -> SubsetSkinner:
+        """The reach vertex subset's skinner of ``body``, or with ``full`` one of all its vertices."""
+        return self._entry(body, annotations)[1 if full else 0]
+
+    def exact(self, body) -> bool:
+        """Whether skinning without pose correctives is exact for ``body`` (the stand-in's are all zero)."""
+        return self._entry(body, None)[2]
+
+    def _entry(self, body, annotations: dict | None) -> tuple[SubsetSkinner, SubsetSkinner, bool]:
         with self._lock:
             if body not in self._by_body:
-                ids = reach_vertex_subset(annotations, body.model.v_template.shape[0])
-                self._by_body[body] = SubsetSkinner([body.model], ids)
+                nv = body.model.v_template.shape[0]
+                posedirs = getattr(body.model, "posedirs", None)
+                self._by_body[body] = (SubsetSkinner([body.model], reach_vertex_subset(annotations, nv)),
+                                       SubsetSkinner([body.model], np.arange(nv)),
+                                       posedirs is None or not bool(posedirs.abs().max() > 0))
             return self._by_body[body]
 
 
@@ -312,13 +346,15 @@ def reaching_bodies(bundle, targets, approach, hand: str, *, gender: str = "neut
     asset_id = body_model_id(bundle.bodies, gender)
     body = bundle.bodies.get(asset_id)
     net = bundle.network("creach")
-    skin = SKINNERS.get(body, bundle.bodies.annotations(asset_id) if asset_id.startswith("standin") else None)
+    annotations = bundle.bodies.annotations(asset_id) if asset_id.startswith("standin") else None
+    full = SKINNERS.get(body, annotations, full=True)
     t1 = time.perf_counter()
 
     cond = canonical_conditions(targets, unit)
     dtype = torch.float32
     gen = torch.Generator().manual_seed(int(seed))
     betas_t = torch.as_tensor(b, dtype=dtype)
+    g0 = torch.zeros(n, dtype=torch.long)
     with torch.no_grad():
         out = net.sample(torch.as_tensor(cond.wrist_height, dtype=dtype), torch.as_tensor(cond.direction, dtype=dtype),
                          betas_t, torch.full((n,), creach.GRASP_TYPE[hand], dtype=dtype), generator=gen)
@@ -326,25 +362,29 @@ def reaching_bodies(bundle, targets, approach, hand: str, *, gender: str = "neut
         rot = out["rotmats"].double()
         canon_t = out["trans"].double().numpy() + np.concatenate(
             [np.zeros((n, 1)), cond.wrist_height, np.zeros((n, 1))], axis=1)
-        pelvis = skin.rest_joints(betas_t, torch.zeros(n, dtype=torch.long))[:, 0].double().numpy()
-        orient, transl = world_from_canonical(rot[:, 0].numpy(), canon_t, pelvis, targets, cond.yaw,
-                                              cond.wrist_height)
+        rest = full.rest_joints(betas_t, g0)
+        orient, transl = world_from_canonical(rot[:, 0].numpy(), canon_t, rest[:, 0].double().numpy(), targets,
+                                              cond.yaw, cond.wrist_height)
         rot[:, 0] = torch.as_tensor(orient)
         rot32 = rot.to(dtype)
         transl_t = torch.as_tensor(transl, dtype=dtype)
         if correct:
-            _, verts = skin(rot32, betas_t, torch.zeros(n, dtype=torch.long), transl_t)
-            transl_t[:, 2] -= verts[..., 2].min(1).values
-            rot32 = correct_reach(skin, rot32, transl_t, betas_t, torch.as_tensor(targets, dtype=dtype),
+            transl_t[:, 2] -= _lowest_z(full, rot32, betas_t, g0, transl_t)
+            rot32 = correct_reach(full, rot32, transl_t, betas_t, torch.as_tensor(targets, dtype=dtype),
                                   torch.as_tensor(unit, dtype=dtype), hand, correction)
         t3 = time.perf_counter()
         params = {k: v.numpy().astype(np.float64) for k, v in creach.split_fullpose(rot32).items()}
         params["transl"] = transl_t.numpy().astype(np.float64)
         params["betas"] = np.array(b, dtype=np.float64)
         params["expression"] = np.zeros((n, 10))
-        posed = body(**{k: torch.as_tensor(v, dtype=body.dtype) for k, v in params.items()})
-        verts_z = posed.vertices[..., 2].min(1).values.double().numpy()
-        joints = posed.joints[:, :creach.N_JOINTS].double().numpy()
+        if SKINNERS.exact(body):  # joints from the kinematic chain, heights of every vertex: exact, and cheaper
+            _, pos, _ = full.fk(rot32, betas_t, g0)
+            joints = (pos + transl_t[:, None]).double().numpy()
+            verts_z = _lowest_z(full, rot32, betas_t, g0, transl_t).double().numpy()
+        else:
+            posed = body(**{k: torch.as_tensor(v, dtype=body.dtype) for k, v in params.items()})
+            verts_z = posed.vertices[..., 2].min(1).values.double().numpy()
+            joints = posed.joints[:, :creach.N_JOINTS].double().numpy()
     if correct:
         params["transl"][:, 2] -= verts_z
         joints[..., 2] -= verts_z[:, None]

@@ -87,19 +87,28 @@ class SubsetSkinner(torch.nn.Module):
         subset vertices [B,S,3] or None), both plus ``transl``."""
         rot_all, pos_all, rest = self.fk(rotmats, betas, gender)
         joints = pos_all
-        verts = None
-        if vertices:
-            # A_j maps rest positions to posed ones: x -> R_j (x - J_j) + P_j
-            offs = pos_all - (rot_all @ rest[..., None])[..., 0]
-            bsz = rotmats.shape[0]
-            per_joint = torch.cat([rot_all.reshape(bsz, NUM_JOINTS, 9), offs], dim=2)  # [B,55,12]
-            blend = (self.weights @ per_joint.transpose(0, 1).reshape(NUM_JOINTS, -1))  # [S, B*12]
-            blend = blend.reshape(-1, bsz, 12).transpose(0, 1)  # [B,S,12]
-            g = self.shapedirs.shape[0]
-            shaped = betas @ self.shapedirs.reshape(g, -1, betas.shape[1]).transpose(1, 2)  # [G,B,S*3]
-            v_rest = self.v_template[gender] + shaped[gender, torch.arange(bsz)].reshape(bsz, -1, 3)
-            verts = (blend[..., :9].reshape(bsz, -1, 3, 3) * v_rest[:, :, None]).sum(-1) + blend[..., 9:]
+        verts = self.skin(rot_all, pos_all, rest, betas, gender) if vertices else None
         if transl is not None:
             joints = joints + transl[:, None]
             verts = verts + transl[:, None] if verts is not None else None
         return joints, verts
+
+    def rest_vertices(self, betas: torch.Tensor, gender: torch.Tensor) -> torch.Tensor:
+        """Subset vertices of the shaped, unposed bodies [B,S,3]."""
+        g, bsz = self.shapedirs.shape[0], len(betas)
+        shaped = betas @ self.shapedirs.reshape(g, -1, betas.shape[1]).transpose(1, 2)  # [G,B,S*3]
+        return self.v_template[gender] + shaped[gender, torch.arange(bsz)].reshape(bsz, -1, 3)
+
+    def skin(self, rot_all: torch.Tensor, pos_all: torch.Tensor, rest: torch.Tensor, betas: torch.Tensor,
+             gender: torch.Tensor, axes: slice = slice(0, 3)) -> torch.Tensor:
+        """Linear-blend skinning of the subset from :meth:`fk`'s output → [B,S,3] (or only the coordinates in
+        ``axes``, e.g. ``slice(2, 3)`` for heights: a third of the work)."""
+        bsz = rot_all.shape[0]
+        rows = rot_all[:, :, axes]  # [B,55,a,3]
+        na = rows.shape[2]
+        offs = (pos_all - (rot_all @ rest[..., None])[..., 0])[..., axes]  # A_j: x -> R_j (x - J_j) + P_j
+        per_joint = torch.cat([rows.reshape(bsz, NUM_JOINTS, na * 3), offs], dim=2)  # [B,55,4a]
+        blend = self.weights @ per_joint.transpose(0, 1).reshape(NUM_JOINTS, -1)  # [S, B*4a]
+        blend = blend.reshape(-1, bsz, na * 4).transpose(0, 1)  # [B,S,4a]
+        v_rest = self.rest_vertices(betas, gender)
+        return (blend[..., :na * 3].reshape(bsz, -1, na, 3) * v_rest[:, :, None]).sum(-1) + blend[..., na * 3:]
