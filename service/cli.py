@@ -173,6 +173,83 @@ def train() -> None:
 # --- train commands: creach (CReach), cgrasp / refinenet (CGrasp) ---
 
 
+@train.command("cgrasp")
+@click.option("--no-direction", is_flag=True, help="Train the non-controllable baseline (zero direction input, no "
+              "direction loss) → cgrasp_baseline.pt.")
+@click.option("--data", "data_dir", default="datasets/grasps", show_default=True, help="Synthesised grasp set.")
+@click.option("--epochs", default=400, show_default=True, help="At most this many epochs (early stopping decides).")
+@click.option("--time-limit", default=20.0, show_default=True, help="Stop after the epoch that passes this (minutes).")
+@click.option("--seed", default=4815, show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Checkpoint path (default models/checkpoints/cgrasp.pt or cgrasp_baseline.pt); card beside it.")
+def train_cgrasp_cmd(no_direction: bool, data_dir: str, epochs: int, time_limit: float, seed: int,
+                     out: Path | None) -> None:
+    """CGrasp (or its baseline) on the synthetic grasps, rotation-augmented; float16 checkpoint + model card."""
+    import sys
+
+    import torch
+
+    from service.training.train_cgrasp import CGraspTrainConfig, train_cgrasp
+
+    torch.set_num_threads(Settings().torch_threads or 1)
+    cfg = CGraspTrainConfig(data_dir=data_dir, direction=not no_direction, epochs=epochs, time_limit_min=time_limit,
+                            seed=seed)
+    out = out or Path("models/checkpoints") / ("cgrasp_baseline.pt" if no_direction else "cgrasp.pt")
+    res = train_cgrasp(cfg, out, command=" ".join(["grasp-service", *sys.argv[1:]]))
+    click.echo(f"wrote {res.checkpoint} and {res.card}: best epoch {res.best_epoch} of {res.epochs_run}, "
+               f"{res.wall_s / 60:.1f} min; val direction error {res.best_val['val_dir_err_prior_mean_deg']:.2f}° "
+               f"(prior samples), z spread {res.best_val['val_z_spread_fingers_cm']:.2f} cm")
+
+
+@train.command("refinenet")
+@click.option("--data", "data_dir", default="datasets/grasps", show_default=True, help="Synthesised grasp set.")
+@click.option("--epochs", default=300, show_default=True, help="At most this many epochs (early stopping decides).")
+@click.option("--time-limit", default=12.0, show_default=True, help="Stop after the epoch that passes this (minutes).")
+@click.option("--seed", default=4815, show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=Path("models/checkpoints/refinenet.pt"),
+              show_default=True, help="Checkpoint path; the model card goes beside it.")
+def train_refinenet_cmd(data_dir: str, epochs: int, time_limit: float, seed: int, out: Path) -> None:
+    """RefineNet on perturbed synthetic grasps (refine back to the GT); float16 checkpoint + model card."""
+    import sys
+
+    import torch
+
+    from service.training.train_refinenet import RefineNetTrainConfig, train_refinenet
+
+    torch.set_num_threads(Settings().torch_threads or 1)
+    cfg = RefineNetTrainConfig(data_dir=data_dir, epochs=epochs, time_limit_min=time_limit, seed=seed)
+    res = train_refinenet(cfg, out, command=" ".join(["grasp-service", *sys.argv[1:]]))
+    click.echo(f"wrote {res.checkpoint} and {res.card}: best epoch {res.best_epoch} of {res.epochs_run}, "
+               f"{res.wall_s / 60:.1f} min; val vertex error {res.best_val['val_verr_before_mm']:.1f} mm perturbed → "
+               f"{res.best_val['val_verr_after_mm']:.1f} mm refined")
+
+
+@train.command("cgrasp-preview")
+@click.option("--cgrasp", "cgrasp_path", default="models/checkpoints/cgrasp.pt", show_default=True)
+@click.option("--refinenet", "refinenet_path", default="models/checkpoints/refinenet.pt", show_default=True,
+              help="Refine the samples with this RefineNet ('' for none).")
+@click.option("--data", "data_dir", default="datasets/grasps", show_default=True)
+@click.option("--split", default="test", show_default=True, help="Objects to show (test: held-out families).")
+@click.option("--objects", "n_objects", default=6, show_default=True)
+@click.option("--samples", "n_samples", default=2, show_default=True, help="Latents decoded per object.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
+              default=Path("models/checkpoints/cgrasp_train_preview.png"), show_default=True)
+def train_cgrasp_preview(cgrasp_path: str, refinenet_path: str, data_dir: str, split: str, n_objects: int,
+                         n_samples: int, seed: int, out: Path) -> None:
+    """Preview grid of generated grasps (two views each) on held-out objects, for looking at a trained CGrasp."""
+    import torch
+
+    from service.training.train_cgrasp import render_cgrasp_preview
+
+    torch.set_num_threads(Settings().torch_threads or 1)
+    res = render_cgrasp_preview(cgrasp_path, out, refinenet_path=refinenet_path or None, data_dir=data_dir,
+                                split=split, n_objects=n_objects, n_samples=n_samples, seed=seed)
+    for t in res["tiles"]:
+        click.echo(f"{t['object']} sample {t['sample']}: direction error {t['direction_error_deg']:.1f}°")
+    click.echo(f"wrote {res['png']}")
+
+
 @train.command("creach")
 @click.option("--data", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Dataset folder from `synth reaches` (default datasets/reaches).")
