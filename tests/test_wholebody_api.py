@@ -67,6 +67,14 @@ def test_submit_answers_202_with_location_and_a_queued_job(client):
     client.delete(body["links"]["self"])
 
 
+def test_the_bundled_example_is_a_valid_reachable_request(client):
+    example = json.loads((ROOT / "openapi/examples/wholebody_shelf.json").read_text())
+    assert example["object"]["mesh"]["format"] == "ply"  # binary PLY, as the README recommends for big meshes
+    r = client.post("/v1/wholebody", json=example)
+    assert r.status_code == 202, r.text
+    client.delete(r.headers["location"])
+
+
 BAD = [
     ("missing receptacle", lambda b: b.pop("receptacle"), "invalid_request", "receptacle"),
     ("bad hand", _set("hand", "both"), "invalid_request", "hand"),

@@ -7,6 +7,9 @@ from __future__ import annotations
 import base64
 import io
 import json
+import os
+import shutil
+import subprocess
 import time
 import warnings
 from pathlib import Path
@@ -42,7 +45,8 @@ pytestmark = [
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    with ServiceProcess(tmp_path_factory.mktemp("wholebody-e2e"), env={"GRASP_WORKERS": "1"}) as s:
+    env = {"GRASP_WORKERS": "1", "GRASP_JOB_HEARTBEAT_TIMEOUT_S": "10"}
+    with ServiceProcess(tmp_path_factory.mktemp("wholebody-e2e"), env=env) as s:
         yield s
 
 
@@ -160,7 +164,7 @@ def test_scene_files(finished, http):
     r = http.get(f"/v1/jobs/{job_id}/preview.png?sample=0&size=160")
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     img = decode_png(r.content)
-    assert img.shape == (160, 480, 3) and (img < 200).any(axis=2).mean() > 0.05  # something drawn
+    assert img.shape == (160, 640, 3) and (img < 200).any(axis=2).mean() > 0.05  # three views + a close-up
     r = http.get(f"/v1/jobs/{job_id}/scene.glb?sample=1")
     assert r.status_code == 404 and r.json()["error"]["code"] == "sample_not_found"
 
@@ -192,6 +196,28 @@ def test_cancel_while_running_and_while_queued(http, finished):
     assert http.get(f"/v1/jobs/{queued}").json()["started_at"] is None  # never ran
 
 
+def walkthrough_script() -> str:
+    """The bash block of openapi/README.md's curl walk-through of a job."""
+    text = (ROOT / "openapi/README.md").read_text()
+    section = text.split("## A whole-body job with curl", 1)[1]
+    return section.split("```bash\n", 1)[1].split("```", 1)[0]
+
+
+@pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")
+def test_openapi_readme_walkthrough_runs(service, finished, tmp_path):
+    env = {**os.environ, "BASE": service.base_url, "EXAMPLE": str(ROOT / "openapi/examples/wholebody_shelf.json")}
+    out = subprocess.run(["bash", "-euo", "pipefail", "-c", walkthrough_script()], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "event: status" in out.stdout and '"status": "succeeded"' in out.stdout
+    job = json.loads((tmp_path / "job.json").read_text())
+    assert job["status"] == "succeeded" and job["result"]["seed"] == 7
+    assert len(load_glb_parts((tmp_path / "scene.glb").read_bytes())) == 4
+    assert decode_png((tmp_path / "preview.png").read_bytes()).shape[0] == 320
+    cancelled = out.stdout.strip().splitlines()[-1]
+    assert json.loads(cancelled)["status"] in ("cancelled", "running")  # cancelled, or stopping at its next step
+
+
 def test_a_short_load_run_has_no_errors(service, finished):
     from service.benchmarks.load import format_report, run_load
 
@@ -200,21 +226,15 @@ def test_a_short_load_run_has_no_errors(service, finished):
     assert len(result.jobs) == 1 and result.jobs[0]["status"] == "succeeded"
 
 
-def test_sigkill_mid_job_then_restart_every_job_ends(tmp_path):
-    service = ServiceProcess(tmp_path, env={"GRASP_WORKERS": "1", "GRASP_JOB_HEARTBEAT_TIMEOUT_S": "10"}).start()
-    try:
-        with httpx.Client(base_url=service.base_url, timeout=60) as http:
-            ids = [http.post("/v1/wholebody", json={**SMALL, "seed": s}).json()["job_id"] for s in (21, 22)]
-            job = wait_status(http, ids[0], ("running", *FINAL), timeout_s=120)
-            assert job["status"] == "running"
-    finally:
-        service.kill()
+def test_sigkill_mid_job_then_restart_every_job_ends(service, http, finished):
+    """Last in this module: it kills the module's service and starts it again on the same data directory."""
+    quick = {**SMALL, "optimization": {"profile": "fast", "max_iterations": 30}}
+    ids = [http.post("/v1/wholebody", json={**quick, "seed": s}).json()["job_id"] for s in (21, 22)]
+    job = wait_status(http, ids[0], ("running", *FINAL), timeout_s=120)
+    assert job["status"] == "running"
+    service.kill()
     service.start()
-    try:
-        with httpx.Client(base_url=service.base_url, timeout=60) as http:
-            final = {i: wait_status(http, i, FINAL, timeout_s=300) for i in ids}
-    finally:
-        service.stop()
+    final = {i: wait_status(http, i, FINAL, timeout_s=300) for i in ids}
     for job in final.values():
         assert job["status"] == "succeeded" or (job["status"] == "failed" and job["error"]["message"]), job
     assert final[ids[0]]["attempts"] >= 2  # the interrupted job was re-queued, not lost

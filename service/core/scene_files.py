@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 import trimesh
 
-from service.core.render import PALETTE, MeshItem, render_png
+from service.core.render import PALETTE, MeshItem, encode_png, render_views
 
 # (x, y, z) world, z-up → (x, z, -y) glTF, y-up.
 Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0, 0.0],
@@ -51,8 +51,37 @@ def load_glb_parts(data: bytes) -> dict[str, trimesh.Trimesh]:
     return {name: g for name, g in scene.geometry.items()}
 
 
+def approach_views(approach_direction: Sequence[float]) -> list[tuple[float, float, float]]:
+    """Camera directions (renderer convention, y-up vectors) that see both the person and into the receptacle:
+    three-quarter views from either side of the approach, from above, and one from the front and high up."""
+    a = np.asarray(approach_direction, dtype=np.float64)
+    h = np.array([a[0], a[1], 0.0])
+    h = h / np.linalg.norm(h) if np.linalg.norm(h) > 1e-6 else np.array([0.0, -1.0, 0.0])
+    side = np.array([-h[1], h[0], 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    world = [0.6 * h + 0.8 * side + 0.5 * up, 0.6 * h - 0.8 * side + 0.5 * up, 0.5 * h + 0.9 * up]
+    return [(float(w[0]), float(w[2]), float(-w[1])) for w in world]  # z-up world → the renderer's y-up frame
+
+
 def scene_png(parts: Sequence[tuple[str, trimesh.Trimesh]], *, size: int = 320,
-              views: Sequence[str] = PREVIEW_VIEWS) -> bytes:
-    """A PNG preview of the parts from a few views, side by side, in the renderer's standard colours."""
+              views: Sequence = PREVIEW_VIEWS, approach_direction: Sequence[float] | None = None,
+              close_up_m: float | None = 0.3) -> bytes:
+    """A PNG preview of the parts from a few views, side by side, in the renderer's standard colours.
+
+    With ``approach_direction`` the views follow the grasp (see :func:`approach_views`); with ``close_up_m`` a last
+    tile shows only what lies within that distance of the object's centre, enlarged, so the fingers can be seen."""
     items = [MeshItem(np.asarray(m.vertices), np.asarray(m.faces), _colour(name)) for name, m in parts]
-    return render_png(items, up="z", views=views, size=size)
+    views = list(approach_views(approach_direction) if approach_direction is not None else views)
+    tiles = [render_views(items, views=views, up="z", size=size)]
+    obj = dict(parts).get("object")
+    if close_up_m and obj is not None:
+        lo, hi = np.asarray(obj.vertices).min(0), np.asarray(obj.vertices).max(0)
+        centre = 0.5 * (lo + hi)
+        near = []
+        for it in items:
+            keep = np.all(np.linalg.norm(it.vertices[it.faces] - centre, axis=2) < close_up_m, axis=1)
+            if keep.any():
+                near.append(MeshItem(it.vertices, it.faces[keep], it.color))
+        if near:
+            tiles.append(render_views(near, views=views[:1], up="z", size=size))
+    return encode_png(np.concatenate(tiles, axis=1))

@@ -74,4 +74,9 @@ def wholebody(request: dict, ctx) -> dict:
     return {"samples": samples, "seed": seed, "profile": result.profile, "iterations": result.iterations,
             "reaching_field": result.reaching_field, "models": models_used(ctx.bundle, samples),
             "timing_ms": {"total": 1000.0 * (time.perf_counter() - t0), "prepare": 1000.0 * (t1 - t0),
-                          "synthesis": 1000.0 * (t2 - t1), **result.timings}}
+                          "synthesis": 1000.0 * (t2 - t1), **stage_ms(result.timings)}}
+
+
+def stage_ms(timings: dict) -> dict[str, float]:
+    """The pipeline's per-stage milliseconds (``grasp_ms`` → ``grasp``), its own total left out."""
+    return {k.removesuffix("_ms"): float(v) for k, v in timings.items() if k != "total_ms"}

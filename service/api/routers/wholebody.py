@@ -68,8 +68,9 @@ async def submit_wholebody(req: WholeBodyRequest, request: Request,
                             wait_s=req.wait_s)
 
 
-def _scene_parts(job_id: str, sample: int, jobs: JobBackend, bundle: ModelBundle):
-    """The named world-frame meshes of one sample of a succeeded whole-body job, or an error response."""
+def _scene_parts(job_id: str, sample: int, jobs: JobBackend, bundle: ModelBundle, *, with_sample: bool = False):
+    """The named world-frame meshes of one sample of a succeeded whole-body job (and the sample), or an error
+    response."""
     job: JobRecord = jobs.get(job_id)
     if job.kind != KIND:
         return error_response(409, "not_a_scene_job", f"job {job_id} is a {job.kind!r} job; it has no scene")
@@ -83,7 +84,8 @@ def _scene_parts(job_id: str, sample: int, jobs: JobBackend, bundle: ModelBundle
     from service.core.wholebody import scene_meshes  # the pipeline module, imported on first use
 
     scene = wholebody_scene(job.request)
-    return scene_meshes(bundle, samples[sample], scene.object, scene.receptacle)
+    parts = scene_meshes(bundle, samples[sample], scene.object, scene.receptacle)
+    return (parts, samples[sample]) if with_sample else parts
 
 
 @router.get("/jobs/{job_id}/scene.glb", response_class=Response, tags=["jobs"],
@@ -102,14 +104,16 @@ async def job_scene_glb(job_id: str, sample: int = Query(0, ge=0, description="I
 
 @router.get("/jobs/{job_id}/preview.png", response_class=Response, tags=["jobs"],
             responses={**SCENE_ERRORS, 200: {"content": {"image/png": {}}, "description": "Rendered views"}},
-            summary="One sample of a whole-body job rendered as a PNG (front, side and three-quarter views)")
+            summary="One sample of a whole-body job rendered as a PNG: three views from where the person stands and "
+                    "a close-up of the grasp")
 async def job_preview_png(job_id: str, sample: int = Query(0, ge=0, description="Index into `result.samples`."),
                           size: int = Query(320, ge=64, le=1024, description="Pixels per view (square)."),
                           jobs: JobBackend = Depends(get_jobs),
                           bundle: ModelBundle = Depends(get_bundle)) -> Response:
-    parts = await asyncio.to_thread(_scene_parts, job_id, sample, jobs, bundle)
-    if isinstance(parts, Response):
-        return parts
-    data = await asyncio.to_thread(scene_png, parts, size=size)
+    found = await asyncio.to_thread(_scene_parts, job_id, sample, jobs, bundle, with_sample=True)
+    if isinstance(found, Response):
+        return found
+    parts, chosen = found
+    data = await asyncio.to_thread(scene_png, parts, size=size, approach_direction=chosen["approach_direction"])
     return Response(data, media_type="image/png")
 
