@@ -295,6 +295,40 @@ def evaluate() -> None:
 # --- eval commands: creach, cgrasp, wholebody ---
 
 
+@evaluate.command("cgrasp")
+@click.option("--per-family", default=2, show_default=True, help="Held-out test objects per family.")
+@click.option("--centres", default=200, show_default=True, help="k-means centres of the train palm directions.")
+@click.option("--samples", default=2, show_default=True, help="Samples per centre per object.")
+@click.option("--batch", default=50, show_default=True)
+@click.option("--volume-per-object", default=10, show_default=True, help="Grasps per object whose penetration "
+              "volume is voxelised (slow).")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None)
+@click.option("--heatmap", type=click.Path(dir_okay=False, path_type=Path),
+              default=Path("models/checkpoints/cgrasp_contact_heatmap.png"), show_default=True)
+@click.option("--preview", type=click.Path(dir_okay=False, path_type=Path),
+              default=Path("models/checkpoints/cgrasp_preview.png"), show_default=True)
+def eval_cgrasp_cmd(per_family: int, centres: int, samples: int, batch: int, volume_per_object: int, seed: int,
+                    json_out: Path | None, heatmap: Path, preview: Path) -> None:
+    """CGrasp and the baseline, each with/without the polish, on held-out families: condition accuracy and quality."""
+    import sys
+
+    from service.core.bundle import ModelBundle
+    from service.training.eval_cgrasp import format_tables, run_eval, save_report
+
+    settings = Settings()
+    bundle = ModelBundle.load(device="cpu", model_dir=settings.model_dir, torch_threads=settings.torch_threads)
+    report = run_eval(bundle, per_family=per_family, centres=centres, samples=samples, batch=batch, seed=seed,
+                      volume_per_object=volume_per_object, heatmap=heatmap, preview=preview)
+    report["command"] = " ".join(["grasp-service", *sys.argv[1:]])
+    click.echo(format_tables(report))
+    click.echo(f"wall time {report['wall_s']:.0f} s")
+    if json_out is not None:
+        save_report(report, json_out)
+        click.echo(f"wrote {json_out}")
+
+
+
 @evaluate.command("creach")
 @click.option("--data", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Dataset folder with the held-out test split (default datasets/reaches).")
@@ -378,6 +412,21 @@ def demo(out_dir: Path, hand: str, samples: int, seed: int, profile: str) -> Non
 @main.group()
 def bench() -> None:
     """Benchmarks that print figures and side-by-side ratios."""
+
+
+@bench.command("grasp")
+@click.option("--repeats", default=9, show_default=True)
+@click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None)
+def bench_grasp(repeats: int, json_out: Path | None) -> None:
+    """POST /v1/grasp: median server time for 1 and 16 grasps, with and without the polish."""
+    from service.benchmarks.grasp import format_report, run_bench
+
+    report = run_bench(repeats=repeats)
+    click.echo(format_report(report))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(report, indent=2) + "\n")
+        click.echo(f"wrote {json_out}")
 
 
 @bench.command("bodies")
