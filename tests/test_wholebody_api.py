@@ -188,3 +188,10 @@ def test_openapi_documents_the_routes(client):
     assert "/wholebody" not in paths
     post = paths["/v1/wholebody"]["post"]
     assert {"202", "200", "409", "422", "429", "503"} <= set(post["responses"])
+
+
+def test_scene_files_of_another_kind_of_job_are_409(client):
+    job, _ = client.app.state.jobs.store.submit("count", {"n": 1})  # a job of another kind, straight into the store
+    error(client.get(f"/v1/jobs/{job.job_id}/scene.glb"), 409, "not_a_scene_job")
+    error(client.get(f"/v1/jobs/{job.job_id}/preview.png?size=8"), 422, "invalid_request", "query.size")
+    client.delete(f"/v1/jobs/{job.job_id}")
