@@ -132,3 +132,58 @@ def sample_scene(seed: int = 3) -> Scene:
 
     mug = make_object("mug", seed).mesh
     return Scene(name="mug_on_shelf", object=place(mug, 0.05, -0.09, 0.90), receptacle=shelf_unit())
+
+
+def wall_cabinet(width: float = 0.8, depth: float = 0.35, bottom: float = 1.45, height: float = 0.6,
+                 thickness: float = 0.02, shelf: float | None = None) -> trimesh.Trimesh:
+    """An open-front cabinet hung on a wall (front towards −y): the wall panel behind it, floor to 2.4 m, and the
+    cabinet's sides, top, bottom and an optional middle shelf."""
+    w, d, t = width, depth, thickness
+    top = bottom + height
+    parts = [
+        box((2.0, 0.1, 2.4), (0, d / 2 + 0.05, 1.2)),  # the wall
+        box((t, d, height), (-w / 2 + t / 2, 0, bottom + height / 2)),
+        box((t, d, height), (w / 2 - t / 2, 0, bottom + height / 2)),
+        box((w, d, t), (0, 0, bottom + t / 2)),
+        box((w, d, t), (0, 0, top - t / 2)),
+    ]
+    if shelf is not None:
+        parts.append(box((w - 2 * t, d - t, t), (0, -t / 2, shelf - t / 2)))
+    return union_of_boxes(parts)
+
+
+def sofa(width: float = 1.8, depth: float = 0.85, seat: float = 0.42, back: float = 0.85, arm: float = 0.62,
+         arm_width: float = 0.2) -> trimesh.Trimesh:
+    """A sofa (front towards −y): seat block, backrest along the back, an arm at each end."""
+    inner = width - 2 * arm_width
+    parts = [
+        box((inner, depth - 0.2, seat), (0, -0.1, seat / 2)),
+        box((inner, 0.2, back), (0, depth / 2 - 0.1, back / 2)),
+        box((arm_width, depth, arm), (-width / 2 + arm_width / 2, 0, arm / 2)),
+        box((arm_width, depth, arm), (width / 2 - arm_width / 2, 0, arm / 2)),
+    ]
+    return union_of_boxes(parts)
+
+
+def counter_with_overhang(width: float = 1.6, depth: float = 0.6, height: float = 0.9, top: float = 0.04,
+                          overhang: float = 0.05, upper_bottom: float = 1.45, upper_depth: float = 0.35
+                          ) -> trimesh.Trimesh:
+    """A kitchen counter (front towards −y) whose worktop overhangs the base, with a closed wall cabinet above
+    overhanging the worktop's back half, and the wall behind."""
+    parts = [
+        box((width, depth - overhang, height - top), (0, overhang / 2, (height - top) / 2)),
+        box((width, depth, top), (0, 0, height - top / 2)),
+        box((width, upper_depth, 0.7), (0, depth / 2 - upper_depth / 2, upper_bottom + 0.35)),
+        box((2.4, 0.1, 2.4), (0, depth / 2 + 0.05, 1.2)),
+    ]
+    return union_of_boxes(parts)
+
+
+def stool(height: float = 0.25, size: float = 0.35, top: float = 0.03, leg: float = 0.035) -> trimesh.Trimesh:
+    """A low four-legged stool centred at x = y = 0, seat surface at ``height``."""
+    parts = [box((size, size, top), (0, 0, height - top / 2))]
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            parts.append(box((leg, leg, height - top), (sx * (size / 2 - leg / 2), sy * (size / 2 - leg / 2),
+                                                        (height - top) / 2)))
+    return union_of_boxes(parts)

@@ -55,11 +55,15 @@ class WholeBodySample:
     hand_vertices: np.ndarray  # [H, 3] the guiding hand, world
     hand_faces: np.ndarray
     guide: dict = field(default_factory=dict)  # the chosen candidate: index, its grasp metrics, direction error
+    metrics_before_contact: dict | None = None  # the same figures after stage 2, when a contact stage ran
 
     def as_dict(self) -> dict:
-        return {"smplx": self.smplx, "mano": self.mano, "approach_direction": self.approach_direction.tolist(),
-                "metrics": self.metrics, "timings": self.timings, "objective": self.objective,
-                "translated_back": self.translated_back, "guide": self.guide}
+        d = {"smplx": self.smplx, "mano": self.mano, "approach_direction": self.approach_direction.tolist(),
+             "metrics": self.metrics, "timings": self.timings, "objective": self.objective,
+             "translated_back": self.translated_back, "guide": self.guide}
+        if self.metrics_before_contact is not None:
+            d["metrics_before_contact"] = self.metrics_before_contact
+        return d
 
 
 @dataclass
@@ -235,6 +239,7 @@ def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
     report = progress or (lambda stage, i, total: None)
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
 
     report("reaching_field", 0, 1)
     t0 = time.perf_counter()
@@ -255,7 +260,7 @@ def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
     timings["grasp"] = time.perf_counter() - t0
     report("grasp", 1, 1)
     return _reach_optimise_measure(bundle, sc, object_mesh, hand, dirs, hor, grasps, chosen, guide_info, gender,
-                                   betas, prof, seed, report, timings, t_start, rf_stats)
+                                   betas, prof, seed, report, timings, (t_start, cpu_start), rf_stats)
 
 
 def random_directions(n: int, rng: np.random.Generator, elevation_deg: tuple[float, float] = (-30.0, 45.0)
@@ -280,6 +285,7 @@ def synthesize_flex_like(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
     report = progress or (lambda stage, i, total: None)
     timings: dict[str, float] = {"reaching_field": 0.0}
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     sc = _scene(bundle, object_mesh, receptacle_mesh, obstacles)
     report("grasp", 0, 1)
     t0 = time.perf_counter()
@@ -297,13 +303,14 @@ def synthesize_flex_like(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
     timings["grasp"] = time.perf_counter() - t0
     report("grasp", 1, 1)
     return _reach_optimise_measure(bundle, sc, object_mesh, hand, dirs, hor, grasps, np.arange(m), info, gender,
-                                   betas, prof, seed, report, timings, t_start, {"initialisations": initialisations},
+                                   betas, prof, seed, report, timings, (t_start, cpu_start),
+                                   {"initialisations": initialisations},
                                    select=initialisations)
 
 
 def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np.ndarray, hor: np.ndarray, grasps,
                             chosen: np.ndarray, guide_info: list[dict], gender: str, betas, prof, seed: int,
-                            report: Progress, timings: dict, t_start: float, rf_stats: dict,
+                            report: Progress, timings: dict, start: tuple[float, float], rf_stats: dict,
                             select: int = 1) -> WholeBodyResult:
     """CReach bodies for the chosen guides, optimisation, best-of-``select`` selection, exact metrics."""
     from service.core.reaching import reaching_bodies
@@ -351,9 +358,15 @@ def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np
     mets, verts = _measure(bundle, body, body_model, sets, params, sc.scene, object_mesh, guide_v[keep], sc.centre,
                            hand, report)
     timings["metrics"] = time.perf_counter() - t0
-    timings["total"] = time.perf_counter() - t_start
+    timings["total"] = time.perf_counter() - start[0]
+    timings["cpu_total"] = time.process_time() - start[1]  # CPU seconds of this process (1 torch thread)
     ms = {f"{key}_ms": 1000.0 * v for key, v in timings.items()}
     per_sample = {key: v / k for key, v in ms.items()}
+    before = [None] * k
+    if res.params_before_contact is not None:  # for comparisons; not part of the timed pipeline
+        pb = {key: v[keep] for key, v in {**res.params, **res.params_before_contact}.items()}
+        before, _ = _measure(bundle, body, body_model, sets, pb, sc.scene, object_mesh, guide_v[keep], sc.centre,
+                             hand, lambda *a: None)
     hand_faces = np.asarray(grasps.faces)
     out = []
     for i, j in enumerate(keep):
@@ -363,7 +376,7 @@ def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np
             smplx=smplx, mano=dict(guide_mano[j]), approach_direction=dirs[j], metrics=mets[i],
             timings=per_sample, objective=float(res.objective[j]), translated_back=bool(res.translated_back[j]),
             body_vertices=verts[i], body_faces=body.faces, hand_vertices=guide_v[j], hand_faces=hand_faces,
-            guide=guide_info[j]))
+            guide=guide_info[j], metrics_before_contact=before[i]))
     return WholeBodyResult(samples=out, profile=prof.name, seed=seed, hand=hand, timings=ms,
                            reaching_field=rf_stats, iterations=res.iterations)
 

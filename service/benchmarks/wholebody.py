@@ -1,0 +1,261 @@
+"""``grasp-service eval wholebody``: whole-body grasps on a procedural scene set, the paper's table per profile.
+
+The set (:func:`spots`): a table, a shelf unit at four heights, a wall cabinet, an open drawer, a sofa seat and
+arm, a counter under a wall cabinet, a low stool and a footstool — object heights 0.1–1.9 m — with objects of the
+held-out families (mug, wine glass, pan), each turned by a seeded yaw, and the hand alternating right/left. Every
+profile runs on the same spots with the same seeds, so ``fast`` and ``paper`` start from the same ReachingField
+draws and guiding hands and differ only in the optimiser; ``flex`` is the FLEX-like baseline of
+:func:`service.core.wholebody.synthesize_flex_like`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from service.core import scenes
+
+PROFILES = ("fast", "paper", "flex")
+FAMILIES = ("mug", "wine_glass", "pan")
+
+
+@dataclass
+class Spot:
+    name: str
+    receptacle: trimesh.Trimesh
+    object: trimesh.Trimesh
+    family: str
+    hand: str
+
+
+def _spot_table() -> list[tuple[str, Callable[[], trimesh.Trimesh], float, str, tuple[float, float]]]:
+    return [
+        ("table_0.75", scenes.table, 0.75, "mug", (0.15, -0.22)),
+        ("shelf_0.45", scenes.shelf_unit, 0.45, "wine_glass", (0.0, -0.08)),
+        ("shelf_0.90", scenes.shelf_unit, 0.90, "pan", (0.0, -0.05)),
+        ("shelf_1.35", scenes.shelf_unit, 1.35, "mug", (-0.1, -0.08)),
+        ("shelf_top_1.80", scenes.shelf_unit, 1.80, "wine_glass", (0.0, -0.08)),
+        ("wall_cabinet_1.47", scenes.wall_cabinet, 1.47, "mug", (0.0, -0.06)),
+        ("open_drawer_0.42", scenes.drawer_cabinet, 0.42, "mug", (0.0, -0.35)),
+        ("sofa_seat_0.42", scenes.sofa, 0.42, "wine_glass", (0.2, -0.2)),
+        ("sofa_arm_0.62", scenes.sofa, 0.62, "mug", (0.8, -0.1)),
+        ("counter_overhang_0.90", scenes.counter_with_overhang, 0.90, "pan", (0.0, -0.12)),
+        ("stool_0.25", lambda: scenes.stool(0.25), 0.25, "mug", (0.0, 0.0)),
+        ("footstool_0.08", lambda: scenes.stool(0.08, size=0.4), 0.08, "wine_glass", (0.0, 0.0)),
+    ]
+
+
+def spots(n: int, seed: int = 0) -> list[Spot]:
+    """The first ``n`` spots (cycling through the table with new object instances and yaws past 12)."""
+    from service.training.objects import list_objects, make_object
+
+    specs = {f: [s for s in list_objects(max(4, n), seed=0, families=[f]) if s.split == "test"] for f in FAMILIES}
+    table = _spot_table()
+    out = []
+    for i in range(n):
+        name, build, z, family, (x, y) = table[i % len(table)]
+        spec = specs[family][(i // len(table) + i) % len(specs[family])]
+        mesh = make_object(family, spec.seed).mesh
+        yaw = np.random.default_rng([seed, i]).uniform(0.0, 2 * math.pi)
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(yaw, [0, 0, 1]))
+        out.append(Spot(name=name if i < len(table) else f"{name}#{i // len(table)}", receptacle=build(),
+                        object=scenes.place(mesh, x, y, z), family=family, hand="right" if i % 2 == 0 else "left"))
+    return out
+
+
+def body_diversity_cm(bundle, samples) -> float:
+    """Pose diversity of a spot's bodies (DESIGN §7): aligned at the grasping wrist and its orientation."""
+    from service.core.bodies.hands import global_rotations
+    from service.core.bodies.joints import LEFT_WRIST, RIGHT_WRIST
+
+    if len(samples) < 2:
+        return float("nan")
+    from service.core import metrics
+
+    d = [s.as_dict()["smplx"] for s in samples]
+    body = bundle.bodies.get(d[0]["body_model"])
+    params = {k: torch.as_tensor(np.array([x[k] for x in d]), dtype=torch.float32) for k in d[0]
+              if k not in ("gender", "body_model")}
+    with torch.no_grad():
+        out = body(**params)
+    wrist = RIGHT_WRIST if samples[0].mano["side"] == "right" else LEFT_WRIST
+    rot = global_rotations(out.full_pose)[:, wrist]
+    return metrics.pose_diversity_cm(out.vertices.numpy(), out.joints[:, wrist].numpy(), rot.numpy())
+
+
+def warm_caches(bundle, spot: Spot) -> float:
+    """Build what the service caches by mesh content (the receptacle's ray scene and grid, its exact SDF, the
+    prepared object and its grid) before the timed runs, as for meshes a running service has seen; returns ms."""
+    from service.core.grasping import prepare_object
+    from service.core.wholebody import exact_scene_sdf, object_grid, obstacle_scene
+
+    t = time.perf_counter()
+    scene = obstacle_scene(bundle, spot.receptacle)
+    _ = scene.distance_field
+    exact_scene_sdf(bundle, scene)
+    prepare_object(bundle, spot.object)
+    object_grid(bundle, spot.object)
+    return 1000.0 * (time.perf_counter() - t)
+
+
+def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0, refine: bool = True, log=print,
+        bundle=None) -> dict:
+    """Run every profile on the same spots; returns per-sample records, per-spot figures and the summary."""
+    from tqdm import tqdm
+
+    from service.core.bundle import ModelBundle
+    from service.core.errors import CoreError, ModelUnavailable
+    from service.core.wholebody import synthesize_flex_like, synthesize_wholebody
+
+    torch.set_num_threads(1)
+    bundle = bundle or ModelBundle.load(torch_threads=1)
+    spot_list = spots(n_configs, seed)
+    records: list[dict] = []
+    per_spot: list[dict] = []
+    kept: dict[tuple[int, str], list] = {}
+    skipped: dict[str, str] = {}
+    if spot_list:  # a throwaway run loads the networks and warms torch before anything is timed
+        warm_caches(bundle, spot_list[0])
+        try:
+            s0 = spot_list[0]
+            synthesize_wholebody(bundle, s0.object, s0.receptacle, s0.hand, num_samples=1, seed=seed,
+                                 max_iterations=2, refine=refine)
+            if "flex" in profiles:
+                synthesize_flex_like(bundle, s0.object, s0.receptacle, s0.hand, num_samples=1, seed=seed,
+                                     max_iterations=2, initialisations=2, refine=refine)
+        except CoreError:
+            pass
+    t_run = time.perf_counter()
+    bar = tqdm(total=len(spot_list) * len(profiles), unit="run", desc="eval wholebody")
+    for i, spot in enumerate(spot_list):
+        cold_ms = warm_caches(bundle, spot)
+        for prof in profiles:
+            bar.set_postfix_str(f"{spot.name} {prof}")
+            if prof in skipped:
+                bar.update(1)
+                continue
+            fn = synthesize_flex_like if prof == "flex" else synthesize_wholebody
+            try:
+                res = fn(bundle, spot.object, spot.receptacle, spot.hand, num_samples=samples, seed=seed + i,
+                         profile="fast" if prof == "flex" else prof, refine=refine)
+            except ModelUnavailable as exc:
+                skipped[prof] = exc.message
+                log(f"skipping {prof}: {exc.message}")
+                bar.update(1)
+                continue
+            except CoreError as exc:
+                per_spot.append({"spot": spot.name, "profile": prof, "error": exc.code, "message": exc.message})
+                bar.update(1)
+                continue
+            per_sample_s = res.timings["total_ms"] / 1000.0 / len(res.samples)
+            cpu_s = res.timings["cpu_total_ms"] / 1000.0 / len(res.samples)
+            for s in res.samples:
+                base = {"spot": spot.name, "hand": spot.hand, "family": spot.family, "time_s": per_sample_s,
+                        "cpu_s": cpu_s,
+                        "object_height_m": float(spot.object.bounds[:, 2].mean()),
+                        "translated_back": s.translated_back}
+                records.append({**base, "profile": prof, **s.metrics})
+                if s.metrics_before_contact is not None and prof == "fast":  # same run, stage-2 result
+                    records.append({**base, "profile": "fast_stages_1_2", **s.metrics_before_contact})
+            div = body_diversity_cm(bundle, res.samples)
+            per_spot.append({"spot": spot.name, "profile": prof, "diversity_cm": div, "time_s": per_sample_s,
+                             "cache_build_ms": cold_ms,
+                             "timings_ms": res.timings, "iterations": res.iterations})
+            kept[(i, prof)] = res.samples
+            bar.update(1)
+    bar.close()
+    shown = [p for p in ("fast", "fast_stages_1_2", "paper", "flex") if p in profiles or
+             (p == "fast_stages_1_2" and "fast" in profiles)]
+    summary = summarise(records, per_spot, shown)
+    doc = {"summary": summary, "spots": per_spot, "records": records, "skipped": skipped,
+           "settings": {"configs": n_configs, "samples": samples, "seed": seed, "refine": refine, "torch_threads": 1,
+                        "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
+                        "wall_s": time.perf_counter() - t_run}}
+    return {"summary_doc": doc, "summary": summary, "samples": kept, "spots": spot_list, "profiles": profiles}
+
+
+def summarise(records: list[dict], per_spot: list[dict], profiles) -> list[dict]:
+    rows = []
+    for prof in profiles:
+        rs = [r for r in records if r["profile"] == prof]
+        if not rs:
+            continue
+        src = "fast" if prof == "fast_stages_1_2" else prof
+        div = [p["diversity_cm"] for p in per_spot if p["profile"] == src and "diversity_cm" in p
+               and not math.isnan(p["diversity_cm"])]
+
+        def mean(key: str, rs=rs) -> float:
+            return float(np.mean([float(r[key]) for r in rs]))
+
+        rows.append({
+            "profile": prof, "samples": len(rs),
+            "body_receptacle_penetration_pct": mean("body_receptacle_penetration_pct"),
+            "hand_object_penetration_pct": mean("hand_object_penetration_pct"),
+            "hand_object_contact_ratio": mean("hand_object_contact_ratio"),
+            "body_diversity_cm": float(np.mean(div)) if div else float("nan"),
+            "time_s_median": float(statistics.median(r["time_s"] for r in rs)),
+            "cpu_s_median": float(statistics.median(r["cpu_s"] for r in rs)),
+            "hand_match_error_mm": mean("hand_match_error_mm"),
+            "abs_lowest_z_cm": float(np.mean([abs(r["lowest_vertex_z_m"]) * 100 for r in rs])),
+            "touching_pct": 100.0 * mean("touching"),
+            "failed_spots": sum(1 for p in per_spot if p["profile"] == src and "error" in p),
+        })
+    fast = next((r for r in rows if r["profile"] == "fast"), None)
+    for r in rows:
+        if fast is not None:
+            r["time_ratio_vs_fast"] = r["time_s_median"] / fast["time_s_median"]
+    return rows
+
+
+def format_table(results: dict) -> str:
+    cols = [("profile", "{}"), ("samples", "{}"), ("body_receptacle_penetration_pct", "{:.2f}"),
+            ("hand_object_penetration_pct", "{:.2f}"), ("hand_object_contact_ratio", "{:.3f}"),
+            ("body_diversity_cm", "{:.1f}"), ("time_s_median", "{:.2f}"), ("cpu_s_median", "{:.2f}"),
+            ("time_ratio_vs_fast", "{:.1f}x"),
+            ("hand_match_error_mm", "{:.2f}"), ("abs_lowest_z_cm", "{:.2f}"), ("touching_pct", "{:.0f}"),
+            ("failed_spots", "{}")]
+    heads = ["profile", "samples", "body-rec pen %", "hand-obj pen %", "contact", "body div cm", "time s (median)",
+             "CPU s (median)", "vs fast", "hand match mm", "|lowest z| cm", "touching %", "failed spots"]
+    lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    for r in results["summary"]:
+        lines.append("| " + " | ".join(fmt.format(r.get(k, float("nan"))) for k, fmt in cols) + " |")
+    s = results["summary_doc"]["settings"]
+    lines.append(f"({s['configs']} configurations x {s['samples']} samples, seed {s['seed']}, 1 torch thread, "
+                 f"{s['cpu_count']} CPUs, load average at the end {s['load_average'][0]:.1f}, "
+                 f"wall {s['wall_s'] / 60:.1f} min)")
+    return "\n".join(lines)
+
+
+def render_grid(results: dict, path: Path, tile: int = 220) -> Path:
+    """One row per spot, one tile (two views: side and front-diagonal) per profile, of each run's first sample."""
+    from service.core.render import PALETTE, MeshItem, encode_png, render_views
+
+    rows = []
+    for i, spot in enumerate(results["spots"]):
+        row = []
+        for prof in results["profiles"]:
+            samples = results["samples"].get((i, prof))
+            if not samples:
+                row.append(np.full((tile, 2 * tile, 3), 255, np.uint8))
+                continue
+            s = samples[0]
+            items = [MeshItem(np.asarray(spot.receptacle.vertices), np.asarray(spot.receptacle.faces),
+                              PALETTE["receptacle"]),
+                     MeshItem(np.asarray(spot.object.vertices), np.asarray(spot.object.faces), PALETTE["object"]),
+                     MeshItem(s.body_vertices, s.body_faces, PALETTE["body"])]
+            img = render_views(items, views=((1.0, 0.25, 0.0), (-0.6, 0.35, 0.72)), size=tile, up="z")
+            img[:3] = img[-3:] = 0  # thin separators
+            row.append(img)
+        rows.append(np.concatenate(row, 1))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_bytes(encode_png(np.concatenate(rows, 0)))
+    return Path(path)
