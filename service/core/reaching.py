@@ -16,6 +16,7 @@ about the vertical through the object's origin); one composed motion is exact an
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 import weakref
@@ -156,6 +157,8 @@ class CorrectionConfig:
     damping: float = 1e-4  # initial Levenberg-Marquardt damping (x0.3 after a step that lowers the cost, x10 after
     # one that does not, which is then undone)
     max_step_rad: float = 0.5
+    tolerance_m: float = 1e-3  # stop early once every wrist is this close and every arm within tolerance_deg
+    tolerance_deg: float = 0.1
 
 
 def _chain_fk(local: torch.Tensor, rel: torch.Tensor, root: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -224,7 +227,11 @@ def correct_reach(skin: SubsetSkinner, rotmats: torch.Tensor, transl: torch.Tens
     cost = (r * r).sum(1)
     mu = torch.full((n, 1), cfg.damping, dtype=local.dtype)
     eye = torch.eye(k3, dtype=local.dtype)
+    wrist_tol2 = cfg.tolerance_m ** 2
+    dir_tol = cfg.direction_weight * 2 * math.sin(math.radians(cfg.tolerance_deg) / 2)  # chord of that angle
     for _ in range(cfg.steps):
+        if bool(((r[:, :3] ** 2).sum(1) < wrist_tol2).all() and (r[:, 3:].norm(dim=1) < dir_tol).all()):
+            break
         jt = jac.transpose(1, 2)
         lhs = jt @ jac + torch.diag_embed(prior.expand(n, -1)) + mu[:, :, None] * eye
         rhs = -(jt @ r[..., None])[..., 0] - prior * acc
