@@ -146,3 +146,13 @@ def test_missing_checkpoint_is_503(tmp_path, bottle):
 def test_unversioned_alias_serves_the_same(client, bottle):
     body = _body(bottle, approach_direction=[1, 0, 0], seed=5, polish=False)
     assert client.post("/grasp", json=body).json()["grasps"] == client.post("/v1/grasp", json=body).json()["grasps"]
+
+
+def test_bundled_example_is_served(client):
+    import json
+    from pathlib import Path
+
+    example = json.loads((Path(__file__).resolve().parents[1] / "openapi/examples/grasp_cup.json").read_text())
+    r = client.post("/v1/grasp", json=example)
+    assert r.status_code == 200, r.text
+    assert len(r.json()["grasps"]) == example["num_samples"] and r.json()["direction_source"] == "given"

@@ -52,7 +52,20 @@ def wholebody_shelf() -> dict:
     }
 
 
-EXAMPLES = {"reaching_field_shelf.json": reaching_field_shelf, "wholebody_shelf.json": wholebody_shelf}
+def grasp_cup() -> dict:
+    """Two right-hand grasps of a cup at 0.90 m, the hand coming from the front (−y), seed 0."""
+    return {
+        "object": {"mesh": _mesh(scenes.cup(sections=24)), "pose": {"translation": [0.0, -0.05, 0.90],
+                                                                   "rotation": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}},
+        "hand": "right",
+        "approach_direction": [0.0, -1.0, 0.0],
+        "num_samples": 2,
+        "seed": 0,
+    }
+
+
+EXAMPLES = {"reaching_field_shelf.json": reaching_field_shelf, "wholebody_shelf.json": wholebody_shelf,
+            "grasp_cup.json": grasp_cup}
 
 if __name__ == "__main__":
     for name, make in EXAMPLES.items():
