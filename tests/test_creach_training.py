@@ -77,3 +77,21 @@ def test_tiny_training_run_reduces_the_loss_and_writes_a_card(tmp_path, bodies):
     again = prior_scores(net, skin, load_tensors(SAMPLE, "val"), seed=cfg.val_seed)
     assert figures["direction_deg"] == pytest.approx(again["direction_deg"], abs=1e-3)
     assert figures["wrist_cm"] == pytest.approx(again["wrist_cm"], abs=1e-3)
+
+
+def test_identity_init_starts_every_joint_near_the_rest_pose():
+    """Default initialisation decodes random rotations (mean ~128°); the identity start is within a few degrees
+    of the rest pose and at the given mean translation, with the released layout untouched."""
+    from service.training.train_creach import init_near_identity
+
+    torch.manual_seed(0)
+    net = creach.CReach()
+    keys = {k: v.shape for k, v in net.state_dict().items()}
+    init_near_identity(net, torch.tensor([0.1, -0.9, 0.2]))
+    assert {k: v.shape for k, v in net.state_dict().items()} == keys
+    g = torch.Generator().manual_seed(0)
+    out = net.sample(torch.rand(32, generator=g) * 2, torch.nn.functional.normalize(torch.randn(32, 3, generator=g)),
+                     torch.randn(32, 10, generator=g), (torch.rand(32, generator=g) > 0.5).float(), generator=g)
+    angle = torch.rad2deg(rotations.geodesic_angle(out["rotmats"], torch.eye(3).expand(32, 55, 3, 3)))
+    assert angle.max() < 15.0
+    torch.testing.assert_close(out["trans"].mean(0), torch.tensor([0.1, -0.9, 0.2]), atol=0.1, rtol=0)

@@ -59,6 +59,8 @@ class TrainConfig:
     direction_weight: float = 5.0
     wrist_weight: float = 10.0
     floor_weight: float = 5.0
+    global_pose_weight: float = 0.0  # MSE of the joints' global (chained) rotations
+    identity_init: bool = True  # start the pose head at identity rotations (see init_near_identity)
     time_limit_min: float | None = None
     val_seed: int = 0
 
@@ -115,6 +117,21 @@ def attach_vertices(data: ReachTensors, skin: SubsetSkinner, batch: int = 1024) 
     return data
 
 
+def init_near_identity(net: creach.CReach, mean_transl_rel: torch.Tensor, scale: float = 0.1) -> None:
+    """Start the decoder's heads near the data: every joint rotation near the identity (6D bias (1,0,0,0,1,0),
+    pose weights scaled by ``scale``) and the translation at its training mean.
+
+    With PyTorch's default initialisation the pose head starts at random rotations of up to 180°, and the chain
+    pelvis → spine1–3 settles into twisted solutions (e.g. spine1 turned −110° about the vertical, spine2/3
+    turning it back) that the losses then leave only very slowly; starting at the identity avoids that (the local
+    spine error falls from ~100° to ~11° in the same number of steps). The layout is unchanged.
+    """
+    with torch.no_grad():
+        net.dec_pose.weight.mul_(scale)
+        net.dec_pose.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]).repeat(creach.N_JOINTS))
+        net.dec_trans.bias.copy_(mean_transl_rel)
+
+
 def load_tensors(root: Path, split: str) -> ReachTensors:
     """Read a split written by ``grasp-service synth reaches`` into float32 tensors."""
     rec = load_split(Path(root), split)
@@ -157,7 +174,9 @@ def batch_losses(net: creach.CReach, skin: SubsetSkinner, sub: dict[str, np.ndar
         with torch.no_grad():
             _, gt_v = skin(b.rotmats, b.betas, b.gender, b.transl)
     pred_t = out["trans"] + b.wrist
-    joints, v = skin(out["rotmats"], b.betas, b.gender, pred_t)
+    g_rot, pos, rest = skin.fk(out["rotmats"], b.betas, b.gender)
+    joints = pos + pred_t[:, None]
+    v = skin.skin(g_rot, pos, rest, b.betas, b.gender) + pred_t[:, None]
     wrist, direction = reach_of(joints, b.grasp_type)
     hand_r, hand_l = torch.as_tensor(sub["right"]), torch.as_tensor(sub["left"])
     hand_err = _side_select((v[:, hand_r] - gt_v[:, hand_r]).abs().mean((1, 2)),
@@ -176,6 +195,10 @@ def batch_losses(net: creach.CReach, skin: SubsetSkinner, sub: dict[str, np.ndar
         "floor": cfg.floor_weight * v[..., 1].min(1).values.abs().mean(),
         "kl": cfg.kl_weight * kl,
     }
+    if cfg.global_pose_weight > 0:
+        with torch.no_grad():
+            g_gt = skin.fk(b.rotmats, b.betas, b.gender)[0]
+        terms["global_pose"] = cfg.global_pose_weight * F.mse_loss(g_rot, g_gt)
     terms["total"] = sum(terms.values())
     return terms
 
@@ -243,6 +266,8 @@ def train(data_root: Path, out: Path, cfg: TrainConfig | None = None, *, bodies:
     va = attach_vertices(load_tensors(data_root, "val"), skin)
     log(f"train {len(tr)} / val {len(va)} records; {len(sub['ids'])} loss vertices")
     net = creach.CReach()
+    if cfg.identity_init:
+        init_near_identity(net, tr.transl_rel.mean(0))
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=cfg.lr_factor,
                                                        patience=cfg.lr_patience)
