@@ -149,10 +149,12 @@ def test_disconnected_parts_are_pulled_back():
 
 
 def test_candidate_ranking():
-    touching = np.array([False, True, True, True])
-    inside = np.array([0, 5, 0, 0])
-    err = np.array([1.0, 1.0, 9.0, 3.0])
-    assert rank_candidates(touching, inside, err).tolist() == [3, 2, 1, 0]
+    touching = np.array([False, True, True, True, True])
+    inside = np.array([0, 5, 0, 0, 0])
+    pen = np.array([0.0, 0.0, 0.2, 0.9, 4.0])
+    err = np.array([1.0, 1.0, 9.0, 3.0, 0.5])
+    # touching first, then fewest receptacle vertices, then penetration by whole percent, then direction error
+    assert rank_candidates(touching, inside, pen, err).tolist() == [3, 2, 4, 1, 0]
 
 
 def test_profiles():

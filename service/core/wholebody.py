@@ -2,11 +2,11 @@
 
 For each result one reaching direction is drawn from the object's ReachingField. CGrasp proposes
 ``CANDIDATES_PER_SAMPLE`` guiding hands for that direction (refined, polished against the object and the
-receptacle); they are ranked by (touching the object, hand vertices inside the receptacle, palm-direction error)
-and the best one guides. CReach then places a body whose grasping wrist is at the guide's wrist with the arm along
-the same direction; the guide's finger pose is transplanted onto the body's hand and its wrist turned to the
-guide's orientation, and :mod:`service.core.wholebody_opt` refines the body. Metrics are exact (mesh signed
-distances), never the optimiser's grid.
+receptacle); they are ranked by (touching the object, hand vertices inside the receptacle, hand–object
+penetration, palm-direction error) and the best one guides. CReach then places a body whose grasping wrist is
+at the guide's wrist with the arm along the same direction; the guide's finger pose is transplanted onto the
+body's hand and its wrist turned to the guide's orientation, and :mod:`service.core.wholebody_opt` refines the
+body. Metrics are exact (mesh signed distances), never the optimiser's grid.
 
 The object's bounding-box centre is the network frame's origin inside :func:`service.core.grasping.generate_grasps`,
 so the offset the reference drops (research notes §3.8) is kept; the gaze target is that centre too.
@@ -136,11 +136,13 @@ def hand_model_id(body_model: str, side: str) -> str:
 # Candidate ranking
 # ------------------------------------------------------------------------------------------------------------------
 
-def rank_candidates(touching: np.ndarray, inside_receptacle: np.ndarray, direction_error_deg: np.ndarray) -> np.ndarray:
+def rank_candidates(touching: np.ndarray, inside_receptacle: np.ndarray, penetration_pct: np.ndarray,
+                    direction_error_deg: np.ndarray) -> np.ndarray:
     """Order of candidates, best first: touching the object, then fewest vertices in the receptacle, then the
-    smallest palm-direction error."""
-    return np.lexsort((np.asarray(direction_error_deg), np.asarray(inside_receptacle),
-                       ~np.asarray(touching, dtype=bool)))
+    least hand–object penetration (in whole percent: near-equal ones count as equal), then the smallest
+    palm-direction error."""
+    return np.lexsort((np.asarray(direction_error_deg), np.floor(np.asarray(penetration_pct)),
+                       np.asarray(inside_receptacle), ~np.asarray(touching, dtype=bool)))
 
 
 def choose_guides(grasps, receptacle_field, n: int, k: int) -> tuple[np.ndarray, list[dict]]:
@@ -149,11 +151,12 @@ def choose_guides(grasps, receptacle_field, n: int, k: int) -> tuple[np.ndarray,
     with torch.no_grad():
         inside = (receptacle_field(v) < -0.001).sum(-1).numpy() if receptacle_field is not None else np.zeros(len(v))
     contact = np.array([m.get("contact_ratio", 0.0) for m in grasps.metrics])
+    pen = np.array([m.get("penetration_pct", 0.0) for m in grasps.metrics])
     err = np.asarray(grasps.direction_error_deg)
     chosen, info = [], []
     for i in range(n):
         sl = slice(i * k, (i + 1) * k)
-        order = rank_candidates(contact[sl] > 0, inside[sl], err[sl])
+        order = rank_candidates(contact[sl] > 0, inside[sl], pen[sl], err[sl])
         j = i * k + int(order[0])
         chosen.append(j)
         info.append({"candidate": int(order[0]), "candidates": k, "direction_error_deg": float(err[j]),

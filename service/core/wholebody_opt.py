@@ -60,7 +60,7 @@ CONTACT_WEIGHTS = {"penetration": 100.0, "touch": 0.3, "stay": 30.0, "fingers": 
 TOUCH_RADIUS_M = 0.015
 PEN_ALLOWANCE_M = 0.0006  # the contact stage tolerates this much depth (penetration counts from 1 mm)
 CONTACT_ARM_LR = 0.0  # shoulder and elbow move at this fraction of the fingers' and wrist's rate (0: fixed)
-HAND_DONE_M = 0.0005  # stage 2 may stop once every sample's hand is this close (RMS) to its guide
+HAND_DONE_M = 0.0002  # stage 2 may stop once every sample's hand is this close (RMS) to its guide
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ class Profile:
     early_stop: bool = False
     min_iterations: int = 40
     check_every: int = 10
-    rel_tol: float = 2e-3  # stop when every sample improved by less than this fraction over check_every steps
+    rel_tol: float = 1e-3  # stop when every sample improved by less than this fraction over check_every steps
     subset: bool = False
     contact_iterations: int = 0
     contact_lr: float = 0.01
