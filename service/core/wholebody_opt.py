@@ -56,8 +56,8 @@ HAND_FACTOR_STAGE1 = 10.0
 WEIGHTS_STAGE2 = {"hand": 2000.0, "shoulder": 1.0, "elbow": 0.8, "wrist": 0.6}
 HAND_FACTOR_STAGE2 = 50.0
 REQUERY_EVERY = 10  # contact stage: exact object distances every this many iterations
-CONTACT_WEIGHTS = {"penetration": 100.0, "touch": 0.3, "stay": 30.0, "fingers": 1e-3, "arm": 1e-2}
-TOUCH_RADIUS_M = 0.015
+CONTACT_WEIGHTS = {"penetration": 200.0, "touch": 3.0, "stay": 30.0, "fingers": 1e-3, "arm": 1e-2}
+TOUCH_RADIUS_M = 0.005
 PEN_ALLOWANCE_M = 0.0006  # the contact stage tolerates this much depth (penetration counts from 1 mm)
 CONTACT_ARM_LR = 0.0  # shoulder and elbow move at this fraction of the fingers' and wrist's rate (0: fixed)
 HAND_DONE_M = 0.0002  # stage 2 may stop once every sample's hand is this close (RMS) to its guide
@@ -438,8 +438,9 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
     Loss per sample: ``CONTACT_WEIGHTS['penetration']``·mean over hand vertices of relu(−d − PEN_ALLOWANCE_M)
     (out of the object), ``['touch']``·mean |d| over the palm-side vertices within ``TOUCH_RADIUS_M`` (onto the
     surface), ``['stay']``·mean squared displacement of the hand vertices from the stage-2 hand (move only what
-    must move), and small priors to the stage-2 pose. The weights were chosen on held-out spots: this stage
-    roughly halves hand–object penetration for a small loss of contact and 2–3 mm of hand match."""
+    must move), and small priors to the stage-2 pose. Chosen on held-out spots (6 spots × 2 samples, the early
+    checkpoints): hand–object penetration 2.38 → 1.68 %, contact 0.080 → 0.088, for ~4 mm of mean hand-vertex
+    departure from the guide (the guide itself penetrates)."""
     n = params["transl"].shape[0]
     hand_key = f"{side}_hand_pose"
     joints = ARM_JOINTS[side]
