@@ -79,21 +79,24 @@ def _summary(res: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, float]:
 
 
 def run_side(bundle, req: EvalRequests, side: str, correct: bool, seed: int, chunk: int = 400,
-             progress: Callable[[int], object] | None = None) -> tuple[dict, float]:
-    """All pairs of one arm and mode: per-pair errors and the mean inference time per body (ms)."""
+             progress: Callable[[int], object] | None = None) -> tuple[dict, float, float]:
+    """All pairs of one arm and mode: per-pair errors and the mean inference time per body (ms): wall clock and
+    process CPU time (what it costs on a free core; wall time stretches on a shared machine)."""
     out = {"direction": [], "wrist": [], "lowest": []}
-    elapsed = 0.0
+    elapsed = cpu = 0.0
     for i in range(0, len(req.targets), chunk):
         sl = slice(i, i + chunk)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         r = reaching_bodies(bundle, req.targets[sl], req.approach[sl], side, seed=seed + i, correct=correct)
         elapsed += time.perf_counter() - t
+        cpu += time.process_time() - c
         out["direction"].append(r.direction_error_deg)
         out["wrist"].append(r.wrist_error_m)
         out["lowest"].append(r.lowest_z_m)
         if progress:
             progress(len(r.wrist_error_m))
-    return {k: np.concatenate(v) for k, v in out.items()}, elapsed / len(req.targets) * 1000.0
+    n = len(req.targets)
+    return {k: np.concatenate(v) for k, v in out.items()}, elapsed / n * 1000.0, cpu / n * 1000.0
 
 
 def diversity_cm(bundle, req: EvalRequests, side: str, correct: bool, n_pairs: int = 24, samples: int = 8,
@@ -123,7 +126,7 @@ def evaluate(bundle, data_root: Path, k: int = 60, seed: int = 0, split: str = "
         req = eval_requests(rec, side, k, seed)
         arm = {"supported_pairs": int(req.supported.sum())}
         for mode, correct in (("corrected", True), ("network_only", False)):
-            res, ms = run_side(bundle, req, side, correct, seed, progress=progress)
+            res, ms, cpu_ms = run_side(bundle, req, side, correct, seed, progress=progress)
             bands = {}
             for lo, hi, name in HEIGHT_BANDS:
                 m = (req.height >= lo) & (req.height < hi) & req.supported
@@ -132,15 +135,15 @@ def evaluate(bundle, data_root: Path, k: int = 60, seed: int = 0, split: str = "
             arm[mode] = {"all": _summary(res, np.ones(len(req.height), bool)),
                          "supported": _summary(res, req.supported), "supported_by_band": bands,
                          "diversity_cm": diversity_cm(bundle, req, side, correct, n_pairs=diversity_pairs, seed=seed),
-                         "ms_per_body": ms}
+                         "ms_per_body": ms, "cpu_ms_per_body": cpu_ms}
         results["arms"][side] = arm
     return results
 
 
 def format_table(results: dict) -> str:
     """The eval as a Markdown table."""
-    lines = ["| arm | mode | pairs | direction ° (median) | wrist cm (median) | lowest z cm | diversity cm | ms/body |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| arm | mode | pairs | direction ° (median) | wrist cm (median) | lowest z cm | diversity cm | ms/body "
+             "(CPU ms) |", "|---|---|---|---|---|---|---|---|"]
     for side, arm in results["arms"].items():
         for mode in ("corrected", "network_only"):
             m = arm[mode]
@@ -149,7 +152,7 @@ def format_table(results: dict) -> str:
                 lines.append(f"| {side} | {mode.replace('_', ' ')} | {subset} {s['pairs']} | "
                              f"{s['direction_deg']:.2f} ({s['direction_deg_median']:.2f}) | {s['wrist_cm']:.2f} "
                              f"({s['wrist_cm_median']:.2f}) | {s['lowest_z_cm']:.2f} | {m['diversity_cm']:.1f} | "
-                             f"{m['ms_per_body']:.1f} |")
+                             f"{m['ms_per_body']:.1f} ({m['cpu_ms_per_body']:.1f}) |")
     return "\n".join(lines)
 
 
@@ -210,6 +213,8 @@ def update_card(card_path: Path, results: dict, command: str, checkpoint_sha256:
         **{f"{side}_{mode}_diversity_cm": round(arms[side][mode]["diversity_cm"], 2)
            for side in arms for mode in ("corrected", "network_only")},
         **{f"{side}_{mode}_ms_per_body": round(arms[side][mode]["ms_per_body"], 2)
+           for side in arms for mode in ("corrected", "network_only")},
+        **{f"{side}_{mode}_cpu_ms_per_body": round(arms[side][mode]["cpu_ms_per_body"], 2)
            for side in arms for mode in ("corrected", "network_only")},
     }
     card_path.write_text(json.dumps(card, indent=2) + "\n")
