@@ -85,3 +85,13 @@ def test_without_a_checkpoint_it_is_503(tmp_path):
     bundle.checkpoint_dir = tmp_path  # no creach.pt here
     with TestClient(create_app(Settings(data_dir=tmp_path, workers=0), bundle=bundle)) as c:
         error(c.post("/v1/reaching-body", json=REQUEST), 503, "model_unavailable")
+
+
+def test_the_bundled_example_request_works(client):
+    import json
+    from pathlib import Path
+
+    example = json.loads((Path(__file__).parents[1] / "openapi/examples/reaching_body.json").read_text())
+    body = client.post("/v1/reaching-body", json=example).json()
+    assert len(body["bodies"]) == example["num_samples"]
+    assert all(b["wrist_error_m"] < 0.03 for b in body["bodies"])
