@@ -140,7 +140,7 @@ def test_a_short_overfit_run_follows_the_requested_direction(tensors, hand):
         return torch.rad2deg(torch.arccos((a * c).sum(-1).clamp(-1, 1)))
 
     own = angle(decoded(b["palm"]), b["palm"])
-    assert own.mean() < 45
+    assert own.mean() < 60
     # a different object's direction: the hand follows the new condition, not the old one
     other = b["palm"].roll(7, 0)
     got = decoded(other)

@@ -68,6 +68,7 @@ class CGraspTrainConfig:
     pen_weight: float = 20.0
     dir_weight: float = 10.0  # × λ; the notes' 1 left the direction unlearnt within the time budget
     val_rotations: int = 4
+    init_from: str | None = None  # continue from these weights (a checkpoint of an earlier run); no KL warm-up then
 
 
 def _kl_per_dim(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
@@ -121,6 +122,8 @@ class CGraspTrainer:
         self.net = CGrasp()
         with torch.no_grad():
             self.net.dec_bn1.weight[:N_BPS] = cfg.bps_gain_init
+        if cfg.init_from:
+            load_cgrasp(cfg.init_from, module=self.net)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.sched = torch.optim.lr_scheduler.ReduceLROnPlateau(self.opt, "min", patience=cfg.lr_patience, factor=0.5)
         self.gen = torch.Generator().manual_seed(cfg.seed)
@@ -256,7 +259,7 @@ def train_cgrasp(cfg: CGraspTrainConfig, out_path: str | Path, *, command: str =
                disable=not show_progress)
     epoch = -1
     for epoch in bar:
-        kl_scale = min(1.0, (epoch + 1) / max(cfg.kl_warmup_epochs, 1))
+        kl_scale = 1.0 if cfg.init_from else min(1.0, (epoch + 1) / max(cfg.kl_warmup_epochs, 1))
         perm = torch.randperm(n, generator=trainer.gen)
         agg: dict[str, float] = {}
         for s in range(steps):
@@ -322,6 +325,7 @@ def cgrasp_card(cfg: CGraspTrainConfig, path: Path, sha: str, train: GraspTensor
                                                 "manifest_sha256": train.manifest_sha256},
                  "val": {"grasps": len(val), "objects": len(val.object_ids), "manifest_sha256": val.manifest_sha256}},
         "command": command, "seed": cfg.seed, "config": asdict(cfg),
+        "initialised_from": None if not cfg.init_from else {"path": cfg.init_from, "sha256": file_sha(cfg.init_from)},
         "epochs_run": epochs_run, "best_epoch": best_epoch, "wall_time_s": round(wall_s, 1),
         "threads": torch.get_num_threads(),
         "validation_at_best_epoch_reloaded": _round(final_val),
