@@ -209,9 +209,12 @@ def train_cgrasp_cmd(no_direction: bool, data_dir: str, epochs: int, time_limit:
 @click.option("--epochs", default=300, show_default=True, help="At most this many epochs (early stopping decides).")
 @click.option("--time-limit", default=12.0, show_default=True, help="Stop after the epoch that passes this (minutes).")
 @click.option("--seed", default=4815, show_default=True)
+@click.option("--init", "init_from", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="Continue from this checkpoint (an earlier run's).")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=Path("models/checkpoints/refinenet.pt"),
               show_default=True, help="Checkpoint path; the model card goes beside it.")
-def train_refinenet_cmd(data_dir: str, epochs: int, time_limit: float, seed: int, out: Path) -> None:
+def train_refinenet_cmd(data_dir: str, epochs: int, time_limit: float, seed: int, init_from: str | None,
+                        out: Path) -> None:
     """RefineNet on perturbed synthetic grasps (refine back to the GT); float16 checkpoint + model card."""
     import sys
 
@@ -220,7 +223,8 @@ def train_refinenet_cmd(data_dir: str, epochs: int, time_limit: float, seed: int
     from service.training.train_refinenet import RefineNetTrainConfig, train_refinenet
 
     torch.set_num_threads(Settings().torch_threads or 1)
-    cfg = RefineNetTrainConfig(data_dir=data_dir, epochs=epochs, time_limit_min=time_limit, seed=seed)
+    cfg = RefineNetTrainConfig(data_dir=data_dir, epochs=epochs, time_limit_min=time_limit, seed=seed,
+                               init_from=init_from)
     res = train_refinenet(cfg, out, command=" ".join(["grasp-service", *sys.argv[1:]]))
     click.echo(f"wrote {res.checkpoint} and {res.card}: best epoch {res.best_epoch} of {res.epochs_run}, "
                f"{res.wall_s / 60:.1f} min; val vertex error {res.best_val['val_verr_before_mm']:.1f} mm perturbed → "

@@ -25,6 +25,7 @@ from torch.nn import functional as F
 
 from service.core import rotations
 from service.core.checkpoints import save_checkpoint
+from service.core.checksums import sha256_file
 from service.core.refinenet import RefineNet, load_refinenet
 from service.training.grasp_tensors import (
     HAND_ASSET,
@@ -62,6 +63,7 @@ class RefineNetTrainConfig:
     pen_weight: float = 20.0
     val_rotations: int = 2
     head_lr_scale: float = 0.02
+    init_from: str | None = None  # continue from these weights (an earlier run's checkpoint)
     grad_clip: float = 1.0
 
 
@@ -99,6 +101,8 @@ class RefineNetTrainer:
             for head in (self.net.out_p, self.net.out_t):
                 head.weight.mul_(0.01)
                 head.bias.zero_()
+        if cfg.init_from:
+            load_refinenet(cfg.init_from, module=self.net)
         # The heads' outputs are added to the pose (raw 6D) and translation (metres): Adam moves every weight by about
         # lr per step, so a 512-wide head would jump by ~512·lr; the heads learn at a fraction of the rate.
         heads = [p for m in (self.net.out_p, self.net.out_t) for p in m.parameters()]
@@ -242,6 +246,8 @@ def train_refinenet(cfg: RefineNetTrainConfig, out_path: str | Path, *, command:
                                                 "manifest_sha256": train.manifest_sha256},
                  "val": {"grasps": len(val), "objects": len(val.object_ids), "manifest_sha256": val.manifest_sha256}},
         "command": command, "seed": cfg.seed, "config": asdict(cfg),
+        "initialised_from": None if not cfg.init_from else {"path": cfg.init_from,
+                                                            "sha256": sha256_file(Path(cfg.init_from))},
         "epochs_run": epoch + 1, "best_epoch": best_epoch, "wall_time_s": round(wall, 1),
         "threads": torch.get_num_threads(),
         "validation_at_best_epoch_reloaded": _round(final_val),
