@@ -11,20 +11,23 @@ condition is its negation (:func:`service.core.cgrasp.direction_condition`).
 RefineNet runs as the reference does — the h2o distances recomputed before iterations 2 and 3 — with a kd-tree over
 the 2048 object points instead of a dense [B, V, 2048] distance matrix (same values).
 
-Polish (``polish=True``, on by default because it measurably helps, see ``benchmarks/cgrasp_eval.json``): a few
-dozen batched Adam steps on each grasp's global orientation, translation and finger pose, against
+Polish (``polish=True``, on by default: on the held-out eval it lowers penetration, penetration depth and the
+direction error, at the price of a little contact — figures in ``benchmarks/cgrasp_eval.json``): 36 batched Adam
+steps on each grasp's global orientation, translation and finger pose, against
 
-* penetration — squared depth of hand vertices more than 0.5 mm inside the object;
-* attraction — inner-surface (palmar) vertices that start within 2 cm of the surface are pulled onto it;
+* penetration — hand vertices more than 0.8 mm inside the object (linear, per vertex);
+* attraction — inner-surface (palmar) vertices that start within 2 cm of the surface are pulled to 0.4 mm inside;
 * direction — the palm direction stays on the requested one (for the unconditioned baseline: on its own start);
 * prior — finger pose and placement stay close to the network's output;
 * receptacle (optional) — hand vertices inside the receptacle's signed distance are pushed out.
 
-The object's signed distance during the polish is point-to-plane against dense surface samples (nearest sample by
-kd-tree, re-queried every few steps), which is differentiable, exact on planes and fast on one CPU thread. Reported
-metrics use :class:`GraspObject.signed_distance`: the sign from :class:`service.core.sdf.MeshSDF`'s inside test (ray
-parity for watertight meshes, winding numbers otherwise — the report says which) and the exact distance to the
-nearest triangles of the nearest surface samples.
+The learning rate decays over the first 26 steps; the last 10 are a clean-up (penetration ×10, attraction only for
+vertices already within 2 mm, a small constant learning rate), which takes out what the attraction pushed in.
+The object's signed distance during the polish is point-to-plane against dense surface samples, the nearest sample
+found through a voxel grid of precomputed nearest-sample indices (built once per object): differentiable, exact
+on planes and fast on one CPU thread. Reported metrics use :meth:`GraspObject.signed_distance`: the sign from
+:class:`service.core.sdf.MeshSDF`'s inside test (ray parity for watertight meshes, winding numbers otherwise — the
+report says which) and the exact distance to the triangles of the nearest surface samples.
 """
 
 from __future__ import annotations
@@ -61,23 +64,25 @@ ReceptacleSDF = Callable[[torch.Tensor], torch.Tensor]
 
 @dataclass(frozen=True)
 class PolishConfig:
-    """Weights and schedule of the test-time polish (see the module docstring)."""
+    """Weights and schedule of the test-time polish (see the module docstring). Distances in metres; every
+    penalty is a sum over hand vertices, so a weight is a force per vertex."""
 
-    steps: int = 24
-    lr_orient: float = 0.01
+    steps: int = 36
+    cleanup_steps: int = 10  # the last steps: penetration ×cleanup_pen_factor, attraction only within cleanup_band
+    lr_orient: float = 0.01  # Adam, rad (axis-angle), decayed linearly to final_lr_fraction
     lr_transl: float = 0.002
     lr_pose: float = 0.03
-    requery_every: int = 4
     final_lr_fraction: float = 0.05
-    pen_margin_m: float = 0.0005
-    attract_radius_m: float = 0.02
-    active_radius_m: float = 0.04
-    attract_target_m: float = 0.0002
-    pen_quadratic: float = 0.0
-    attract_mean: bool = False
+    pen_margin_m: float = 0.0008  # penetration counts from here (the metric's threshold is 1 mm)
+    pen_quadratic: float = 0.0  # extra quadratic penetration term (per metre)
+    cleanup_pen_factor: float = 10.0
+    cleanup_band_m: float = 0.002
+    cleanup_lr_fraction: float = 0.15  # learning-rate factor during the clean-up
+    attract_radius_m: float = 0.02  # inner vertices this close to the surface at the start are attracted
+    attract_target_m: float = -0.0004  # ... onto this signed distance (just inside the contact band)
     w_pen: float = 5.0
-    w_attract: float = 1.0
-    w_dir: float = 10.0
+    w_attract: float = 0.6
+    w_dir: float = 100.0
     w_pose_prior: float = 0.5
     w_transl_prior: float = 100.0
     w_receptacle: float = 5.0
@@ -149,6 +154,33 @@ class GraspObject:
             setattr(self, key, (s, n, cKDTree(s)))
         return getattr(self, key)
 
+    def sample_lookup(self, side: str, resolution: float = 0.0025, band: float = 0.04
+                      ) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+        """Nearest surface sample of network-frame points, by a voxel grid of precomputed nearest-sample indices
+        (built once per object and side, ``band`` around the surface): [..., 3] → ([...] sample indices,
+        [...] on-grid mask)."""
+        key = f"_lookup_{side}"
+        if not hasattr(self, key):
+            s, _, tree = self.samples_net(side)
+            lo = s.min(0) - band
+            shape = np.ceil((s.max(0) + band - lo) / resolution).astype(np.int64) + 1
+            axes = [lo[i] + resolution * np.arange(shape[i]) for i in range(3)]
+            nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+            _, nearest = tree.query(nodes, k=1)
+            grid = torch.as_tensor(nearest.astype(np.int64))
+            lo_t = torch.as_tensor(lo, dtype=torch.float32)
+            hi_idx = torch.as_tensor(shape - 1)
+            strides = torch.as_tensor([shape[1] * shape[2], shape[2], 1])
+
+            def lookup(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                ijk = torch.round((p.detach().float() - lo_t) / resolution).long()
+                inside = ((ijk >= 0) & (ijk <= hi_idx)).all(-1)
+                ijk = torch.minimum(torch.clamp_min(ijk, 0), hi_idx)
+                return grid[(ijk * strides).sum(-1)], inside
+
+            setattr(self, key, lookup)
+        return getattr(self, key)
+
     def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
         """Unsigned distance of network-frame points [..., 3] to the nearest of the 2048 object points (h2o)."""
         d, _ = self._point_trees[side].query(np.asarray(net_points).reshape(-1, 3), k=1)
@@ -209,6 +241,7 @@ class HandSpec:
     palm_pair: tuple[int, int]  # d = unit(v[b] − v[a]), out of the palm
     inner: np.ndarray  # [V] bool, palmar-side vertices (polish attraction)
     j0: dict[str, np.ndarray]  # rest root joint per side (zero betas)
+    skinned: SkinnedHand | None = None  # lean forward of the right model (network frame: refine, polish)
 
     @property
     def n_vertices(self) -> int:
@@ -220,6 +253,45 @@ class HandSpec:
         if isinstance(d, torch.Tensor):
             return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+
+
+class SkinnedHand(torch.nn.Module):
+    """The MANO forward for zero betas, lean: rest joints precomputed, pose blend shapes only when the asset has any
+    (the stand-in's are zero). Same vertices as the ``smplx`` MANO forward (tested); several times cheaper to
+    differentiate, which is what the polish does at every step."""
+
+    def __init__(self, model) -> None:
+        super().__init__()
+        v = model.v_template.detach().float()
+        j = (model.J_regressor.detach().float() @ v)  # [16, 3]
+        parents = model.parents.detach().long()
+        self.register_buffer("v", v)
+        self.register_buffer("j", j)
+        self.register_buffer("j_rel", j - torch.cat([torch.zeros(1, 3), j[parents[1:]]]))
+        self.register_buffer("w", model.lbs_weights.detach().float())
+        posedirs = model.posedirs.detach().float()
+        self.register_buffer("posedirs", posedirs if bool(posedirs.abs().max() > 0) else torch.zeros(0))
+        self.parents = parents.tolist()
+
+    def forward(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+        b = go.shape[0]
+        rot = rotations.axis_angle_to_matrix(torch.cat([go, hp], 1).reshape(b, 16, 3))  # [B,16,3,3]
+        g_rot, g_t = [rot[:, 0]], [self.j[0].expand(b, 3)]
+        for k in range(1, 16):
+            p = self.parents[k]
+            g_rot.append(g_rot[p] @ rot[:, k])
+            g_t.append((g_rot[p] @ self.j_rel[k])[..., :] + g_t[p])
+        g_rot_t = torch.stack(g_rot, 1)  # [B,16,3,3]
+        g_t_t = torch.stack(g_t, 1) - (g_rot_t @ self.j[None, :, :, None])[..., 0]  # x ↦ R(x − J) + t
+        a = torch.cat([g_rot_t.reshape(b, 16, 9), g_t_t], 2)  # [B,16,12]
+        t = torch.einsum("vj,bjk->bvk", self.w, a)  # [B,V,12]
+        v = self.v.expand(b, -1, -1)
+        if self.posedirs.numel():
+            eye = torch.eye(3, dtype=rot.dtype)
+            feat = (rot[:, 1:] - eye).reshape(b, -1)
+            v = v + (feat @ self.posedirs).reshape(b, -1, 3)
+        out = (t[..., :9].reshape(b, -1, 3, 3) @ v[..., None])[..., 0] + t[..., 9:]
+        return out + tr[:, None]
 
 
 def _inner_vertices(rest_v: np.ndarray, faces: np.ndarray, joints: np.ndarray, lbs: np.ndarray,
@@ -265,7 +337,8 @@ def hand_spec(bundle, provenance: str = "standin") -> HandSpec:
         lbs = right.model.lbs_weights.detach().double().numpy()
         return HandSpec(right=right, left=left, right_id=rid, left_id=lid, faces={"right": faces_r, "left": faces_l},
                         palm_pair=pair, inner=_inner_vertices(rest_v, right.faces, joints, lbs, palm_n),
-                        j0={"right": joints[0], "left": rl.joints[0, 0].double().numpy()})
+                        j0={"right": joints[0], "left": rl.joints[0, 0].double().numpy()},
+                        skinned=SkinnedHand(right.model))
 
     spec, _ = bundle.derived.get_or_build(f"hand-spec:{provenance}", build)
     return spec
@@ -318,7 +391,7 @@ def refine_grasps(refinenet, hand: HandSpec, obj: GraspObject, side: str, go: to
             if i > 0:
                 p = decode_hand_6d(pose6d, transl)
                 go, hp, tr = p.global_orient, p.hand_pose, p.transl
-            verts = _mano(hand.right, go, hp, tr)
+            verts = hand.skinned(go, hp, tr)
             h2o = torch.as_tensor(obj.point_distance(verts.numpy(), side), dtype=verts.dtype)
             pose6d, transl = refinenet.step(h2o, pose6d, transl)
         p = decode_hand_6d(pose6d, transl)
@@ -327,10 +400,12 @@ def refine_grasps(refinenet, hand: HandSpec, obj: GraspObject, side: str, go: to
 
 def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
            target_dir: torch.Tensor, *, config: PolishConfig = PolishConfig(),
-           receptacle_sdf: ReceptacleSDF | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+           receptacle_sdf: ReceptacleSDF | None = None, trace: list | None = None
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Test-time contact/penetration polish in the network frame (see the module docstring) → (go, hp, tr)."""
     c = config
-    samples, normals, tree = obj.samples_net(side)
+    samples, normals, _ = obj.samples_net(side)
+    lookup = obj.sample_lookup(side)
     samples_t = torch.as_tensor(samples, dtype=go.dtype)
     normals_t = torch.as_tensor(normals, dtype=go.dtype)
     inner = torch.as_tensor(hand.inner)
@@ -338,33 +413,28 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     go_, hp_, tr_ = (x.detach().clone().requires_grad_(True) for x in (go, hp, tr))
     opt = torch.optim.Adam([{"params": [go_], "lr": c.lr_orient}, {"params": [tr_], "lr": c.lr_transl},
                             {"params": [hp_], "lr": c.lr_pose}])
-    decay = (1.0 - c.final_lr_fraction) / max(c.steps - 1, 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - decay * k)
+    n_pull = max(c.steps - c.cleanup_steps, 1)
+    decay = (1.0 - c.final_lr_fraction) / max(n_pull - 1, 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: 1.0 - decay * k if k < n_pull else c.cleanup_lr_fraction)
     target = target_dir / target_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     mirror = torch.as_tensor(MIRROR, dtype=go.dtype)
     origin = torch.as_tensor(obj.origin, dtype=go.dtype)
-    with torch.no_grad():  # vertices that can matter: within reach of the surface at the start
-        d0, _ = tree.query(_mano(hand.right, go, hp, tr).reshape(-1, 3).numpy(), k=1,
-                           distance_upper_bound=c.active_radius_m)
-    active = torch.as_tensor(np.isfinite(d0)).reshape(len(go), -1)
-    flat_active = active.reshape(-1)
-    idx = attract = None
+    attract = None
     for step in range(c.steps):
-        verts = _mano(hand.right, go_, hp_, tr_)
-        va = verts.reshape(-1, 3)[flat_active]
-        if idx is None or step % c.requery_every == 0:
-            _, ii = tree.query(va.detach().numpy(), k=1)
-            idx = torch.as_tensor(ii)
-        sd_a = ((va - samples_t[idx]) * normals_t[idx]).sum(-1)  # point-to-plane signed distance
-        sd = torch.full(verts.shape[:2], 1.0, dtype=verts.dtype).masked_scatter(active, sd_a)
+        verts = hand.skinned(go_, hp_, tr_)
+        idx, on_grid = lookup(verts)
+        p2p = ((verts - samples_t[idx]) * normals_t[idx]).sum(-1)  # point-to-plane signed distance [B, V]
+        sd = torch.where(on_grid, p2p, torch.ones_like(p2p))  # off the grid: far from the object
         if attract is None:
-            near = (sd.detach() < c.attract_radius_m) & (sd.detach() > -c.attract_radius_m)
-            attract = (inner[None] & active & near).to(go.dtype)
+            attract = (inner[None] & (sd.detach().abs() < c.attract_radius_m)).to(go.dtype)
         pen = torch.relu(-sd - c.pen_margin_m)
         loss_pen = pen.sum(1) + c.pen_quadratic * (pen ** 2).sum(1)
-        loss_att = (attract * torch.relu(sd - c.attract_target_m)).sum(1)
-        if c.attract_mean:
-            loss_att = loss_att / attract.sum(1).clamp_min(1.0)
+        pull = attract
+        if step >= c.steps - c.cleanup_steps:  # push out what went in, hold what touches, pull nothing new
+            loss_pen = loss_pen * c.cleanup_pen_factor
+            pull = attract * (sd.detach() < c.cleanup_band_m).to(sd.dtype)
+        loss_att = (pull * torch.relu(sd - c.attract_target_m)).sum(1)
         d = hand.palm_direction(verts)
         loss_dir = 1.0 - (d * target).sum(-1)
         loss_prior = ((hp_ - hp0) ** 2).sum(1) + ((go_ - go0) ** 2).sum(1)
@@ -374,6 +444,11 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         if receptacle_sdf is not None:
             world = (verts * mirror if side == "left" else verts) + origin
             loss = loss + c.w_receptacle * torch.relu(-receptacle_sdf(world)).sum(1)
+        if trace is not None:
+            sdd = sd.detach()
+            trace.append({"contact": float((sdd <= 0.001).float().mean()), "pen": float((sdd <= -0.001).float().mean()),
+                          "depth": float((-sdd).clamp_min(0).amax(1).mean()), "dir": float(loss_dir.detach().mean()),
+                          "att": float(loss_att.detach().mean()), "n_att": float(attract.sum(1).mean())})
         opt.zero_grad()
         loss.sum().backward()
         opt.step()
@@ -495,7 +570,7 @@ def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: n
             target = direction_condition(a_net, hand)
         else:
             with torch.no_grad():
-                target = spec.palm_direction(_mano(spec.right, go, hp, tr))
+                target = spec.palm_direction(spec.skinned(go, hp, tr))
         go, hp, tr = polish_grasps(spec, obj, hand, go, hp, tr, target, receptacle_sdf=receptacle_sdf,
                                          config=polish_config or PolishConfig())
     t4 = time.perf_counter()
