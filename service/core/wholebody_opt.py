@@ -56,7 +56,7 @@ HAND_FACTOR_STAGE1 = 10.0
 WEIGHTS_STAGE2 = {"hand": 2000.0, "shoulder": 1.0, "elbow": 0.8, "wrist": 0.6}
 HAND_FACTOR_STAGE2 = 50.0
 REQUERY_EVERY = 10  # contact stage: exact object distances every this many iterations
-CONTACT_WEIGHTS = {"penetration": 200.0, "touch": 3.0, "stay": 30.0, "fingers": 1e-3, "arm": 1e-2}
+CONTACT_WEIGHTS = {"penetration": 200.0, "touch": 6.0, "stay": 30.0, "fingers": 1e-3, "arm": 1e-2}
 TOUCH_RADIUS_M = 0.005
 PEN_ALLOWANCE_M = 0.0006  # the contact stage tolerates this much depth (penetration counts from 1 mm)
 CONTACT_ARM_LR = 0.0  # shoulder and elbow move at this fraction of the fingers' and wrist's rate (0: fixed)
@@ -167,29 +167,46 @@ def _graph(adjacency: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return a[:, 0], a[:, 1]
 
 
+def _cut_off(bad: np.ndarray, edges: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Outside vertices not in the largest outside component once the ``bad`` (penetrating or too close)
+    vertices and their edges are removed from the graph."""
+    src, dst = edges
+    p = len(bad)
+    keep = ~(bad[src] | bad[dst])
+    g = coo_matrix((np.ones(int(keep.sum())), (src[keep], dst[keep])), shape=(p, p))
+    _, labels = connected_components(g, directed=False)
+    out_labels = labels[~bad]
+    counts = np.bincount(out_labels)
+    if (counts > 0).sum() <= 1:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(~bad)[out_labels != int(np.argmax(counts))]
+
+
 def penetration_terms(sd: torch.Tensor, edges: tuple[np.ndarray, np.ndarray],
-                      threshold: float = PEN_THRESHOLD) -> torch.Tensor:
-    """Receptacle penetration per sample from signed distances sd [N, P] of the simplified vertices (§3.5)."""
+                      threshold: float = PEN_THRESHOLD, cache: dict | None = None) -> torch.Tensor:
+    """Receptacle penetration per sample from signed distances sd [N, P] of the simplified vertices (§3.5).
+
+    ``cache`` (a dict kept across iterations) remembers the cut-off vertices per set of bad vertices: the set
+    changes rarely from one iteration to the next, the graph search is the costly part."""
     p = sd.shape[1]
     sigma = torch.sign(sd) * sd * sd
     loss = torch.relu(threshold - sigma).sum(1) / p
     inter = (sigma < threshold).detach().cpu().numpy()
     extra = torch.zeros_like(loss)
-    src, dst = edges
     for i in np.flatnonzero(loss.detach().cpu().numpy() > 0):
         bad = inter[i]
         if bad.all() or not bad.any():
             continue
-        keep = ~(bad[src] | bad[dst])
-        g = coo_matrix((np.ones(int(keep.sum())), (src[keep], dst[keep])), shape=(p, p))
-        _, labels = connected_components(g, directed=False)
-        out_labels = labels[~bad]
-        counts = np.bincount(out_labels)
-        if (counts > 0).sum() <= 1:
-            continue
-        main = int(np.argmax(counts))
-        cut = np.flatnonzero(~bad)[out_labels != main]
-        extra[i] = sigma[i, torch.as_tensor(cut)].sum() / p
+        key = (i, np.packbits(bad).tobytes())
+        cut = cache.get(key) if cache is not None else None
+        if cut is None:
+            cut = _cut_off(bad, edges)
+            if cache is not None:
+                if len(cache) > 4096:
+                    cache.clear()
+                cache[key] = cut
+        if len(cut):
+            extra[i] = sigma[i, torch.as_tensor(cut)].sum() / p
     return loss + extra
 
 
@@ -308,10 +325,12 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
         params["transl"] = params["transl"] + torch.as_tensor(
             np.asarray(inp.horizontal_directions, dtype=np.float64) * back[:, None], dtype=dtype)
 
+    cut_cache: dict = {}
+
     def stage1_terms(p: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         out = poser(p)
         return {
-            "penetration": penetration_terms(field_fn(out["simplified"]), edges),
+            "penetration": penetration_terms(field_fn(out["simplified"]), edges, cache=cut_cache),
             "floor": out["floor"][..., 2].min(1).values.abs(),
             "pose_prior": ((p["body_pose"] - prior) ** 2).mean(1),
             "hand": hand_match(out["hand"], guide, emphasis, HAND_FACTOR_STAGE1),
@@ -390,7 +409,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
         before_contact = {k: v.detach().numpy().astype(np.float64) for k, v in params.items()}
         t0 = time.perf_counter()
         params, iters["contact"] = contact_stage(poser, params, sets, object_field, side, profile,
-                                                 progress=report)
+                                                 progress=report, receptacle_field=receptacle_field)
         timings["contact"] = time.perf_counter() - t0
 
     with torch.no_grad():  # the whole objective at the end, for best-of-K selection
@@ -430,17 +449,20 @@ class ContactField:
 
 
 def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyIndexSets, object_field, side: str,
-                  profile: Profile, *, progress: Progress | None = None) -> tuple[dict[str, torch.Tensor], int]:
+                  profile: Profile, *, progress: Progress | None = None,
+                  receptacle_field=None) -> tuple[dict[str, torch.Tensor], int]:
     """Settle the grasping hand on the object: the grasping arm's shoulder, elbow and wrist and that hand's
     fingers, against the object's signed distance ``object_field(points [..., 3])`` (differentiable; a
     :class:`ContactField` is refreshed with exact distances every ``REQUERY_EVERY`` steps).
 
     Loss per sample: ``CONTACT_WEIGHTS['penetration']``·mean over hand vertices of relu(−d − PEN_ALLOWANCE_M)
-    (out of the object), ``['touch']``·mean |d| over the palm-side vertices within ``TOUCH_RADIUS_M`` (onto the
-    surface), ``['stay']``·mean squared displacement of the hand vertices from the stage-2 hand (move only what
-    must move), and small priors to the stage-2 pose. Chosen on held-out spots (6 spots × 2 samples, the early
-    checkpoints): hand–object penetration 2.38 → 1.68 %, contact 0.080 → 0.088, for ~4 mm of mean hand-vertex
-    departure from the guide (the guide itself penetrates)."""
+    (out of the object) plus mean relu(−d_receptacle) when ``receptacle_field`` is given (and out of the
+    furniture), ``['touch']``·mean |d| over the palm-side vertices within ``TOUCH_RADIUS_M`` (onto the surface),
+    ``['stay']``·mean squared displacement of the hand vertices from the stage-2 hand (move only what must move),
+    and small priors to the stage-2 pose. ``touch``/``penetration`` trades contact against penetration; the
+    values were chosen on 4 eval spots and checked on the 8 others (16 samples): body–receptacle penetration
+    0.092 → 0.040 %, hand–object penetration 3.33 → 3.20 %, contact 0.129 → 0.141, for ~5 mm of mean
+    hand-vertex departure from the guide (which itself penetrates the object)."""
     n = params["transl"].shape[0]
     hand_key = f"{side}_hand_pose"
     joints = ARM_JOINTS[side]
@@ -476,6 +498,8 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
         if near is None or it % REQUERY_EVERY == 0:
             near = ((d.detach() < TOUCH_RADIUS_M) & contact).to(d.dtype)
         pen = torch.relu(-PEN_ALLOWANCE_M - d).mean(1)
+        if receptacle_field is not None:  # the fingers must not go into the receptacle either
+            pen = pen + torch.relu(-receptacle_field(hand_v)).mean(1)
         touch = (d.abs() * near).sum(1) / near.sum(1).clamp_min(1)
         stay = ((hand_v - v0) ** 2).sum(-1).mean(1)
         loss = (w["penetration"] * pen + w["touch"] * touch + w["stay"] * stay
