@@ -40,22 +40,23 @@ class Spot:
 def _spot_table() -> list[tuple[str, Callable[[], trimesh.Trimesh], float, str, tuple[float, float]]]:
     return [
         ("table_0.75", scenes.table, 0.75, "mug", (0.15, -0.22)),
-        ("shelf_0.45", scenes.shelf_unit, 0.45, "wine_glass", (0.0, -0.08)),
-        ("shelf_0.90", scenes.shelf_unit, 0.90, "pan", (0.0, -0.05)),
-        ("shelf_1.35", scenes.shelf_unit, 1.35, "mug", (-0.1, -0.08)),
         ("shelf_top_1.80", scenes.shelf_unit, 1.80, "wine_glass", (0.0, -0.08)),
-        ("wall_cabinet_1.47", scenes.wall_cabinet, 1.47, "mug", (0.0, -0.06)),
         ("open_drawer_0.42", scenes.drawer_cabinet, 0.42, "mug", (0.0, -0.35)),
+        ("wall_cabinet_1.47", scenes.wall_cabinet, 1.47, "mug", (0.0, -0.06)),
         ("sofa_seat_0.42", scenes.sofa, 0.42, "wine_glass", (0.2, -0.2)),
-        ("sofa_arm_0.62", scenes.sofa, 0.62, "mug", (0.8, -0.1)),
-        ("counter_overhang_0.90", scenes.counter_with_overhang, 0.90, "pan", (0.0, -0.12)),
-        ("stool_0.25", lambda: scenes.stool(0.25), 0.25, "mug", (0.0, 0.0)),
         ("footstool_0.08", lambda: scenes.stool(0.08, size=0.4), 0.08, "wine_glass", (0.0, 0.0)),
+        ("shelf_0.90", scenes.shelf_unit, 0.90, "pan", (0.0, -0.05)),
+        ("counter_overhang_0.90", scenes.counter_with_overhang, 0.90, "pan", (0.0, -0.12)),
+        ("shelf_0.45", scenes.shelf_unit, 0.45, "wine_glass", (0.0, -0.08)),
+        ("sofa_arm_0.62", scenes.sofa, 0.62, "mug", (0.8, -0.1)),
+        ("shelf_1.35", scenes.shelf_unit, 1.35, "mug", (-0.1, -0.08)),
+        ("stool_0.25", lambda: scenes.stool(0.25), 0.25, "mug", (0.0, 0.0)),
     ]
 
 
 def spots(n: int, seed: int = 0) -> list[Spot]:
-    """The first ``n`` spots (cycling through the table with new object instances and yaws past 12)."""
+    """The first ``n`` spots (ordered so that any prefix mixes furniture and heights; past 12 the table cycles with
+    new object instances and yaws)."""
     from service.training.objects import list_objects, make_object
 
     specs = {f: [s for s in list_objects(max(4, n), seed=0, families=[f]) if s.split == "test"] for f in FAMILIES}
@@ -176,7 +177,9 @@ def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0,
     shown = [p for p in ("fast", "fast_stages_1_2", "paper", "flex") if p in profiles or
              (p == "fast_stages_1_2" and "fast" in profiles)]
     summary = summarise(records, per_spot, shown)
+    networks = {a["id"]: a["sha256"] for a in bundle.describe() if a["kind"] == "network"}
     doc = {"summary": summary, "spots": per_spot, "records": records, "skipped": skipped,
+           "networks": networks,
            "settings": {"configs": n_configs, "samples": samples, "seed": seed, "refine": refine, "torch_threads": 1,
                         "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
                         "wall_s": time.perf_counter() - t_run}}

@@ -451,8 +451,8 @@ class ContactField:
 def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyIndexSets, object_field, side: str,
                   profile: Profile, *, progress: Progress | None = None,
                   receptacle_field=None) -> tuple[dict[str, torch.Tensor], int]:
-    """Settle the grasping hand on the object: the grasping arm's shoulder, elbow and wrist and that hand's
-    fingers, against the object's signed distance ``object_field(points [..., 3])`` (differentiable; a
+    """Settle the grasping hand on the object: its wrist and fingers (and the shoulder and elbow when
+    ``CONTACT_ARM_LR`` > 0), against the object's signed distance ``object_field(points [..., 3])`` (differentiable; a
     :class:`ContactField` is refreshed with exact distances every ``REQUERY_EVERY`` steps).
 
     Loss per sample: ``CONTACT_WEIGHTS['penetration']``·mean over hand vertices of relu(−d − PEN_ALLOWANCE_M)
