@@ -181,12 +181,14 @@ def train() -> None:
 @click.option("--time-limit", default=20.0, show_default=True, help="Stop after the epoch that passes this (minutes).")
 @click.option("--seed", default=4815, show_default=True)
 @click.option("--lr", default=1e-3, show_default=True, help="Adam learning rate.")
+@click.option("--pen-weight", default=20.0, show_default=True, help="Weight (× λ) of the predicted hand's penetration "
+              "term (mean depth of vertices behind the nearest object point's normal, within 2 cm).")
 @click.option("--init", "init_from", type=click.Path(dir_okay=False, exists=True), default=None,
               help="Continue from this checkpoint (an earlier run's); the KL warm-up is skipped.")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Checkpoint path (default models/checkpoints/cgrasp.pt or cgrasp_baseline.pt); card beside it.")
 def train_cgrasp_cmd(no_direction: bool, data_dir: str, epochs: int, time_limit: float, seed: int, lr: float,
-                     init_from: str | None, out: Path | None) -> None:
+                     pen_weight: float, init_from: str | None, out: Path | None) -> None:
     """CGrasp (or its baseline) on the synthetic grasps, rotation-augmented; float16 checkpoint + model card."""
     import sys
 
@@ -196,7 +198,7 @@ def train_cgrasp_cmd(no_direction: bool, data_dir: str, epochs: int, time_limit:
 
     torch.set_num_threads(Settings().torch_threads or 1)
     cfg = CGraspTrainConfig(data_dir=data_dir, direction=not no_direction, epochs=epochs, time_limit_min=time_limit,
-                            seed=seed, lr=lr, init_from=init_from)
+                            seed=seed, lr=lr, pen_weight=pen_weight, init_from=init_from)
     out = out or Path("models/checkpoints") / ("cgrasp_baseline.pt" if no_direction else "cgrasp.pt")
     res = train_cgrasp(cfg, out, command=" ".join(["grasp-service", *sys.argv[1:]]))
     click.echo(f"wrote {res.checkpoint} and {res.card}: best epoch {res.best_epoch} of {res.epochs_run}, "
