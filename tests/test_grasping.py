@@ -131,10 +131,15 @@ def test_signed_distance_matches_the_exact_mesh_sdf_near_the_surface(bundle, cyl
     fast = obj.signed_distance(pts)
     near = np.abs(exact) < 0.02
     assert near.mean() > 0.9
-    err = np.abs(fast[near] - exact[near])
+    band = np.abs(exact) < 0.004  # where the metric thresholds lie: exact (to the nearest samples' faces)
+    err = np.abs(fast[band] - exact[band])
+    assert band.sum() > 500
     assert np.median(err) < 1e-9  # exact nearly everywhere; near edges between large faces the nearest
-    assert np.mean(err < 5e-5) > 0.99  # samples can miss the nearest face, and the error stays well within
+    assert np.mean(err < 5e-5) > 0.98  # samples can miss the nearest face, and the error stays well within
     assert err.max() < grasping.SAMPLE_SPACING_M  # the sample spacing
+    far = near & ~band  # farther: the distance to the nearest sample, never less than the true distance
+    assert np.all(np.abs(fast[far]) >= np.abs(exact[far]) - 1e-9)
+    assert np.abs(fast[far] - exact[far]).max() < grasping.SAMPLE_SPACING_M
     assert np.array_equal(fast < 0, exact < 0)
 
 

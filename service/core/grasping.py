@@ -188,10 +188,12 @@ class GraspObject:
 
     # -- signed distance ----------------------------------------------------------------------------------------
 
-    def unsigned_distance(self, world: np.ndarray, k: int = 4, near: float = 0.02) -> np.ndarray:
-        """Distance of world points [N, 3] to the surface. Points within ``near`` of a surface sample get the exact
-        distance to the triangles of their ``k`` nearest samples (the true distance in practice); farther points,
-        where no metric threshold lies, the distance to the nearest sample (within the sample spacing of it)."""
+    def unsigned_distance(self, world: np.ndarray, k: int = 4, near: float = 0.005) -> np.ndarray:
+        """Distance of world points [N, 3] to the surface. Points within ``near`` of a surface sample — where the
+        contact and penetration thresholds (±1 mm) lie — get the exact distance to the triangles of their ``k``
+        nearest samples (the true distance in practice); farther points the distance to the nearest sample (never
+        less than the true distance, and within the sample spacing of it: deep points' depths err on the deep
+        side)."""
         p = np.asarray(world, dtype=np.float64).reshape(-1, 3)
         dk, idx = self._sample_tree.query(p, k=k, distance_upper_bound=near)
         dk, idx = dk.reshape(len(p), k), idx.reshape(len(p), k)
@@ -471,14 +473,20 @@ def to_world_mano(hand: HandSpec, obj: GraspObject, side: str, go: np.ndarray, h
     return go_l, hp_l, tr_l
 
 
-def grasp_metrics(obj: GraspObject, vertices: np.ndarray, approach: np.ndarray) -> list[dict]:
+def grasp_metrics(obj: GraspObject, vertices: np.ndarray, approach: np.ndarray, *,
+                  with_depth: bool = True) -> list[dict]:
     """DESIGN §7 per-grasp figures against the object (world frame): contact ratio, penetration %, max depth, and
-    penetration depth along the approach direction."""
+    (``with_depth``) penetration depth along the approach direction (else NaN)."""
     n, v = vertices.shape[:2]
     sd = obj.signed_distance(vertices.reshape(-1, 3)).reshape(n, v)
     out = []
     for i in range(n):
-        depth = (metrics_mod.penetration_depth_mm(vertices[i], approach[i], obj) if (sd[i] < 0).any() else 0.0)
+        if not with_depth:
+            depth = float("nan")
+        elif (sd[i] < 0).any():
+            depth = metrics_mod.penetration_depth_mm(vertices[i], approach[i], obj)
+        else:
+            depth = 0.0
         out.append({"contact_ratio": metrics_mod.contact_ratio(sd[i]),
                     "penetration_pct": metrics_mod.penetration_percentage(sd[i]),
                     "max_depth_mm": metrics_mod.max_penetration_depth_mm(sd[i]),

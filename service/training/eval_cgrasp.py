@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 from tqdm import tqdm
 
 from service.core import grasping, metrics
@@ -124,7 +125,8 @@ def _wrist_and_rotation(spec: grasping.HandSpec, mano: list[dict]) -> tuple[np.n
 
 
 def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 2, batch: int = 50, seed: int = 0,
-             volume_per_object: int = 10, configs=CONFIGS, grasp_dir: str | Path = "datasets/grasps",
+             volume_per_object: int = 10, depth_per_object: int = 25, diversity_grasps: int = 100,
+             configs=CONFIGS, grasp_dir: str | Path = "datasets/grasps",
              heatmap: str | Path | None = None, preview: str | Path | None = None, progress: bool = True) -> dict:
     """Run every configuration on every (object, centre, sample); returns the JSON-ready report."""
     t_start = time.perf_counter()
@@ -153,11 +155,10 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
                                                   network=network, with_metrics=False)
                     res.seconds += time.perf_counter() - t0
                     res.n += len(a)
-                    met = grasping.grasp_metrics(prepared, gs.vertices, a)
+                    met = grasping.grasp_metrics(prepared, gs.vertices, a, with_depth=False)
                     res.direction_error += gs.direction_error_deg.tolist()
                     res.contact += [m["contact_ratio"] for m in met]
                     res.penetration_pct += [m["penetration_pct"] for m in met]
-                    res.depth_mm += [m["penetration_depth_mm"] for m in met]
                     res.max_depth_mm += [m["max_depth_mm"] for m in met]
                     fam_r = res.per_family.setdefault(fam, {"direction_error_deg": [], "contact_ratio": [],
                                                             "penetration_pct": [], "max_depth_mm": []})
@@ -176,11 +177,14 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
                             previews += [(mesh, gs.vertices[i], gs.faces) for i in range(min(3, len(a)))]
                     bar.update(1)
             verts = np.concatenate(verts_all)
+            req_dirs = dirs[np.asarray(req_all)]
+            for i in range(min(depth_per_object, len(verts))):  # sphere tracing is slow: a subset
+                res.depth_mm.append(metrics.penetration_depth_mm(verts[i], req_dirs[i], prepared))
             for i in range(min(volume_per_object, len(verts))):
-                res.volume_cm3.append(metrics.penetration_volume_cm3(
-                    verts[i], spec.faces["right"], mesh.vertices, mesh.faces, object_sdf=prepared.sdf))
+                res.volume_cm3.append(penetration_volume_cm3(prepared, verts[i], spec.faces["right"]))
             wrist, rot = _wrist_and_rotation(spec, mano_all)
-            res.diversity_cm.append(metrics.pose_diversity_cm(verts, wrist, rot))
+            pick = np.random.default_rng(seed + oi).permutation(len(verts))[:diversity_grasps]
+            res.diversity_cm.append(metrics.pose_diversity_cm(verts[pick], wrist[pick], rot[pick]))
             req = np.asarray(req_all)
             same = [metrics.pose_diversity_cm(verts[req == r], wrist[req == r], rot[req == r])
                     for r in np.unique(req) if (req == r).sum() > 1]
@@ -196,7 +200,10 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
         "families": list(DEFAULT_TEST_FAMILIES),
         "centres": len(dirs), "samples_per_centre": samples, "batch": batch, "seed": seed,
         "hand": spec.right_id, "torch_threads": torch.get_num_threads(),
-        "diversity_alignment": "per object, all grasps: vertices minus the posed MANO root joint, then the root "
+        "depth_grasps_per_object": depth_per_object, "volume_grasps_per_object": volume_per_object,
+        "diversity_grasps_per_object": diversity_grasps,
+        "diversity_alignment": "per object, all its grasps (a seeded random subset of diversity_grasps): "
+                               "vertices minus the posed MANO root joint, then the root "
                                "rotation undone (R^T); mean pairwise per-vertex distance; averaged over objects",
         "diversity_same_request_alignment": "VARIANT: the same alignment, only among the samples of one "
                                             "(object, direction) request",
@@ -210,6 +217,27 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
         write_preview(previews, preview)
         report["preview"] = str(preview)
     return report
+
+
+def penetration_volume_cm3(obj: grasping.GraspObject, vertices: np.ndarray, hand_faces: np.ndarray,
+                           pitch: float = metrics.VOXEL_PITCH_M, margin: float = 0.003) -> float:
+    """DESIGN §7 penetration volume (1 mm voxels on the world grid, a voxel counts when its centre is inside both),
+    evaluated where the two can overlap: the box around the hand vertices within 2 mm of the object, plus a
+    margin. Inside tests: the object's (ray parity / winding) and ray parity on the closed (watertight) hand."""
+    sd = obj.signed_distance(vertices)
+    near = vertices[sd < 0.002]
+    if not len(near):
+        return 0.0
+    lo = np.floor((near.min(0) - margin) / pitch).astype(np.int64)
+    hi = np.ceil((near.max(0) + margin) / pitch).astype(np.int64)
+    axes = [(np.arange(lo[k], hi[k]) + 0.5) * pitch for k in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    in_obj = obj.sdf.contains(pts)
+    if not in_obj.any():
+        return 0.0
+    hand = trimesh.Trimesh(vertices, hand_faces, process=False)
+    shared = hand.ray.contains_points(pts[in_obj])
+    return float(shared.sum() * pitch ** 3 * 1e6)
 
 
 def _colormap(x: np.ndarray) -> np.ndarray:
