@@ -178,6 +178,15 @@ def test_idempotent_resubmission_returns_the_finished_job(finished, http):
     assert r.status_code == 409 and r.json()["error"]["code"] == "idempotency_conflict"
 
 
+def test_wait_s_answers_200_with_the_finished_job(http, finished):
+    body = {**SMALL, "seed": 3, "optimization": {"profile": "fast", "max_iterations": 30}, "wait_s": 60}
+    r = http.post("/v1/wholebody", json=body, timeout=90)
+    assert r.status_code == 200, r.text
+    job = r.json()
+    assert job["status"] == "succeeded" and r.headers["location"] == job["links"]["self"]
+    assert job["result"]["samples"][0]["smplx"]["body_model"].startswith("standin-smplx")
+
+
 def test_cancel_while_running_and_while_queued(http, finished):
     running = http.post("/v1/wholebody", json={**LONG, "seed": 7}).json()["job_id"]
     queued = http.post("/v1/wholebody", json={**SMALL, "seed": 8}).json()["job_id"]  # one worker: it waits
