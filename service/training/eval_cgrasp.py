@@ -174,7 +174,7 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
                         contact_freq += (sd <= metrics.CONTACT_THRESHOLD_M).sum(0)
                         contact_count += len(a)
                         if s == 0 and start == 0:
-                            previews += [(mesh, gs.vertices[i], gs.faces) for i in range(min(3, len(a)))]
+                            previews += [(mesh, gs.vertices[i], gs.faces) for i in range(min(2, len(a)))]
                     bar.update(1)
             verts = np.concatenate(verts_all)
             req_dirs = dirs[np.asarray(req_all)]
@@ -264,7 +264,7 @@ def write_contact_heatmap(bundle, frequency: np.ndarray, path: str | Path, bins:
     Path(path).write_bytes(render_mod.encode_png(img))
 
 
-def write_preview(items: list, path: str | Path, size: int = 220) -> None:
+def write_preview(items: list, path: str | Path, size: int = 180) -> None:
     """Grid of grasps: one row per grasp (object + hand), three views each."""
     rows = []
     for mesh, v, f in items:
