@@ -56,6 +56,7 @@ def test_dataset_tensors_reproduce_the_stored_reach(bodies):
     torch.testing.assert_close(data.transl_rel, data.transl - data.wrist, atol=1e-5, rtol=0)
 
 
+@pytest.mark.slow
 def test_tiny_training_run_reduces_the_loss_and_writes_a_card(tmp_path, bodies):
     out = tmp_path / "creach.pt"
     cfg = TrainConfig(batch_size=30, max_epochs=6, patience=50, seed=1)
