@@ -56,7 +56,7 @@ HAND_FACTOR_STAGE1 = 10.0
 WEIGHTS_STAGE2 = {"hand": 2000.0, "shoulder": 1.0, "elbow": 0.8, "wrist": 0.6}
 HAND_FACTOR_STAGE2 = 50.0
 REQUERY_EVERY = 10  # contact stage: exact object distances every this many iterations
-CONTACT_WEIGHTS = {"penetration": 200.0, "touch": 6.0, "stay": 30.0, "fingers": 1e-3, "arm": 1e-2}
+CONTACT_WEIGHTS = {"penetration": 200.0, "touch": 2.0, "stay": 30.0, "fingers": 1e-3, "arm": 1e-2}
 TOUCH_RADIUS_M = 0.005
 PEN_ALLOWANCE_M = 0.0006  # the contact stage tolerates this much depth (penetration counts from 1 mm)
 CONTACT_ARM_LR = 0.0  # shoulder and elbow move at this fraction of the fingers' and wrist's rate (0: fixed)
@@ -459,10 +459,11 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
     (out of the object) plus mean relu(−d_receptacle) when ``receptacle_field`` is given (and out of the
     furniture), ``['touch']``·mean |d| over the palm-side vertices within ``TOUCH_RADIUS_M`` (onto the surface),
     ``['stay']``·mean squared displacement of the hand vertices from the stage-2 hand (move only what must move),
-    and small priors to the stage-2 pose. ``touch``/``penetration`` trades contact against penetration; the
-    values were chosen on 4 eval spots and checked on the 8 others (16 samples): body–receptacle penetration
-    0.092 → 0.040 %, hand–object penetration 3.33 → 3.20 %, contact 0.129 → 0.141, for ~5 mm of mean
-    hand-vertex departure from the guide (which itself penetrates the object)."""
+    and small priors to the stage-2 pose. ``touch``/``penetration`` trades contact against penetration; on the
+    12 eval spots × 2 samples with the shipped networks, measured against the stage-2 result: touch 6 → contact
+    0.059 → 0.103 but penetration 1.30 → 2.00 %; touch 2 (the default) → contact 0.078, penetration 1.32 %;
+    touch 1 with penetration 300 → contact 0.056, penetration 0.91 %. Body–receptacle penetration 0.034 → 0.033 %;
+    the hand departs ~3 mm (mean vertex) from the guide, which itself penetrates the object."""
     n = params["transl"].shape[0]
     hand_key = f"{side}_hand_pose"
     joints = ARM_JOINTS[side]
