@@ -199,7 +199,7 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
         "objects": [o.spec.object_id for o in objects],
         "families": list(DEFAULT_TEST_FAMILIES),
         "centres": len(dirs), "samples_per_centre": samples, "batch": batch, "seed": seed,
-        "hand": spec.right_id, "torch_threads": torch.get_num_threads(),
+        "hand": spec.right_id, "torch_threads": torch.get_num_threads(), "checkpoints": _checkpoints(bundle),
         "depth_grasps_per_object": depth_per_object, "volume_grasps_per_object": volume_per_object,
         "diversity_grasps_per_object": diversity_grasps,
         "diversity_alignment": "per object, all its grasps (a seeded random subset of diversity_grasps): "
@@ -238,6 +238,19 @@ def penetration_volume_cm3(obj: grasping.GraspObject, vertices: np.ndarray, hand
     hand = trimesh.Trimesh(vertices, hand_faces, process=False)
     shared = hand.ray.contains_points(pts[in_obj])
     return float(shared.sum() * pitch ** 3 * 1e6)
+
+
+def _checkpoints(bundle) -> dict:
+    """sha256 of the network files the eval ran, so a model card can tell whether the figures are its own."""
+    from service.core.bundle import network_path
+    from service.core.checksums import sha256_file
+
+    out = {}
+    for name in ("cgrasp", "cgrasp_baseline", "refinenet"):
+        path, provenance = network_path(name, bundle.model_dir, bundle.checkpoint_dir)
+        out[name] = {"path": str(path), "provenance": provenance,
+                     "sha256": sha256_file(path) if path.is_file() else None}
+    return out
 
 
 def _colormap(x: np.ndarray) -> np.ndarray:
