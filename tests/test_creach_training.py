@@ -45,6 +45,23 @@ def test_subset_skinner_matches_smplx(bodies):
         torch.testing.assert_close(verts[sel], out.vertices[:, ids], atol=1e-5, rtol=0)
 
 
+
+def test_both_chain_strategies_agree(bodies):
+    """Pointer doubling (small batches) and level-by-level chaining (large ones) give the same joints and
+    rotations, with gradients: the batch size picks the strategy, never the result."""
+    tree = SubsetSkinner([bodies.get("standin-smplx-neutral").model], np.arange(10)).tree
+    n = tree.doubling_max_batch + 4
+    g = torch.Generator().manual_seed(2)
+    rot = rotations.axis_angle_to_matrix(torch.randn(n, 55, 3, generator=g) * 0.5).requires_grad_()
+    rest = torch.randn(n, 55, 3, generator=g)
+    big_r, big_p = tree.chain(rot, rest)  # level by level
+    small = [tree.chain(rot[i:i + 4], rest[i:i + 4]) for i in range(0, n, 4)]  # pointer doubling
+    torch.testing.assert_close(big_r, torch.cat([s[0] for s in small]), atol=1e-5, rtol=0)
+    torch.testing.assert_close(big_p, torch.cat([s[1] for s in small]), atol=1e-5, rtol=0)
+    (grad_big,) = torch.autograd.grad(big_p.square().sum(), rot)
+    (grad_small,) = torch.autograd.grad(sum(s[1].square().sum() for s in small), rot)
+    torch.testing.assert_close(grad_big, grad_small, atol=1e-4, rtol=1e-4)
+
 def test_dataset_tensors_reproduce_the_stored_reach(bodies):
     """Posing the stored records gives the stored wrist and arm direction: the loss targets are consistent."""
     data = load_tensors(SAMPLE, "train")

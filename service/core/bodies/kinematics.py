@@ -6,10 +6,14 @@ module does exactly that from the arrays of SMPL-X models (one per gender, same 
 joints of the shaped body carried through the kinematic tree (identical to ``smplx``'s posed joints), vertices are
 skinned with the model's weights. Pose correctives (``posedirs``) are left out: they are zero for the stand-in body,
 so the subset is exact there, and a small approximation for the official one.
+
+:class:`KinematicTree` (the chain) and :func:`blend_skin` are the core that
+:class:`~service.core.bodies.subset.SubsetSmplx` (the whole-body optimiser's fixed-shape poser) shares.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -18,12 +22,94 @@ import torch
 NUM_JOINTS = 55
 
 
-def _levels(parents: np.ndarray) -> list[np.ndarray]:
-    """Joints grouped by depth in the kinematic tree (root first), so each level is one batched product."""
+def _doubling_tables(parents: Sequence[int]) -> list[torch.Tensor]:
+    """Ancestor tables for pointer doubling over the kinematic tree plus an identity slot (index J): table k maps
+    each slot to its 2^k-th ancestor (J once past the root); as many tables as the tree is deep, in bits."""
+    n = len(parents)
+    anc = [n if p < 0 else int(p) for p in list(parents)] + [n]
+    depth = [0] * n
+    for j in range(1, n):
+        depth[j] = depth[anc[j]] + 1
+    tables = []
+    for _ in range(max(depth).bit_length() + 1):
+        tables.append(torch.tensor(anc, dtype=torch.long))
+        anc = [anc[a] for a in anc]
+    return tables
+
+
+@functools.lru_cache(maxsize=8)
+def _homogeneous(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The constant bottom row [1,1,1,4] and identity [1,1,4,4] of homogeneous transforms (built once, not per
+    call: the whole-body optimiser chains every iteration)."""
+    return (torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype, device=device).reshape(1, 1, 1, 4),
+            torch.eye(4, dtype=dtype, device=device)[None, None])
+
+
+def _levels(parents: Sequence[int]) -> list[np.ndarray]:
+    """Joints grouped by depth in the kinematic tree (root excluded), so each level is one batched product."""
     depth = np.zeros(len(parents), dtype=int)
     for j in range(1, len(parents)):
         depth[j] = depth[parents[j]] + 1
     return [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
+
+
+class KinematicTree:
+    """The SMPL-X kinematic tree and its forward kinematics, shared by :class:`SubsetSkinner` and
+    :class:`~service.core.bodies.subset.SubsetSmplx`.
+
+    Small batches (the whole-body optimiser's, where the cost is the number of operations) are chained by pointer
+    doubling: a few batched 4×4 products instead of one per tree level; larger ones (training), where the
+    arithmetic dominates, level by level with 3×3 products.
+    """
+
+    doubling_max_batch = 12  # measured crossover on one CPU thread (forward + backward)
+
+    def __init__(self, parents: Sequence[int]) -> None:
+        parents = [int(p) for p in parents]
+        parents[0] = -1
+        self.parents = torch.tensor(parents, dtype=torch.long)
+        self.tables = _doubling_tables(parents)
+        self.levels = [(torch.as_tensor(lvl), self.parents[lvl]) for lvl in _levels(parents)]
+
+    def chain(self, rotmats: torch.Tensor, rest: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Local rotations [B,J,3,3] and rest joints [B,J,3] → (global rotations [B,J,3,3], joint positions
+        [B,J,3])."""
+        b, n = rotmats.shape[:2]
+        rel = torch.cat([rest[:, :1], rest[:, 1:] - rest[:, self.parents[1:]]], 1)
+        if b > self.doubling_max_batch:
+            rot_all = torch.empty_like(rotmats)
+            pos_all = torch.empty_like(rest)
+            rot_all[:, 0] = rotmats[:, 0]
+            pos_all[:, 0] = rest[:, 0]
+            for lv, p in self.levels:
+                pr = rot_all[:, p]
+                rot_all[:, lv] = pr @ rotmats[:, lv]
+                pos_all[:, lv] = pos_all[:, p] + (pr @ rel[:, lv, :, None])[..., 0]
+            return rot_all, pos_all
+        bottom, eye = _homogeneous(rotmats.dtype, rotmats.device)
+        # homogeneous local transforms [B,J+1,4,4]; slot J is an identity that the root (and, after the
+        # doubling steps, every joint) points to
+        local = torch.cat([torch.cat([rotmats, rel[..., None]], 3), bottom.expand(b, n, 1, 4)], 2)
+        g = torch.cat([local, eye.expand(b, 1, 4, 4)], 1)
+        for anc in self.tables:  # after step k each joint is relative to its 2^k-th ancestor
+            g = g[:, anc] @ g
+        return g[:, :n, :3, :3], g[:, :n, :3, 3]
+
+
+def blend_skin(weights: torch.Tensor, rot_all: torch.Tensor, pos_all: torch.Tensor, rest: torch.Tensor,
+               v_rest: torch.Tensor, axes: slice = slice(0, 3)) -> torch.Tensor:
+    """Linear-blend skinning of rest vertices [B,S,3] with weights [S,J] by :meth:`KinematicTree.chain`'s
+    transforms → [B,S,a] (only the coordinates in ``axes``, e.g. ``slice(2, 3)`` for heights: a third of the
+    work)."""
+    bsz, nj = rot_all.shape[:2]
+    full = axes == slice(0, 3)
+    rows = rot_all if full else rot_all[:, :, axes]  # [B,J,a,3]
+    na = rows.shape[2]
+    offs = pos_all - (rot_all @ rest[..., None])[..., 0]  # A_j: x -> R_j (x - J_j) + P_j
+    offs = offs if full else offs[..., axes]
+    per_joint = torch.cat([rows.reshape(bsz, nj, na * 3), offs], dim=2)  # [B,J,4a]
+    blend = weights @ per_joint  # [B,S,4a]
+    return (blend[..., :na * 3].reshape(bsz, -1, na, 3) * v_rest[:, :, None]).sum(-1) + blend[..., na * 3:]
 
 
 class SubsetSkinner(torch.nn.Module):
@@ -53,7 +139,7 @@ class SubsetSkinner(torch.nn.Module):
         parents = models[0].parents.detach().cpu().numpy().astype(np.int64).copy()
         parents[0] = -1
         self.parents = parents
-        self.levels = _levels(parents)
+        self.tree = KinematicTree(parents.tolist())
         self.vertex_ids = ids.numpy()
 
     def rest_joints(self, betas: torch.Tensor, gender: torch.Tensor) -> torch.Tensor:
@@ -65,19 +151,7 @@ class SubsetSkinner(torch.nn.Module):
         """Forward kinematics without translation: (global rotations [B,55,3,3], joint positions [B,55,3],
         rest joints [B,55,3])."""
         rest = self.rest_joints(betas, gender)
-        rel = rest.clone()
-        par = torch.as_tensor(self.parents[1:])
-        rel[:, 1:] = rest[:, 1:] - rest[:, par]
-        rot_all = torch.empty_like(rotmats)
-        pos_all = torch.empty_like(rest)
-        rot_all[:, 0] = rotmats[:, 0]
-        pos_all[:, 0] = rest[:, 0]
-        for lvl in self.levels:
-            p = torch.as_tensor(self.parents[lvl])
-            lv = torch.as_tensor(lvl)
-            pr = rot_all[:, p]
-            rot_all[:, lv] = pr @ rotmats[:, lv]
-            pos_all[:, lv] = pos_all[:, p] + (pr @ rel[:, lv, :, None])[..., 0]
+        rot_all, pos_all = self.tree.chain(rotmats, rest)
         return rot_all, pos_all, rest
 
     def forward(self, rotmats: torch.Tensor, betas: torch.Tensor, gender: torch.Tensor,
@@ -103,12 +177,4 @@ class SubsetSkinner(torch.nn.Module):
              gender: torch.Tensor, axes: slice = slice(0, 3)) -> torch.Tensor:
         """Linear-blend skinning of the subset from :meth:`fk`'s output → [B,S,3] (or only the coordinates in
         ``axes``, e.g. ``slice(2, 3)`` for heights: a third of the work)."""
-        bsz = rot_all.shape[0]
-        rows = rot_all[:, :, axes]  # [B,55,a,3]
-        na = rows.shape[2]
-        offs = (pos_all - (rot_all @ rest[..., None])[..., 0])[..., axes]  # A_j: x -> R_j (x - J_j) + P_j
-        per_joint = torch.cat([rows.reshape(bsz, NUM_JOINTS, na * 3), offs], dim=2)  # [B,55,4a]
-        blend = self.weights @ per_joint.transpose(0, 1).reshape(NUM_JOINTS, -1)  # [S, B*4a]
-        blend = blend.reshape(-1, bsz, na * 4).transpose(0, 1)  # [B,S,4a]
-        v_rest = self.rest_vertices(betas, gender)
-        return (blend[..., :na * 3].reshape(bsz, -1, na, 3) * v_rest[:, :, None]).sum(-1) + blend[..., na * 3:]
+        return blend_skin(self.weights, rot_all, pos_all, rest, self.rest_vertices(betas, gender), axes)

@@ -12,26 +12,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from service.core.bodies.kinematics import KinematicTree, blend_skin
 from service.core.bodies.models import SmplxBody
 from service.core.rotations import axis_angle_to_matrix
 
 POSE_KEYS = ("global_orient", "body_pose", "jaw_pose", "leye_pose", "reye_pose", "left_hand_pose",
              "right_hand_pose")
-
-
-def _doubling_tables(parents: torch.Tensor) -> list[torch.Tensor]:
-    """Ancestor tables for pointer doubling over the kinematic tree plus an identity slot (index J): table k maps
-    each slot to its 2^k-th ancestor (J once past the root); as many tables as the tree is deep, in bits."""
-    n = len(parents)
-    anc = [n if p < 0 else int(p) for p in parents.tolist()] + [n]
-    depth = [0] * n
-    for j in range(1, n):
-        depth[j] = depth[anc[j]] + 1
-    tables = []
-    for _ in range(max(depth).bit_length() + 1):
-        tables.append(torch.tensor(anc, dtype=torch.long))
-        anc = [anc[a] for a in anc]
-    return tables
 
 
 class SubsetSmplx(torch.nn.Module):
@@ -64,9 +50,7 @@ class SubsetSmplx(torch.nn.Module):
             self.has_posedirs = bool(posedirs.abs().max() > 0)
             self.register_buffer("posedirs", posedirs.reshape(posedirs.shape[0], -1).contiguous())
         self.parents = m.parents.clone()
-        self.register_buffer("_eye4", torch.eye(4, dtype=dtype)[None, None])
-        self.register_buffer("_bottom", torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=dtype).reshape(1, 1, 1, 4))
-        self._ancestors = _doubling_tables(self.parents)
+        self.tree = KinematicTree(self.parents.tolist())
         self.batch = batch
         self.faces = body.faces
 
@@ -79,24 +63,12 @@ class SubsetSmplx(torch.nn.Module):
             v = pose.get(key)
             parts.append(torch.zeros(b, n, 3, dtype=dtype) if v is None else v.reshape(b, n, 3))
         rot = axis_angle_to_matrix(torch.cat(parts, 1))  # [B, 55, 3, 3]
-        j = self.rest_joints
-        rel = torch.cat([j[:, :1], j[:, 1:] - j[:, self.parents[1:]]], 1)
-        # homogeneous local transforms [B, 56, 4, 4]; slot 55 is an identity that the root (and, after the
-        # doubling steps, every joint) points to
-        local = torch.cat([torch.cat([rot, rel[..., None]], 3), self._bottom.expand(b, 55, 1, 4)], 2)
-        g = torch.cat([local, self._eye4.expand(b, 1, 4, 4)], 1)
-        for anc in self._ancestors:  # pointer doubling: after step k each joint is relative to its 2^k-th ancestor
-            g = g[:, anc] @ g
-        g = g[:, :55]
-        g_rot, g_t = g[:, :, :3, :3], g[:, :, :3, 3]
-        joints = g_t
-        a_t = g_t - (g_rot @ j[..., None])[..., 0]  # skinning transforms relative to the rest pose
+        g_rot, joints = self.tree.chain(rot, self.rest_joints)
         verts = self.shaped
         if self.has_posedirs:
             feat = (rot[:, 1:] - torch.eye(3, dtype=dtype)).reshape(b, -1)
             verts = verts + (feat @ self.posedirs).reshape(b, -1, 3)
-        t = (self.weights @ torch.cat([g_rot.reshape(b, -1, 9), a_t], 2)).reshape(b, -1, 4, 3)  # [B, S, 4, 3]
-        out = (t[:, :, :3] * verts[:, :, None, :]).sum(-1) + t[:, :, 3]
+        out = blend_skin(self.weights, g_rot, joints, self.rest_joints, verts)
         transl = pose.get("transl")
         if transl is not None:
             out = out + transl.reshape(b, 1, 3)
