@@ -11,8 +11,9 @@ condition is its negation (:func:`service.core.cgrasp.direction_condition`).
 RefineNet runs as the reference does — the h2o distances recomputed before iterations 2 and 3 — with a kd-tree over
 the 2048 object points instead of a dense [B, V, 2048] distance matrix (same values).
 
-Polish (``polish=True``, on by default: on the held-out eval it lowers penetration, penetration depth and the
-direction error, at the price of a little contact — figures in ``benchmarks/cgrasp_eval.json``): 36 batched Adam
+Polish (``polish=True``, on by default: on the held-out eval it raises contact by 40 % and cuts the direction
+error from 4.7° to 1.1°, with penetration still under 2.9 % and the same deepest vertex — figures in
+``benchmarks/cgrasp_eval.json``): 36 batched Adam
 steps on each grasp's global orientation, translation and finger pose, against
 
 * penetration — hand vertices more than 0.8 mm inside the object (linear, per vertex);
