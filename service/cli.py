@@ -41,8 +41,6 @@ def worker() -> None:
 
     settings = Settings()
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    if not JOB_KINDS:
-        raise click.ClickException("this version of the service defines no job kinds yet")
     run_worker(settings.data_dir / "jobs.sqlite3", JOB_KINDS,
                bundle_factory=bundle_loader(settings.device, str(settings.model_dir) if settings.model_dir else None,
                                              settings.mesh_cache_size, settings.torch_threads))
