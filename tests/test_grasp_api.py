@@ -61,6 +61,7 @@ def test_given_direction_returns_grasps_with_mano_metrics_and_sdf(client, bottle
     cos = -np.dot(g["palm_direction"], g["approach_direction"])
     assert g["direction_error_deg"] == pytest.approx(np.degrees(np.arccos(np.clip(cos, -1, 1))), abs=1e-3)
     assert set(g["metrics"]) == {"contact_ratio", "penetration_pct", "max_depth_mm", "penetration_depth_mm"}
+    assert all(x["metrics"]["penetration_depth_mm"] is None for x in out["grasps"])  # opt-in: metrics_depth
     assert out["sdf"]["method"] == "ray_parity" and out["sdf"]["watertight"] is True
     assert out["models"]["network"] == "standin-cgrasp" and out["models"]["refinenet"] == "standin-refinenet"
     assert out["stats"]["seed"] == 1 and out["stats"]["polished"] is True
@@ -156,3 +157,16 @@ def test_bundled_example_is_served(client):
     r = client.post("/v1/grasp", json=example)
     assert r.status_code == 200, r.text
     assert len(r.json()["grasps"]) == example["num_samples"] and r.json()["direction_source"] == "given"
+
+
+def test_metrics_depth_adds_the_penetration_depth_along_the_approach(client, bottle):
+    body = _body(bottle, approach_direction=[1.0, 0.0, 0.0], num_samples=2, seed=1, polish=False)
+    plain = client.post("/v1/grasp", json=body).json()["grasps"]
+    deep = client.post("/v1/grasp", json={**body, "metrics_depth": True}).json()["grasps"]
+    for p, d in zip(plain, deep, strict=True):
+        m = d["metrics"]
+        assert p["metrics"]["penetration_depth_mm"] is None
+        assert isinstance(m["penetration_depth_mm"], float) and m["penetration_depth_mm"] >= 0.0
+        assert (m["penetration_depth_mm"] > 0.0) == (m["max_depth_mm"] > 0.0)
+        assert {k: v for k, v in p["metrics"].items() if k != "penetration_depth_mm"} == \
+            {k: v for k, v in m.items() if k != "penetration_depth_mm"}

@@ -113,13 +113,36 @@ def test_open_mesh_uses_winding_numbers_and_gives_finite_metrics(bundle, cylinde
     top = cylinder.face_normals[:, 2] > 0.9
     open_mesh = trimesh.Trimesh(cylinder.vertices, cylinder.faces[~top], process=False)
     assert not open_mesh.is_watertight
-    g = grasping.generate_grasps(bundle, open_mesh, _dirs(2), seed=0)
+    g = grasping.generate_grasps(bundle, open_mesh, _dirs(2), seed=0, depth_along_approach=True)
     assert g.sdf["watertight"] is False
     assert "winding" in g.sdf["method"]
     for m in g.metrics:
         assert all(np.isfinite(v) for v in m.values())
     closed = grasping.generate_grasps(bundle, cylinder, _dirs(2), seed=0)
     assert closed.sdf["method"] == "ray_parity" and closed.sdf["watertight"] is True
+    assert all(m["penetration_depth_mm"] is None for m in closed.metrics)  # the slow depth is opt-in
+
+
+def test_depth_along_approach_clears_the_penetration_it_reports(bundle, cylinder):
+    a = _dirs(3, seed=2)
+    g = grasping.generate_grasps(bundle, cylinder, a, seed=0, polish=False, depth_along_approach=True)
+    assert all(isinstance(m["penetration_depth_mm"], float) for m in g.metrics)
+    obj, _ = grasping.prepare_object(bundle, cylinder)
+    pushed = []
+    for i in range(len(a)):  # push each hand towards the object centre until it is a few mm inside
+        v = g.vertices[i]
+        u = cylinder.bounds.mean(0) - v.mean(0)
+        a[i] = -u / np.linalg.norm(u)
+        for _ in range(200):
+            if obj.signed_distance(v).min() < -0.004:
+                break
+            v = v - 0.002 * a[i]
+        pushed.append(v)
+    for m, v, d_i in zip(grasping.grasp_metrics(obj, np.stack(pushed), a, with_depth=True), pushed, a, strict=True):
+        d = m["penetration_depth_mm"]
+        assert d >= m["max_depth_mm"] - 1e-6 > 0.0  # moving a vertex out takes at least its depth
+        assert obj.signed_distance(v + (d + 0.2) / 1000.0 * d_i).min() >= -1e-6
+        assert obj.signed_distance(v + 0.5 * d / 1000.0 * d_i).min() < 0.0
 
 
 def test_signed_distance_matches_the_exact_mesh_sdf_near_the_surface(bundle, cylinder):
@@ -192,7 +215,8 @@ def test_polish_pushes_jittered_synthesised_grasps_out_of_the_object(bundle):
                                                 x.double().numpy())
             v = grasping._mano(spec.right, *(torch.tensor(z, dtype=torch.float32) for z in (gw, hw, tw)))
             out.extend(grasping.grasp_metrics(obj, v.double().numpy(), a))
-    mean = {k: (np.mean([m[k] for m in before]), np.mean([m[k] for m in after])) for k in before[0]}
+    mean = {k: (np.mean([m[k] for m in before]), np.mean([m[k] for m in after]))
+            for k in ("contact_ratio", "penetration_pct", "max_depth_mm")}
     assert mean["penetration_pct"][0] > 0.2 and mean["max_depth_mm"][0] > 2.0  # the jitter did poke in
     assert mean["penetration_pct"][1] < 0.5 * mean["penetration_pct"][0]
     assert mean["max_depth_mm"][1] < 0.5 * mean["max_depth_mm"][0]

@@ -362,7 +362,7 @@ class GraspSet:
     approach_direction: np.ndarray  # [N, 3] requested (API sense: object → hand)
     palm_direction: np.ndarray  # [N, 3] achieved (out of the palm, towards the object)
     direction_error_deg: np.ndarray  # [N] angle between palm direction and −approach direction
-    metrics: list[dict]  # per grasp: contact_ratio, penetration_pct, max_depth_mm, penetration_depth_mm
+    metrics: list[dict]  # per grasp: contact_ratio, penetration_pct, max_depth_mm, penetration_depth_mm (or None)
     sdf: dict  # how signed distances were computed (method, watertight, repairs)
     network: str
     refined: bool
@@ -475,23 +475,23 @@ def to_world_mano(hand: HandSpec, obj: GraspObject, side: str, go: np.ndarray, h
 
 
 def grasp_metrics(obj: GraspObject, vertices: np.ndarray, approach: np.ndarray, *,
-                  with_depth: bool = True) -> list[dict]:
+                  with_depth: bool = False) -> list[dict]:
     """DESIGN §7 per-grasp figures against the object (world frame): contact ratio, penetration %, max depth, and
-    (``with_depth``) penetration depth along the approach direction (else NaN)."""
+    (``with_depth``) penetration depth along the approach direction (else None: its sphere tracing is slow)."""
     n, v = vertices.shape[:2]
     sd = obj.signed_distance(vertices.reshape(-1, 3)).reshape(n, v)
     out = []
     for i in range(n):
         if not with_depth:
-            depth = float("nan")
+            depth = None
         elif (sd[i] < 0).any():
-            depth = metrics_mod.penetration_depth_mm(vertices[i], approach[i], obj)
+            depth = float(metrics_mod.penetration_depth_mm(vertices[i], approach[i], obj))
         else:
             depth = 0.0
         out.append({"contact_ratio": metrics_mod.contact_ratio(sd[i]),
                     "penetration_pct": metrics_mod.penetration_percentage(sd[i]),
                     "max_depth_mm": metrics_mod.max_penetration_depth_mm(sd[i]),
-                    "penetration_depth_mm": float(depth)})
+                    "penetration_depth_mm": depth})
     return out
 
 
@@ -528,14 +528,16 @@ def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: n
                     seed: int = 0, refine: bool = True, polish: bool = True, network: str = "cgrasp",
                     receptacle_sdf: ReceptacleSDF | None = None,
                     object_pose: tuple[np.ndarray, np.ndarray] | None = None, with_metrics: bool = True,
-                    polish_config: PolishConfig | None = None) -> GraspSet:
+                    depth_along_approach: bool = False, polish_config: PolishConfig | None = None) -> GraspSet:
     """N grasps of ``object_mesh`` (world frame), one per approach direction [N, 3] (unit, object → hand).
 
     ``object_pose`` (R, t) says the mesh was posed as world = R·v + t, so the network frame is centred at the
     posed local bounding-box centre as CGrasp does it; without it the world bounding box is used. ``seed`` fixes the
     latents. ``network``: ``cgrasp`` (direction-conditioned) or ``cgrasp_baseline`` (the same architecture trained
     without the direction; its condition is zero). ``receptacle_sdf`` (torch world points → signed distance) adds a
-    receptacle-penetration term to the polish. Raises :class:`~service.core.errors.ModelUnavailable` when a
+    receptacle-penetration term to the polish. ``with_metrics`` adds the DESIGN §7 per-grasp metrics;
+    ``depth_along_approach`` adds their slow penetration depth along the approach (else None).
+    Raises :class:`~service.core.errors.ModelUnavailable` when a
     checkpoint is missing and ``ValueError`` for bad arguments.
     """
     if hand not in ("right", "left"):
@@ -595,7 +597,7 @@ def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: n
     err = np.atleast_1d(np.asarray(err, dtype=np.float64))
     t5 = time.perf_counter()
     timing["mano"] = (t5 - t4) * 1000.0
-    mets = grasp_metrics(obj, verts, a) if with_metrics else [{} for _ in range(n)]
+    mets = grasp_metrics(obj, verts, a, with_depth=depth_along_approach) if with_metrics else [{} for _ in range(n)]
     timing["metrics"] = (time.perf_counter() - t5) * 1000.0
     body_model = spec.right_id if hand == "right" else spec.left_id
     mano = [{"global_orient": gw[i].tolist(), "hand_pose": hw[i].tolist(), "transl": tw[i].tolist(),

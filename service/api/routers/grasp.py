@@ -65,7 +65,7 @@ def grasp(req: GraspRequest, bundle: ModelBundle = Depends(get_bundle), limits: 
     receptacle_sdf = scene.distance_field if (scene is not None and req.polish) else None
     gs = grasping.generate_grasps(bundle, obj.mesh, directions, req.hand, seed=seed, refine=req.refine,
                                   polish=req.polish, network=req.network, receptacle_sdf=receptacle_sdf,
-                                  object_pose=pose)
+                                  object_pose=pose, depth_along_approach=req.metrics_depth)
     t3 = time.perf_counter()
     grasps = [GraspOut(hand=req.hand, mano=ManoOut(**gs.mano[i]), approach_direction=gs.approach_direction[i].tolist(),
                        palm_direction=gs.palm_direction[i].tolist(),

@@ -27,6 +27,10 @@ class GraspRequest(BaseModel):
     network: Literal["cgrasp", "cgrasp_baseline"] = Field(
         "cgrasp", description="`cgrasp`: direction-conditioned. `cgrasp_baseline`: the same network trained "
                               "without the direction (GrabNet-like; ignores the requested direction).")
+    metrics_depth: bool = Field(
+        False, description="Also compute each grasp's `penetration_depth_mm` (the translation along the approach "
+                           "direction that clears every penetration, DESIGN §7). It is found by sphere tracing and "
+                           "costs tens of ms per penetrating grasp; without it the field is null.")
 
 
 class ManoOut(BaseModel):
@@ -44,8 +48,9 @@ class GraspMetricsOut(BaseModel):
     contact_ratio: float = Field(description="Fraction of hand vertices within 1 mm of the object (or inside).")
     penetration_pct: float = Field(description="% of hand vertices more than 1 mm inside the object.")
     max_depth_mm: float = Field(description="Deepest hand vertex inside the object, mm.")
-    penetration_depth_mm: float = Field(
-        description="Smallest translation along the approach direction that clears every penetration, mm.")
+    penetration_depth_mm: float | None = Field(
+        None, description="Smallest translation along the approach direction that clears every penetration, mm; "
+                          "null unless the request set `metrics_depth`.")
 
 
 class GraspOut(BaseModel):
