@@ -309,18 +309,14 @@ def _round(d: dict, nd: int = 5) -> dict:
     return {k: (round(v, nd) if isinstance(v, float) else v) for k, v in d.items()}
 
 
-def cgrasp_card(cfg: CGraspTrainConfig, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str,
-                best_epoch: int, epochs_run: int, wall_s: float, final_val: dict, history: list) -> dict:
-    """The checkpoint's model card (DESIGN §4): what, data, command, seed, epochs, validation figures, licence."""
-    name = path.stem
-    what = ("CGrasp cVAE (released layout, 89 keys): right-hand MANO grasps for a BPS-encoded object and a requested "
-            "palm direction" if cfg.direction else
-            "Non-controllable CGrasp baseline (same layout, trained with a zero direction input and no direction "
-            "loss, as GrabNet is)")
+def training_card(cfg, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str, best_epoch: int,
+                  epochs_run: int, wall_s: float, final_val: dict, history: list, history_keys: tuple[str, ...],
+                  **head) -> dict:
+    """The fields every grasp-network model card shares (DESIGN §4): data, command, seed, config, epochs, wall time,
+    validation figures of the reloaded file, history, licence; ``head`` (name, what, storage, ...) goes first."""
     return {
-        "name": name, "what": what, "file": path.name, "sha256": sha, "bytes": path.stat().st_size,
-        "storage": "float16 state_dict (loads into float32 through service.core.cgrasp.load_cgrasp)",
-        "hand_asset": HAND_ASSET, "bps_basis": "models/bps/basis.npz",
+        "name": path.stem, **head, "file": path.name, "sha256": sha, "bytes": path.stat().st_size,
+        "hand_asset": HAND_ASSET,
         "data": {"dir": cfg.data_dir, "train": {"grasps": len(train), "objects": len(train.object_ids),
                                                 "manifest_sha256": train.manifest_sha256},
                  "val": {"grasps": len(val), "objects": len(val.object_ids), "manifest_sha256": val.manifest_sha256}},
@@ -329,12 +325,25 @@ def cgrasp_card(cfg: CGraspTrainConfig, path: Path, sha: str, train: GraspTensor
         "epochs_run": epochs_run, "best_epoch": best_epoch, "wall_time_s": round(wall_s, 1),
         "threads": torch.get_num_threads(),
         "validation_at_best_epoch_reloaded": _round(final_val),
-        "history_every_10_epochs": [_round({k: v for k, v in h.items() if k in HISTORY_KEYS})
+        "history_every_10_epochs": [_round({k: v for k, v in h.items() if k in history_keys})
                                     for h in history if h["epoch"] % 10 == 0 or h["epoch"] == best_epoch],
         "licence": LICENCE,
         "eval": None,
         "eval_note": "filled in from `grasp-service eval cgrasp` (held-out families) when measured",
     }
+
+
+def cgrasp_card(cfg: CGraspTrainConfig, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str,
+                best_epoch: int, epochs_run: int, wall_s: float, final_val: dict, history: list) -> dict:
+    """The checkpoint's model card (DESIGN §4): what, data, command, seed, epochs, validation figures, licence."""
+    what = ("CGrasp cVAE (released layout, 89 keys): right-hand MANO grasps for a BPS-encoded object and a requested "
+            "palm direction" if cfg.direction else
+            "Non-controllable CGrasp baseline (same layout, trained with a zero direction input and no direction "
+            "loss, as GrabNet is)")
+    return training_card(cfg, path, sha, train, val, command, best_epoch, epochs_run, wall_s, final_val, history,
+                         HISTORY_KEYS, what=what,
+                         storage="float16 state_dict (loads into float32 through service.core.cgrasp.load_cgrasp)",
+                         bps_basis="models/bps/basis.npz")
 
 
 HISTORY_KEYS = ("epoch", "lr", "train_total", "val_total", "val_mesh_rec", "val_dist_h", "val_kl_nats",

@@ -17,7 +17,7 @@ import copy
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -25,7 +25,6 @@ from torch.nn import functional as F
 
 from service.core import rotations
 from service.core.checkpoints import save_checkpoint
-from service.core.checksums import sha256_file
 from service.core.refinenet import RefineNet, load_refinenet
 from service.training.grasp_tensors import (
     HAND_ASSET,
@@ -36,7 +35,7 @@ from service.training.grasp_tensors import (
     gather_points,
     nearest_indices,
 )
-from service.training.train_cgrasp import LICENCE, TrainResult, _round, grasp_losses, hand_and_annotations
+from service.training.train_cgrasp import TrainResult, _round, grasp_losses, hand_and_annotations, training_card
 
 
 @dataclass
@@ -235,27 +234,12 @@ def train_refinenet(cfg: RefineNetTrainConfig, out_path: str | Path, *, command:
     trainer.net, _ = load_refinenet(out)
     final_val = trainer.validate()
     wall = time.perf_counter() - t0
-    card = {
-        "name": out.stem, "file": out.name, "sha256": sha, "bytes": out.stat().st_size,
-        "what": (f"RefineNet (GrabNet's layout, 57 keys; input sized for the {layer.n_verts}-vertex {HAND_ASSET} "
-                 f"hand: bn1 [{layer.n_verts}], rb1 fc1 [256, {layer.n_verts + 99}]): 3 additive refinement "
-                 "iterations of a MANO grasp from its unsigned hand-to-object distances"),
-        "storage": "float16 state_dict (loads into float32 through service.core.refinenet.load_refinenet)",
-        "hand_asset": HAND_ASSET,
-        "data": {"dir": cfg.data_dir, "train": {"grasps": len(train), "objects": len(train.object_ids),
-                                                "manifest_sha256": train.manifest_sha256},
-                 "val": {"grasps": len(val), "objects": len(val.object_ids), "manifest_sha256": val.manifest_sha256}},
-        "command": command, "seed": cfg.seed, "config": asdict(cfg),
-        "initialised_from": None if not cfg.init_from else {"path": cfg.init_from,
-                                                            "sha256": sha256_file(Path(cfg.init_from))},
-        "epochs_run": epoch + 1, "best_epoch": best_epoch, "wall_time_s": round(wall, 1),
-        "threads": torch.get_num_threads(),
-        "validation_at_best_epoch_reloaded": _round(final_val),
-        "history_every_10_epochs": [_round({k: v for k, v in h.items() if k in HISTORY_KEYS})
-                                    for h in history if h["epoch"] % 10 == 0 or h["epoch"] == best_epoch],
-        "licence": LICENCE, "eval": None,
-        "eval_note": "filled in from `grasp-service eval cgrasp` (held-out families) when measured",
-    }
+    card = training_card(
+        cfg, out, sha, train, val, command, best_epoch, epoch + 1, wall, final_val, history, HISTORY_KEYS,
+        what=(f"RefineNet (GrabNet's layout, 57 keys; input sized for the {layer.n_verts}-vertex {HAND_ASSET} "
+              f"hand: bn1 [{layer.n_verts}], rb1 fc1 [256, {layer.n_verts + 99}]): 3 additive refinement "
+              "iterations of a MANO grasp from its unsigned hand-to-object distances"),
+        storage="float16 state_dict (loads into float32 through service.core.refinenet.load_refinenet)")
     card_path = out.with_suffix(".json")
     card_path.write_text(json.dumps(card, indent=2) + "\n")
     return TrainResult(str(out), str(card_path), best_epoch, epoch + 1, wall, final_val, history)
