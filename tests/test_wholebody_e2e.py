@@ -238,7 +238,10 @@ def test_a_short_load_run_has_no_errors(service, finished):
 def test_sigkill_mid_job_then_restart_every_job_ends(service, http, finished):
     """Last in this module: it kills the module's service and starts it again on the same data directory."""
     quick = {**SMALL, "optimization": {"profile": "fast", "max_iterations": 30}}
-    ids = [http.post("/v1/wholebody", json={**quick, "seed": s}).json()["job_id"] for s in (21, 22)]
+    # the interrupted job must still be running when the kill lands: seconds of work, not a sub-second fast job
+    steady = {**SMALL, "optimization": {"profile": "paper", "max_iterations": 200}}
+    ids = [http.post("/v1/wholebody", json={**req, "seed": s}).json()["job_id"]
+           for req, s in ((steady, 21), (quick, 22))]
     job = wait_status(http, ids[0], ("running", *FINAL), timeout_s=120)
     assert job["status"] == "running"
     service.kill()
