@@ -292,12 +292,7 @@ def train_cgrasp(cfg: CGraspTrainConfig, out_path: str | Path, *, command: str =
         if cfg.time_limit_min is not None and time.perf_counter() - t0 > cfg.time_limit_min * 60:
             break
     bar.close()
-    trainer.net.load_state_dict(best_state)
-    out = Path(out_path)
-    sha = save_checkpoint(trainer.net, out)
-    # figures of the file as shipped (float16 weights reloaded into float32)
-    trainer.net, _ = load_cgrasp(out)
-    final_val = trainer.validate()
+    out, sha, final_val = ship_best(trainer, best_state, out_path, load_cgrasp)
     wall = time.perf_counter() - t0
     card = cgrasp_card(cfg, out, sha, train, val, command, best_epoch, epoch + 1, wall, final_val, history)
     card_path = out.with_suffix(".json")
@@ -307,6 +302,16 @@ def train_cgrasp(cfg: CGraspTrainConfig, out_path: str | Path, *, command: str =
 
 def _round(d: dict, nd: int = 5) -> dict:
     return {k: (round(v, nd) if isinstance(v, float) else v) for k, v in d.items()}
+
+
+def ship_best(trainer, best_state: dict, out_path: str | Path, loader) -> tuple[Path, str, dict]:
+    """Save the best epoch's weights (float16) and validate the file as shipped, reloaded into float32 by
+    ``loader``; returns (path, sha256, validation figures)."""
+    trainer.net.load_state_dict(best_state)
+    out = Path(out_path)
+    sha = save_checkpoint(trainer.net, out)
+    trainer.net, _ = loader(out)
+    return out, sha, trainer.validate()
 
 
 def training_card(cfg, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str, best_epoch: int,

@@ -35,7 +35,14 @@ from service.training.grasp_tensors import (
     gather_points,
     nearest_indices,
 )
-from service.training.train_cgrasp import TrainResult, _round, grasp_losses, hand_and_annotations, training_card
+from service.training.train_cgrasp import (
+    TrainResult,
+    _round,
+    grasp_losses,
+    hand_and_annotations,
+    ship_best,
+    training_card,
+)
 
 
 @dataclass
@@ -228,11 +235,7 @@ def train_refinenet(cfg: RefineNetTrainConfig, out_path: str | Path, *, command:
         if cfg.time_limit_min is not None and time.perf_counter() - t0 > cfg.time_limit_min * 60:
             break
     bar.close()
-    trainer.net.load_state_dict(best_state)
-    out = Path(out_path)
-    sha = save_checkpoint(trainer.net, out)
-    trainer.net, _ = load_refinenet(out)
-    final_val = trainer.validate()
+    out, sha, final_val = ship_best(trainer, best_state, out_path, load_refinenet)
     wall = time.perf_counter() - t0
     card = training_card(
         cfg, out, sha, train, val, command, best_epoch, epoch + 1, wall, final_val, history, HISTORY_KEYS,
