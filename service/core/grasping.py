@@ -45,6 +45,7 @@ from scipy.spatial import cKDTree
 from service.core import bps as bps_mod
 from service.core import metrics as metrics_mod
 from service.core import rotations
+from service.core.bodies.lean_mano import SkinnedHand
 from service.core.cgrasp import decode_hand_6d, direction_condition
 from service.core.geometry.mesh import content_hash
 from service.core.sdf import MeshSDF, distance_to_triangles
@@ -256,45 +257,6 @@ class HandSpec:
         if isinstance(d, torch.Tensor):
             return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
-
-
-class SkinnedHand(torch.nn.Module):
-    """The MANO forward for zero betas, lean: rest joints precomputed, pose blend shapes only when the asset has any
-    (the stand-in's are zero). Same vertices as the ``smplx`` MANO forward (tested); several times cheaper to
-    differentiate, which is what the polish does at every step."""
-
-    def __init__(self, model) -> None:
-        super().__init__()
-        v = model.v_template.detach().float()
-        j = (model.J_regressor.detach().float() @ v)  # [16, 3]
-        parents = model.parents.detach().long()
-        self.register_buffer("v", v)
-        self.register_buffer("j", j)
-        self.register_buffer("j_rel", j - torch.cat([torch.zeros(1, 3), j[parents[1:]]]))
-        self.register_buffer("w", model.lbs_weights.detach().float())
-        posedirs = model.posedirs.detach().float()
-        self.register_buffer("posedirs", posedirs if bool(posedirs.abs().max() > 0) else torch.zeros(0))
-        self.parents = parents.tolist()
-
-    def forward(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
-        b = go.shape[0]
-        rot = rotations.axis_angle_to_matrix(torch.cat([go, hp], 1).reshape(b, 16, 3))  # [B,16,3,3]
-        g_rot, g_t = [rot[:, 0]], [self.j[0].expand(b, 3)]
-        for k in range(1, 16):
-            p = self.parents[k]
-            g_rot.append(g_rot[p] @ rot[:, k])
-            g_t.append((g_rot[p] @ self.j_rel[k])[..., :] + g_t[p])
-        g_rot_t = torch.stack(g_rot, 1)  # [B,16,3,3]
-        g_t_t = torch.stack(g_t, 1) - (g_rot_t @ self.j[None, :, :, None])[..., 0]  # x ↦ R(x − J) + t
-        a = torch.cat([g_rot_t.reshape(b, 16, 9), g_t_t], 2)  # [B,16,12]
-        t = torch.einsum("vj,bjk->bvk", self.w, a)  # [B,V,12]
-        v = self.v.expand(b, -1, -1)
-        if self.posedirs.numel():
-            eye = torch.eye(3, dtype=rot.dtype)
-            feat = (rot[:, 1:] - eye).reshape(b, -1)
-            v = v + (feat @ self.posedirs).reshape(b, -1, 3)
-        out = (t[..., :9].reshape(b, -1, 3, 3) @ v[..., None])[..., 0] + t[..., 9:]
-        return out + tr[:, None]
 
 
 def _inner_vertices(rest_v: np.ndarray, faces: np.ndarray, joints: np.ndarray, lbs: np.ndarray,
