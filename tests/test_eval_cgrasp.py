@@ -39,7 +39,7 @@ def test_tiny_eval_reports_every_config_and_writes_pictures(tmp_path):
         assert c["direction_error_deg"]["n"] == 12
         assert 0.0 <= c["contact_ratio"] <= 1.0 and c["volume_grasps"] == 3
         assert set(c["per_family"]) == {"mug", "wine_glass", "pan"}
-        assert c["diversity_cm"] > 0
+        assert c["diversity_cm"] > 0 and c["diversity_palm_direction_cm"] > 0
     table = ev.format_tables(rep)
     assert "mean / median / p90" in table and "diversity cm (DESIGN)" in table
     for name in ("heat.png", "preview.png"):

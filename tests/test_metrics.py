@@ -143,3 +143,22 @@ def test_hand_object_metrics_bundle(box_sdf):
     assert m.as_dict()["sdf_method"] == box_sdf.report.method
     with pytest.raises(ValueError):
         metrics.hand_object_metrics(hand.vertices, [0, 0, 1], box_sdf, with_volume=True)
+
+
+def test_palm_direction_frames_fix_the_direction_and_leave_the_roll():
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(20, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[0], d[1] = [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]
+    frames = metrics.palm_direction_frames(d)
+    assert np.allclose(frames @ np.array([0.0, 0.0, 1.0]), d, atol=1e-12)
+    assert np.allclose(np.einsum("nij,nkj->nik", frames, frames), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(frames), 1.0)
+    # one hand shape placed with the same palm direction but rolled about it: the full-frame alignment sees no
+    # difference, the palm-direction alignment sees the roll
+    base = rng.normal(size=(40, 3)) * 0.05
+    roll = trimesh.transformations.rotation_matrix(np.pi / 2, [0, 0, 1])[:3, :3]
+    pair = np.stack([base, base @ roll.T])
+    z = np.tile([0.0, 0.0, 1.0], (2, 1))
+    assert metrics.pose_diversity_cm(pair, np.zeros((2, 3)), np.stack([np.eye(3), roll])) == pytest.approx(0, abs=1e-9)
+    assert metrics.pose_diversity_cm(pair, np.zeros((2, 3)), metrics.palm_direction_frames(z)) > 1.0

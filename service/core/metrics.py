@@ -187,6 +187,21 @@ def pose_diversity_cm(vertices, wrist_positions, palm_rotations) -> float:
     return total / count * 100.0
 
 
+def palm_direction_frames(palm_directions) -> np.ndarray:
+    """Rotations [N, 3, 3] taking +z to each unit palm direction [N, 3] by the shortest arc: a palm frame that fixes
+    the palm direction only, leaving the roll about it free (for :func:`pose_diversity_cm`'s palm-direction variant)."""
+    d = _unit(_np(palm_directions).reshape(-1, 3))
+    z = np.array([0.0, 0.0, 1.0])
+    v, c = np.cross(z, d), d @ z  # z → d: axis z × d, cos = d·z
+    k = np.zeros((len(d), 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    k -= np.transpose(k, (0, 2, 1))
+    opposite = c < -1.0 + 1e-9
+    out = np.eye(3) + k + k @ k / np.maximum(1.0 + c, 1e-9)[:, None, None]
+    out[opposite] = np.diag([1.0, -1.0, -1.0])  # d = −z: a half turn about x
+    return out
+
+
 def direction_error_deg(requested, achieved) -> np.ndarray | float:
     """Angle in degrees between requested and achieved directions ([3] → float, [N, 3] → [N]); unnormalised OK."""
     a, b = _unit(_np(requested)), _unit(_np(achieved))

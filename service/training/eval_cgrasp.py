@@ -12,8 +12,10 @@ inside); penetration volume (1 mm voxels, cm³, on the first ``volume_per_object
 voxelising is slow); penetration depth along the approach direction (the paper's, mm) and max depth (deepest
 vertex, mm); diversity (cm): for each object, all its grasps aligned at the same wrist (MANO root joint) position
 and palm orientation (the root rotation undone), mean pairwise vertex distance, averaged over objects — the
-DESIGN definition; a variant over the samples of one request (same object and direction) is reported beside it,
-labelled as such; inference time per grasp (network + RefineNet + polish, batches of ``batch``; metrics excluded).
+DESIGN definition; two variants are reported beside it, labelled as such: over the samples of one request (same
+object and direction), and with only the palm direction aligned (the roll about it free — one reading of the
+paper's "palm orientation"); inference time per grasp (network + RefineNet + polish, batches of ``batch``;
+metrics excluded).
 """
 
 from __future__ import annotations
@@ -90,6 +92,7 @@ class ConfigResult:
     volume_cm3: list[float] = field(default_factory=list)
     diversity_cm: list[float] = field(default_factory=list)
     diversity_same_request_cm: list[float] = field(default_factory=list)
+    diversity_palm_direction_cm: list[float] = field(default_factory=list)
     seconds: float = 0.0
     n: int = 0
     per_family: dict = field(default_factory=dict)
@@ -108,6 +111,7 @@ class ConfigResult:
             "max_depth_mm": mean(self.max_depth_mm),
             "diversity_cm": mean(self.diversity_cm),
             "diversity_same_request_cm": mean(self.diversity_same_request_cm),
+            "diversity_palm_direction_cm": mean(self.diversity_palm_direction_cm),
             "inference_ms_per_grasp": 1000.0 * self.seconds / max(self.n, 1),
             "grasps": self.n,
             "per_family": self.per_family,
@@ -145,7 +149,7 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
         prepared, _ = grasping.prepare_object(bundle, mesh)
         for network, polish in configs:
             res = results[config_name(network, polish)]
-            verts_all, mano_all, req_all = [], [], []
+            verts_all, mano_all, req_all, palm_all = [], [], [], []
             for s in range(samples):
                 for start in range(0, len(dirs), batch):
                     a = dirs[start:start + batch]
@@ -168,6 +172,7 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
                     fam_r["max_depth_mm"] += [m["max_depth_mm"] for m in met]
                     verts_all.append(gs.vertices)
                     mano_all += gs.mano
+                    palm_all.append(gs.palm_direction)
                     req_all += list(range(start, start + len(a)))
                     if network == "cgrasp" and polish:
                         sd = prepared.signed_distance(gs.vertices.reshape(-1, 3)).reshape(len(a), -1)
@@ -185,6 +190,8 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
             wrist, rot = _wrist_and_rotation(spec, mano_all)
             pick = np.random.default_rng(seed + oi).permutation(len(verts))[:diversity_grasps]
             res.diversity_cm.append(metrics.pose_diversity_cm(verts[pick], wrist[pick], rot[pick]))
+            palm_frames = metrics.palm_direction_frames(np.concatenate(palm_all)[pick])
+            res.diversity_palm_direction_cm.append(metrics.pose_diversity_cm(verts[pick], wrist[pick], palm_frames))
             req = np.asarray(req_all)
             same = [metrics.pose_diversity_cm(verts[req == r], wrist[req == r], rot[req == r])
                     for r in np.unique(req) if (req == r).sum() > 1]
@@ -207,6 +214,9 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
                                "rotation undone (R^T); mean pairwise per-vertex distance; averaged over objects",
         "diversity_same_request_alignment": "VARIANT: the same alignment, only among the samples of one "
                                             "(object, direction) request",
+        "diversity_palm_direction_alignment": "VARIANT: the same grasps aligned at the root joint and at the "
+                                              "palm direction only (shortest-arc rotation onto a common axis, "
+                                              "the roll about it left free)",
         "configs": {name: r.summary() for name, r in results.items()},
         "wall_s": time.perf_counter() - t_start,
     }
@@ -313,6 +323,8 @@ def format_tables(report: dict) -> str:
              row("max depth mm (deepest vertex)", lambda c: f"{c['max_depth_mm']:.2f}"),
              row("diversity cm (DESIGN)", lambda c: f"{c['diversity_cm']:.2f}"),
              row("diversity cm (variant: same request)", lambda c: f"{c['diversity_same_request_cm']:.2f}"),
+             row("diversity cm (variant: palm direction only)",
+                 lambda c: f"{c['diversity_palm_direction_cm']:.2f}"),
              row("inference ms / grasp", lambda c: f"{c['inference_ms_per_grasp']:.1f}"),
              row("grasps", lambda c: str(c["grasps"]))]
     lines.append("")
