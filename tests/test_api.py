@@ -38,6 +38,9 @@ def test_health_ready_models(client):
     assert r.status_code == 200 and r.json()["checks"]["ray_engine"] is True
     body = client.get("/v1/models").json()
     assert isinstance(body["models"], list) and body["device"] == "cpu"
+    paths = [m["path"] for m in body["models"]]
+    assert paths and not any(p.startswith("/") or "\\" in p for p in paths), paths  # no server layout leaks
+    assert any(p.startswith("models/") for p in paths)
 
 
 def test_example_scene(client):

@@ -47,6 +47,20 @@ def network_path(name: str, model_dir: Path | None = None, checkpoint_dir: Path 
     return checkpoint_dir / f"{name}.pt", "standin"
 
 
+REPO_ROOT = CHECKPOINT_DIR.parents[1]
+
+
+def public_path(path: str | Path, model_dir: Path | None = None) -> str:
+    """A path fit to show clients and record in reports: relative to the repository, or ``$GRASP_MODEL_DIR/…`` for a
+    user-supplied file; never the server's absolute layout (else only the file name)."""
+    p = Path(path).resolve()
+    roots = [(REPO_ROOT, "")] + ([(Path(model_dir).resolve(), "$GRASP_MODEL_DIR/")] if model_dir else [])
+    for root, prefix in sorted(roots, key=lambda r: -len(r[0].parts)):
+        if p.is_relative_to(root):
+            return prefix + p.relative_to(root).as_posix()
+    return p.name
+
+
 @dataclass
 class AssetInfo:
     """One loaded asset as ``GET /v1/models`` describes it."""
@@ -93,12 +107,13 @@ class ModelBundle:
         bundle.bodies = BodyModels(model_dir=model_dir, device=bundle.device)
         for asset in bundle.bodies.assets.values():  # cheap: files are hashed, no torch model is built here
             d = body_registry.describe(asset)
-            bundle.assets.append(AssetInfo(d["id"], d["kind"], d["provenance"], d["path"], d["sha256"], d["licence"]))
+            bundle.assets.append(AssetInfo(d["id"], d["kind"], d["provenance"], public_path(d["path"], model_dir),
+                                           d["sha256"], d["licence"]))
         for name in NETWORKS:
             path, provenance = network_path(name, model_dir, bundle.checkpoint_dir)
             if path.is_file():
                 bundle.assets.append(AssetInfo(f"{provenance}-{name.replace('_', '-')}", "network", provenance,
-                                               str(path), {path.name: sha256_file(path)}))
+                                               public_path(path, model_dir), {path.name: sha256_file(path)}))
         return bundle
 
     def network(self, name: str):

@@ -252,13 +252,13 @@ def penetration_volume_cm3(obj: grasping.GraspObject, vertices: np.ndarray, hand
 
 def _checkpoints(bundle) -> dict:
     """sha256 of the network files the eval ran, so a model card can tell whether the figures are its own."""
-    from service.core.bundle import network_path
+    from service.core.bundle import network_path, public_path
     from service.core.checksums import sha256_file
 
     out = {}
     for name in ("cgrasp", "cgrasp_baseline", "refinenet"):
         path, provenance = network_path(name, bundle.model_dir, bundle.checkpoint_dir)
-        out[name] = {"path": str(path), "provenance": provenance,
+        out[name] = {"path": public_path(path, bundle.model_dir), "provenance": provenance,
                      "sha256": sha256_file(path) if path.is_file() else None}
     return out
 
