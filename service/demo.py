@@ -48,7 +48,8 @@ def run_demo(out_dir: Path, *, hand: str = "right", num_samples: int = 1, seed: 
     (out_dir / "result.json").write_text(json.dumps(doc, indent=1) + "\n")
     parts = scene_meshes(bundle, result.samples[0].as_dict(), scene.object, scene.receptacle)
     (out_dir / "scene.glb").write_bytes(scene_glb(parts))
-    (out_dir / "preview.png").write_bytes(scene_png(parts, size=360))
+    (out_dir / "preview.png").write_bytes(scene_png(parts, size=360,
+                                                  approach_direction=result.samples[0].approach_direction))
     for i, s in enumerate(result.samples):
         log(f"sample {i}: approach direction {np.round(s.approach_direction, 3).tolist()}, "
             f"translated back: {s.translated_back}")

@@ -197,14 +197,15 @@ class GraspObject:
         less than the true distance, and within the sample spacing of it: deep points' depths err on the deep
         side)."""
         p = np.asarray(world, dtype=np.float64).reshape(-1, 3)
-        dk, idx = self._sample_tree.query(p, k=k, distance_upper_bound=near)
-        dk, idx = dk.reshape(len(p), k), idx.reshape(len(p), k)
+        d1, _ = self._sample_tree.query(p, k=1, distance_upper_bound=near)
         out = np.empty(len(p))
-        close = np.isfinite(dk[:, 0])
+        close = np.isfinite(d1)
         if (~close).any():
             out[~close], _ = self._sample_tree.query(p[~close], k=1)
         if close.any():
-            pc, ic = p[close], idx[close]
+            pc = p[close]
+            _, ic = self._sample_tree.query(pc, k=k, distance_upper_bound=near)
+            ic = ic.reshape(len(pc), k)
             valid = ic < len(self.samples)
             ic = np.where(valid, ic, ic[:, :1])
             tri = self._triangles[self.sample_faces[ic]]  # [M, k, 3, 3]

@@ -65,11 +65,12 @@ def approach_views(approach_direction: Sequence[float]) -> list[tuple[float, flo
 
 def scene_png(parts: Sequence[tuple[str, trimesh.Trimesh]], *, size: int = 320,
               views: Sequence = PREVIEW_VIEWS, approach_direction: Sequence[float] | None = None,
-              close_up_m: float | None = 0.3) -> bytes:
+              close_up_m: float | None = 0.15) -> bytes:
     """A PNG preview of the parts from a few views, side by side, in the renderer's standard colours.
 
-    With ``approach_direction`` the views follow the grasp (see :func:`approach_views`); with ``close_up_m`` a last
-    tile shows only what lies within that distance of the object's centre, enlarged, so the fingers can be seen."""
+    With ``approach_direction`` the views follow the grasp (see :func:`approach_views`); with ``close_up_m`` two last
+    tiles show, enlarged, only the object and what of the person lies within that distance of its centre (the
+    receptacle left out, so it hides nothing), from either side of the approach, so the fingers can be seen."""
     items = [MeshItem(np.asarray(m.vertices), np.asarray(m.faces), _colour(name)) for name, m in parts]
     views = list(approach_views(approach_direction) if approach_direction is not None else views)
     tiles = [render_views(items, views=views, up="z", size=size)]
@@ -78,10 +79,12 @@ def scene_png(parts: Sequence[tuple[str, trimesh.Trimesh]], *, size: int = 320,
         lo, hi = np.asarray(obj.vertices).min(0), np.asarray(obj.vertices).max(0)
         centre = 0.5 * (lo + hi)
         near = []
-        for it in items:
+        for (name, _), it in zip(parts, items, strict=True):
+            if name == "receptacle":
+                continue
             keep = np.all(np.linalg.norm(it.vertices[it.faces] - centre, axis=2) < close_up_m, axis=1)
             if keep.any():
                 near.append(MeshItem(it.vertices, it.faces[keep], it.color))
         if near:
-            tiles.append(render_views(near, views=views[:1], up="z", size=size))
+            tiles.append(render_views(near, views=views[:2], up="z", size=size))
     return encode_png(np.concatenate(tiles, axis=1))

@@ -105,7 +105,7 @@ async def job_scene_glb(job_id: str, sample: int = Query(0, ge=0, description="I
 @router.get("/jobs/{job_id}/preview.png", response_class=Response, tags=["jobs"],
             responses={**SCENE_ERRORS, 200: {"content": {"image/png": {}}, "description": "Rendered views"}},
             summary="One sample of a whole-body job rendered as a PNG: three views from where the person stands and "
-                    "a close-up of the grasp")
+                    "two close-ups of the grasp")
 async def job_preview_png(job_id: str, sample: int = Query(0, ge=0, description="Index into `result.samples`."),
                           size: int = Query(320, ge=64, le=1024, description="Pixels per view (square)."),
                           jobs: JobBackend = Depends(get_jobs),
