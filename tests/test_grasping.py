@@ -10,6 +10,7 @@ import torch
 import trimesh
 
 from service.core import grasping
+from service.core import metrics as metrics_mod
 from service.core.bundle import CHECKPOINT_DIR, ModelBundle
 from service.core.cgrasp import CGrasp
 from service.core.checkpoints import save_checkpoint
@@ -165,6 +166,28 @@ def test_signed_distance_matches_the_exact_mesh_sdf_near_the_surface(bundle, cyl
     assert np.abs(fast[far] - exact[far]).max() < grasping.SAMPLE_SPACING_M
     assert np.array_equal(fast < 0, exact < 0)
 
+
+
+def test_capped_signed_distances_are_the_capped_full_ones(bundle, cylinder):
+    obj, _ = grasping.prepare_object(bundle, cylinder)
+    rng = np.random.default_rng(2)
+    pts, _ = trimesh.sample.sample_surface(cylinder, 3000, seed=3)
+    pts = pts + rng.normal(scale=0.02, size=pts.shape)  # inside and outside, near and far
+    full = obj.signed_distance(pts)
+    inside = full < 0
+    assert 0.1 < inside.mean() < 0.9 and (np.abs(full) > 0.02).any()
+    for cap in (0.002, 0.005, 0.02):  # the far search stops at the cap: same values as capping afterwards
+        assert np.array_equal(obj.signed_distance(pts, max_distance=cap), np.sign(full) * np.minimum(np.abs(full), cap))
+        part = obj.signed_distance(pts, outside_max=cap)
+        assert np.array_equal(part[inside], full[inside])  # inside depths untouched
+        assert np.array_equal(part[~inside], np.minimum(full[~inside], cap))
+    # so the metrics, whose outside figures stop at the 1 mm contact threshold, are those of the full distances
+    verts = pts[None, :1629]
+    sd = full[None, :1629]
+    m = grasping.grasp_metrics(obj, verts, np.array([[0.0, 0.0, 1.0]]))[0]
+    assert m["contact_ratio"] == metrics_mod.contact_ratio(sd[0])
+    assert m["penetration_pct"] == metrics_mod.penetration_percentage(sd[0])
+    assert m["max_depth_mm"] == metrics_mod.max_penetration_depth_mm(sd[0])
 
 def test_missing_checkpoint_is_model_unavailable(tmp_path, cylinder):
     b = ModelBundle.load()

@@ -56,6 +56,7 @@ MIRROR = np.array([-1.0, 1.0, 1.0])
 SAMPLE_SPACING_M = 0.0015
 # CGrasp's palm-direction pair on the licensed MANO mesh (research notes §3.1), used when an asset has no annotations
 OFFICIAL_PALM_PAIR = (216, 220)
+METRIC_OUTSIDE_CAP_M = 0.005  # > the contact threshold (1 mm): see grasp_metrics
 
 ReceptacleSDF = Callable[[torch.Tensor], torch.Tensor]
 
@@ -190,18 +191,23 @@ class GraspObject:
 
     # -- signed distance ----------------------------------------------------------------------------------------
 
-    def unsigned_distance(self, world: np.ndarray, k: int = 4, near: float = 0.005) -> np.ndarray:
+    def unsigned_distance(self, world: np.ndarray, k: int = 4, near: float = 0.005,
+                          max_distance: float | None = None) -> np.ndarray:
         """Distance of world points [N, 3] to the surface. Points within ``near`` of a surface sample — where the
         contact and penetration thresholds (±1 mm) lie — get the exact distance to the triangles of their ``k``
         nearest samples (the true distance in practice); farther points the distance to the nearest sample (never
         less than the true distance, and within the sample spacing of it: deep points' depths err on the deep
-        side)."""
+        side). ``max_distance`` caps the result, and the search for far points stops there (much cheaper)."""
         p = np.asarray(world, dtype=np.float64).reshape(-1, 3)
         d1, _ = self._sample_tree.query(p, k=1, distance_upper_bound=near)
         out = np.empty(len(p))
         close = np.isfinite(d1)
         if (~close).any():
-            out[~close], _ = self._sample_tree.query(p[~close], k=1)
+            if max_distance is not None and max_distance <= near:  # far points are beyond the cap
+                out[~close] = max_distance
+            else:  # beyond a cap the query answers inf, capped below
+                bound = np.inf if max_distance is None else max_distance
+                out[~close], _ = self._sample_tree.query(p[~close], k=1, distance_upper_bound=bound)
         if close.any():
             pc = p[close]
             _, ic = self._sample_tree.query(pc, k=k, distance_upper_bound=near)
@@ -211,15 +217,24 @@ class GraspObject:
             tri = self._triangles[self.sample_faces[ic]]  # [M, k, 3, 3]
             d = distance_to_triangles(np.repeat(pc, k, axis=0), tri.reshape(-1, 3, 3)).reshape(len(pc), k)
             out[close] = d.min(1)
-        return out
+        return out if max_distance is None else np.minimum(out, max_distance)
 
-    def signed_distance(self, world: np.ndarray, max_distance: float | None = None) -> np.ndarray:
-        """Signed distance (negative inside) of world points [N, 3]; ``max_distance`` caps magnitudes."""
+    def signed_distance(self, world: np.ndarray, max_distance: float | None = None,
+                        outside_max: float | None = None) -> np.ndarray:
+        """Signed distance (negative inside) of world points [N, 3]; ``max_distance`` caps magnitudes,
+        ``outside_max`` only those of outside points (inside depths stay as they are; far outside points cost
+        little)."""
         p = np.asarray(world, dtype=np.float64).reshape(-1, 3)
-        d = self.unsigned_distance(p)
-        if max_distance is not None:
-            d = np.minimum(d, max_distance)
-        return np.where(self.sdf.contains(p), -d, d)
+        inside = self.sdf.contains(p)
+        if outside_max is None:
+            d = self.unsigned_distance(p, max_distance=max_distance)
+        else:
+            d = np.empty(len(p))
+            cap = outside_max if max_distance is None else min(outside_max, max_distance)
+            for sel, m in ((inside, max_distance), (~inside, cap)):
+                if sel.any():
+                    d[sel] = self.unsigned_distance(p[sel], max_distance=m)
+        return np.where(inside, -d, d)
 
 
 def object_key(mesh: trimesh.Trimesh, rotation: np.ndarray | None, translation: np.ndarray | None) -> str:
@@ -442,7 +457,8 @@ def grasp_metrics(obj: GraspObject, vertices: np.ndarray, approach: np.ndarray, 
     """DESIGN §7 per-grasp figures against the object (world frame): contact ratio, penetration %, max depth, and
     (``with_depth``) penetration depth along the approach direction (else None: its sphere tracing is slow)."""
     n, v = vertices.shape[:2]
-    sd = obj.signed_distance(vertices.reshape(-1, 3)).reshape(n, v)
+    # outside distances past the contact threshold change no figure: capped, their search is cut short
+    sd = obj.signed_distance(vertices.reshape(-1, 3), outside_max=METRIC_OUTSIDE_CAP_M).reshape(n, v)
     out = []
     for i in range(n):
         if not with_depth:
