@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import torch
 
-from service.core.rotations import axis_angle_to_matrix
-
 
 def depth_levels(parents: list[int]) -> list[list[int]]:
     """Joints grouped by depth in the tree (root first, alone), each level ordered by its parents' order in the
@@ -62,14 +60,20 @@ class SkinnedHand(torch.nn.Module):
             start += len(par)
         j_rel = j.clone()
         j_rel[1:] = j[1:] - j[parents[1:]]
-        # bottom rows [J_rel, 1] of the transposed local transforms [[Rᵀ, 0], [J_rel, 1]], in level order
-        self.register_buffer("bottom", torch.cat([j_rel, torch.ones(len(j), 1)], 1)[order][:, None])  # [J,1,4]
+        # the transposed local transforms [[Rᵀ, 0], [J_rel, 1]] (level order) are _rodrigues_map(features) + this
+        bottom = torch.zeros(len(j), 4, 4)
+        bottom[:, 3, :3], bottom[:, 3, 3] = j_rel, 1.0
+        self.register_buffer("bottom", bottom[order])
+        self.register_buffer("rodrigues_map", _rodrigues_map())
         # skinning coefficients: w_ik (v_i − J_k)_c for c < 3, w_ik for c = 3, joints in level order → [V, 4J]
         wo, jo = w[:, order], j[order]
         coef = torch.cat([wo[:, :, None] * (v[:, None, :] - jo[None]), wo[:, :, None]], 2)
         self.register_buffer("coef", coef.reshape(len(v), -1))
         posedirs = model.posedirs.detach().float()
         has_pd = bool(posedirs.abs().max() > 0)
+        if has_pd:  # rows of (R_j − I) row-major, joint order → of (R_jᵀ − I) row-major, level order
+            rows = [(k - 1) * 9 + r * 3 + c for k in order[1:] for c in range(3) for r in range(3)]
+            posedirs = posedirs[rows]
         self.register_buffer("posedirs", posedirs if has_pd else torch.zeros(0))  # [9(J−1), 3V]
         self.register_buffer("w_ordered", wo if has_pd else torch.zeros(0))
         self.register_buffer("eye", torch.eye(3))
@@ -78,18 +82,46 @@ class SkinnedHand(torch.nn.Module):
     def forward(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Vertices [B,V,3] of the posed hand (axis-angle root and finger rotations, translation)."""
         b, nj = go.shape[0], self.n_joints
-        rot = axis_angle_to_matrix(torch.cat([go, hp], 1).reshape(b, nj, 3))  # [B,J,3,3], joint order
-        rot_t = rot[:, self.order].transpose(2, 3)  # level order, transposed
-        local_t = torch.cat([torch.nn.functional.pad(rot_t, (0, 1)), self.bottom.expand(b, -1, -1, -1)], 2)
-        glob = [local_t[:, :1, :, :3]]  # [B,n,4,3]: transposed global affine transforms [[G_kᵀ], [P_k]]
+        aa = torch.cat([go, hp], 1).reshape(b, nj, 3)[:, self.order]  # level order
+        local_t = (_rodrigues_features(aa) @ self.rodrigues_map).view(b, nj, 4, 4) + self.bottom
+        # [B,n,4,3]: transposed global affine transforms [[G_kᵀ], [P_k]]; the translation joins the root's P
+        glob = [local_t[:, :1, :, :3] + torch.nn.functional.pad(tr[:, None, None], (0, 0, 3, 0))]
         for (s, e), gather in zip(self.slices, self.gathers, strict=True):
             parent = glob[-1] if gather is None else glob[-1][:, gather]
             glob.append(local_t[:, s:e] @ parent)
         g = torch.cat(glob, 1)  # [B,J,4,3]
-        out = self.coef @ g.reshape(b, 4 * nj, 3)
+        # one [V,4J] x [4J,3B] product (a batched matmul against [B,4J,3] is several times slower at B = 16)
+        g2 = g.reshape(b, 4 * nj, 3).transpose(0, 1).reshape(4 * nj, 3 * b)
+        out = (self.coef @ g2).view(-1, b, 3).transpose(0, 1).contiguous()
         if self.posedirs.numel():
-            feat = (rot[:, 1:] - self.eye).reshape(b, -1)
+            feat = (local_t[:, 1:, :3, :3] - self.eye).reshape(b, -1)
             dv = (feat @ self.posedirs).reshape(b, -1, 3)  # pose corrective of each vertex
             blend = (self.w_ordered @ g[:, :, :3].reshape(b, nj, 9)).reshape(b, -1, 3, 3)  # Σ_k w_ik G_kᵀ
             out = out + (dv[..., None] * blend).sum(2)
-        return out + tr[:, None]
+        return out
+
+
+def _rodrigues_features(aa: torch.Tensor) -> torch.Tensor:
+    """Axis-angle [..., 3] → [..., 13]: cos θ, (sin θ/θ)·ω, ((1 − cos θ)/θ²)·ωωᵀ, the terms of Rodrigues' formula
+    R = cos θ·I + (sin θ/θ)·[ω]× + ((1 − cos θ)/θ²)·ωωᵀ. (1 − cos θ)/θ² is computed as 2·(sin(θ/2)/θ)², which
+    stays accurate and differentiable down to θ = 0 (θ is clamped at 1e-12 there)."""
+    theta = (aa * aa).sum(-1, keepdim=True).clamp_min(1e-24).sqrt()
+    half = torch.sin(0.5 * theta) / theta
+    outer = (aa[..., :, None] * aa[..., None, :]).flatten(-2)
+    return torch.cat([torch.cos(theta), aa * (torch.sin(theta) / theta), outer * (2.0 * half * half)], -1)
+
+
+def _rodrigues_map() -> torch.Tensor:
+    """[13, 16]: :func:`_rodrigues_features` → Rᵀ in the top-left of a row-major 4×4 (zeros elsewhere)."""
+    m = torch.zeros(13, 4, 4)
+    skew = {(0, 1): (2, -1.0), (0, 2): (1, 1.0), (1, 0): (2, 1.0), (1, 2): (0, -1.0), (2, 0): (1, -1.0),
+            (2, 1): (0, 1.0)}  # [ω]×[i, j] = sign · ω[axis]
+    for r in range(3):
+        for c in range(3):  # entry (r, c) of Rᵀ is R[c, r]
+            if r == c:
+                m[0, r, c] = 1.0
+            else:
+                axis, sign = skew[(c, r)]
+                m[1 + axis, r, c] = sign
+            m[4 + 3 * c + r, r, c] = 1.0
+    return m.reshape(13, 16)
