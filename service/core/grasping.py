@@ -11,19 +11,23 @@ condition is its negation (:func:`service.core.cgrasp.direction_condition`).
 RefineNet runs as the reference does — the h2o distances recomputed before iterations 2 and 3 — with a kd-tree over
 the 2048 object points instead of a dense [B, V, 2048] distance matrix (same values).
 
-Polish (``polish=True``, on by default: on the held-out eval it raises contact by 40 % and cuts the direction
-error from 4.7° to 1.1°, with penetration still under 2.9 % and the same deepest vertex — figures in
-``benchmarks/cgrasp_eval.json``): 36 batched Adam
-steps on each grasp's global orientation, translation and finger pose, against
+Polish (``polish=True``, on by default: on the held-out eval it lifts the contact ratio from 0.05 to about 0.12 and
+cuts the direction error from 4.7° to about 3°, with penetration and the deepest vertex within the paper's figures —
+``benchmarks/cgrasp_eval.json``): 36 batched Adam steps on each grasp's global orientation, translation and finger
+pose, against
 
-* penetration — hand vertices more than 0.8 mm inside the object (linear, per vertex);
-* attraction — inner-surface (palmar) vertices that start within 2 cm of the surface are pulled to 0.4 mm inside;
+* penetration — hand vertices more than 0.8 mm inside the object (linear, plus a quadratic term that holds back the
+  deepest ones);
+* attraction — inner-surface (palmar) vertices that start within 4 cm of the surface are pulled to 0.4 mm inside;
 * direction — the palm direction stays on the requested one (for the unconditioned baseline: on its own start);
 * prior — finger pose and placement stay close to the network's output;
 * receptacle (optional) — hand vertices inside the receptacle's signed distance are pushed out.
 
-The learning rate decays over the first 26 steps; the last 10 are a clean-up (penetration ×10, attraction only for
-vertices already within 2 mm, a small constant learning rate), which takes out what the attraction pushed in.
+The learning rate decays over the first 32 steps; the last 4 are a clean-up (penetration ×10, attraction only for
+vertices already within 2 mm). Then the *snap* (:mod:`service.core.grasp_snap`) settles palm and fingers by a
+discrete search scored like the metrics — what a balance of forces cannot do: it leaves fewer vertices pressed in
+for the same contact.
+
 The object's signed distance during the polish is point-to-plane against dense surface samples, the nearest sample
 found through a voxel grid of precomputed nearest-sample indices (built once per object): differentiable, exact
 on planes and fast on one CPU thread. Reported metrics use :meth:`GraspObject.signed_distance`: the sign from
@@ -48,6 +52,7 @@ from service.core import rotations
 from service.core.bodies.lean_mano import SkinnedHand
 from service.core.cgrasp import decode_hand_6d, direction_condition
 from service.core.geometry.mesh import content_hash
+from service.core.grasp_snap import SnapConfig, snap_grasps
 from service.core.sdf import MeshSDF, distance_to_triangles
 
 NETWORKS = ("cgrasp", "cgrasp_baseline")
@@ -71,24 +76,25 @@ class PolishConfig:
     penalty is a sum over hand vertices, so a weight is a force per vertex."""
 
     steps: int = 36
-    cleanup_steps: int = 10  # the last steps: penetration ×cleanup_pen_factor, attraction only within cleanup_band
+    cleanup_steps: int = 4  # the last steps: penetration ×cleanup_pen_factor, attraction only within cleanup_band
     lr_orient: float = 0.01  # Adam, rad (axis-angle), decayed linearly to final_lr_fraction
     lr_transl: float = 0.002
     lr_pose: float = 0.03
     final_lr_fraction: float = 0.05
     pen_margin_m: float = 0.0008  # penetration counts from here (the metric's threshold is 1 mm)
-    pen_quadratic: float = 0.0  # extra quadratic penetration term (per metre)
+    pen_quadratic: float = 250.0  # extra quadratic penetration term (per metre): holds back the deepest vertices
     cleanup_pen_factor: float = 10.0
     cleanup_band_m: float = 0.002
     cleanup_lr_fraction: float = 0.15  # learning-rate factor during the clean-up
-    attract_radius_m: float = 0.02  # inner vertices this close to the surface at the start are attracted
+    attract_radius_m: float = 0.04  # inner vertices this close to the surface at the start are attracted
     attract_target_m: float = -0.0004  # ... onto this signed distance (just inside the contact band)
     w_pen: float = 5.0
-    w_attract: float = 0.6
+    w_attract: float = 2.0
     w_dir: float = 100.0
     w_pose_prior: float = 0.5
     w_transl_prior: float = 100.0
     w_receptacle: float = 5.0
+    snap: SnapConfig | None = field(default_factory=SnapConfig)  # the discrete settle afterwards (None: off)
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -434,7 +440,21 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         loss.sum().backward()
         opt.step()
         sched.step()
-    return go_.detach(), hp_.detach(), tr_.detach()
+    go, hp, tr = go_.detach(), hp_.detach(), tr_.detach()
+    if c.snap is not None:
+        def signed(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            idx, on_grid = lookup(v)
+            n = normals_t[idx]
+            return torch.where(on_grid, ((v - samples_t[idx]) * n).sum(-1), torch.ones_like(v[..., 0])), n
+
+        def inside_receptacle(v: torch.Tensor) -> torch.Tensor:
+            return receptacle_sdf((v * mirror if side == "left" else v) + origin) < 0
+
+        model = hand.right.model
+        go, hp, tr = snap_grasps(hand.skinned, [int(p) for p in model.parents.tolist()],
+                                 model.lbs_weights.detach().numpy().argmax(1), hand.palm_pair, signed, go, hp, tr,
+                                 c.snap, forbidden=inside_receptacle if receptacle_sdf is not None else None)
+    return go, hp, tr
 
 
 def to_world_mano(hand: HandSpec, obj: GraspObject, side: str, go: np.ndarray, hp: np.ndarray,
