@@ -176,16 +176,27 @@ class GraspObject:
             axes = [lo[i] + resolution * np.arange(shape[i]) for i in range(3)]
             nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
             _, nearest = tree.query(nodes, k=1)
-            grid = torch.as_tensor(nearest.astype(np.int64))
+            grid = torch.as_tensor(nearest.astype(np.int32 if len(s) < 2**31 else np.int64))
             lo_t = torch.as_tensor(lo, dtype=torch.float32)
-            hi_idx = torch.as_tensor(shape - 1)
-            strides = torch.as_tensor([shape[1] * shape[2], shape[2], 1])
+            hi_t = torch.as_tensor(shape - 1, dtype=torch.float32)
+            strides = torch.as_tensor([shape[1] * shape[2], shape[2], 1], dtype=torch.float32)
+            if len(grid) > 2**24:  # cell numbers past float32's exact integers
+                strides = strides.double()
+            per_size: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
             def lookup(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-                ijk = torch.round((p.detach().float() - lo_t) / resolution).long()
-                inside = ((ijk >= 0) & (ijk <= hi_idx)).all(-1)
-                ijk = torch.minimum(torch.clamp_min(ijk, 0), hi_idx)
-                return grid[(ijk * strides).sum(-1)], inside
+                # flat [N·3] operands (lo, hi repeated per point): broadcasting over a last axis of 3 is slow
+                x = p.detach().float().reshape(-1)
+                if x.numel() not in per_size:
+                    if len(per_size) > 8:
+                        per_size.clear()
+                    per_size[x.numel()] = (lo_t.repeat(x.numel() // 3), hi_t.repeat(x.numel() // 3))
+                lo_r, hi_r = per_size[x.numel()]
+                ijk = torch.round((x - lo_r) / resolution)
+                clamped = torch.minimum(ijk.clamp_min(0.0), hi_r).view(-1, 3)
+                inside = (ijk.view(-1, 3) == clamped).all(-1)
+                cell = (clamped.to(strides.dtype) @ strides).long().clamp_(0, len(grid) - 1)  # (NaN → cell 0)
+                return grid[cell].long().view(p.shape[:-1]), inside.view(p.shape[:-1])
 
             setattr(self, key, lookup)
         return getattr(self, key)
