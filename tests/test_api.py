@@ -78,6 +78,28 @@ def test_receptacle_cache_hit_skips_the_build():
     assert r2["timing_ms"]["scene"] < r1["timing_ms"]["scene"]
 
 
+def test_object_repair_is_cached_by_content_and_failures_are_not():
+    from service.api.scene_input import prepare_object
+    from service.api.schemas.common import ObjectIn
+    from service.core.errors import MeshError
+    from service.core.geometry.mesh import MeshLimits
+    from service.core.geometry.scene import SceneCache
+
+    soup = scenes.cup()
+    soup.unmerge_vertices()
+    cache = SceneCache(4)
+    first, second = (prepare_object(ObjectIn(mesh=mesh_json(soup)), limits=MeshLimits(), cache=cache)
+                     for _ in range(2))
+    assert second.mesh is first.mesh and cache.hits == 1
+    plain = prepare_object(ObjectIn(mesh=mesh_json(soup)), limits=MeshLimits())
+    assert first.repairs == plain.repairs and first.repairs.merged_vertices > 0
+    assert np.array_equal(first.mesh.vertices, plain.mesh.vertices)
+    flat = ObjectIn(mesh={"vertices": [[0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]], "faces": [[0, 1, 2]]})
+    for _ in range(2):
+        with pytest.raises(MeshError, match="degenerate"):
+            prepare_object(flat, limits=MeshLimits(), cache=cache)
+
+
 def test_repairs_are_reported(client):
     shelf = scenes.shelf_unit()
     soup = shelf.copy()
@@ -196,6 +218,8 @@ BAD_INPUTS = [
      "object.pose.rotation[0]"),
     ("ragged vertices", _set("receptacle.mesh.vertices.1", [0.0, 1.0]), 422, "malformed_vertices",
      "receptacle.mesh.vertices"),
+    ("ragged object faces", _set("object.mesh.faces.1", [0, 1]), 422, "malformed_faces", "object.mesh.faces"),
+    ("huge face index", _set("object.mesh.faces.0", [0, 1, 2**70]), 422, "malformed_faces", "object.mesh.faces"),
     ("string vertex", _set("receptacle.mesh.vertices.1", ["a", 1.0, 2.0]), 422, "invalid_request",
      "receptacle.mesh.vertices[1][0]"),
     ("closed box around the object", _set("obstacles", [mesh_json(scenes.box((0.4, 0.4, 0.4), (0, -0.05, 0.95)))]),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -21,16 +22,35 @@ class PreparedObject:
     repairs: RepairReport
 
 
+def _rows_of_three(rows: list, dtype: type) -> np.ndarray | list:
+    """Schema-validated rows as an (N, 3) array, about twice as fast as ``np.asarray`` on nested lists; anything
+    else (ragged rows, out-of-range integers) is handed back unchanged for validation to report."""
+    if not rows or set(map(len, rows)) != {3}:
+        return rows
+    try:
+        return np.fromiter(itertools.chain.from_iterable(rows), dtype=dtype, count=3 * len(rows)).reshape(-1, 3)
+    except (TypeError, ValueError, OverflowError):
+        return rows
+
+
 def mesh_arrays(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[np.ndarray, np.ndarray]:
     """Validated (V,3) float64 vertices and (F,3) int64 faces of a ``MeshIn``."""
     if m.data is not None:
         return meshes.decode_mesh_bytes(m.data, m.format or "", field=field, limits=limits)
-    return meshes.validate_arrays(m.vertices, m.faces, field=field, limits=limits)
+    return meshes.validate_arrays(_rows_of_three(m.vertices, np.float64), _rows_of_three(m.faces, np.int64),
+                                  field=field, limits=limits)
 
 
-def prepare_object(obj: ObjectIn, *, limits: MeshLimits, field: str = "object") -> PreparedObject:
+def prepare_object(obj: ObjectIn, *, limits: MeshLimits, field: str = "object",
+                   cache: SceneCache | None = None) -> PreparedObject:
+    """The validated, repaired and posed object mesh; with ``cache``, the repair of a mesh sent before is reused
+    (validation always runs; a failed repair is never cached). Callers must not modify the returned mesh."""
     v, f = mesh_arrays(obj.mesh, field=f"{field}.mesh", limits=limits)
-    mesh, report = meshes.repair(v, f, field=f"{field}.mesh")
+    if cache is None:
+        mesh, report = meshes.repair(v, f, field=f"{field}.mesh")
+    else:
+        (mesh, report), _ = cache.get_or_build(f"repaired-mesh:{meshes.content_hash(v, f)}",
+                                               lambda: meshes.repair(v, f, field=f"{field}.mesh"))
     meshes.check_scale(mesh, field=f"{field}.mesh", extent_range=meshes.OBJECT_EXTENT_M)
     if obj.pose is not None:
         t = np.asarray(obj.pose.translation, dtype=np.float64)

@@ -40,7 +40,7 @@ def grasp(req: GraspRequest, bundle: ModelBundle = Depends(get_bundle), limits: 
         raise CoreError(f"num_samples is {req.num_samples}; the limit is {settings.max_samples}",
                         field="num_samples", code="too_many_samples")
     seed = req.seed if req.seed is not None else secrets.randbelow(2**31)
-    obj = prepare_object(req.object, limits=limits)
+    obj = prepare_object(req.object, limits=limits, cache=bundle.derived)
     pose = None
     if req.object.pose is not None:
         pose = (meshes.validate_rotation(req.object.pose.rotation, field="object.pose.rotation"),

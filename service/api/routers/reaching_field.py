@@ -33,7 +33,7 @@ def reaching_field(req: ReachingFieldRequest, bundle: ModelBundle = Depends(get_
     if req.num_samples > settings.max_samples:
         raise CoreError(f"num_samples is {req.num_samples}; the limit is {settings.max_samples}",
                         field="num_samples", code="too_many_samples")
-    obj = prepare_object(req.object, limits=limits)
+    obj = prepare_object(req.object, limits=limits, cache=bundle.derived)
     t1 = time.perf_counter()
     scene, cache_hit = prepare_obstacles(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
     t2 = time.perf_counter()

@@ -46,7 +46,7 @@ def check_submission(req: WholeBodyRequest, bundle: ModelBundle, limits: MeshLim
     if req.num_samples > settings.max_wholebody_samples:
         raise CoreError(f"num_samples is {req.num_samples}; whole-body jobs take at most "
                         f"{settings.max_wholebody_samples}", field="num_samples", code="too_many_samples")
-    obj = prepare_object(req.object, limits=limits)
+    obj = prepare_object(req.object, limits=limits, cache=bundle.derived)
     scene, _ = prepare_obstacles(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
     compute_reaching_field(obj.mesh.vertices, scene, req.hand)  # raises Unreachable (422) with the filter
     for name in NETWORKS_USED:
