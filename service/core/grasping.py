@@ -176,12 +176,18 @@ class GraspObject:
             axes = [lo[i] + resolution * np.arange(shape[i]) for i in range(3)]
             nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
             _, nearest = tree.query(nodes, k=1)
-            grid = torch.as_tensor(nearest.astype(np.int32 if len(s) < 2**31 else np.int64))
+            # a ring of cells around the grid holds ~(index of the nearest grid cell's sample): points off the grid
+            # land there (clamped), and the sign of what they find says so
+            ringed = np.pad(nearest.astype(np.int32).reshape(shape), 1, mode="edge")
+            inner = np.zeros(ringed.shape, dtype=bool)
+            inner[1:-1, 1:-1, 1:-1] = True
+            grid = torch.as_tensor(np.where(inner, ringed, ~ringed).reshape(-1))
             lo_t = torch.as_tensor(lo, dtype=torch.float32)
-            hi_t = torch.as_tensor(shape - 1, dtype=torch.float32)
-            strides = torch.as_tensor([shape[1] * shape[2], shape[2], 1], dtype=torch.float32)
+            hi_t = torch.as_tensor(shape, dtype=torch.float32)  # the far ring
+            strides = torch.as_tensor([ringed.shape[1] * ringed.shape[2], ringed.shape[2], 1], dtype=torch.float32)
             if len(grid) > 2**24:  # cell numbers past float32's exact integers
                 strides = strides.double()
+            first = float(strides.sum())  # the cell of grid node (0, 0, 0)
             per_size: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
             def lookup(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -192,11 +198,11 @@ class GraspObject:
                         per_size.clear()
                     per_size[x.numel()] = (lo_t.repeat(x.numel() // 3), hi_t.repeat(x.numel() // 3))
                 lo_r, hi_r = per_size[x.numel()]
-                ijk = torch.round((x - lo_r) / resolution)
-                clamped = torch.minimum(ijk.clamp_min(0.0), hi_r).view(-1, 3)
-                inside = (ijk.view(-1, 3) == clamped).all(-1)
-                cell = (clamped.to(strides.dtype) @ strides).long().clamp_(0, len(grid) - 1)  # (NaN → cell 0)
-                return grid[cell].long().view(p.shape[:-1]), inside.view(p.shape[:-1])
+                ijk = torch.sub(x, lo_r).div_(resolution).round_().clamp_min_(-1.0)
+                torch.minimum(ijk, hi_r, out=ijk)
+                cell = (ijk.view(-1, 3).to(strides.dtype) @ strides).add_(first).long().clamp_(0, len(grid) - 1)
+                found = grid[cell]  # (NaN coordinates: cell 0, a ring cell)
+                return (found ^ (found >> 31)).long().view(p.shape[:-1]), (found >= 0).view(p.shape[:-1])
 
             setattr(self, key, lookup)
         return getattr(self, key)
