@@ -11,9 +11,9 @@ condition is its negation (:func:`service.core.cgrasp.direction_condition`).
 RefineNet runs as the reference does — the h2o distances recomputed before iterations 2 and 3 — with a kd-tree over
 the 2048 object points instead of a dense [B, V, 2048] distance matrix (same values).
 
-Polish (``polish=True``, on by default: on the held-out eval it lifts the contact ratio from 0.05 to about 0.12 and
-cuts the direction error from 4.7° to about 3°, with penetration and the deepest vertex within the paper's figures —
-``benchmarks/cgrasp_eval.json``): 36 batched Adam steps on each grasp's global orientation, translation and finger
+Polish (``polish=True``, on by default: on the held-out eval it lifts the contact ratio from 0.053 to 0.128 and cuts
+the direction error from 4.7° to 3.0°, with penetration 2.70 % and the deepest vertex 2.75 mm, inside the paper's
+2.9 % and 2.8 mm — ``benchmarks/cgrasp_eval.json``): 36 batched Adam steps on each grasp's global orientation, translation and finger
 pose, against
 
 * penetration — hand vertices more than 0.8 mm inside the object (linear, plus a quadratic term that holds back the
