@@ -47,6 +47,7 @@ class SkinnedHand(torch.nn.Module):
             raise ValueError("the kinematic tree has joints not reachable from the root")
         pos = {k: i for lvl in levels for i, k in enumerate(lvl)}
         self.register_buffer("order", torch.tensor(order, dtype=torch.long))
+        self.register_buffer("inverse_order", torch.argsort(self.order))
         # per level: its slice of ``order`` and the positions of its parents in the level above (None where a
         # slice or a broadcast of the level above gives them)
         self.slices: list[tuple[int, int]] = []
@@ -81,24 +82,98 @@ class SkinnedHand(torch.nn.Module):
 
     def forward(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Vertices [B,V,3] of the posed hand (axis-angle root and finger rotations, translation)."""
+        if self.posedirs.numel() or not (torch.is_grad_enabled() and any(t.requires_grad for t in (go, hp, tr))):
+            return self.forward_autograd(go, hp, tr)  # (without gradients it is the cheaper of the two)
+        return _LeanSkin.apply(go, hp, tr, self)
+
+    def forward_autograd(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` in differentiable torch operations (pose blend shapes included)."""
         b, nj = go.shape[0], self.n_joints
         aa = torch.cat([go, hp], 1).reshape(b, nj, 3)[:, self.order]  # level order
         local_t = (_rodrigues_features(aa) @ self.rodrigues_map).view(b, nj, 4, 4) + self.bottom
-        # [B,n,4,3]: transposed global affine transforms [[G_kᵀ], [P_k]]; the translation joins the root's P
-        glob = [local_t[:, :1, :, :3] + torch.nn.functional.pad(tr[:, None, None], (0, 0, 3, 0))]
-        for (s, e), gather in zip(self.slices, self.gathers, strict=True):
-            parent = glob[-1] if gather is None else glob[-1][:, gather]
-            glob.append(local_t[:, s:e] @ parent)
-        g = torch.cat(glob, 1)  # [B,J,4,3]
-        # one [V,4J] x [4J,3B] product (a batched matmul against [B,4J,3] is several times slower at B = 16)
-        g2 = g.reshape(b, 4 * nj, 3).transpose(0, 1).reshape(4 * nj, 3 * b)
-        out = (self.coef @ g2).view(-1, b, 3).transpose(0, 1).contiguous()
+        g = self._chain(local_t, tr)
+        out = self._skin(g)
         if self.posedirs.numel():
             feat = (local_t[:, 1:, :3, :3] - self.eye).reshape(b, -1)
             dv = (feat @ self.posedirs).reshape(b, -1, 3)  # pose corrective of each vertex
             blend = (self.w_ordered @ g[:, :, :3].reshape(b, nj, 9)).reshape(b, -1, 3, 3)  # Σ_k w_ik G_kᵀ
             out = out + (dv[..., None] * blend).sum(2)
         return out
+
+    def _chain(self, local_t: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+        """Transposed local transforms [B,J,4,4] → transposed global affine transforms [[G_kᵀ], [P_k]] [B,J,4,3];
+        the translation joins the root's P."""
+        glob = [local_t[:, :1, :, :3] + torch.nn.functional.pad(tr[:, None, None], (0, 0, 3, 0))]
+        for (s, e), gather in zip(self.slices, self.gathers, strict=True):
+            parent = glob[-1] if gather is None else glob[-1][:, gather]
+            glob.append(local_t[:, s:e] @ parent)
+        return torch.cat(glob, 1)
+
+    def _skin(self, g: torch.Tensor) -> torch.Tensor:
+        """Global transforms [B,J,4,3] → vertices [B,V,3]: one [V,4J] x [4J,3B] product (a batched matmul against
+        [B,4J,3] is several times slower at B = 16)."""
+        b = g.shape[0]
+        g2 = g.reshape(b, -1, 3).transpose(0, 1).reshape(-1, 3 * b)
+        return (self.coef @ g2).view(-1, b, 3).transpose(0, 1).contiguous()
+
+
+class _LeanSkin(torch.autograd.Function):
+    """:meth:`SkinnedHand.forward_autograd` without pose blend shapes, with a hand-written backward: one autograd
+    node instead of about forty, which is most of the cost of a polish step at batch 1."""
+
+    @staticmethod
+    def forward(ctx, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, hand: SkinnedHand) -> torch.Tensor:
+        b, nj = go.shape[0], hand.n_joints
+        aa = torch.cat([go, hp], 1).reshape(b, nj, 3)[:, hand.order]  # level order
+        t2 = (aa * aa).sum(-1, keepdim=True)
+        theta = t2.clamp_min(1e-24).sqrt()
+        half = torch.sin(0.5 * theta) / theta
+        sin, cos = torch.sin(theta), torch.cos(theta)
+        a, bb = sin / theta, 2.0 * half * half
+        outer = (aa[..., :, None] * aa[..., None, :]).flatten(-2)
+        feats = torch.cat([cos, aa * a, outer * bb], -1)  # as _rodrigues_features
+        local_t = (feats @ hand.rodrigues_map).view(b, nj, 4, 4) + hand.bottom
+        g = hand._chain(local_t, tr)
+        ctx.hand = hand
+        ctx.save_for_backward(aa, t2, theta, half, sin, cos, a, bb, local_t, g)
+        return hand._skin(g)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        aa, t2, theta, half, sin, cos, a, bb, local_t, g = ctx.saved_tensors
+        hand: SkinnedHand = ctx.hand
+        b, nj = aa.shape[:2]
+        # skinning: out[b, v, r] = Σ_{k,c} coef[v, (k, c)] g[b, k, c, r]
+        grad_v = grad_out.transpose(0, 1).reshape(-1, 3 * b)  # [V, 3B]
+        grad_g = (hand.coef.T @ grad_v).view(nj, 4, b, 3).permute(2, 0, 1, 3)  # [B,J,4,3]
+        # chain, deepest level first: G = L @ P (P: the parent level's transforms)
+        grad_local = torch.empty_like(local_t)
+        bounds = [(0, 1), *hand.slices]
+        for d in range(len(hand.slices), 0, -1):
+            (s, e), (ps, pe), gather = bounds[d], bounds[d - 1], hand.gathers[d - 1]
+            grad_level = grad_g[:, s:e]
+            parent = g[:, ps:pe] if gather is None else g[:, ps:pe][:, gather]
+            grad_local[:, s:e] = grad_level @ parent.transpose(2, 3)
+            grad_parent = local_t[:, s:e].transpose(2, 3) @ grad_level
+            if gather is not None:
+                grad_g[:, ps:pe].index_add_(1, gather, grad_parent)
+            elif pe - ps == 1:  # broadcast from a single parent
+                grad_g[:, ps:pe] += grad_parent.sum(1, keepdim=True)
+            else:
+                grad_g[:, ps:pe] += grad_parent
+        grad_local[:, :1] = torch.nn.functional.pad(grad_g[:, :1], (0, 1))
+        grad_tr = grad_g[:, 0, 3]
+        # Rodrigues features [cos θ, a·ω, bb·ωωᵀ], a = sin θ/θ, bb = 2·(sin(θ/2)/θ)²
+        gf = grad_local.reshape(b, nj, 16) @ hand.rodrigues_map.T  # [B,J,13]
+        g_cos, g_a, g_outer = gf[..., :1], gf[..., 1:4], gf[..., 4:].reshape(b, nj, 3, 3)
+        sym = (g_outer + g_outer.transpose(2, 3)) @ aa[..., None]  # [B,J,3,1]
+        d_a = (cos - a) / theta
+        d_bb = 4.0 * half * (0.5 * torch.cos(0.5 * theta) - half) / theta
+        g_theta = (d_a * (aa * g_a).sum(-1, keepdim=True) + d_bb * 0.5 * (sym[..., 0] * aa).sum(-1, keepdim=True)
+                   - sin * g_cos)
+        grad_aa = a * g_a + bb * sym[..., 0] + (g_theta / theta * (t2 > 1e-24).to(aa.dtype)) * aa
+        grad_full = grad_aa[:, hand.inverse_order].reshape(b, -1)
+        return grad_full[:, :3], grad_full[:, 3:], grad_tr, None
 
 
 def _rodrigues_features(aa: torch.Tensor) -> torch.Tensor:
