@@ -416,7 +416,7 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     go0, hp0, tr0 = go.detach().clone(), hp.detach().clone(), tr.detach().clone()
     go_, hp_, tr_ = (x.detach().clone().requires_grad_(True) for x in (go, hp, tr))
     opt = torch.optim.Adam([{"params": [go_], "lr": c.lr_orient}, {"params": [tr_], "lr": c.lr_transl},
-                            {"params": [hp_], "lr": c.lr_pose}])
+                            {"params": [hp_], "lr": c.lr_pose}], fused=True)  # one kernel per step and group
     n_pull = max(c.steps - c.cleanup_steps, 1)
     decay = (1.0 - c.final_lr_fraction) / max(n_pull - 1, 1)
     sched = torch.optim.lr_scheduler.LambdaLR(
