@@ -164,7 +164,7 @@ def test_scene_files(finished, http):
     r = http.get(f"/v1/jobs/{job_id}/preview.png?sample=0&size=160")
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     img = decode_png(r.content)
-    assert img.shape == (160, 640, 3) and (img < 200).any(axis=2).mean() > 0.05  # three views + a close-up
+    assert img.shape == (160, 800, 3) and (img < 200).any(axis=2).mean() > 0.05  # three views + two close-ups
     r = http.get(f"/v1/jobs/{job_id}/scene.glb?sample=1")
     assert r.status_code == 404 and r.json()["error"]["code"] == "sample_not_found"
 
