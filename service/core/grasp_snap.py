@@ -17,7 +17,8 @@ Each round:
    moves. The fingers' subtrees are disjoint, so the choices are independent.
 
 The candidates of one step are posed together, so a round costs three batched forwards and a few nearest-sample
-lookups.
+lookups — of the vertices within ``reach_m`` of the surface at the round's start only: no candidate brings a vertex
+from farther into the contact band.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ SignedDistance = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]  # 
 class SnapConfig:
     """Candidates and scoring of :func:`snap_grasps` (distances in metres unless named otherwise)."""
 
-    rounds: int = 5
+    rounds: int = 4
     scales: Sequence[float] = (0.8, 0.86, 0.91, 0.96, 1.0, 1.04, 1.09, 1.15, 1.25)
     shifts_mm: Sequence[float] = (-1.0, -0.5, 0.0, 0.5, 1.0)
     normal_mm: Sequence[float] = (0.5, 1.0, 1.5, 2.0)
@@ -47,6 +48,7 @@ class SnapConfig:
     deeper_m: float = 0.0025
     w_deeper: float = 12.0
     cap_m: float = 0.003  # a candidate that leaves a vertex deeper than this loses to every one that does not
+    reach_m: float = 0.025  # a round scores only the vertices this close to the surface at its start
 
 
 def joint_levels(parents: Sequence[int]) -> tuple[list[list[int]], list[np.ndarray]]:
@@ -107,18 +109,25 @@ def snap_grasps(forward: Forward, parents: Sequence[int], vertex_link: np.ndarra
             d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             sd0, n0 = signed_distance(v0)
             n_deep = n0[rows, sd0.argmin(1)]
+            # no candidate moves a vertex farther from the surface than reach_m into the band: score the rest only
+            near = sd0.abs() < c.reach_m
+            idx = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :max(int(near.sum(1).max()), 1)]
+            valid = near.gather(1, idx).to(go.dtype)  # [B, R]
+            pick = idx[..., None].expand(-1, -1, 3)
             moves = torch.stack([d * (s * 1e-3) for s in c.shifts_mm] + [n_deep * (s * 1e-3) for s in c.normal_mm], 1)
-            sm = score(v0[:, None] + moves[:, :, None])  # [B, M, V]
+            sm = score(v0.gather(1, pick)[:, None] + moves[:, :, None]) * valid[:, None]  # [B, M, R]
             total = sm.sum(-1) - CAP_PENALTY * (sm <= CAP_SCORE).any(-1).to(sm.dtype)
             tr = tr + moves[rows, total.argmax(1)]
+            pick_k = pick.repeat_interleave(k, 0)
             for lvl in levels:
                 cols = [j - 1 for j in lvl]
                 cand = hp[:, None].repeat(1, k, 1, 1)  # [B, K, 15, 3]
                 cand[:, :, cols] = cand[:, :, cols] * scales[None, :, None, None]
                 v = forward(go.repeat_interleave(k, 0), cand.reshape(b * k, 45), tr.repeat_interleave(k, 0))
-                s = score(v).reshape(b, k, -1)
+                s = score(v.gather(1, pick_k)).reshape(b, k, -1) * valid[:, None]  # [B, K, R]
                 for j in lvl:
-                    over = ((s <= CAP_SCORE) & (masks[j] > 0)).any(-1).to(s.dtype)
-                    best = ((s * masks[j]).sum(-1) - CAP_PENALTY * over).argmax(1)  # [B]
+                    m = masks[j][idx][:, None]  # [B, 1, R]
+                    over = ((s <= CAP_SCORE) & (m > 0)).any(-1).to(s.dtype)
+                    best = ((s * m).sum(-1) - CAP_PENALTY * over).argmax(1)  # [B]
                     hp[:, j - 1] = hp[:, j - 1] * scales[best][:, None]
     return go, hp.reshape(b, 45), tr

@@ -459,10 +459,12 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         sched.step()
     go, hp, tr = go_.detach(), hp_.detach(), tr_.detach()
     if c.snap is not None:
+        offsets_t = (samples_t * normals_t).sum(-1)  # each sample's plane: n·x = offset
+
         def signed(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
             idx, on_grid = lookup(v)
             n = normals_t[idx]
-            return torch.where(on_grid, ((v - samples_t[idx]) * n).sum(-1), torch.ones_like(v[..., 0])), n
+            return torch.where(on_grid, (v * n).sum(-1) - offsets_t[idx], torch.ones_like(v[..., 0])), n
 
         def inside_receptacle(v: torch.Tensor) -> torch.Tensor:
             return receptacle_sdf((v * mirror if side == "left" else v) + origin) < 0
