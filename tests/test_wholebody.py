@@ -15,8 +15,8 @@ from service.core.bodies.subset import SubsetSmplx
 from service.core.bundle import ModelBundle
 from service.core.errors import ModelUnavailable
 from service.core.geometry.distance_field import ReceptacleDistanceField
-from service.core.sdf import MeshSDF
-from service.core.wholebody import rank_candidates, scene_meshes, synthesize_wholebody
+from service.core.sdf import MeshSDF, distance_to_triangles
+from service.core.wholebody import index_sets, rank_candidates, scene_meshes, synthesize_wholebody
 
 BODY = "standin-smplx-neutral"
 
@@ -155,6 +155,123 @@ def test_candidate_ranking():
     err = np.array([1.0, 1.0, 9.0, 3.0, 0.5])
     # touching first, then fewest receptacle vertices, then penetration by whole percent, then direction error
     assert rank_candidates(touching, inside, pen, err).tolist() == [3, 2, 4, 1, 0]
+
+
+def test_closest_points_on_triangles_are_nearest():
+    g = np.random.default_rng(0)
+    tri = g.normal(size=(500, 3, 3))
+    p = g.normal(size=(500, 3)) * 2.0
+    c = wo.closest_points_on_triangles(torch.as_tensor(p), torch.as_tensor(tri)).numpy()
+    assert np.allclose(np.linalg.norm(p - c, axis=1), distance_to_triangles(p, tri), atol=1e-9)
+
+
+def thin_wall(thickness: float = 0.002) -> trimesh.Trimesh:
+    """A 2 mm wall (a wine glass's or a mug's is 2.5–5 mm), finely tessellated like the eval objects."""
+    wall = trimesh.creation.box((0.06, thickness, 0.06))
+    return wall.subdivide().subdivide().subdivide()
+
+
+def test_object_surface_is_exact_across_a_thin_wall():
+    wall = thin_wall()
+    exact = MeshSDF(wall.vertices, wall.faces)
+    surf = wo.ObjectSurface(wall.vertices, wall.faces, ReceptacleDistanceField(wall, resolution=0.003, band=0.02))
+    g = np.random.default_rng(1)
+    p = np.c_[g.uniform(-0.02, 0.02, 400), g.uniform(-0.004, 0.004, 400), g.uniform(-0.02, 0.02, 400)]
+    x = torch.as_tensor(p, dtype=torch.float32).requires_grad_(True)
+    d = surf(x)
+    (grad,) = torch.autograd.grad(d.sum(), x)
+    ref = exact.signed_distance(p)
+    assert np.abs(d.detach().numpy() - ref).max() < 2e-6  # both faces of the wall, inside and out
+    assert np.allclose(grad.norm(dim=-1).numpy(), 1.0, atol=1e-4)
+    # the wall's grid cannot resolve it (3 mm cells): the reason the contact stage uses this instead
+    grid = ReceptacleDistanceField(wall, resolution=0.003, band=0.02).signed_distance(p)
+    assert np.abs(grid - ref).max() > 5e-4
+    # points that moved are looked up again on the next call, and stay exact
+    looked = surf.lookups
+    p2 = p + np.array([0.0, 0.0015, 0.0])
+    assert np.abs(surf(torch.as_tensor(p2, dtype=torch.float32)).numpy() - exact.signed_distance(p2)).max() < 2e-6
+    assert surf.lookups > looked
+    # calibrated to a reference (the measuring distances), values follow it at those points
+    surf.reference = lambda q: exact.signed_distance(q) + 1e-4
+    surf.calibrate(torch.as_tensor(p2, dtype=torch.float32))
+    assert np.allclose(surf(torch.as_tensor(p2, dtype=torch.float32)).numpy(), exact.signed_distance(p2) + 1e-4,
+                       atol=2e-6)
+    assert surf.fresh().lookups == 0
+
+
+def test_axis_angle_continuation_keeps_the_branch():
+    ref = torch.tensor([[0.0, 0.0, 3.5]])  # more than π: matrix_to_axis_angle returns the other branch
+    aa = wo.matrix_to_axis_angle(wo.axis_angle_to_matrix(ref + 0.01))
+    assert aa.norm() < np.pi
+    assert torch.allclose(wo._continue(aa, ref), ref + 0.01, atol=1e-5)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_hand_chain_jacobian_matches_finite_differences(bundle, side):
+    body = bundle.bodies.get(BODY)
+    sets = sets_for(bundle, side)
+    g = torch.Generator().manual_seed(3)
+    p = {k: 0.3 * torch.randn(2, n, generator=g, dtype=torch.float64) for k, n in
+         (("global_orient", 3), ("body_pose", 63), (f"{side}_hand_pose", 45), ("transl", 3))}
+    model = SubsetSmplx(body, sets.hand, batch=2).double()
+    chain = wo._HandChain(model, side)
+    state = chain.pose(p, side)
+    assert torch.allclose(state["vertices"], model(**p)[0], atol=1e-12)
+    u = torch.randn(2, len(sets.hand), 3, generator=g, dtype=torch.float64)
+    rows = torch.arange(0, len(sets.hand), 7)
+    jac = chain.jacobian(state, u[:, rows], rows)  # [2, R, 3K]
+    hand_key = f"{side}_hand_pose"
+    eps = 1e-6
+    for col, joint in enumerate(chain.joints):
+        for axis in range(3):
+            q = {k: v.clone() for k, v in p.items()}
+            key, slot = (("body_pose", joint - 1) if col < 3 else (hand_key, col - 3))
+            aa = q[key].reshape(2, -1, 3)
+            delta = torch.zeros(3, dtype=torch.float64)
+            delta[axis] = eps
+            aa[:, slot] = wo.matrix_to_axis_angle(wo.axis_angle_to_matrix(aa[:, slot]) @ wo.axis_angle_to_matrix(delta))
+            num = ((chain.pose(q, side)["vertices"] - state["vertices"])[:, rows] * u[:, rows]).sum(-1) / eps
+            assert torch.allclose(num, jac[..., 3 * col + axis], atol=1e-5), (joint, axis)
+
+
+def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
+    """Four fingers pressed up to 5 mm into a box come mostly out and keep lying on it (the thumb, which touches
+    nothing, closes on the box meanwhile: the hand moves)."""
+    body = bundle.bodies.get(BODY)
+    start = standing(bundle)
+    sets = index_sets(bundle, BODY, "right")
+    with torch.no_grad():
+        hand = body(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in start.items()}).vertices[0, sets.hand]
+    hand = hand.numpy()
+    under = np.zeros(len(hand), dtype=bool)
+    under[sets.contact] = True
+    pads = hand[under & np.isin(sets.finger, [0, 1, 2, 3])]  # palm side of index to little finger (T-pose: down)
+    top = np.percentile(pads[:, 2], 10) + 0.002
+    lo, hi = pads.min(0), pads.max(0)
+    hi[0] = min(hi[0], hand[sets.finger == 4, 0].min() - 0.002)  # not under the thumb (it hangs lower)
+    box = trimesh.creation.box((hi[0] - lo[0], hi[1] - lo[1] + 0.01, 0.05))
+    box.apply_translation([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, top - 0.025])
+    box = box.subdivide().subdivide().subdivide()
+    surf = wo.ObjectSurface(box.vertices, box.faces, ReceptacleDistanceField(box, resolution=0.003, band=0.04))
+    exact = MeshSDF(box.vertices, box.faces)
+    n_before = int((exact.signed_distance(hand) <= -0.001).sum())
+    poser = wo._Poser(body, sets, np.zeros((1, 10)), np.zeros((1, 10)), True)
+    params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in start.items()}
+    for k, size in wo.SMPLX_PARAMS.items():
+        params.setdefault(k, torch.zeros(1, size))
+    params.pop("betas")
+    params.pop("expression")
+    trace: list = []
+    out, iters = wo.contact_stage(poser, params, sets, surf, "right", wo.PROFILES["fast"], trace=trace)
+    with torch.no_grad():
+        after = poser.hand(out)[0].numpy()
+    sd = exact.signed_distance(after)
+    assert n_before > 30
+    assert int((sd <= -0.001).sum()) <= n_before // 4, f"{int((sd <= -0.001).sum())} vertices deeper than 1 mm"
+    assert int((sd <= 0.001).sum()) >= 40  # still lying on it
+    assert np.linalg.norm(after - hand, axis=1).mean() < 0.03
+    assert iters == wo.PROFILES["fast"].contact_iterations and len(trace) == iters
+    assert trace[-1 - wo.CONTACT.cleanup]["cost"][0] < 0.5 * trace[0]["cost"][0]  # before the clean-up re-weighs
 
 
 def test_profiles():

@@ -97,7 +97,7 @@ def warm_caches(bundle, spot: Spot) -> float:
     """Build what the service caches by mesh content (the receptacle's ray scene and grid, its exact SDF, the
     prepared object and its grid) before the timed runs, as for meshes a running service has seen; returns ms."""
     from service.core.grasping import prepare_object
-    from service.core.wholebody import exact_scene_sdf, object_grid, obstacle_scene
+    from service.core.wholebody import exact_scene_sdf, object_grid, object_surface, obstacle_scene
 
     t = time.perf_counter()
     scene = obstacle_scene(bundle, spot.receptacle)
@@ -105,6 +105,7 @@ def warm_caches(bundle, spot: Spot) -> float:
     exact_scene_sdf(bundle, scene)
     prepare_object(bundle, spot.object)
     object_grid(bundle, spot.object)
+    object_surface(bundle, spot.object)
     return 1000.0 * (time.perf_counter() - t)
 
 

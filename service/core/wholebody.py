@@ -110,6 +110,19 @@ def object_grid(bundle, obj_mesh: trimesh.Trimesh) -> ReceptacleDistanceField:
                                                                  band=0.04))
 
 
+def object_surface(bundle, object_mesh: trimesh.Trimesh) -> opt_mod.ObjectSurface:
+    """The object's exact, differentiable near-surface signed distance for the hand-contact stage (built once per
+    mesh; each run queries a :meth:`~service.core.wholebody_opt.ObjectSurface.fresh` copy), calibrated to the
+    distances the metrics use."""
+    from service.core.grasping import prepare_object
+
+    gobj, _ = prepare_object(bundle, object_mesh)
+    key = "object-surface:" + content_hash(np.asarray(object_mesh.vertices), np.asarray(object_mesh.faces))
+    return _derived(bundle, key, lambda: opt_mod.ObjectSurface(
+        gobj.mesh.vertices, gobj.mesh.faces, object_grid(bundle, object_mesh),
+        reference=lambda x: gobj.signed_distance(x, max_distance=0.02)))
+
+
 def index_sets(bundle, body_model: str, side: str) -> opt_mod.BodyIndexSets:
     """The optimiser's vertex sets for a body asset and grasping side (from its annotations)."""
 
@@ -341,12 +354,7 @@ def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np
     inp = opt_mod.OptimisationInput(params=params0, prior_body_pose=params0["body_pose"], guide_vertices=guide_v,
                                     object_centre=np.tile(sc.centre, (n, 1)), horizontal_directions=hor,
                                     side=hand)
-    contact = None
-    if prof.contact_iterations > 0:
-        from service.core.grasping import prepare_object
-
-        gobj, _ = prepare_object(bundle, object_mesh)
-        contact = opt_mod.ContactField(object_grid(bundle, object_mesh), gobj.signed_distance)
+    contact = object_surface(bundle, object_mesh).fresh() if prof.contact_iterations > 0 else None
     res = opt_mod.optimise(body, sets, inp, sc.field, prof, object_field=contact, progress=report)
     keep = np.arange(n)
     if select > 1:

@@ -26,25 +26,29 @@ the others in the batch.
 Profiles: ``paper`` — 800 + 700 Adam iterations at lr 0.01 over the full vertex set, as published; ``fast`` (the
 default) — lr 0.02, at most 300 + 200 iterations that stop when the objective stops improving, and
 :class:`~service.core.bodies.subset.SubsetSmplx` skinning only the vertices the losses read. ``fast`` adds a short
-third stage, *hand contact*: the grasping hand's fingers and wrist against the object's signed distance
-(penetration penalty, attraction of the near palm-side vertices, a prior to the stage-2 hand), measured to raise
-contact and lower hand–object penetration.
+third stage, *hand contact* (:func:`contact_stage`): Levenberg–Marquardt over the grasping hand's fingers, wrist,
+elbow and shoulder against the object's exact near-surface signed distance (:class:`ObjectSurface`) —
+penetration pushed out, near palm-side vertices pulled onto the surface, fingers locked in thin walls opened and
+closed again, a prior to the stage-2 pose.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from service.core.bodies.joints import LEFT_WRIST, RIGHT_WRIST
 from service.core.bodies.models import SMPLX_PARAMS, SmplxBody
 from service.core.bodies.subset import SubsetSmplx
+from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 Progress = Callable[[str, int, int], None]
 
@@ -55,11 +59,7 @@ WEIGHTS_STAGE1 = {"penetration": 1000.0, "floor": 1.0, "pose_prior": 20.0, "hand
 HAND_FACTOR_STAGE1 = 10.0
 WEIGHTS_STAGE2 = {"hand": 2000.0, "shoulder": 1.0, "elbow": 0.8, "wrist": 0.6}
 HAND_FACTOR_STAGE2 = 50.0
-REQUERY_EVERY = 10  # contact stage: exact object distances every this many iterations
-CONTACT_WEIGHTS = {"penetration": 200.0, "touch": 2.0, "stay": 30.0, "fingers": 1e-3, "arm": 1e-2}
-TOUCH_RADIUS_M = 0.005
-PEN_ALLOWANCE_M = 0.0006  # the contact stage tolerates this much depth (penetration counts from 1 mm)
-CONTACT_ARM_LR = 0.0  # shoulder and elbow move at this fraction of the fingers' and wrist's rate (0: fixed)
+CONTACT_DTYPE = torch.float32  # the contact stage solves in this precision
 HAND_DONE_M = 0.0002  # stage 2 may stop once every sample's hand is this close (RMS) to its guide
 
 
@@ -77,7 +77,6 @@ class Profile:
     rel_tol: float = 1e-3  # stop when every sample improved by less than this fraction over check_every steps
     subset: bool = False
     contact_iterations: int = 0
-    contact_lr: float = 0.01
 
     def capped(self, max_iterations: int | None) -> Profile:
         """The profile with each stage capped at ``max_iterations`` (None: unchanged)."""
@@ -94,7 +93,7 @@ class Profile:
 PROFILES: dict[str, Profile] = {
     "paper": Profile("paper", lr=0.01, stage1_iterations=800, stage2_iterations=700),
     "fast": Profile("fast", lr=0.02, stage1_iterations=300, stage2_iterations=200, early_stop=True, subset=True,
-                    contact_iterations=60),
+                    contact_iterations=24),
 }
 
 
@@ -118,6 +117,7 @@ class BodyIndexSets:
     gaze: tuple[int, int]  # (back of head, between the eyes)
     soles: np.ndarray  # foot vertices near the sole, for the floor term of the subset body
     contact: np.ndarray  # positions in ``hand`` attracted to the object in the contact stage
+    finger: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # [H] finger of each, −1 palm
 
     @classmethod
     def from_annotations(cls, annotations: dict, side: str, mano_weights: np.ndarray,
@@ -135,7 +135,8 @@ class BodyIndexSets:
                    adjacency=np.asarray(s["simplified_adjacency"], dtype=np.int64),
                    hand=np.asarray(s[f"{side}_hand_vertices"], dtype=np.int64),
                    emphasis=np.flatnonzero(np.argmax(mano_weights, 1) == 0),
-                   gaze=(int(s["gaze_vertices"][1]), int(s["gaze_vertices"][0])), soles=soles, contact=contact)
+                   gaze=(int(s["gaze_vertices"][1]), int(s["gaze_vertices"][0])), soles=soles, contact=contact,
+                   finger=finger_labels(mano_weights))
 
 
 @dataclass
@@ -425,95 +426,482 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
                               translated_back=back, iterations=iters, timings_s=timings)
 
 
-class ContactField:
-    """The object's signed distance for the contact stage: a differentiable grid whose values are corrected to
-    exact distances at the points of the last :meth:`refresh` (d(p) ≈ grid(p) + exact(p₀) − grid(p₀)), so contact
-    and penetration are judged to well under a millimetre while gradients come from the grid."""
+def closest_points_on_triangles(p: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+    """The point of each triangle nearest to each point (Ericson, *Real-Time Collision Detection* §5.1.5):
+    p [..., 3], tri [..., 3, 3] (broadcast) → [..., 3]. Not differentiated (see :class:`ObjectSurface`)."""
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    ab, ac, ap, bp, cp = b - a, c - a, p - a, p - b, p - c
 
-    def __init__(self, grid, exact: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
-        self.grid, self.exact = grid, exact
-        self.offset: torch.Tensor | None = None
+    def dot(u, v):
+        return (u * v).sum(-1)
 
-    def refresh(self, points: torch.Tensor) -> None:
-        if self.exact is None:
+    d1, d2, d3, d4, d5, d6 = dot(ab, ap), dot(ac, ap), dot(ab, bp), dot(ac, bp), dot(ab, cp), dot(ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    tiny = 1e-30
+
+    def safe(x):
+        return torch.where(x.abs() < tiny, torch.full_like(x, tiny), x)
+
+    denom = safe(va + vb + vc)
+    out = a + ab * (vb / denom)[..., None] + ac * (vc / denom)[..., None]  # inside the face
+    e_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+    out = torch.where(e_bc[..., None], b + (c - b) * ((d4 - d3) / safe((d4 - d3) + (d5 - d6)))[..., None], out)
+    e_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    out = torch.where(e_ac[..., None], a + ac * (d2 / safe(d2 - d6))[..., None], out)
+    out = torch.where(((d6 >= 0) & (d5 <= d6))[..., None], c, out)
+    e_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    out = torch.where(e_ab[..., None], a + ab * (d1 / safe(d1 - d3))[..., None], out)
+    out = torch.where(((d3 >= 0) & (d4 <= d3))[..., None], b, out)
+    return torch.where(((d1 <= 0) & (d2 <= 0))[..., None], a, out)
+
+
+class ObjectSurface:
+    """Exact signed distance to the object near its surface, differentiable, for the contact stage.
+
+    Each query point keeps ``keep`` candidate triangles: where it was last looked up, the truly nearest of the ``k``
+    triangles with the nearest centroids; a point that has moved more than ``requery_m`` since is looked up again
+    at the next call.
+    Each call finds the nearest point c on the candidates and returns s·|p − c|, s the sign of (p − c)·n of the
+    nearest triangle (of the ones sharing that nearest point, the one facing p most squarely), for a consistently
+    oriented closed mesh. The gradient is the unit vector from c to p (the nearest point's own motion does not
+    change the distance to first order), so thin walls, rims and stems — where a grid of a few millimetres blurs
+    both sides together — are as exact as flat faces. Points farther than ``near_m`` from every candidate use
+    ``grid`` (values that far out only steer attraction); without a grid they read ``near_m``."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, grid=None, *, k: int = 16, keep: int = 4,
+                 near_m: float = 0.006, requery_m: float = 0.0005,
+                 reference: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        from scipy.spatial import cKDTree
+
+        mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64),
+                               process=False)
+        tris = np.array(mesh.triangles, dtype=np.float64)  # a copy: trimesh's cached arrays are read-only
+        self._tree = cKDTree(tris.mean(1))
+        # a centroid is at most the longest centroid-to-corner distance from any point of its triangle
+        self._reach = float(np.linalg.norm(tris - tris.mean(1, keepdims=True), axis=-1).max())
+        self._tris = torch.as_tensor(tris, dtype=torch.float32)
+        self._normals = torch.as_tensor(np.array(mesh.face_normals), dtype=torch.float32)
+        self.grid, self.k, self.near_m, self.requery_m = grid, min(int(k), len(tris)), float(near_m), float(requery_m)
+        self.keep = min(int(keep), self.k)
+        self.reference = reference
+        self._offset: torch.Tensor | None = None
+        self._cand: torch.Tensor | None = None  # [P, k] candidate faces of each (flattened) point
+        self._ref: torch.Tensor | None = None  # [P, 3] where each point was looked up
+        self._near: torch.Tensor | None = None  # [P] bool: within reach of the surface there
+        self._tol2: torch.Tensor | None = None  # [P] squared distance a point may move before it is looked up again
+        self.lookups = 0  # points looked up so far (for tests and figures)
+
+    def fresh(self) -> ObjectSurface:
+        """A copy that shares the geometry and has no lookups yet (one per optimisation run: a cached surface is
+        never queried itself, so concurrent runs do not share state)."""
+        out = copy.copy(self)
+        out._cand = out._ref = out._near = out._tol2 = out._offset = None
+        out.lookups = 0
+        return out
+
+    def _lookup(self, q: torch.Tensor, rows: torch.Tensor | None) -> None:
+        pts = q if rows is None else q[rows]
+        p64 = pts.double().numpy()
+        d0, i0 = self._tree.query(p64, k=1)
+        d0 = torch.as_tensor(np.asarray(d0, dtype=np.float32).reshape(len(pts)))
+        slack = d0 - (self.near_m + self._reach)
+        near = slack <= 0
+        idx = torch.as_tensor(np.asarray(i0, dtype=np.int64).reshape(len(pts), 1)).repeat(1, self.k)
+        sel = torch.nonzero(near).reshape(-1)
+        if len(sel):
+            _, ik = self._tree.query(p64[sel.numpy()], k=self.k)
+            idx[sel] = torch.as_tensor(np.asarray(ik, dtype=np.int64).reshape(len(sel), self.k))
+        if self.keep < self.k and len(sel):  # of the near points' candidates, keep the ones truly nearest now
+            with torch.no_grad():
+                c = closest_points_on_triangles(pts[sel, None], self._tris[idx[sel]])
+                order = ((pts[sel, None] - c) ** 2).sum(-1).argsort(1)[:, :self.keep]
+            idx[sel, :self.keep] = torch.gather(idx[sel], 1, order)
+        idx = idx[:, :self.keep].contiguous()
+        # a far point need not be looked up until it may have come within reach
+        tol2 = torch.clamp_min(0.5 * slack, self.requery_m) ** 2
+        self.lookups += len(pts)
+        if rows is None:
+            self._cand, self._ref, self._near, self._tol2 = idx, pts.clone(), near, tol2
+        else:
+            self._cand[rows], self._ref[rows], self._near[rows], self._tol2[rows] = idx, pts, near, tol2
+
+    def calibrate(self, points: torch.Tensor) -> None:
+        """Make later calls agree with ``reference`` (the distances results are measured with) at these points:
+        each point's difference, reference − exact, is added to its value from now on (no-op without one)."""
+        if self.reference is None:
             return
         p = points.detach()
         with torch.no_grad():
-            g = self.grid(p)
-        e = torch.as_tensor(self.exact(p.reshape(-1, 3).double().numpy()), dtype=p.dtype).reshape(g.shape)
-        self.offset = e - g
+            self._offset = None
+            own = self(p).reshape(-1)
+        ref = torch.as_tensor(self.reference(p.reshape(-1, 3).double().numpy()), dtype=own.dtype).reshape(-1)
+        self._offset = ref - own
+
+    def look_up(self, points: torch.Tensor) -> None:
+        """Look every point up again (calls do it lazily for the points that moved)."""
+        self._lookup(points.detach().reshape(-1, 3).float(), None)
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
-        d = self.grid(points)
-        return d if self.offset is None or self.offset.shape != d.shape else d + self.offset
+        shape = points.shape[:-1]
+        flat = points.reshape(-1, 3)
+        q = flat.detach().float()
+        if self._cand is None or self._cand.shape[0] != len(q):
+            self._lookup(q, None)
+        else:
+            moved = torch.nonzero(((q - self._ref) ** 2).sum(-1) > self._tol2).reshape(-1)
+            if len(moved):
+                self._lookup(q, moved)
+        rows = torch.nonzero(self._near).reshape(-1)
+        out = (self.grid(flat) if self.grid is not None
+               else torch.full((len(q),), self.near_m, dtype=points.dtype))
+        if len(rows) == 0:
+            return self._offsets(out).reshape(shape)
+        qn, cand = q[rows], self._cand[rows]
+        with torch.no_grad():
+            c = closest_points_on_triangles(qn[:, None], self._tris[cand])  # [M, k, 3]
+            diff_k = qn[:, None] - c
+            dist_k = diff_k.norm(dim=-1)
+            dot_k = (diff_k * self._normals[cand]).sum(-1)
+            # the nearest triangle; where several share the nearest point (an edge or a vertex), the one that
+            # faces the point most squarely decides the sign (a single face's normal can mislead at a vertex)
+            tie = dist_k <= dist_k.min(1, keepdim=True).values + 1e-7
+            j = torch.where(tie, dot_k.abs(), torch.full_like(dot_k, -1.0)).argmax(1)
+            r = torch.arange(len(qn))
+            c, n, dist = c[r, j], self._normals[cand[r, j]], dist_k[r, j]
+            sign = torch.where(dot_k[r, j] < 0, -1.0, 1.0)
+            # unit direction of growing signed distance: from c to p (outside) or p to c (inside); n on the face
+            u = torch.where((dist > 1e-7)[:, None], sign[:, None] * (qn - c) / dist.clamp_min(1e-12)[:, None], n)
+            inside_reach = dist <= self.near_m
+        d = ((flat[rows] - c.to(points.dtype)) * u.to(points.dtype)).sum(-1)  # = s·|p − c|, gradient u
+        keep = rows[inside_reach]
+        return self._offsets(out.index_put((keep,), d[inside_reach])).reshape(shape)
+
+    def _offsets(self, d: torch.Tensor) -> torch.Tensor:
+        if self._offset is None or self._offset.shape != d.shape:
+            return d
+        return d + self._offset.to(d.dtype)
+
+
+@dataclass(frozen=True)
+class ContactConfig:
+    """Residuals, weights and schedule of the contact stage. Residuals are in millimetres (distances) and
+    radians (pose changes); the objective is Σ weight·residual² per sample."""
+
+    pen_margin_mm: float = 0.7  # every vertex deeper than this is pushed out (penetration counts from 1 mm)
+    pen_soft_mm: float = 0.25  # the push sets in smoothly: s·softplus((−d − margin)/s), so the linear model
+    # of each step sees the vertices about to go in
+    w_pen: float = 30.0
+    attract_target_mm: float = -0.3  # candidates are pulled until they are this deep (contact counts to −1 mm)
+    attract_sigma_mm: float = 2.0  # the pull σ·(1 − exp(−gap/σ)) fades for vertices far from the surface
+    attract_radius_mm: float = 15.0  # palm-side vertices within this of the surface are candidates
+    closing_radius_mm: float = 30.0  # ... this far for a finger that touches nothing yet (it curls until it does)
+    w_attract: float = 1.0
+    release_at: tuple[int, ...] = (3, 12)  # at these iterations a finger still in the object (or the receptacle)
+    # is opened: its joint angles scaled by 1 − r, r the least of ``release_steps`` that takes the most out
+    release_steps: tuple[float, ...] = (0.05, 0.1, 0.2, 0.35)
+    w_receptacle: float = 30.0
+    w_fingers: float = 300.0  # per squared radian of finger-joint change from the stage-2 pose
+    w_wrist: float = 300.0
+    w_arm: float = 3000.0  # shoulder and elbow (they move the wrist)
+    max_move_mm: float = 2.0  # bound on any vertex's motion per iteration (where the linearisation holds)
+    damping: float = 1e-2  # initial Levenberg–Marquardt damping (relative to the normal matrix's diagonal)
+    cleanup: int = 3  # last iterations: push out only, hold the vertices already in contact
+    cleanup_margin_mm: float = 0.6
+    cleanup_pen_factor: float = 30.0  # the push is this much stronger in the clean-up
+    cleanup_band_mm: float = 1.0
+
+
+CONTACT = ContactConfig()
+
+
+def finger_labels(mano_weights: np.ndarray) -> np.ndarray:
+    """Finger of each MANO vertex (0 index, 1 middle, 2 pinky, 3 ring, 4 thumb; −1 palm) from its skinning."""
+    j = np.argmax(np.asarray(mano_weights), 1)
+    return np.where(j > 0, (j - 1) // 3, -1)
+
+
+class _HandChain:
+    """The grasping hand's vertices as a function of the arm (shoulder, elbow, wrist) and finger rotations, with
+    their analytic Jacobian: a rotation δ (axis-angle, in joint k's frame) applied after joint k's own rotation
+    turns everything below k about the posed joint J_k by ω = R_k·δ (R_k the joint's world rotation), so a vertex
+    moves by ω × (P_k(v) − W_k(v)·J_k), with W_k its skinning weight on k's subtree and P_k that part of its blend.
+    For a direction u at the vertex, ∂(u·v)/∂δ = R_kᵀ((P_k − W_k·J_k) × u)."""
+
+    def __init__(self, model: SubsetSmplx, side: str) -> None:
+        self.model = model
+        parents = model.parents.tolist()
+        sh, el, wr = ARM_JOINTS[side]
+        first = 25 if side == "left" else 40
+        self.finger_joints = list(range(first, first + 15))
+        self.joints = [sh, el, wr, *self.finger_joints]  # the optimised joints, in parameter order
+        w = model.weights  # [H, 55]
+        self.used = torch.as_tensor(np.flatnonzero(w.sum(0).detach().numpy() > 0), dtype=torch.long)
+        self.w = w[:, self.used]  # [H, U]
+        used = self.used.tolist()
+
+        def below(k: int, j: int) -> bool:
+            while j >= 0:
+                if j == k:
+                    return True
+                j = parents[j]
+            return False
+
+        mask = torch.tensor([[float(below(k, j)) for j in used] for k in self.joints], dtype=w.dtype)  # [K, U]
+        self.sub_w = torch.einsum("hu,ku->hku", self.w, mask)  # [H, K, U]
+        self.sub_total = self.sub_w.sum(-1)  # [H, K]
+
+    def pose(self, p: dict[str, torch.Tensor], side: str) -> dict[str, torch.Tensor]:
+        m = self.model
+        b = m.batch
+        dtype = m.shaped.dtype
+        parts = []
+        for key, n in (("global_orient", 1), ("body_pose", 21), ("jaw_pose", 1), ("leye_pose", 1), ("reye_pose", 1),
+                       ("left_hand_pose", 15), ("right_hand_pose", 15)):
+            v = p.get(key)
+            parts.append(torch.zeros(b, n, 3, dtype=dtype) if v is None else v.reshape(b, n, 3))
+        rot = axis_angle_to_matrix(torch.cat(parts, 1))
+        g_rot, joints = m.tree.chain(rot, m.rest_joints)
+        rest = m.shaped
+        if m.has_posedirs:
+            feat = (rot[:, 1:] - torch.eye(3, dtype=dtype)).reshape(b, -1)
+            rest = rest + (feat @ m.posedirs).reshape(b, -1, 3)
+        r_u = g_rot[:, self.used]  # [B, U, 3, 3]
+        offs = joints[:, self.used] - (r_u @ m.rest_joints[:, self.used, :, None])[..., 0]
+        moved = torch.einsum("buij,bhj->bhui", r_u, rest) + offs[:, None]  # [B, H, U, 3]
+        v = torch.einsum("hu,bhui->bhi", self.w, moved)
+        transl = p.get("transl")
+        t = torch.zeros(b, 1, 3, dtype=dtype) if transl is None else transl.reshape(b, 1, 3)
+        jk = joints[:, self.joints]
+        part = torch.einsum("hku,bhui->bhki", self.sub_w, moved)  # P_k(v) [B, H, K, 3]
+        q = part - self.sub_total[None, :, :, None] * jk[:, None]  # the lever of each vertex about each joint
+        return {"vertices": v + t, "q": q, "g_rot": g_rot[:, self.joints]}
+
+    def motion(self, state: dict[str, torch.Tensor], step: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """First-order motion [B, R, 3] (in mm) of the vertices ``rows`` for joint steps [B, K, 3]."""
+        q = state["q"][:, rows]
+        omega = torch.einsum("bkij,bkj->bki", state["g_rot"], step)
+        return 1000.0 * torch.cross(omega[:, None].expand_as(q), q, dim=-1).sum(2)
+
+    def jacobian(self, state: dict[str, torch.Tensor], u: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """∂(u·v)/∂δ [B, R, 3K] of the vertices ``rows`` for directions u [B, R, 3] there."""
+        q = state["q"][:, rows]
+        c = torch.cross(q, u[:, :, None].expand_as(q), dim=-1)
+        jac = torch.einsum("bkji,bhkj->bhki", state["g_rot"], c)  # R_kᵀ c
+        return jac.reshape(*jac.shape[:2], -1)
+
+
+def _continue(aa: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Of the axis-angle vectors of the same rotations as ``aa`` (angle in [0, π]), the ones nearest ``ref``: the
+    angle shifted by a multiple of 2π along the same axis, so a parameter does not jump between equivalents."""
+    angle = aa.norm(dim=-1, keepdim=True)
+    axis = aa / angle.clamp_min(1e-12)
+    cands = torch.stack([aa, aa - 2 * np.pi * axis, aa + 2 * np.pi * axis], -2)  # [..., 3, 3]
+    best = ((cands - ref[..., None, :]) ** 2).sum(-1).argmin(-1)
+    return torch.gather(cands, -2, best[..., None, None].expand(*best.shape, 1, 3)).squeeze(-2)
 
 
 def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyIndexSets, object_field, side: str,
-                  profile: Profile, *, progress: Progress | None = None,
-                  receptacle_field=None) -> tuple[dict[str, torch.Tensor], int]:
-    """Settle the grasping hand on the object: its wrist and fingers (and the shoulder and elbow when
-    ``CONTACT_ARM_LR`` > 0), against the object's signed distance ``object_field(points [..., 3])`` (differentiable; a
-    :class:`ContactField` is refreshed with exact distances every ``REQUERY_EVERY`` steps).
+                  profile: Profile, *, progress: Progress | None = None, receptacle_field=None,
+                  config: ContactConfig | None = None, trace: list | None = None
+                  ) -> tuple[dict[str, torch.Tensor], int]:
+    """Settle the grasping hand on the object by Levenberg–Marquardt over its 15 finger joints, wrist, elbow and
+    shoulder (the last two move the wrist), against the object's signed distance ``object_field(points [..., 3])``
+    (differentiable in the points, e.g. an :class:`ObjectSurface`; its ``calibrate(points)``, if any, is called
+    at the start of the clean-up so the last steps see the distances the metrics use).
 
-    Loss per sample: ``CONTACT_WEIGHTS['penetration']``·mean over hand vertices of relu(−d − PEN_ALLOWANCE_M)
-    (out of the object) plus mean relu(−d_receptacle) when ``receptacle_field`` is given (and out of the
-    furniture), ``['touch']``·mean |d| over the palm-side vertices within ``TOUCH_RADIUS_M`` (onto the surface),
-    ``['stay']``·mean squared displacement of the hand vertices from the stage-2 hand (move only what must move),
-    and small priors to the stage-2 pose. ``touch``/``penetration`` trades contact against penetration; on the
-    12 eval spots × 2 samples with the shipped networks, measured against the stage-2 result: touch 6 → contact
-    0.059 → 0.103 but penetration 1.30 → 2.00 %; touch 2 (the default) → contact 0.078, penetration 1.32 %;
-    touch 1 with penetration 300 → contact 0.056, penetration 0.91 %. Body–receptacle penetration 0.034 → 0.033 %;
-    the hand departs ~3 mm (mean vertex) from the guide, which itself penetrates the object."""
+    Residuals (``ContactConfig``; mm and rad): every hand vertex deeper than ``pen_margin_mm`` (soft onset) is
+    pushed out; palm-side vertices within ``attract_radius_mm`` (``closing_radius_mm`` for a finger touching
+    nothing) are pulled to ``attract_target_mm`` inside by σ·(1 − exp(−gap/σ)), which fades for far vertices so
+    they do not drag the hand; vertices in the receptacle are pushed out of it; each joint's rotation from its
+    stage-2 value (geodesic) is a prior. Each iteration solves the damped Gauss–Newton system with the analytic
+    Jacobian of :class:`_HandChain` in a trust region (no vertex moves more than ``max_move_mm``), keeps the step
+    only if the cost fell, and adapts the damping to the ratio of actual to predicted decrease. At
+    ``release_at`` a finger still inside the object or the receptacle is opened (``release_steps``), because
+    most of the penetration left after stage 2 is *locked*: a finger over a mug's rim or a glass's 2.5–5 mm wall,
+    its vertices inside on both faces, the exact gradients opposite and cancelling, so no local step brings them
+    out (a pure push of 40 iterations leaves 1.4 % of the vertices 1–2 mm deep). The last ``cleanup``
+    iterations only push out (30× stronger) and hold what touches.
+
+    Measured on the 12 eval spots × 2 samples with the shipped networks (guides with the polish's snap), from the
+    same stage-2 bodies (contact 0.118, penetration 1.89 %): the previous Adam stage (60 its, grid distances)
+    0.102 / 1.71 %, 0.21 s; this stage without releasing 0.107 / 1.40 %; releasing once 0.069 / 0.82 %; twice
+    (the default, 24 its) 0.066 / 0.76 % (0.075 / 0.61 % on the first 6 spots), body–receptacle 0.07 %, every
+    hand still touching, ≈0.25 s CPU per sample; releasing up to half the angle 0.056 / 0.57 %. Releasing is the
+    trade: contact 0.3 is out of reach at penetration ≤ 0.7 % with these guides (letting the hand in, 5 %
+    penetration, gives 0.15)."""
+    c = config or CONTACT
     n = params["transl"].shape[0]
+    dtype = CONTACT_DTYPE
+    out_dtype = params["transl"].dtype
     hand_key = f"{side}_hand_pose"
-    joints = ARM_JOINTS[side]
-    bp = params["body_pose"].reshape(n, 21, 3)
-    f0 = params[hand_key].clone()
-    a0 = {j: bp[:, j - 1].clone() for j in joints}
-    fingers = f0.clone().requires_grad_(True)
-    arm = {j: a0[j].clone().requires_grad_(True) for j in joints}
-    wrist = joints[2]
-    groups = [{"params": [fingers, arm[wrist]], "lr": profile.contact_lr}]
-    if CONTACT_ARM_LR > 0:
-        groups.append({"params": [arm[j] for j in joints[:2]], "lr": profile.contact_lr * CONTACT_ARM_LR})
-    opt = torch.optim.Adam(groups)
-    contact = torch.zeros(poser.pos["hand"].shape[0], dtype=torch.bool)
-    contact[torch.as_tensor(sets.contact, dtype=torch.long)] = True
+    model = poser.hand_model or SubsetSmplx(poser.body, sets.hand, betas=poser.betas, expression=poser.expression,
+                                            batch=n)
+    model = copy.deepcopy(model).to(dtype)
+    params = {k: v.to(dtype) for k, v in params.items()}
+    chain = _HandChain(model, side)
+    sh, el, wr = ARM_JOINTS[side]
+    kk = len(chain.joints)
+
+    def get_theta(p: dict[str, torch.Tensor]) -> torch.Tensor:  # [N, K, 3]
+        bp = p["body_pose"].reshape(n, 21, 3)
+        return torch.cat([bp[:, [sh - 1, el - 1, wr - 1]], p[hand_key].reshape(n, 15, 3)], 1)
+
+    def set_theta(p: dict[str, torch.Tensor], th: torch.Tensor) -> dict[str, torch.Tensor]:
+        bp = p["body_pose"].reshape(n, 21, 3).clone()
+        bp[:, [sh - 1, el - 1, wr - 1]] = th[:, :3]
+        return {**p, "body_pose": bp.reshape(n, 63), hand_key: th[:, 3:].reshape(n, 45)}
+
+    theta0 = get_theta(params).clone()
+    r0_t = axis_angle_to_matrix(theta0).transpose(-1, -2)
+    prior_w = torch.cat([torch.full((3,), c.w_arm), torch.full((3,), c.w_arm), torch.full((3,), c.w_wrist),
+                         torch.full((45,), c.w_fingers)]).to(dtype)  # [3K]
+    h = model.shaped.shape[1]
+    palm_side = torch.zeros(h, dtype=torch.bool)
+    palm_side[torch.as_tensor(sets.contact, dtype=torch.long)] = True
+    finger = torch.as_tensor(sets.finger if len(sets.finger) == h else np.full(h, -1), dtype=torch.long)
+    finger_masks = torch.stack([finger == k for k in range(5)])  # [5, H]
+    calibrate = getattr(object_field, "calibrate", None)
     total = profile.contact_iterations
+    cleanup = min(c.cleanup, max(total - 1, 0))
+    n_pull = total - cleanup
 
-    def assemble() -> dict[str, torch.Tensor]:
-        cols = [arm[j + 1] if (j + 1) in arm else bp[:, j] for j in range(21)]
-        return {**params, "body_pose": torch.stack(cols, 1).reshape(n, 63), hand_key: fingers}
+    def distances(v: torch.Tensor):
+        x = v.detach().float().requires_grad_(True)
+        d = object_field(x)
+        (g,) = torch.autograd.grad(d.sum(), x)
+        out = {"d": 1000.0 * d.detach().to(dtype), "gd": g.to(dtype)}
+        if receptacle_field is not None:
+            y = v.detach().float().requires_grad_(True)
+            r = receptacle_field(y)
+            (gr,) = torch.autograd.grad(r.sum(), y)
+            out.update(r=1000.0 * r.detach().to(dtype), gr=gr.to(dtype))
+        return out
 
-    refresh = getattr(object_field, "refresh", None)
-    near = None
+    def residuals(dist: dict, pull: torch.Tensor, margin: float, th: torch.Tensor, w_pen: float):
+        """Per-vertex residuals and their derivative with respect to the signed distance; the prior's."""
+        d = dist["d"]
+        z = (-d - margin) / c.pen_soft_mm
+        pen = c.pen_soft_mm * torch.nn.functional.softplus(z)
+        dpen = -torch.sigmoid(z)
+        gap = torch.relu(d - c.attract_target_mm)
+        e = torch.exp(-gap / c.attract_sigma_mm)
+        att = pull * c.attract_sigma_mm * (1.0 - e)
+        res = {"pen": (pen, dpen, w_pen), "att": (att, pull * e * (gap > 0).to(d.dtype), c.w_attract)}
+        if "r" in dist:
+            rp = torch.relu(-dist["r"])
+            res["rec"] = (rp, -(rp > 0).to(d.dtype), c.w_receptacle)
+        prior = matrix_to_axis_angle(r0_t @ axis_angle_to_matrix(th)).reshape(n, -1)  # R = R₀·exp(prior)
+        cost = sum(w * (r ** 2).sum(1) for r, _, w in res.values()) + (prior_w * prior ** 2).sum(1)
+        return res, prior, cost
+
+    def select(dist: dict, cleaning: bool) -> torch.Tensor:
+        d = dist["d"]
+        if cleaning:  # hold what touches, pull nothing new
+            return (palm_side[None] & (d < c.cleanup_band_mm)).to(d.dtype)
+        touching = ((d <= 1.0)[:, None, :] & finger_masks[None]).any(-1)  # [N, 5]
+        closing = (finger_masks[None] & ~touching[..., None]).any(1)  # vertices of fingers touching nothing
+        radius = torch.where(closing, c.closing_radius_mm, c.attract_radius_mm)
+        return (palm_side[None] & (d < radius)).to(d.dtype)
+
+    def release_fingers(th: torch.Tensor) -> torch.Tensor:
+        """Open each finger that is still in the object (joint angles scaled towards the flat hand) by the least
+        of a few amounts that takes it out, to close again from outside."""
+
+        def inside(dd: dict) -> torch.Tensor:  # [N, 5] vertices in the object (or the receptacle), per finger
+            bad = dd["d"] <= -1.0
+            if "r" in dd:
+                bad = bad | (dd["r"] <= 0.0)
+            return (bad[:, None, :] & finger_masks[None]).sum(-1)
+
+        stuck = inside(dist)
+        if not bool((stuck > 0).any()):
+            return th
+        best = stuck.clone()
+        choice = torch.zeros(n, 5, dtype=dtype)
+        for r in c.release_steps:
+            scale = torch.where(stuck > 0, 1.0 - r, 1.0).to(dtype)  # [N, 5]
+            tr = th.clone()
+            tr[:, 3:] = tr[:, 3:] * scale.repeat_interleave(3, 1)[..., None]
+            count = inside(distances(chain.pose(set_theta(params, tr), side)["vertices"]))
+            better = (stuck > 0) & (count < best) & (best > 0)
+            best = torch.where(better, count, best)
+            choice = torch.where(better, torch.full_like(choice, r), choice)
+        out = th.clone()
+        out[:, 3:] = out[:, 3:] * (1.0 - choice).repeat_interleave(3, 1)[..., None]
+        return out
+
+    theta = theta0.clone()
+    p_cur = set_theta(params, theta)
+    state = chain.pose(p_cur, side)
+    dist = distances(state["vertices"])
+    lam = torch.full((n,), c.damping, dtype=dtype)
+    probe = torch.arange(0, h, 3)  # the vertices whose motion the trust region bounds
+    eye = torch.eye(3 * kk, dtype=dtype)
     it = -1
-    w = CONTACT_WEIGHTS
-    with torch.no_grad():
-        v0 = poser.hand(params)
+    pull = select(dist, False)
     for it in range(total):
-        hand_v = poser.hand(assemble())
-        if refresh is not None and it % REQUERY_EVERY == 0:
-            refresh(hand_v)
-        d = object_field(hand_v)
-        if near is None or it % REQUERY_EVERY == 0:
-            near = ((d.detach() < TOUCH_RADIUS_M) & contact).to(d.dtype)
-        pen = torch.relu(-PEN_ALLOWANCE_M - d).mean(1)
-        if receptacle_field is not None:  # the fingers must not go into the receptacle either
-            pen = pen + torch.relu(-receptacle_field(hand_v)).mean(1)
-        touch = (d.abs() * near).sum(1) / near.sum(1).clamp_min(1)
-        stay = ((hand_v - v0) ** 2).sum(-1).mean(1)
-        loss = (w["penetration"] * pen + w["touch"] * touch + w["stay"] * stay
-                + w["fingers"] * ((fingers - f0) ** 2).mean(1)
-                + w["arm"] * sum(((arm[j] - a0[j]) ** 2).mean(1) for j in joints))
-        opt.zero_grad(set_to_none=True)
-        loss.sum().backward()
-        opt.step()
+        cleaning = it >= n_pull
+        if it in c.release_at and not cleaning:
+            theta = release_fingers(theta)
+            state = chain.pose(set_theta(params, theta), side)
+            dist = distances(state["vertices"])
+            lam = torch.full((n,), c.damping, dtype=dtype)
+        if cleaning and it == n_pull and calibrate is not None:
+            calibrate(state["vertices"])
+            dist = distances(state["vertices"])
+        if not cleaning or it == n_pull:
+            pull = select(dist, cleaning)
+        margin = c.cleanup_margin_mm if cleaning else c.pen_margin_mm
+        w_pen = c.w_pen * (c.cleanup_pen_factor if cleaning else 1.0)
+        res, prior, cost = residuals(dist, pull, margin, theta, w_pen)
+        # Gauss–Newton normal equations: J = ∂r/∂d · 1000·(u·∂v/∂δ) for each vertex residual, identity for the prior
+        a_mat = torch.diag_embed(prior_w.expand(n, -1)).clone()
+        g_vec = prior_w * prior
+        for key, (r, dr, w) in res.items():
+            rows = torch.nonzero((dr.abs() > 1e-6).any(0)).reshape(-1)  # vertices this term moves, any sample
+            if len(rows) == 0:
+                continue
+            u = dist["gr" if key == "rec" else "gd"][:, rows]
+            jac = 1000.0 * chain.jacobian(state, u, rows) * dr[:, rows, None]
+            a_mat = a_mat + w * torch.einsum("bhi,bhj->bij", jac, jac)
+            g_vec = g_vec + w * torch.einsum("bh,bhi->bi", r[:, rows], jac)
+        diag = torch.diag_embed(torch.diagonal(a_mat, dim1=1, dim2=2))
+        # a trust region: more damping until no vertex moves more than max_move (to first order:
+        # Σ_k ω_k × (P_k − W_k·J_k), ω_k = R_k·δ_k); the damping that fits is where the next iteration starts
+        lam_try = lam.clone()
+        for _ in range(8):
+            step = -torch.linalg.solve(a_mat + lam_try[:, None, None] * diag + 1e-9 * eye, g_vec[..., None])[..., 0]
+            move = chain.motion(state, step.reshape(n, kk, 3), probe).norm(dim=-1).amax(1)
+            too_far = move > c.max_move_mm
+            if not bool(too_far.any()):
+                break
+            lam_try = torch.where(too_far, lam_try * 4.0, lam_try)
+        step = step * torch.clamp(c.max_move_mm / move.clamp_min(1e-12), max=1.0)[:, None]
+        lam = lam_try
+        predicted = -(g_vec * step).sum(1) - 0.5 * (step[:, None] @ (a_mat @ step[..., None]))[:, 0, 0]
+        step = step.reshape(n, kk, 3)
+        th_new = _continue(matrix_to_axis_angle(axis_angle_to_matrix(theta) @ axis_angle_to_matrix(step)), theta)
+        p_new = set_theta(params, th_new)
+        state_new = chain.pose(p_new, side)
+        dist_new = distances(state_new["vertices"])
+        _, _, cost_new = residuals(dist_new, pull, margin, th_new, w_pen)
+        # gain ratio: the actual decrease over the one the quadratic model promised (its cost is Σw·r², its
+        # gradient 2·g, its Hessian 2·A, so the promise is 2·predicted)
+        gain = (cost - cost_new) / (2.0 * predicted).clamp_min(1e-12)
+        better = cost_new < cost
+        lam = torch.where(gain > 0.75, lam / 3.0, torch.where(gain < 0.25, lam * 2.0, lam)).clamp(1e-6, 1e4)
+        lam = torch.where(better, lam, lam * 2.0).clamp(1e-6, 1e4)
+        theta = torch.where(better[:, None, None], th_new, theta)
+        for key in state:
+            state[key] = torch.where(better.reshape(-1, *([1] * (state[key].dim() - 1))), state_new[key], state[key])
+        for key in dist:
+            dist[key] = torch.where(better.reshape(-1, *([1] * (dist[key].dim() - 1))), dist_new[key], dist[key])
+        if trace is not None:
+            trace.append({"it": it, "cost": torch.where(better, cost_new, cost).tolist(), "damping": lam.tolist(),
+                          "contact": (dist["d"] <= 1.0).sum(1).tolist(), "pen": (dist["d"] <= -1.0).sum(1).tolist()})
         if progress is not None:
             progress("optimisation:contact", it + 1, total)
-    with torch.no_grad():
-        out = {k: v.detach() for k, v in assemble().items()}
-    return out, it + 1
+    return {k: v.detach().to(out_dtype) for k, v in set_theta(params, theta).items()}, it + 1
 
 
 WRISTS = {"right": RIGHT_WRIST, "left": LEFT_WRIST}
