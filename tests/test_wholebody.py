@@ -274,6 +274,45 @@ def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
     assert trace[-1 - wo.CONTACT.cleanup]["cost"][0] < 0.5 * trace[0]["cost"][0]  # before the clean-up re-weighs
 
 
+def test_contact_stage_releases_fingers_locked_in_a_thin_plate(bundle):
+    """Curled fingertips through a 3 mm plate: their vertices are inside on both faces, the pushes cancel and no
+    local step brings them out; opening the stuck fingers (the release) does."""
+    from dataclasses import replace
+
+    body = bundle.bodies.get(BODY)
+    start = standing(bundle)
+    curl = np.zeros((15, 3))
+    curl[:12, 2] = 0.35  # index to ring, every joint: the tips go down (T-pose, palm down)
+    start["right_hand_pose"] = curl.reshape(1, 45)
+    sets = index_sets(bundle, BODY, "right")
+    params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in start.items()}
+    for k, size in wo.SMPLX_PARAMS.items():
+        params.setdefault(k, torch.zeros(1, size))
+    params.pop("betas")
+    params.pop("expression")
+    poser = wo._Poser(body, sets, np.zeros((1, 10)), np.zeros((1, 10)), True)
+    with torch.no_grad():
+        hand = poser.hand(params)[0].numpy()
+    fingers = hand[np.isin(sets.finger, [0, 1, 2, 3])]
+    low = fingers[fingers[:, 2] < np.percentile(fingers[:, 2], 15)]
+    lo, hi = low.min(0), low.max(0)
+    plate = trimesh.creation.box((hi[0] - lo[0] + 0.02, hi[1] - lo[1] + 0.02, 0.003))
+    plate.apply_translation([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2] + 0.004])
+    plate = plate.subdivide().subdivide().subdivide()
+    exact = MeshSDF(plate.vertices, plate.faces)
+    grid = ReceptacleDistanceField(plate, resolution=0.003, band=0.04)
+    deep = {}
+    for name, cfg in (("kept", replace(wo.CONTACT, release_at=())), ("released", wo.CONTACT)):
+        out, _ = wo.contact_stage(poser, params, sets, wo.ObjectSurface(plate.vertices, plate.faces, grid), "right",
+                                  wo.PROFILES["fast"], config=cfg)
+        with torch.no_grad():
+            sd = exact.signed_distance(poser.hand(out)[0].numpy())
+        deep[name] = int((sd <= -0.001).sum())
+    assert int((exact.signed_distance(hand) <= -0.001).sum()) >= 8
+    assert deep["kept"] >= 5, deep  # locked
+    assert deep["released"] <= 1, deep
+
+
 def test_profiles():
     fast, paper = wo.PROFILES["fast"], wo.PROFILES["paper"]
     assert (paper.lr, paper.stage1_iterations, paper.stage2_iterations, paper.subset) == (0.01, 800, 700, False)

@@ -598,7 +598,7 @@ class ContactConfig:
     w_attract: float = 1.0
     release_at: tuple[int, ...] = (3, 12)  # at these iterations a finger still in the object (or the receptacle)
     # is opened: its joint angles scaled by 1 − r, r the least of ``release_steps`` that takes the most out
-    release_steps: tuple[float, ...] = (0.05, 0.1, 0.2, 0.35)
+    release_steps: tuple[float, ...] = (0.05, 0.1, 0.2, 0.35, 0.5)
     w_receptacle: float = 30.0
     w_fingers: float = 300.0  # per squared radian of finger-joint change from the stage-2 pose
     w_wrist: float = 300.0
@@ -722,13 +722,15 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
     out (a pure push of 40 iterations leaves 1.4 % of the vertices 1–2 mm deep). The last ``cleanup``
     iterations only push out (30× stronger) and hold what touches.
 
-    Measured on the 12 eval spots × 2 samples with the shipped networks (guides with the polish's snap), from the
-    same stage-2 bodies (contact 0.118, penetration 1.89 %): the previous Adam stage (60 its, grid distances)
-    0.102 / 1.71 %, 0.21 s; this stage without releasing 0.107 / 1.40 %; releasing once 0.069 / 0.82 %; twice
-    (the default, 24 its) 0.066 / 0.76 % (0.075 / 0.61 % on the first 6 spots), body–receptacle 0.07 %, every
-    hand still touching, ≈0.25 s CPU per sample; releasing up to half the angle 0.056 / 0.57 %. Releasing is the
-    trade: contact 0.3 is out of reach at penetration ≤ 0.7 % with these guides (letting the hand in, 5 %
-    penetration, gives 0.15)."""
+    Measured on the 12 eval spots × 2 samples with the shipped networks (guides with the polish's snap), all
+    from the same stage-2 bodies (contact 0.121, penetration 1.98 %; the first 6 spots, which ``eval wholebody
+    --configs 6`` runs, in brackets): the previous Adam stage (60 its on a 3 mm grid) 0.103 / 1.72 % (0.114 /
+    1.88 %), 0.21 s; this stage without releasing 0.106 / 1.47 % (0.125 / 1.46 %); releasing by at most 0.35 at
+    iterations 3 and 12 0.069 / 0.81 % (0.077 / 0.71 %); by at most 0.5 (the default) 0.059 / 0.68 % (0.064 /
+    0.56 %), ≈0.3 s CPU per sample (24 its); three releases 0.060 / 0.67 %. Body–receptacle penetration stays
+    0.1 % and every hand touches. Letting the hand in instead (push weight 1, no clean-up) gives 0.146 / 3.8 %,
+    and 0.19 at 6.4 %: contact 0.3 is out of reach at penetration ≤ 0.7 % with these guides and this rigid hand.
+    """
     c = config or CONTACT
     n = params["transl"].shape[0]
     dtype = CONTACT_DTYPE
