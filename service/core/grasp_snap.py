@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from service.core.bodies.lean_mano import depth_levels
+
 CAP_SCORE = -1000.0  # added to the score of a vertex past ``cap_m``: finds them again among the scores
 CAP_PENALTY = 1e6
 Forward = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (go, hp, tr) → vertices [B, V, 3]
@@ -53,10 +55,7 @@ class SnapConfig:
 
 def joint_levels(parents: Sequence[int]) -> tuple[list[list[int]], list[np.ndarray]]:
     """Joints by depth below the root ([level][finger]) and, per joint, the joints of its subtree (itself included)."""
-    depth = [0] * len(parents)
-    for j in range(1, len(parents)):
-        depth[j] = depth[parents[j]] + 1
-    levels = [[j for j in range(1, len(parents)) if depth[j] == d] for d in range(1, max(depth) + 1)]
+    levels = depth_levels(list(parents))[1:]
     subtree = []
     for j in range(len(parents)):
         members = []

@@ -404,14 +404,25 @@ def refine_grasps(refinenet, hand: HandSpec, obj: GraspObject, side: str, go: to
 
 def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
            target_dir: torch.Tensor, *, config: PolishConfig = PolishConfig(),
-           receptacle_sdf: ReceptacleSDF | None = None, trace: list | None = None
-           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+           receptacle_sdf: ReceptacleSDF | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Test-time contact/penetration polish in the network frame (see the module docstring) → (go, hp, tr)."""
     c = config
     samples, normals, _ = obj.samples_net(side)
     lookup = obj.sample_lookup(side)
-    samples_t = torch.as_tensor(samples, dtype=go.dtype)
     normals_t = torch.as_tensor(normals, dtype=go.dtype)
+    offsets_t = (torch.as_tensor(samples, dtype=go.dtype) * normals_t).sum(-1)  # each sample's plane: n·x = offset
+    mirror = torch.as_tensor(MIRROR, dtype=go.dtype)
+    origin = torch.as_tensor(obj.origin, dtype=go.dtype)
+
+    def signed(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Point-to-plane signed distance to the nearest sample [...] (off the grid: 1 m, far) and its normal."""
+        idx, on_grid = lookup(v)
+        n = normals_t[idx]
+        return torch.where(on_grid, (v * n).sum(-1) - offsets_t[idx], torch.ones_like(v[..., 0])), n
+
+    def to_world(v: torch.Tensor) -> torch.Tensor:
+        return (v * mirror if side == "left" else v) + origin
+
     inner = torch.as_tensor(hand.inner)
     go0, hp0, tr0 = go.detach().clone(), hp.detach().clone(), tr.detach().clone()
     go_, hp_, tr_ = (x.detach().clone().requires_grad_(True) for x in (go, hp, tr))
@@ -422,14 +433,10 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda k: 1.0 - decay * k if k < n_pull else c.cleanup_lr_fraction)
     target = target_dir / target_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    mirror = torch.as_tensor(MIRROR, dtype=go.dtype)
-    origin = torch.as_tensor(obj.origin, dtype=go.dtype)
     attract = None
     for step in range(c.steps):
         verts = hand.skinned(go_, hp_, tr_)
-        idx, on_grid = lookup(verts)
-        p2p = ((verts - samples_t[idx]) * normals_t[idx]).sum(-1)  # point-to-plane signed distance [B, V]
-        sd = torch.where(on_grid, p2p, torch.ones_like(p2p))  # off the grid: far from the object
+        sd, _ = signed(verts)  # [B, V]
         if attract is None:
             attract = (inner[None] & (sd.detach().abs() < c.attract_radius_m)).to(go.dtype)
         pen = torch.relu(-sd - c.pen_margin_m)
@@ -446,28 +453,15 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         loss = (c.w_pen * loss_pen + c.w_attract * loss_att + c.w_dir * loss_dir + c.w_pose_prior * loss_prior
                 + c.w_transl_prior * loss_tr)
         if receptacle_sdf is not None:
-            world = (verts * mirror if side == "left" else verts) + origin
-            loss = loss + c.w_receptacle * torch.relu(-receptacle_sdf(world)).sum(1)
-        if trace is not None:
-            sdd = sd.detach()
-            trace.append({"contact": float((sdd <= 0.001).float().mean()), "pen": float((sdd <= -0.001).float().mean()),
-                          "depth": float((-sdd).clamp_min(0).amax(1).mean()), "dir": float(loss_dir.detach().mean()),
-                          "att": float(loss_att.detach().mean()), "n_att": float(attract.sum(1).mean())})
+            loss = loss + c.w_receptacle * torch.relu(-receptacle_sdf(to_world(verts))).sum(1)
         opt.zero_grad()
         loss.sum().backward()
         opt.step()
         sched.step()
     go, hp, tr = go_.detach(), hp_.detach(), tr_.detach()
     if c.snap is not None:
-        offsets_t = (samples_t * normals_t).sum(-1)  # each sample's plane: n·x = offset
-
-        def signed(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            idx, on_grid = lookup(v)
-            n = normals_t[idx]
-            return torch.where(on_grid, (v * n).sum(-1) - offsets_t[idx], torch.ones_like(v[..., 0])), n
-
         def inside_receptacle(v: torch.Tensor) -> torch.Tensor:
-            return receptacle_sdf((v * mirror if side == "left" else v) + origin) < 0
+            return receptacle_sdf(to_world(v)) < 0
 
         model = hand.right.model
         go, hp, tr = snap_grasps(hand.skinned, [int(p) for p in model.parents.tolist()],
