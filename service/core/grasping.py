@@ -12,7 +12,7 @@ RefineNet runs as the reference does — the h2o distances recomputed before ite
 the 2048 object points instead of a dense [B, V, 2048] distance matrix (same values).
 
 Polish (``polish=True``, on by default: on the held-out eval it lifts the contact ratio from 0.053 to 0.127 and cuts
-the direction error from 4.7° to 3.0°, with penetration 2.72 % and the deepest vertex 2.75 mm, inside the paper's
+the direction error from 4.7° to 3.0°, with penetration 2.73 % and the deepest vertex 2.75 mm, inside the paper's
 2.9 % and 2.8 mm — ``benchmarks/cgrasp_eval.json``): 36 batched Adam steps on each grasp's global orientation,
 translation and finger pose, against
 
