@@ -9,7 +9,7 @@ import pytest
 import torch
 import trimesh
 
-from service.core import grasping
+from service.core import grasping, rotations
 from service.core import metrics as metrics_mod
 from service.core.bundle import CHECKPOINT_DIR, ModelBundle
 from service.core.cgrasp import CGrasp
@@ -224,6 +224,29 @@ def test_bad_arguments_are_refused(bundle, cylinder):
         grasping.generate_grasps(bundle, cylinder, _dirs(1), network="grabnet")
 
 
+def test_align_turns_the_palm_onto_the_target_about_the_contacts(bundle):
+    """The rotation before the snap: afterwards the palm direction is the target's (it was 20° off), and the
+    centroid of the vertices nearest the surface (the pivot) stays where it was while the rest of the hand turns."""
+    spec = grasping.hand_spec(bundle)
+    go, hp, tr = torch.tensor([[0.3, -1.2, 0.4]]), 0.2 * torch.ones(1, 45), torch.tensor([[0.0, 0.05, 0.0]])
+    v0 = spec.skinned(go, hp, tr)
+    d0 = spec.palm_direction(v0)
+    turn = rotations.axis_angle_to_matrix(torch.tensor([[0.0, 0.0, float(np.radians(20.0))]]))
+    target = d0 @ turn[0].T
+
+    def signed(v):  # a ball about the origin
+        return v.norm(dim=-1) - 0.05, v / v.norm(dim=-1, keepdim=True)
+
+    go2, tr2 = grasping.align_palm_direction(spec, go, hp, tr, target, signed)
+    v1 = spec.skinned(go2, hp, tr2)
+    err = torch.rad2deg(torch.arccos((spec.palm_direction(v1) * target).sum(-1).clamp(-1, 1)))
+    assert float(err) < 0.05
+    sd0 = signed(v0)[0][0].abs()
+    pivot = sd0 <= sd0.kthvalue(len(sd0) // 20).values
+    centre_shift = (v1[0, pivot].mean(0) - v0[0, pivot].mean(0)).norm()
+    assert float(centre_shift) < 1e-4 and float((v1 - v0).norm(dim=-1).max()) > 0.01  # turned about that centre
+
+
 # -- the polish on real grasps ------------------------------------------------------------------------------------
 
 def _sample_object(manifest: dict, index: int) -> trimesh.Trimesh:
@@ -277,18 +300,24 @@ def trained_bundle() -> ModelBundle:
 
 @trained
 def test_polish_raises_contact_and_direction_accuracy_of_trained_grasps(trained_bundle):
-    """What the polish is on by default for (benchmarks/cgrasp_eval.json has the full figures): on a held-out
-    object it raises contact and brings the palm onto the requested direction while penetration stays within
-    the paper's 2.9 % and the deepest vertex does not go deeper."""
-    mug = generate(next(s for s in list_objects(4, seed=0) if s.split == "test" and s.family == "mug")).mesh
-    a = _dirs(12, seed=5)
-    raw = grasping.generate_grasps(trained_bundle, mug, a, seed=0, polish=False)
-    pol = grasping.generate_grasps(trained_bundle, mug, a, seed=0)
+    """What the polish is on by default for (benchmarks/cgrasp_eval.json has the full figures): on held-out objects
+    (a mug, a wine glass, a pan) it raises contact and brings the palm onto the requested direction while the mean
+    penetration stays within the paper's 2.9 % and the deepest vertex does not go deeper."""
+    specs = [s for s in list_objects(4, seed=0) if s.split == "test"]
+    raw, pol = [], []
+    for fam in ("mug", "wine_glass", "pan"):
+        obj = generate(next(s for s in specs if s.family == fam)).mesh
+        a = _dirs(8, seed=5)
+        raw.append(grasping.generate_grasps(trained_bundle, obj, a, seed=0, polish=False))
+        pol.append(grasping.generate_grasps(trained_bundle, obj, a, seed=0))
 
-    def mean(gs, k):
-        return float(np.mean([m[k] for m in gs.metrics]))
+    def mean(sets, k):
+        return float(np.mean([m[k] for gs in sets for m in gs.metrics]))
 
-    assert pol.direction_error_deg.mean() < 0.6 * raw.direction_error_deg.mean()
+    def direction(sets):
+        return float(np.mean(np.concatenate([gs.direction_error_deg for gs in sets])))
+
+    assert direction(pol) < 0.6 * direction(raw)
     assert mean(pol, "contact_ratio") > mean(raw, "contact_ratio")
     assert mean(pol, "penetration_pct") < 2.9
     assert mean(pol, "max_depth_mm") < mean(raw, "max_depth_mm") + 0.5

@@ -119,3 +119,22 @@ def test_hand_written_backward_passes_gradcheck_and_matches_autograd(hands):
         grads.append([t.grad for t in x])
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
+
+
+@pytest.mark.parametrize("correctives", [False, True])
+def test_vertex_rows_are_the_forward_at_those_rows(hands, correctives):
+    """The snap's subset forward: B row sets × K poses each → the full forward's vertices at those rows."""
+    model = copy.deepcopy(hands["right"].model)
+    if correctives:
+        model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(4))
+    lean = SkinnedHand(model)
+    b, k, r = 2, 3, 50
+    go, hp, tr = _params(b * k, seed=11)
+    rows = torch.stack([torch.randperm(model.v_template.shape[0], generator=torch.Generator().manual_seed(i))[:r]
+                        for i in range(b)])
+    with torch.no_grad():
+        full = lean(go, hp, tr).view(b, k, -1, 3)
+        part = lean.vertex_rows(go, hp, tr, rows)
+    assert part.shape == (b, r, k, 3)
+    for i in range(b):
+        torch.testing.assert_close(part[i], full[i][:, rows[i]].transpose(0, 1), atol=2e-6, rtol=0)

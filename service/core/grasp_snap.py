@@ -4,8 +4,11 @@ A gradient polish moves the hand by forces: every attracted vertex pulls, every 
 comes to rest where the two balance, which leaves a share of vertices pressed in. The snap instead tries a few
 candidate moves and keeps, for each part of the hand, the one that scores best on what the metrics count (DESIGN §7):
 vertices in the contact band (−1 mm, +1 mm] score +1, vertices ≥ 1 mm inside score −``w_deep``, and those ≥ 2.5
-mm inside a further −``w_deeper``. The weights were chosen on 120 held-out grasps (mug, wine glass, pan) against the
-metric targets (contact ≥ 0.12 with penetration ≤ 2.9 % and the deepest vertex ≤ 2.8 mm).
+mm inside a further −``w_deeper``. A *coarse* round widens the rewarded band outwards (``reward_out_m``: a vertex up
+to, say, 10 mm out scores +1), so that fingers and a palm still some millimetres off the surface are brought in; the
+polish (:mod:`service.core.grasping`) runs coarse rounds first and metric-band rounds after them. The weights were
+chosen on 120 held-out grasps (mug, wine glass, pan) against the metric targets (contact ≥ 0.12 with penetration
+≤ 2.9 % and the deepest vertex ≤ 2.8 mm).
 
 Each round:
 
@@ -16,9 +19,10 @@ Each round:
    all candidates posed in one batched forward; each joint keeps the scale that scores best on the vertices it
    moves. The fingers' subtrees are disjoint, so the choices are independent.
 
-The candidates of one step are posed together, so a round costs three batched forwards and a few nearest-sample
-lookups — of the vertices within ``reach_m`` of the surface at the round's start only: no candidate brings a vertex
-from farther into the contact band.
+Only vertices within ``reach_m`` of the surface at the round's start are scored (no candidate brings a vertex from
+farther into the band), and a finger level's candidates pose only those of them that the level's joints move
+(:meth:`SkinnedHand.vertex_rows`): a round costs one full forward, three subset forwards and a few nearest-sample
+lookups.
 """
 
 from __future__ import annotations
@@ -29,11 +33,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from service.core.bodies.lean_mano import depth_levels
+from service.core.bodies.lean_mano import SkinnedHand, depth_levels
 
 CAP_SCORE = -1000.0  # added to the score of a vertex past ``cap_m``: finds them again among the scores
 CAP_PENALTY = 1e6
-Forward = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (go, hp, tr) → vertices [B, V, 3]
 SignedDistance = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]  # v [..., 3] → (sd [...], normal)
 
 
@@ -46,6 +49,7 @@ class SnapConfig:
     shifts_mm: Sequence[float] = (-1.0, -0.5, 0.0, 0.5, 1.0)
     normal_mm: Sequence[float] = (0.5, 1.0, 1.5, 2.0)
     band_m: float = 0.001  # the metrics' contact and penetration threshold
+    reward_out_m: float | None = None  # the rewarded band's outer edge (None: band_m)
     w_deep: float = 1.8
     deeper_m: float = 0.0025
     w_deeper: float = 12.0
@@ -69,64 +73,80 @@ def joint_levels(parents: Sequence[int]) -> tuple[list[list[int]], list[np.ndarr
     return levels, subtree
 
 
-def _score(sd: torch.Tensor, c: SnapConfig) -> torch.Tensor:
-    band = ((sd > -c.band_m) & (sd <= c.band_m)).to(sd.dtype)
-    return band - c.w_deep * (sd <= -c.band_m).to(sd.dtype) - c.w_deeper * (sd <= -c.deeper_m).to(sd.dtype)
+def _score_table(c: SnapConfig, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bucket edges of a vertex's signed distance and each bucket's score (see the module docstring); a vertex
+    past the cap also gets ``CAP_SCORE``, which finds it again among the scores."""
+    out = c.band_m if c.reward_out_m is None else c.reward_out_m
+    edges = torch.tensor([-c.cap_m, -c.deeper_m, -c.band_m, out], dtype=dtype)
+    deep = -c.w_deep - c.w_deeper
+    return edges, torch.tensor([CAP_SCORE + deep, deep, -c.w_deep, 1.0, 0.0], dtype=dtype)
 
 
-def snap_grasps(forward: Forward, parents: Sequence[int], vertex_link: np.ndarray, palm_pair: tuple[int, int],
+def snap_grasps(hand: SkinnedHand, vertex_link: np.ndarray, palm_pair: tuple[int, int],
                 signed_distance: SignedDistance, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
                 config: SnapConfig = SnapConfig(),
                 forbidden: Callable[[torch.Tensor], torch.Tensor] | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Settle B grasps (MANO go [B,3], hp [B,45], tr [B,3]) on the object (see the module docstring) → (go, hp, tr).
 
-    ``vertex_link`` [V] is each vertex's dominant joint; ``signed_distance`` gives the object's signed distance and
-    outward normal of points; ``forbidden`` (optional) marks vertices that must not be where they are (inside the
-    receptacle) — they score as penetrating."""
+    ``hand`` is the lean MANO forward; ``vertex_link`` [V] is each vertex's dominant joint; ``signed_distance``
+    gives the object's signed distance and outward normal of points; ``forbidden`` (optional) marks vertices that
+    must not be where they are (inside the receptacle) — they score as penetrating."""
     c = config
-    levels, subtree = joint_levels(parents)
-    masks = {j: torch.as_tensor(np.isin(vertex_link, subtree[j]), dtype=go.dtype) for lvl in levels for j in lvl}
+    levels, subtree = joint_levels(hand.parents)
+    # per level: which of its joints' subtrees each vertex is in ([V, n], one-hot: the fingers are disjoint)
+    member = [torch.as_tensor(np.stack([np.isin(vertex_link, subtree[j]) for j in lvl], 1), dtype=go.dtype)
+              for lvl in levels]
     scales = torch.as_tensor(list(c.scales), dtype=go.dtype)
     k = len(scales)
     b = go.shape[0]
     rows = torch.arange(b)
     a_i, b_i = palm_pair
 
+    edges, table = _score_table(c, go.dtype)
+    edges = edges.tolist()
+
     def score(v: torch.Tensor) -> torch.Tensor:
         sd, _ = signed_distance(v)
-        s = _score(sd, c) + CAP_SCORE * (sd <= -c.cap_m).to(sd.dtype)  # marks vertices past the cap
+        bucket = (sd > edges[0]).to(torch.uint8)  # edges[i − 1] < sd ≤ edges[i] → bucket i (faster than bucketize)
+        for e in edges[1:]:
+            bucket += sd > e
+        s = table.index_select(0, bucket.view(-1).long()).view(sd.shape)
         if forbidden is not None:
             s = s - (1.0 + c.w_deep) * forbidden(v).to(s.dtype)
         return s
 
+    def first(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The indices of each row's True entries, padded to the longest row [B, R], and their validity."""
+        idx = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :max(int(mask.sum(1).max()), 1)]
+        return idx, mask.gather(1, idx).to(go.dtype)
+
     with torch.no_grad():
         go, hp, tr = go.clone(), hp.clone().reshape(b, 15, 3), tr.clone()
+        go_k = go.repeat_interleave(k, 0)
         for _ in range(c.rounds):
-            v0 = forward(go, hp.reshape(b, 45), tr)
+            v0 = hand(go, hp.reshape(b, 45), tr)
             d = v0[:, b_i] - v0[:, a_i]
             d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             sd0, n0 = signed_distance(v0)
             n_deep = n0[rows, sd0.argmin(1)]
             # no candidate moves a vertex farther from the surface than reach_m into the band: score the rest only
             near = sd0.abs() < c.reach_m
-            idx = torch.argsort((~near).to(torch.int8), dim=1, stable=True)[:, :max(int(near.sum(1).max()), 1)]
-            valid = near.gather(1, idx).to(go.dtype)  # [B, R]
-            pick = idx[..., None].expand(-1, -1, 3)
+            idx, valid = first(near)
             moves = torch.stack([d * (s * 1e-3) for s in c.shifts_mm] + [n_deep * (s * 1e-3) for s in c.normal_mm], 1)
-            sm = score(v0.gather(1, pick)[:, None] + moves[:, :, None]) * valid[:, None]  # [B, M, R]
+            sm = score(v0.gather(1, idx[..., None].expand(-1, -1, 3))[:, None] + moves[:, :, None]) * valid[:, None]
             total = sm.sum(-1) - CAP_PENALTY * (sm <= CAP_SCORE).any(-1).to(sm.dtype)
             tr = tr + moves[rows, total.argmax(1)]
-            pick_k = pick.repeat_interleave(k, 0)
-            for lvl in levels:
+            tr_k = tr.repeat_interleave(k, 0)
+            for lvl, mem in zip(levels, member, strict=True):
+                idx, valid = first(near & (mem.sum(1) > 0)[None])  # near vertices that this level's joints move
                 cols = [j - 1 for j in lvl]
                 cand = hp[:, None].repeat(1, k, 1, 1)  # [B, K, 15, 3]
                 cand[:, :, cols] = cand[:, :, cols] * scales[None, :, None, None]
-                v = forward(go.repeat_interleave(k, 0), cand.reshape(b * k, 45), tr.repeat_interleave(k, 0))
-                s = score(v.gather(1, pick_k)).reshape(b, k, -1) * valid[:, None]  # [B, K, R]
-                for j in lvl:
-                    m = masks[j][idx][:, None]  # [B, 1, R]
-                    over = ((s <= CAP_SCORE) & (m > 0)).any(-1).to(s.dtype)
-                    best = ((s * m).sum(-1) - CAP_PENALTY * over).argmax(1)  # [B]
-                    hp[:, j - 1] = hp[:, j - 1] * scales[best][:, None]
+                v = hand.vertex_rows(go_k, cand.reshape(b * k, 45), tr_k, idx)  # [B, R, K, 3]
+                s = (score(v) * valid[..., None]).transpose(1, 2)  # [B, K, R]
+                m = mem.index_select(0, idx.reshape(-1)).view(b, idx.shape[1], -1)  # [B, R, n]
+                over = ((s <= CAP_SCORE).to(s.dtype) @ m) > 0  # [B, K, n]: a vertex of the joint past the cap
+                best = (s @ m - CAP_PENALTY * over.to(s.dtype)).argmax(1)  # [B, n]
+                hp[:, cols] = hp[:, cols] * scales[best][..., None]
     return go, hp.reshape(b, 45), tr

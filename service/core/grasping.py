@@ -11,10 +11,8 @@ condition is its negation (:func:`service.core.cgrasp.direction_condition`).
 RefineNet runs as the reference does — the h2o distances recomputed before iterations 2 and 3 — with a kd-tree over
 the 2048 object points instead of a dense [B, V, 2048] distance matrix (same values).
 
-Polish (``polish=True``, on by default: on the held-out eval it lifts the contact ratio from 0.053 to 0.127 and cuts
-the direction error from 4.7° to 3.0°, with penetration 2.73 % and the deepest vertex 2.75 mm, inside the paper's
-2.9 % and 2.8 mm — ``benchmarks/cgrasp_eval.json``): 36 batched Adam steps on each grasp's global orientation,
-translation and finger pose, against
+Polish (``polish=True``, on by default; held-out figures in ``benchmarks/cgrasp_eval.json`` and the README): four
+batched Adam steps on each grasp's global orientation, translation and finger pose, against
 
 * penetration — hand vertices more than 0.8 mm inside the object (linear, plus a quadratic term that holds back the
   deepest ones);
@@ -23,10 +21,13 @@ translation and finger pose, against
 * prior — finger pose and placement stay close to the network's output;
 * receptacle (optional) — hand vertices inside the receptacle's signed distance are pushed out.
 
-The learning rate decays over the first 32 steps; the last 4 are a clean-up (penetration ×10, attraction only for
-vertices already within 2 mm). Then the *snap* (:mod:`service.core.grasp_snap`) settles palm and fingers by a
-discrete search scored like the metrics — what a balance of forces cannot do: it leaves fewer vertices pressed in
-for the same contact.
+The steps are few and large (the learning rate decays over them); translation steps stay small (3 mm), since larger
+ones push fingers through thin walls. Then each hand is turned by the smallest rotation that puts its palm exactly on
+the requested direction (:func:`align_palm_direction`, about the vertices nearest the surface), and the *snap*
+(:mod:`service.core.grasp_snap`) settles palm and fingers by a discrete search scored like the metrics: two coarse
+rounds that bring fingers and palm in from up to 10 mm, then three on the metric's ±1 mm band — what a balance of
+forces cannot do: it leaves fewer vertices pressed in for the same contact. (Until this version the polish was 36
+small Adam steps, a 4-step clean-up and four snap rounds: the same figures at three times the cost.)
 
 The object's signed distance during the polish is point-to-plane against dense surface samples, the nearest sample
 found through a voxel grid of precomputed nearest-sample indices (built once per object): differentiable, exact
@@ -70,16 +71,26 @@ ReceptacleSDF = Callable[[torch.Tensor], torch.Tensor]
 # Polish settings
 # ------------------------------------------------------------------------------------------------------------------
 
+# the snap's rounds (grasp_snap): two wide ones that reward vertices up to 10 and 4 mm out (bringing fingers and the
+# palm onto the surface), then three that settle them on the metrics' ±1 mm band
+COARSE_SNAP = (SnapConfig(rounds=1, reward_out_m=0.01, scales=(0.7, 0.85, 1.0, 1.15, 1.3, 1.5),
+                          shifts_mm=(-4.0, 0.0, 4.0, 8.0, 12.0)),
+               SnapConfig(rounds=1, reward_out_m=0.004, scales=(0.8, 0.9, 1.0, 1.1, 1.25),
+                          shifts_mm=(-2.0, 0.0, 2.0, 4.0), reach_m=0.012))
+FINE_SNAP = SnapConfig(rounds=3, reach_m=0.012, scales=(0.85, 0.91, 0.96, 1.0, 1.04, 1.09, 1.16), w_deep=0.8,
+                       shifts_mm=(-0.5, 0.0, 0.5), normal_mm=(0.5, 1.0))
+
+
 @dataclass(frozen=True)
 class PolishConfig:
     """Weights and schedule of the test-time polish (see the module docstring). Distances in metres; every
     penalty is a sum over hand vertices, so a weight is a force per vertex."""
 
-    steps: int = 36
-    cleanup_steps: int = 4  # the last steps: penetration ×cleanup_pen_factor, attraction only within cleanup_band
-    lr_orient: float = 0.01  # Adam, rad (axis-angle), decayed linearly to final_lr_fraction
-    lr_transl: float = 0.002
-    lr_pose: float = 0.03
+    steps: int = 4
+    cleanup_steps: int = 0  # the last steps: penetration ×cleanup_pen_factor, attraction only within cleanup_band
+    lr_orient: float = 0.045  # Adam, rad (axis-angle), decayed linearly to final_lr_fraction
+    lr_transl: float = 0.003  # (larger steps push fingers through thin walls, beyond what the snap recovers)
+    lr_pose: float = 0.12
     final_lr_fraction: float = 0.05
     pen_margin_m: float = 0.0008  # penetration counts from here (the metric's threshold is 1 mm)
     pen_quadratic: float = 250.0  # extra quadratic penetration term (per metre): holds back the deepest vertices
@@ -94,7 +105,9 @@ class PolishConfig:
     w_pose_prior: float = 0.5
     w_transl_prior: float = 100.0
     w_receptacle: float = 5.0
-    snap: SnapConfig | None = field(default_factory=SnapConfig)  # the discrete settle afterwards (None: off)
+    align_direction: bool = True  # turn each hand so that its palm direction is the requested one, then snap
+    coarse: tuple[SnapConfig, ...] = COARSE_SNAP  # wide snap rounds before ``snap``: far fingers and the palm in
+    snap: SnapConfig | None = FINE_SNAP  # the discrete settle afterwards (None: off, and no ``coarse`` either)
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -130,7 +143,7 @@ class GraspObject:
                                                      sampling="surface")
             self.points[side] = prep.points.astype(np.float32)
             self.bps[side] = bps_mod.encode(prep.points, basis).astype(np.float32)
-        self._point_trees = {s: cKDTree(p) for s, p in self.points.items()}
+        self._point_trees = {s: cKDTree(p, leafsize=32) for s, p in self.points.items()}  # (faster queries here)
         n = int(np.clip(float(self.mesh.area) / spacing ** 2, 4000, 60000))
         samples, face_idx = trimesh.sample.sample_surface(self.mesh, n, seed=0)
         self.samples = np.asarray(samples, dtype=np.float64)
@@ -161,6 +174,16 @@ class GraspObject:
             s = self.to_net(self.samples, side)
             n = self.sample_normals * MIRROR if side == "left" else self.sample_normals
             setattr(self, key, (s, n, cKDTree(s)))
+        return getattr(self, key)
+
+    def sample_planes(self, side: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each surface sample's tangent plane n·x = offset in the network frame of ``side``: (n [S,3], offset [S]),
+        float32."""
+        key = f"_planes_{side}"
+        if not hasattr(self, key):
+            s, n, _ = self.samples_net(side)
+            n_t = torch.as_tensor(n, dtype=torch.float32)
+            setattr(self, key, (n_t, (torch.as_tensor(s, dtype=torch.float32) * n_t).sum(-1)))
         return getattr(self, key)
 
     def sample_lookup(self, side: str, resolution: float = 0.0025, band: float = 0.04
@@ -201,7 +224,7 @@ class GraspObject:
                 ijk = torch.sub(x, lo_r).div_(resolution).round_().clamp_min_(-1.0)
                 torch.minimum(ijk, hi_r, out=ijk)
                 cell = (ijk.view(-1, 3).to(strides.dtype) @ strides).add_(first).long().clamp_(0, len(grid) - 1)
-                found = grid[cell]  # (NaN coordinates: cell 0, a ring cell)
+                found = grid.index_select(0, cell)  # (NaN coordinates: cell 0, a ring cell)
                 return (found ^ (found >> 31)).long().view(p.shape[:-1]), (found >= 0).view(p.shape[:-1])
 
             setattr(self, key, lookup)
@@ -407,18 +430,18 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
            receptacle_sdf: ReceptacleSDF | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Test-time contact/penetration polish in the network frame (see the module docstring) → (go, hp, tr)."""
     c = config
-    samples, normals, _ = obj.samples_net(side)
     lookup = obj.sample_lookup(side)
-    normals_t = torch.as_tensor(normals, dtype=go.dtype)
-    offsets_t = (torch.as_tensor(samples, dtype=go.dtype) * normals_t).sum(-1)  # each sample's plane: n·x = offset
+    normals_t, offsets_t = (t.to(go.dtype) for t in obj.sample_planes(side))  # (no copy for float32)
     mirror = torch.as_tensor(MIRROR, dtype=go.dtype)
     origin = torch.as_tensor(obj.origin, dtype=go.dtype)
 
     def signed(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Point-to-plane signed distance to the nearest sample [...] (off the grid: 1 m, far) and its normal."""
         idx, on_grid = lookup(v)
-        n = normals_t[idx]
-        return torch.where(on_grid, (v * n).sum(-1) - offsets_t[idx], torch.ones_like(v[..., 0])), n
+        flat = idx.reshape(-1)  # (index_select: several times faster than advanced indexing)
+        n = normals_t.index_select(0, flat).view(v.shape)
+        plane = torch.einsum("...i,...i->...", v, n) - offsets_t.index_select(0, flat).view(idx.shape)
+        return torch.where(on_grid, plane, torch.ones_like(plane)), n
 
     def to_world(v: torch.Tensor) -> torch.Tensor:
         return (v * mirror if side == "left" else v) + origin
@@ -459,15 +482,43 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         opt.step()
         sched.step()
     go, hp, tr = go_.detach(), hp_.detach(), tr_.detach()
+    if c.align_direction:
+        go, tr = align_palm_direction(hand, go, hp, tr, target, signed)
     if c.snap is not None:
         def inside_receptacle(v: torch.Tensor) -> torch.Tensor:
             return receptacle_sdf(to_world(v)) < 0
 
-        model = hand.right.model
-        go, hp, tr = snap_grasps(hand.skinned, [int(p) for p in model.parents.tolist()],
-                                 model.lbs_weights.detach().numpy().argmax(1), hand.palm_pair, signed, go, hp, tr,
-                                 c.snap, forbidden=inside_receptacle if receptacle_sdf is not None else None)
+        link = hand.right.model.lbs_weights.detach().numpy().argmax(1)
+        for snap in (*c.coarse, c.snap):
+            go, hp, tr = snap_grasps(hand.skinned, link, hand.palm_pair, signed, go, hp, tr, snap,
+                                     forbidden=inside_receptacle if receptacle_sdf is not None else None)
     return go, hp, tr
+
+
+def align_palm_direction(hand: HandSpec, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, target: torch.Tensor,
+                         signed: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Turn each hand (right-hand network-frame go [B,3], tr [B,3]) by the smallest rotation that makes its palm
+    direction the target [B,3] exactly → (go, tr). The pivot is the centroid of the vertices nearest the surface, so
+    the contacts move least."""
+    with torch.no_grad():
+        v = hand.skinned(go, hp, tr)
+        d = hand.palm_direction(v)
+        t = target / target.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        axis = torch.linalg.cross(d, t)
+        angle = torch.atan2(axis.norm(dim=-1), (d * t).sum(-1))
+        rot = rotations.axis_angle_to_matrix(axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+                                             * angle[:, None])
+        sd, _ = signed(v)
+        k = max(sd.shape[1] // 20, 1)  # the closest 5 % of the vertices
+        near = sd.abs() <= sd.abs().kthvalue(k, dim=1, keepdim=True).values
+        pivot = (v * near[..., None]).sum(1) / near.sum(1, keepdim=True).clamp_min(1)
+        go2 = rotations.matrix_to_axis_angle(rot @ rotations.axis_angle_to_matrix(go))
+        j0 = torch.as_tensor(hand.j0["right"], dtype=go.dtype)
+        # MANO poses the root about its rest joint j0: v = R·(x − j0) + j0 + tr, so turning v about the pivot p
+        # by Q gives tr' = Q·(j0 + tr − p) + p − j0
+        tr2 = ((j0 + tr - pivot)[:, None] @ rot.transpose(1, 2))[:, 0] + pivot - j0
+    return go2, tr2
 
 
 def to_world_mano(hand: HandSpec, obj: GraspObject, side: str, go: np.ndarray, hp: np.ndarray,

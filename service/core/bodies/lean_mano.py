@@ -79,6 +79,7 @@ class SkinnedHand(torch.nn.Module):
         self.register_buffer("w_ordered", wo if has_pd else torch.zeros(0))
         self.register_buffer("eye", torch.eye(3))
         self.n_joints = len(parents)
+        self.parents = parents
 
     def forward(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Vertices [B,V,3] of the posed hand (axis-angle root and finger rotations, translation)."""
@@ -99,6 +100,21 @@ class SkinnedHand(torch.nn.Module):
             blend = (self.w_ordered @ g[:, :, :3].reshape(b, nj, 9)).reshape(b, -1, 3, 3)  # Σ_k w_ik G_kᵀ
             out = out + (dv[..., None] * blend).sum(2)
         return out
+
+    def vertex_rows(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """Some vertices of B·K poses (``rows`` [B,R] vertex indices, shared by each row's K poses; parameters
+        [B·K, ·], row-major) → [B,R,K,3]. A search over many poses scores a few hundred vertices, not all."""
+        b, r = rows.shape
+        k = go.shape[0] // b
+        if self.posedirs.numel():  # pose blend shapes: the full forward
+            v = self.forward_autograd(go, hp, tr).view(b, k, -1, 3)
+            return v.gather(2, rows[:, None, :, None].expand(b, k, r, 3)).transpose(1, 2).contiguous()
+        nj = self.n_joints
+        aa = torch.cat([go, hp], 1).reshape(-1, nj, 3)[:, self.order]
+        g = self._chain((_rodrigues_features(aa) @ self.rodrigues_map).view(-1, nj, 4, 4) + self.bottom, tr)
+        g = g.reshape(b, k, -1, 3).permute(0, 2, 1, 3).reshape(b, -1, k * 3)  # [B, 4J, K·3]
+        coef = self.coef.index_select(0, rows.reshape(-1)).view(b, r, -1)
+        return (coef @ g).view(b, r, k, 3)  # one [R,4J]×[4J,3K] product per row set
 
     def _chain(self, local_t: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Transposed local transforms [B,J,4,4] → transposed global affine transforms [[G_kᵀ], [P_k]] [B,J,4,3];
