@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from service.core.bodies import assets as A
-from service.core.bodies.lean_mano import SkinnedHand, depth_levels
+from service.core.bodies.kinematics import depth_levels
+from service.core.bodies.lean_mano import SkinnedHand
 from service.core.bodies.models import ManoHand
 
 

@@ -33,7 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from service.core.bodies.lean_mano import SkinnedHand, depth_levels
+from service.core.bodies.kinematics import depth_levels
+from service.core.bodies.lean_mano import SkinnedHand
 
 CAP_SCORE = -1000.0  # added to the score of a vertex past ``cap_m``: finds them again among the scores
 CAP_PENALTY = 1e6

@@ -45,12 +45,18 @@ def _homogeneous(dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor
             torch.eye(4, dtype=dtype, device=device)[None, None])
 
 
-def _levels(parents: Sequence[int]) -> list[np.ndarray]:
-    """Joints grouped by depth in the kinematic tree (root excluded), so each level is one batched product."""
-    depth = np.zeros(len(parents), dtype=int)
-    for j in range(1, len(parents)):
-        depth[j] = depth[parents[j]] + 1
-    return [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
+def depth_levels(parents: Sequence[int]) -> list[list[int]]:
+    """Joints grouped by depth in the tree (root first, alone), each level ordered by its parents' order in the
+    level above, so that a level's parents are a gather (or, for MANO, a plain slice) of the level above."""
+    children: dict[int, list[int]] = {}
+    for j, p in enumerate(parents[1:], start=1):
+        children.setdefault(int(p), []).append(j)
+    levels = [[0]]
+    while True:
+        nxt = [c for p in levels[-1] for c in children.get(p, [])]
+        if not nxt:
+            return levels
+        levels.append(nxt)
 
 
 class KinematicTree:
@@ -69,7 +75,7 @@ class KinematicTree:
         parents[0] = -1
         self.parents = torch.tensor(parents, dtype=torch.long)
         self.tables = _doubling_tables(parents)
-        self.levels = [(torch.as_tensor(lvl), self.parents[lvl]) for lvl in _levels(parents)]
+        self.levels = [(torch.as_tensor(lvl), self.parents[lvl]) for lvl in depth_levels(parents)[1:]]
 
     def chain(self, rotmats: torch.Tensor, rest: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Local rotations [B,J,3,3] and rest joints [B,J,3] → (global rotations [B,J,3,3], joint positions

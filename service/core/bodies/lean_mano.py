@@ -16,19 +16,7 @@ from __future__ import annotations
 
 import torch
 
-
-def depth_levels(parents: list[int]) -> list[list[int]]:
-    """Joints grouped by depth in the tree (root first, alone), each level ordered by its parents' order in the
-    level above, so that a level's parents are a gather (or, for MANO, a plain slice) of the level above."""
-    children: dict[int, list[int]] = {}
-    for j, p in enumerate(parents[1:], start=1):
-        children.setdefault(int(p), []).append(j)
-    levels = [[0]]
-    while True:
-        nxt = [c for p in levels[-1] for c in children.get(p, [])]
-        if not nxt:
-            return levels
-        levels.append(nxt)
+from service.core.bodies.kinematics import depth_levels
 
 
 class SkinnedHand(torch.nn.Module):
