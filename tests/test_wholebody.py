@@ -274,9 +274,10 @@ def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
     assert trace[-1 - wo.CONTACT.cleanup]["cost"][0] < 0.5 * trace[0]["cost"][0]  # before the clean-up re-weighs
 
 
-def test_contact_stage_releases_fingers_locked_in_a_thin_plate(bundle):
+def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
     """Curled fingertips through a 3 mm plate: their vertices are inside on both faces, the pushes cancel and no
-    local step brings them out; opening the stuck fingers (the release) does."""
+    local step brings them out; opening the stuck fingers (the release) does, and the snap (the default) does
+    while keeping far more of the fingers on the plate."""
     from dataclasses import replace
 
     body = bundle.bodies.get(BODY)
@@ -301,16 +302,36 @@ def test_contact_stage_releases_fingers_locked_in_a_thin_plate(bundle):
     plate = plate.subdivide().subdivide().subdivide()
     exact = MeshSDF(plate.vertices, plate.faces)
     grid = ReceptacleDistanceField(plate, resolution=0.003, band=0.04)
-    deep = {}
-    for name, cfg in (("kept", replace(wo.CONTACT, release_at=())), ("released", wo.CONTACT)):
-        out, _ = wo.contact_stage(poser, params, sets, wo.ObjectSurface(plate.vertices, plate.faces, grid), "right",
-                                  wo.PROFILES["fast"], config=cfg)
+    deep, touching = {}, {}
+    for name, cfg in (("kept", replace(wo.CONTACT, release_at=(), snap=None)),
+                      ("released", replace(wo.CONTACT, release_at=(3, 12), snap=None)), ("snapped", wo.CONTACT)):
+        surf = wo.ObjectSurface(plate.vertices, plate.faces, grid, metric=exact.signed_distance)
+        out, _ = wo.contact_stage(poser, params, sets, surf, "right", wo.PROFILES["fast"], config=cfg)
         with torch.no_grad():
             sd = exact.signed_distance(poser.hand(out)[0].numpy())
-        deep[name] = int((sd <= -0.001).sum())
+        deep[name], touching[name] = int((sd <= -0.001).sum()), int((sd <= 0.001).sum())
     assert int((exact.signed_distance(hand) <= -0.001).sum()) >= 8
     assert deep["kept"] >= 5, deep  # locked
-    assert deep["released"] <= 1, deep
+    assert deep["released"] <= 1 and deep["snapped"] <= 1, deep
+    assert touching["snapped"] >= 2 * touching["released"], touching
+
+
+def test_hand_translation_through_the_arm(bundle):
+    """The shoulder, elbow and wrist steps of ``arm_translation`` move the hand by the asked translation without
+    turning it (to first order: 2 mm within 0.05 mm)."""
+    body = bundle.bodies.get(BODY)
+    sets = index_sets(bundle, BODY, "left")
+    p = standing(bundle, 2)
+    p["body_pose"] = np.random.default_rng(3).normal(0.0, 0.2, (2, 63))
+    p["body_pose"][:, 3 * (18 - 1) + 1] = [1.2, 0.8]  # the left elbow bent (along a straight arm no turn moves it)
+    params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in p.items()}
+    model = SubsetSmplx(body, sets.hand, batch=2)
+    t = torch.tensor([[0.002, 0.0, -0.001], [0.0, -0.0015, 0.0012]])
+    moved = wo.translate_hand(params, "left", wo.arm_translation(model, params, "left"), t)
+    with torch.no_grad():
+        before, after = model(**params)[0], model(**moved)[0]
+    assert (after - before - t[:, None]).norm(dim=-1).max() < 5e-5
+    assert (after - before).norm(dim=-1).min() > 1e-3  # it did move
 
 
 def test_profiles():

@@ -120,7 +120,8 @@ def object_surface(bundle, object_mesh: trimesh.Trimesh) -> opt_mod.ObjectSurfac
     key = "object-surface:" + content_hash(np.asarray(object_mesh.vertices), np.asarray(object_mesh.faces))
     return _derived(bundle, key, lambda: opt_mod.ObjectSurface(
         gobj.mesh.vertices, gobj.mesh.faces, object_grid(bundle, object_mesh),
-        reference=lambda x: gobj.signed_distance(x, max_distance=0.02)))
+        reference=lambda x: gobj.signed_distance(x, max_distance=0.02),
+        metric=lambda x: gobj.signed_distance(x, max_distance=0.005)))
 
 
 def index_sets(bundle, body_model: str, side: str) -> opt_mod.BodyIndexSets:
@@ -134,7 +135,9 @@ def index_sets(bundle, body_model: str, side: str) -> opt_mod.BodyIndexSets:
         ann = bundle.bodies.annotations(body_model)
         sets = opt_mod.BodyIndexSets.from_annotations(ann, side, hand.model.lbs_weights.detach().numpy(),
                                                       body.model.v_template.detach().numpy())
-        sets.contact = np.flatnonzero(hand_spec(bundle, body_model.split("-smplx-")[0]).inner)  # palm side
+        spec = hand_spec(bundle, body_model.split("-smplx-")[0])
+        sets.contact = np.flatnonzero(spec.inner)  # palm side
+        sets.palm_pair = spec.palm_pair
         return sets
 
     return _derived(bundle, f"wholebody-sets:{body_model}:{side}", build)

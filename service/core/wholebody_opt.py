@@ -28,8 +28,9 @@ default) — lr 0.02, at most 300 + 200 iterations that stop when the objective 
 :class:`~service.core.bodies.subset.SubsetSmplx` skinning only the vertices the losses read. ``fast`` adds a short
 third stage, *hand contact* (:func:`contact_stage`): Levenberg–Marquardt over the grasping hand's fingers, wrist,
 elbow and shoulder against the object's exact near-surface signed distance (:class:`ObjectSurface`) —
-penetration pushed out, near palm-side vertices pulled onto the surface, fingers locked in thin walls opened and
-closed again, a prior to the stage-2 pose.
+penetration pushed out, near palm-side vertices pulled onto the surface, a prior to the stage-2 pose — and then a
+discrete *snap* (:func:`snap_hand`): palm shifts and per-joint finger scalings, each kept where it scores best on
+the metrics' own distances.
 """
 
 from __future__ import annotations
@@ -118,6 +119,7 @@ class BodyIndexSets:
     soles: np.ndarray  # foot vertices near the sole, for the floor term of the subset body
     contact: np.ndarray  # positions in ``hand`` attracted to the object in the contact stage
     finger: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # [H] finger of each, −1 palm
+    palm_pair: tuple[int, int] | None = None  # positions in ``hand``: unit(v[b] − v[a]) points out of the palm
 
     @classmethod
     def from_annotations(cls, annotations: dict, side: str, mano_weights: np.ndarray,
@@ -470,7 +472,8 @@ class ObjectSurface:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, grid=None, *, k: int = 16, keep: int = 4,
                  near_m: float = 0.006, requery_m: float = 0.0005,
-                 reference: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+                 reference: Callable[[np.ndarray], np.ndarray] | None = None,
+                 metric: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         from scipy.spatial import cKDTree
 
         mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64),
@@ -484,6 +487,7 @@ class ObjectSurface:
         self.grid, self.k, self.near_m, self.requery_m = grid, min(int(k), len(tris)), float(near_m), float(requery_m)
         self.keep = min(int(keep), self.k)
         self.reference = reference
+        self.metric = metric  # the metrics' signed distance within a few mm (numpy, m), for :func:`snap_hand`
         self._offset: torch.Tensor | None = None
         self._cand: torch.Tensor | None = None  # [P, k] candidate faces of each (flattened) point
         self._ref: torch.Tensor | None = None  # [P, 3] where each point was looked up
@@ -596,8 +600,9 @@ class ContactConfig:
     attract_radius_mm: float = 15.0  # palm-side vertices within this of the surface are candidates
     closing_radius_mm: float = 30.0  # ... this far for a finger that touches nothing yet (it curls until it does)
     w_attract: float = 1.0
-    release_at: tuple[int, ...] = (3, 12)  # at these iterations a finger still in the object (or the receptacle)
-    # is opened: its joint angles scaled by 1 − r, r the least of ``release_steps`` that takes the most out
+    release_at: tuple[int, ...] = ()  # at these iterations (e.g. (3, 12)) a finger still in the object (or the
+    # receptacle) is opened: its joint angles scaled by 1 − r, r the least of ``release_steps`` that takes the most
+    # out. Off by default: the snap at the end opens stuck fingers and keeps more contact
     release_steps: tuple[float, ...] = (0.05, 0.1, 0.2, 0.35, 0.5)
     w_receptacle: float = 30.0
     w_fingers: float = 300.0  # per squared radian of finger-joint change from the stage-2 pose
@@ -609,6 +614,23 @@ class ContactConfig:
     cleanup_margin_mm: float = 0.6
     cleanup_pen_factor: float = 30.0  # the push is this much stronger in the clean-up
     cleanup_band_mm: float = 1.0
+    snap: HandSnapConfig | None = field(default_factory=lambda: HandSnapConfig())  # the discrete settle at the end
+
+
+@dataclass(frozen=True)
+class HandSnapConfig:
+    """Candidates and scoring of :func:`snap_hand` (distances in mm). A vertex scores +1 in the metrics' contact
+    band (−1, +1], −``w_deep`` at 1 mm or deeper, a further −``w_deeper`` past ``deeper_mm``, and −(1 + ``w_deep``)
+    inside the receptacle; a candidate leaving a vertex past ``cap_mm`` loses to every one that does not."""
+
+    rounds: int = 2
+    scales: tuple[float, ...] = (0.5, 0.65, 0.8, 0.86, 0.91, 0.96, 1.0, 1.04, 1.09, 1.15, 1.25, 1.35, 1.5)
+    shifts_mm: tuple[float, ...] = (-1.0, -0.5, 0.0, 0.5, 1.0)  # the whole hand along its palm direction
+    w_deep: float = 8.0
+    deeper_mm: float = 2.5
+    w_deeper: float = 12.0
+    cap_mm: float = 3.0
+    reach_mm: float = 10.0  # a round scores only the vertices this close to the surface at its start
 
 
 CONTACT = ContactConfig()
@@ -716,20 +738,28 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
     stage-2 value (geodesic) is a prior. Each iteration solves the damped Gauss–Newton system with the analytic
     Jacobian of :class:`_HandChain` in a trust region (no vertex moves more than ``max_move_mm``), keeps the step
     only if the cost fell, and adapts the damping to the ratio of actual to predicted decrease. At
-    ``release_at`` a finger still inside the object or the receptacle is opened (``release_steps``), because
-    most of the penetration left after stage 2 is *locked*: a finger over a mug's rim or a glass's 2.5–5 mm wall,
-    its vertices inside on both faces, the exact gradients opposite and cancelling, so no local step brings them
-    out (a pure push of 40 iterations leaves 1.4 % of the vertices 1–2 mm deep). The last ``cleanup``
-    iterations only push out (30× stronger) and hold what touches.
+    ``release_at`` (off by default) a finger still inside the object or the receptacle is opened
+    (``release_steps``), because most of the penetration left after stage 2 is *locked*: a finger over a mug's rim
+    or a glass's 2.5–5 mm wall, its vertices inside on both faces, the exact gradients opposite and cancelling, so
+    no local step brings them out (a pure push of 40 iterations leaves 1.4 % of the vertices 1–2 mm deep). The
+    last ``cleanup`` iterations only push out (30× stronger) and hold what touches. Then ``snap`` (a
+    :class:`HandSnapConfig`; None: off) runs :func:`snap_hand`, which opens locked fingers as far as it pays and
+    curls the others onto the surface, scored on the metrics' distances with ≥ 1 mm vertices weighing −8.
 
-    Measured on the 12 eval spots × 2 samples with the shipped networks (guides with the polish's snap), all
-    from the same stage-2 bodies (contact 0.121, penetration 1.98 %; the first 6 spots, which ``eval wholebody
-    --configs 6`` runs, in brackets): the previous Adam stage (60 its on a 3 mm grid) 0.103 / 1.72 % (0.114 /
-    1.88 %), 0.21 s; this stage without releasing 0.106 / 1.47 % (0.125 / 1.46 %); releasing by at most 0.35 at
-    iterations 3 and 12 0.069 / 0.81 % (0.077 / 0.71 %); by at most 0.5 (the default) 0.059 / 0.68 % (0.064 /
-    0.56 %), ≈0.3 s CPU per sample (24 its); three releases 0.060 / 0.67 %. Body–receptacle penetration stays
-    0.1 % and every hand touches. Letting the hand in instead (push weight 1, no clean-up) gives 0.146 / 3.8 %,
-    and 0.19 at 6.4 %: contact 0.3 is out of reach at penetration ≤ 0.7 % with these guides and this rigid hand.
+    Measured on the 12 results of ``eval wholebody --configs 6 --samples 2`` (the shipped networks, the guides of
+    208b5b9), all from the same stage-2 bodies (contact 0.141, penetration 2.01 %): this stage with neither release
+    nor snap 0.124 / 1.42 %; with the release (by at most 0.5 at iterations 3 and 12) and no snap 0.066 / 0.58 %;
+    release then snap 0.083 / 0.41 %; no release then the snap (the default) 0.110 / 0.59 % (≥ 1 mm weighing −6:
+    0.116 / 0.70 %, −7: 0.111 / 0.60 %, −10: 0.100 / 0.50 %); the snap costs ≈0.2 s CPU per sample on top of the 24
+    iterations' ≈0.3 s. Tried and not kept (each on about the same contact-per-penetration line, or below it): a
+    push-out clean-up after the snap (at −10: 0.089 / 0.52 %), shifts along the object's normal, wrist turns,
+    finger spreads, whole-finger scalings, sideways palm shifts, three or more rounds, fewer LM iterations. On the
+    12-spot set (other object instances) the release alone gives 0.065 / 0.88 %, the snap 0.094 / 0.72 % (−10:
+    0.085 / 0.63 %). With 7cc3ca7's guides (stage 2: 0.152 / 2.60 %) the full eval gives 0.062 / 0.55 % at
+    2.19 s per sample for the release, 0.095 / 0.51 % at 2.42 s for the snap. Body–receptacle penetration stays
+    0.1 % and every hand touches. Letting the hand in instead (push weight 1, no clean-up, no snap) gives 0.146 /
+    3.8 %, and 0.19 at 6.4 %: contact 0.3 is out of reach at penetration ≤ 0.7 % with these guides and this rigid
+    hand.
     """
     c = config or CONTACT
     n = params["transl"].shape[0]
@@ -903,7 +933,159 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
                           "contact": (dist["d"] <= 1.0).sum(1).tolist(), "pen": (dist["d"] <= -1.0).sum(1).tolist()})
         if progress is not None:
             progress("optimisation:contact", it + 1, total)
-    return {k: v.detach().to(out_dtype) for k, v in set_theta(params, theta).items()}, it + 1
+    params = set_theta(params, theta)
+    if c.snap is not None:
+        params = snap_hand(model, params, sets, side, object_field, c.snap, receptacle_field=receptacle_field)
+    return {k: v.detach().to(out_dtype) for k, v in params.items()}, it + 1
+
+
+def _score_mm(sd: np.ndarray, c: HandSnapConfig) -> np.ndarray:
+    """Per-vertex snap score of signed distances in mm (see :class:`HandSnapConfig`)."""
+    return ((sd > -1.0) & (sd <= 1.0)) - c.w_deep * (sd <= -1.0) - c.w_deeper * (sd <= -c.deeper_mm) \
+        - _CAP * (sd <= -c.cap_mm)
+
+
+_CAP = 1000.0  # score of a vertex past the cap: outweighs any number of vertices in the band
+
+
+def _repeated(model: SubsetSmplx, k: int) -> SubsetSmplx:
+    """The same subset model for a batch with each sample repeated ``k`` times (shares the weights)."""
+    out = copy.copy(model)
+    out._buffers = dict(model._buffers)
+    out.shaped = model.shaped.repeat_interleave(k, 0)
+    out.rest_joints = model.rest_joints.repeat_interleave(k, 0)
+    out.batch = model.batch * k
+    return out
+
+
+def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyIndexSets, side: str, object_field,
+              config: HandSnapConfig, *, receptacle_field=None) -> dict[str, torch.Tensor]:
+    """Settle the grasping hand by a discrete search scored as the metrics count (:class:`HandSnapConfig`).
+
+    Each round: the whole hand shifted along its palm direction (shoulder, elbow and wrist turned so that the
+    hand translates without turning, to first order), the best shift kept; then each depth level of the fingers
+    (proximal, middle, distal): every finger's joint scaled by each of ``scales`` (< 1 opens, > 1 curls), all
+    candidates posed in one batch, each joint keeping the scale that scores best over the vertices it moves.
+    Distances are ``object_field.metric`` (the metrics' own signed distance, numpy, m), else ``reference``,
+    else the field itself."""
+    c = config
+    n = params["transl"].shape[0]
+    hand_key = f"{side}_hand_pose"
+    dist_fn = getattr(object_field, "metric", None) or getattr(object_field, "reference", None)
+    if dist_fn is None:
+        def dist_fn(x: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                return object_field(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
+    models = {1: model}
+
+    def forward(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        k = p["transl"].shape[0] // n
+        if k not in models:
+            models[k] = _repeated(model, k)
+        return models[k](**{key: v for key, v in p.items() if key not in ("betas", "expression")})
+
+    def score(v: torch.Tensor, mask: np.ndarray) -> np.ndarray:
+        """Scores [B, H] of vertices v [B, H, 3] where ``mask`` (0 elsewhere)."""
+        out = np.zeros(mask.shape)
+        if mask.any():
+            pts = v.detach()[torch.as_tensor(mask)]
+            sd = 1000.0 * np.asarray(dist_fn(pts.double().numpy()), dtype=np.float64).reshape(-1)
+            sc = _score_mm(sd, c)
+            if receptacle_field is not None:
+                with torch.no_grad():
+                    sc = sc - (1.0 + c.w_deep) * (receptacle_field(pts.float()) < 0.0).numpy()
+            out[mask] = sc
+        return out
+
+    h = model.shaped.shape[1]
+    link = model.weights.argmax(1).numpy()
+    first = 25 if side == "left" else 40
+    finger_of = np.where((link >= first) & (link < first + 15), (link - first) // 3, -1)
+    level_of = np.where(finger_of >= 0, (link - first) % 3, -1)
+    inner = np.zeros(h, dtype=bool)
+    inner[np.asarray(sets.contact, dtype=np.int64)] = True
+    palm = finger_of < 0
+    front, back = torch.as_tensor(np.flatnonzero(palm & inner)), torch.as_tensor(np.flatnonzero(palm & ~inner))
+    scales = np.asarray(c.scales, dtype=np.float64)
+    shifts = torch.as_tensor(c.shifts_mm, dtype=params["transl"].dtype) * 1e-3
+    rows = torch.arange(n)
+    p = dict(params)
+    with torch.no_grad():
+        for _ in range(c.rounds):
+            v0, _ = forward(p)
+            sd0 = 1000.0 * np.asarray(dist_fn(v0.reshape(-1, 3).double().numpy())).reshape(n, h)
+            near = np.abs(sd0) < c.reach_mm
+            if len(shifts) and len(front) and len(back):
+                if sets.palm_pair is not None:
+                    d = v0[:, sets.palm_pair[1]] - v0[:, sets.palm_pair[0]]
+                else:
+                    d = v0[:, front].mean(1) - v0[:, back].mean(1)
+                d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+                m = len(shifts)
+                moves = (d[:, None] * shifts[None, :, None]).reshape(n * m, 3)
+                arm = arm_translation(model, p, side).repeat_interleave(m, 0)
+                cand = translate_hand({key: v.repeat_interleave(m, 0) for key, v in p.items()}, side, arm, moves)
+                v, _ = forward(cand)
+                s = score(v, np.repeat(near, m, 0)).reshape(n, m, h).sum(-1)
+                best = torch.as_tensor(s.argmax(1))
+                p = translate_hand(p, side, arm.reshape(n, m, 3, 3, 3)[rows, best], moves.reshape(n, m, 3)[rows, best])
+            hp = p[hand_key].reshape(n, 15, 3).clone()
+            k = len(scales)
+            for lvl in range(3):
+                cols = [3 * f + lvl for f in range(5)]
+                cand_hp = hp[:, None].repeat(1, k, 1, 1)
+                cand_hp[:, :, cols] = cand_hp[:, :, cols] * torch.as_tensor(scales, dtype=hp.dtype)[None, :, None, None]
+                cand = {key: v.repeat_interleave(k, 0) for key, v in p.items()}
+                cand[hand_key] = cand_hp.reshape(n * k, 45)
+                v, _ = forward(cand)
+                moved = level_of >= lvl  # the vertices this level's joints move (palm: −1)
+                s = score(v, np.repeat(near & moved[None], k, 0)).reshape(n, k, h)
+                for f in range(5):
+                    best = s[:, :, (finger_of == f) & moved].sum(-1).argmax(1)  # [n]
+                    hp[:, 3 * f + lvl] = hp[:, 3 * f + lvl] * torch.as_tensor(scales[best], dtype=hp.dtype)[:, None]
+            p = {**p, hand_key: hp.reshape(n, 45)}
+    return p
+
+
+ARM_DAMPING_M2 = 1e-4  # bounds the arm's turn to about 50 rad per metre of hand translation along a straight arm
+
+
+def arm_translation(model: SubsetSmplx, params: dict[str, torch.Tensor], side: str) -> torch.Tensor:
+    """Joint-frame steps [B, 3, 3, 3] of the ``side`` shoulder, elbow and wrist per metre of hand translation
+    (step_k = map[:, k] @ t): the least-norm shoulder and elbow turns ω that move the wrist by t, and the wrist
+    turned back by −Σω so that the hand does not turn (all to first order; shorter along a nearly straight arm)."""
+    sh, el, wr = ARM_JOINTS[side]
+    b = model.batch
+    dtype = model.shaped.dtype
+    parts = [params[key].reshape(b, size, 3).to(dtype) if key in params else torch.zeros(b, size, 3, dtype=dtype)
+             for key, size in (("global_orient", 1), ("body_pose", 21), ("jaw_pose", 1), ("leye_pose", 1),
+                               ("reye_pose", 1), ("left_hand_pose", 15), ("right_hand_pose", 15))]
+    g_rot, joints = model.tree.chain(axis_angle_to_matrix(torch.cat(parts, 1)), model.rest_joints)
+    a = torch.cat([-_skew(joints[:, wr] - joints[:, sh]), -_skew(joints[:, wr] - joints[:, el])], -1)  # [B, 3, 6]
+    # [B, 6, 3]: world ω per unit t, damped where the arm is nearly straight (no turn moves the wrist along it)
+    w = a.transpose(1, 2) @ torch.linalg.inv(a @ a.transpose(1, 2) + ARM_DAMPING_M2 * torch.eye(3, dtype=dtype))
+    worlds = torch.stack([w[:, :3], w[:, 3:], -(w[:, :3] + w[:, 3:])], 1)  # [B, 3 joints, 3, 3]
+    return g_rot[:, [sh, el, wr]].transpose(-1, -2) @ worlds  # δ_k = R_kᵀ ω_k
+
+
+def translate_hand(params: dict[str, torch.Tensor], side: str, arm: torch.Tensor, t: torch.Tensor
+                   ) -> dict[str, torch.Tensor]:
+    """``params`` with the arm turned by the steps of :func:`arm_translation` (``arm``) for hand translations
+    t [B, 3] (m)."""
+    steps = torch.einsum("bkij,bj->bki", arm, t.to(arm.dtype)).to(params["body_pose"].dtype)
+    bp = params["body_pose"].reshape(-1, 21, 3).clone()
+    for i, j in enumerate(ARM_JOINTS[side]):
+        old = bp[:, j - 1]
+        bp[:, j - 1] = _continue(matrix_to_axis_angle(axis_angle_to_matrix(old) @ axis_angle_to_matrix(steps[:, i])),
+                                 old)
+    return {**params, "body_pose": bp.reshape(-1, 63)}
+
+
+def _skew(x: torch.Tensor) -> torch.Tensor:
+    """[..., 3] → the cross-product matrices [..., 3, 3] (skew(x)·y = x × y)."""
+    z = torch.zeros_like(x[..., 0])
+    return torch.stack([torch.stack([z, -x[..., 2], x[..., 1]], -1), torch.stack([x[..., 2], z, -x[..., 0]], -1),
+                        torch.stack([-x[..., 1], x[..., 0], z], -1)], -2)
 
 
 WRISTS = {"right": RIGHT_WRIST, "left": LEFT_WRIST}
