@@ -27,7 +27,7 @@ the requested direction (:func:`align_palm_direction`, about the vertices neares
 (:mod:`service.core.grasp_snap`) settles palm and fingers by a discrete search scored like the metrics: two coarse
 rounds that bring fingers and palm in from up to 10 mm, then three on the metric's ±1 mm band — what a balance of
 forces cannot do: it leaves fewer vertices pressed in for the same contact. (Until this version the polish was 36
-small Adam steps, a 4-step clean-up and four snap rounds: the same figures at three times the cost.)
+small Adam steps, a 4-step clean-up and four snap rounds: about the same figures at 2.6–3.3× the polish time.)
 
 The object's signed distance during the polish is point-to-plane against dense surface samples, the nearest sample
 found through a voxel grid of precomputed nearest-sample indices (built once per object): differentiable, exact
