@@ -15,16 +15,13 @@ def spec():
 
 
 def _setup(spec):
-    model = spec.right.model
-    parents = [int(p) for p in model.parents.tolist()]
-    link = model.lbs_weights.detach().numpy().argmax(1)
     go = torch.zeros(1, 3)
     hp = torch.zeros(1, 45)
     hp.reshape(1, 15, 3)[:, :, 2] = 0.15  # a slightly curled hand
     tr = torch.zeros(1, 3)
     v = spec.skinned(go, hp, tr)[0]
     d = spec.palm_direction(v[None])[0]
-    return parents, link, go, hp, tr, v, d
+    return go, hp, tr, v, d
 
 
 def _plane(d: torch.Tensor, height: float):
@@ -49,12 +46,12 @@ def test_joint_levels_cover_the_tree_once(spec):
 
 @pytest.mark.parametrize("gap_mm, expect", [(1.8, "closer"), (-2.2, "shallower")])
 def test_snap_settles_the_hand_on_a_plane(spec, gap_mm, expect):
-    _, link, go, hp, tr, v, d = _setup(spec)
+    go, hp, tr, v, d = _setup(spec)
     # the plane just below the palm-most vertex, shifted by gap_mm (positive: the hand hovers above it)
     height = float((v @ d).max()) + gap_mm * 1e-3
     signed = _plane(d, height)
     band0, deep0 = _counts(signed(v)[0])
-    go2, hp2, tr2 = snap_grasps(spec.skinned, link, spec.palm_pair, signed, go, hp, tr, SnapConfig())
+    go2, hp2, tr2 = snap_grasps(spec.skinned, spec.palm_pair, signed, go, hp, tr, SnapConfig())
     band1, deep1 = _counts(signed(spec.skinned(go2, hp2, tr2)[0])[0])
     if expect == "closer":
         assert band1 > band0 + 5 and deep1 <= 2
@@ -78,12 +75,12 @@ def test_a_wide_reward_band_brings_a_far_hand_in(spec):
     """A hand 6 mm above the plane: the metric-band snap sees no vertex it could win and stays; a coarse round
     (rewarding vertices up to 10 mm out, with palm shifts of several mm), as the polish runs them, brings the hand
     into contact."""
-    _, link, go, hp, tr, v, d = _setup(spec)
+    go, hp, tr, v, d = _setup(spec)
     signed = _plane(d, float((v @ d).max()) + 0.006)
-    fine = snap_grasps(spec.skinned, link, spec.palm_pair, signed, go, hp, tr, SnapConfig())
+    fine = snap_grasps(spec.skinned, spec.palm_pair, signed, go, hp, tr, SnapConfig())
     wide = (go, hp, tr)
     for c in (*grasping.COARSE_SNAP, grasping.FINE_SNAP):  # the polish's rounds
-        wide = snap_grasps(spec.skinned, link, spec.palm_pair, signed, *wide, c)
+        wide = snap_grasps(spec.skinned, spec.palm_pair, signed, *wide, c)
     band_fine, _ = _counts(signed(spec.skinned(*fine)[0])[0])
     band_wide, deep_wide = _counts(signed(spec.skinned(*wide)[0])[0])
     assert band_fine == 0

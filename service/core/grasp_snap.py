@@ -27,6 +27,7 @@ lookups.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -83,21 +84,32 @@ def _score_table(c: SnapConfig, dtype: torch.dtype) -> tuple[torch.Tensor, torch
     return edges, torch.tensor([CAP_SCORE + deep, deep, -c.w_deep, 1.0, 0.0], dtype=dtype)
 
 
-def snap_grasps(hand: SkinnedHand, vertex_link: np.ndarray, palm_pair: tuple[int, int],
+_MEMBERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def level_members(hand: SkinnedHand) -> tuple[list[list[int]], list[torch.Tensor]]:
+    """The finger levels of ``hand`` ([level][finger] joints) and, per level, which of its joints' subtrees each
+    vertex's dominant joint is in ([V, n] bool, one-hot: the fingers are disjoint); built once per hand."""
+    if hand not in _MEMBERS:
+        levels, subtree = joint_levels(hand.parents)
+        _MEMBERS[hand] = levels, [torch.as_tensor(np.stack([np.isin(hand.vertex_link, subtree[j]) for j in lvl], 1))
+                                  for lvl in levels]
+    return _MEMBERS[hand]
+
+
+def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int],
                 signed_distance: SignedDistance, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
                 config: SnapConfig = SnapConfig(),
                 forbidden: Callable[[torch.Tensor], torch.Tensor] | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Settle B grasps (MANO go [B,3], hp [B,45], tr [B,3]) on the object (see the module docstring) → (go, hp, tr).
 
-    ``hand`` is the lean MANO forward; ``vertex_link`` [V] is each vertex's dominant joint; ``signed_distance``
-    gives the object's signed distance and outward normal of points; ``forbidden`` (optional) marks vertices that
-    must not be where they are (inside the receptacle) — they score as penetrating."""
+    ``hand`` is the lean MANO forward; ``signed_distance`` gives the object's signed distance and outward normal
+    of points; ``forbidden`` (optional) marks vertices that must not be where they are (inside the receptacle) —
+    they score as penetrating."""
     c = config
-    levels, subtree = joint_levels(hand.parents)
-    # per level: which of its joints' subtrees each vertex is in ([V, n], one-hot: the fingers are disjoint)
-    member = [torch.as_tensor(np.stack([np.isin(vertex_link, subtree[j]) for j in lvl], 1), dtype=go.dtype)
-              for lvl in levels]
+    levels, member = level_members(hand)
+    member = [m.to(go.dtype) for m in member]
     scales = torch.as_tensor(list(c.scales), dtype=go.dtype)
     k = len(scales)
     b = go.shape[0]

@@ -87,16 +87,12 @@ class PolishConfig:
     penalty is a sum over hand vertices, so a weight is a force per vertex."""
 
     steps: int = 4
-    cleanup_steps: int = 0  # the last steps: penetration ×cleanup_pen_factor, attraction only within cleanup_band
     lr_orient: float = 0.045  # Adam, rad (axis-angle), decayed linearly to final_lr_fraction
     lr_transl: float = 0.003  # (larger steps push fingers through thin walls, beyond what the snap recovers)
     lr_pose: float = 0.12
     final_lr_fraction: float = 0.05
     pen_margin_m: float = 0.0008  # penetration counts from here (the metric's threshold is 1 mm)
     pen_quadratic: float = 250.0  # extra quadratic penetration term (per metre): holds back the deepest vertices
-    cleanup_pen_factor: float = 10.0
-    cleanup_band_m: float = 0.002
-    cleanup_lr_fraction: float = 0.15  # learning-rate factor during the clean-up
     attract_radius_m: float = 0.04  # inner vertices this close to the surface at the start are attracted
     attract_target_m: float = -0.0004  # ... onto this signed distance (just inside the contact band)
     w_pen: float = 5.0
@@ -451,24 +447,18 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     go_, hp_, tr_ = (x.detach().clone().requires_grad_(True) for x in (go, hp, tr))
     opt = torch.optim.Adam([{"params": [go_], "lr": c.lr_orient}, {"params": [tr_], "lr": c.lr_transl},
                             {"params": [hp_], "lr": c.lr_pose}], fused=True)  # one kernel per step and group
-    n_pull = max(c.steps - c.cleanup_steps, 1)
-    decay = (1.0 - c.final_lr_fraction) / max(n_pull - 1, 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda k: 1.0 - decay * k if k < n_pull else c.cleanup_lr_fraction)
+    decay = (1.0 - c.final_lr_fraction) / max(c.steps - 1, 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - decay * k)
     target = target_dir / target_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     attract = None
-    for step in range(c.steps):
+    for _ in range(c.steps):
         verts = hand.skinned(go_, hp_, tr_)
         sd, _ = signed(verts)  # [B, V]
         if attract is None:
             attract = (inner[None] & (sd.detach().abs() < c.attract_radius_m)).to(go.dtype)
         pen = torch.relu(-sd - c.pen_margin_m)
         loss_pen = pen.sum(1) + c.pen_quadratic * (pen ** 2).sum(1)
-        pull = attract
-        if step >= c.steps - c.cleanup_steps:  # push out what went in, hold what touches, pull nothing new
-            loss_pen = loss_pen * c.cleanup_pen_factor
-            pull = attract * (sd.detach() < c.cleanup_band_m).to(sd.dtype)
-        loss_att = (pull * torch.relu(sd - c.attract_target_m)).sum(1)
+        loss_att = (attract * torch.relu(sd - c.attract_target_m)).sum(1)
         d = hand.palm_direction(verts)
         loss_dir = 1.0 - (d * target).sum(-1)
         loss_prior = ((hp_ - hp0) ** 2).sum(1) + ((go_ - go0) ** 2).sum(1)
@@ -488,9 +478,8 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         def inside_receptacle(v: torch.Tensor) -> torch.Tensor:
             return receptacle_sdf(to_world(v)) < 0
 
-        link = hand.right.model.lbs_weights.detach().numpy().argmax(1)
         for snap in (*c.coarse, c.snap):
-            go, hp, tr = snap_grasps(hand.skinned, link, hand.palm_pair, signed, go, hp, tr, snap,
+            go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap,
                                      forbidden=inside_receptacle if receptacle_sdf is not None else None)
     return go, hp, tr
 

@@ -68,6 +68,7 @@ class SkinnedHand(torch.nn.Module):
         self.register_buffer("eye", torch.eye(3))
         self.n_joints = len(parents)
         self.parents = parents
+        self.vertex_link = w.argmax(1).numpy()  # each vertex's dominant joint
 
     def forward(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Vertices [B,V,3] of the posed hand (axis-angle root and finger rotations, translation)."""
@@ -78,8 +79,7 @@ class SkinnedHand(torch.nn.Module):
     def forward_autograd(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """:meth:`forward` in differentiable torch operations (pose blend shapes included)."""
         b, nj = go.shape[0], self.n_joints
-        aa = torch.cat([go, hp], 1).reshape(b, nj, 3)[:, self.order]  # level order
-        local_t = (_rodrigues_features(aa) @ self.rodrigues_map).view(b, nj, 4, 4) + self.bottom
+        local_t = self._local(go, hp)
         g = self._chain(local_t, tr)
         out = self._skin(g)
         if self.posedirs.numel():
@@ -97,12 +97,15 @@ class SkinnedHand(torch.nn.Module):
         if self.posedirs.numel():  # pose blend shapes: the full forward
             v = self.forward_autograd(go, hp, tr).view(b, k, -1, 3)
             return v.gather(2, rows[:, None, :, None].expand(b, k, r, 3)).transpose(1, 2).contiguous()
-        nj = self.n_joints
-        aa = torch.cat([go, hp], 1).reshape(-1, nj, 3)[:, self.order]
-        g = self._chain((_rodrigues_features(aa) @ self.rodrigues_map).view(-1, nj, 4, 4) + self.bottom, tr)
+        g = self._chain(self._local(go, hp), tr)
         g = g.reshape(b, k, -1, 3).permute(0, 2, 1, 3).reshape(b, -1, k * 3)  # [B, 4J, K·3]
         coef = self.coef.index_select(0, rows.reshape(-1)).view(b, r, -1)
         return (coef @ g).view(b, r, k, 3)  # one [R,4J]×[4J,3K] product per row set
+
+    def _local(self, go: torch.Tensor, hp: torch.Tensor) -> torch.Tensor:
+        """Axis-angle root and finger rotations → the transposed local transforms [B,J,4,4] in level order."""
+        aa = torch.cat([go, hp], 1).reshape(go.shape[0], self.n_joints, 3)[:, self.order]
+        return (_rodrigues_features(aa) @ self.rodrigues_map).view(go.shape[0], self.n_joints, 4, 4) + self.bottom
 
     def _chain(self, local_t: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Transposed local transforms [B,J,4,4] → transposed global affine transforms [[G_kᵀ], [P_k]] [B,J,4,3];
