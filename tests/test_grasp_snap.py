@@ -6,7 +6,7 @@ import torch
 
 from service.core import grasping
 from service.core.bundle import ModelBundle
-from service.core.grasp_snap import CAP_SCORE, SnapConfig, _score_table, joint_levels, snap_grasps
+from service.core.grasp_snap import CAP_SCORE, SnapConfig, joint_levels, snap_grasps, vertex_scores
 
 
 @pytest.fixture(scope="module")
@@ -60,12 +60,11 @@ def test_snap_settles_the_hand_on_a_plane(spec, gap_mm, expect):
     assert np.isfinite(hp2.numpy()).all() and torch.equal(go2, go)
 
 
-def test_score_table_counts_like_the_metrics():
+def test_vertex_scores_count_like_the_metrics():
     """Band (−1, +1] mm: +1; ≥ 1 mm inside: −w_deep; ≥ 2.5 mm: −w_deep − w_deeper; past the cap: marked."""
     c = SnapConfig()
-    edges, table = _score_table(c, torch.float32)
     sd = torch.tensor([0.0015, 0.001, 0.0, -0.00099, -0.001, -0.002, -0.0025, -0.0029, -0.0031])
-    got = table[torch.bucketize(sd, edges)]
+    got = vertex_scores(sd, band=c.band_m, deeper=c.deeper_m, cap=c.cap_m, w_deep=c.w_deep, w_deeper=c.w_deeper)
     deep = -c.w_deep - c.w_deeper
     want = torch.tensor([0.0, 1.0, 1.0, 1.0, -c.w_deep, -c.w_deep, deep, deep, CAP_SCORE + deep])
     torch.testing.assert_close(got, want)

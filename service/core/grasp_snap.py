@@ -75,13 +75,18 @@ def joint_levels(parents: Sequence[int]) -> tuple[list[list[int]], list[np.ndarr
     return levels, subtree
 
 
-def _score_table(c: SnapConfig, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bucket edges of a vertex's signed distance and each bucket's score (see the module docstring); a vertex
-    past the cap also gets ``CAP_SCORE``, which finds it again among the scores."""
-    out = c.band_m if c.reward_out_m is None else c.reward_out_m
-    edges = torch.tensor([-c.cap_m, -c.deeper_m, -c.band_m, out], dtype=dtype)
-    deep = -c.w_deep - c.w_deeper
-    return edges, torch.tensor([CAP_SCORE + deep, deep, -c.w_deep, 1.0, 0.0], dtype=dtype)
+def vertex_scores(sd: torch.Tensor, *, band: float, deeper: float, cap: float, w_deep: float, w_deeper: float,
+                  reward_out: float | None = None) -> torch.Tensor:
+    """Each vertex's snap score from its signed distance (any unit, the thresholds' own): +1 in (−band,
+    reward_out] (default: band), −w_deep at −band or deeper, a further −w_deeper at −deeper, and ``CAP_SCORE``
+    more past −cap, which finds such vertices again among the scores."""
+    edges = (-cap, -deeper, -band, band if reward_out is None else reward_out)
+    deep = -w_deep - w_deeper
+    table = torch.tensor([CAP_SCORE + deep, deep, -w_deep, 1.0, 0.0], dtype=sd.dtype)
+    bucket = (sd > edges[0]).to(torch.uint8)  # edges[i − 1] < sd ≤ edges[i] → bucket i (faster than bucketize)
+    for e in edges[1:]:
+        bucket += sd > e
+    return table.index_select(0, bucket.view(-1).long()).view(sd.shape)
 
 
 _MEMBERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -116,15 +121,10 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int],
     rows = torch.arange(b)
     a_i, b_i = palm_pair
 
-    edges, table = _score_table(c, go.dtype)
-    edges = edges.tolist()
-
     def score(v: torch.Tensor) -> torch.Tensor:
         sd, _ = signed_distance(v)
-        bucket = (sd > edges[0]).to(torch.uint8)  # edges[i − 1] < sd ≤ edges[i] → bucket i (faster than bucketize)
-        for e in edges[1:]:
-            bucket += sd > e
-        s = table.index_select(0, bucket.view(-1).long()).view(sd.shape)
+        s = vertex_scores(sd, band=c.band_m, deeper=c.deeper_m, cap=c.cap_m, w_deep=c.w_deep, w_deeper=c.w_deeper,
+                          reward_out=c.reward_out_m)
         if forbidden is not None:
             s = s - (1.0 + c.w_deep) * forbidden(v).to(s.dtype)
         return s

@@ -49,6 +49,7 @@ from scipy.sparse.csgraph import connected_components
 from service.core.bodies.joints import LEFT_WRIST, RIGHT_WRIST
 from service.core.bodies.models import SMPLX_PARAMS, SmplxBody
 from service.core.bodies.subset import SubsetSmplx
+from service.core.grasp_snap import vertex_scores
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 Progress = Callable[[str, int, int], None]
@@ -939,15 +940,6 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
     return {k: v.detach().to(out_dtype) for k, v in params.items()}, it + 1
 
 
-def _score_mm(sd: np.ndarray, c: HandSnapConfig) -> np.ndarray:
-    """Per-vertex snap score of signed distances in mm (see :class:`HandSnapConfig`)."""
-    return ((sd > -1.0) & (sd <= 1.0)) - c.w_deep * (sd <= -1.0) - c.w_deeper * (sd <= -c.deeper_mm) \
-        - _CAP * (sd <= -c.cap_mm)
-
-
-_CAP = 1000.0  # score of a vertex past the cap: outweighs any number of vertices in the band
-
-
 def _repeated(model: SubsetSmplx, k: int) -> SubsetSmplx:
     """The same subset model for a batch with each sample repeated ``k`` times (shares the weights)."""
     out = copy.copy(model)
@@ -990,7 +982,8 @@ def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyInd
         if mask.any():
             pts = v.detach()[torch.as_tensor(mask)]
             sd = 1000.0 * np.asarray(dist_fn(pts.double().numpy()), dtype=np.float64).reshape(-1)
-            sc = _score_mm(sd, c)
+            sc = vertex_scores(torch.as_tensor(sd), band=1.0, deeper=c.deeper_mm, cap=c.cap_mm, w_deep=c.w_deep,
+                               w_deeper=c.w_deeper).numpy()
             if receptacle_field is not None:
                 with torch.no_grad():
                     sc = sc - (1.0 + c.w_deep) * (receptacle_field(pts.float()) < 0.0).numpy()
