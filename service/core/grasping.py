@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 import trimesh
+from pykdtree.kdtree import KDTree
 from scipy.spatial import cKDTree
 
 from service.core import bps as bps_mod
@@ -139,13 +140,14 @@ class GraspObject:
                                                      sampling="surface")
             self.points[side] = prep.points.astype(np.float32)
             self.bps[side] = bps_mod.encode(prep.points, basis).astype(np.float32)
-        self._point_trees = {s: cKDTree(p, leafsize=32) for s, p in self.points.items()}  # (faster queries here)
+        # pykdtree: the same nearest neighbours as scipy's cKDTree, about twice as fast on these queries
+        self._point_trees = {s: KDTree(p, leafsize=16) for s, p in self.points.items()}
         n = int(np.clip(float(self.mesh.area) / spacing ** 2, 4000, 60000))
         samples, face_idx = trimesh.sample.sample_surface(self.mesh, n, seed=0)
         self.samples = np.asarray(samples, dtype=np.float64)
         self.sample_faces = np.asarray(face_idx, dtype=np.int64)
         self.sample_normals = np.asarray(self.mesh.face_normals)[self.sample_faces]
-        self._sample_tree = cKDTree(self.samples)
+        self._sample_tree = KDTree(self.samples, leafsize=16)
         self._triangles = np.asarray(self.mesh.triangles)
 
     @property
@@ -207,16 +209,16 @@ class GraspObject:
             if len(grid) > 2**24:  # cell numbers past float32's exact integers
                 strides = strides.double()
             first = float(strides.sum())  # the cell of grid node (0, 0, 0)
-            per_size: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+            repeated = [(lo_t, hi_t)]  # lo and hi repeated for the most points yet; fewer points use views of them
 
             def lookup(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
                 # flat [N·3] operands (lo, hi repeated per point): broadcasting over a last axis of 3 is slow
                 x = p.detach().float().reshape(-1)
-                if x.numel() not in per_size:
-                    if len(per_size) > 8:
-                        per_size.clear()
-                    per_size[x.numel()] = (lo_t.repeat(x.numel() // 3), hi_t.repeat(x.numel() // 3))
-                lo_r, hi_r = per_size[x.numel()]
+                lo_r, hi_r = repeated[0]
+                if x.numel() > lo_r.numel():
+                    lo_r, hi_r = lo_t.repeat(x.numel() // 3), hi_t.repeat(x.numel() // 3)
+                    repeated[0] = lo_r, hi_r
+                lo_r, hi_r = lo_r[:x.numel()], hi_r[:x.numel()]
                 ijk = torch.sub(x, lo_r).div_(resolution).round_().clamp_min_(-1.0)
                 torch.minimum(ijk, hi_r, out=ijk)
                 cell = (ijk.view(-1, 3).to(strides.dtype) @ strides).add_(first).long().clamp_(0, len(grid) - 1)
@@ -228,7 +230,8 @@ class GraspObject:
 
     def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
         """Unsigned distance of network-frame points [..., 3] to the nearest of the 2048 object points (h2o)."""
-        d, _ = self._point_trees[side].query(np.asarray(net_points).reshape(-1, 3), k=1)
+        p = np.ascontiguousarray(np.asarray(net_points).reshape(-1, 3), dtype=np.float32)
+        d, _ = self._point_trees[side].query(p, k=1)
         return d.reshape(np.shape(net_points)[:-1])
 
     # -- signed distance ----------------------------------------------------------------------------------------
@@ -240,22 +243,20 @@ class GraspObject:
         nearest samples (the true distance in practice); farther points the distance to the nearest sample (never
         less than the true distance, and within the sample spacing of it: deep points' depths err on the deep
         side). ``max_distance`` caps the result, and the search for far points stops there (much cheaper)."""
-        p = np.asarray(world, dtype=np.float64).reshape(-1, 3)
-        d1, _ = self._sample_tree.query(p, k=1, distance_upper_bound=near)
+        p = np.ascontiguousarray(np.asarray(world, dtype=np.float64).reshape(-1, 3))
+        dk, ic = self._sample_tree.query(p, k=k, distance_upper_bound=near)
+        dk, ic = dk.reshape(len(p), k), ic.reshape(len(p), k)
         out = np.empty(len(p))
-        close = np.isfinite(d1)
+        close = np.isfinite(dk[:, 0])
         if (~close).any():
             if max_distance is not None and max_distance <= near:  # far points are beyond the cap
                 out[~close] = max_distance
             else:  # beyond a cap the query answers inf, capped below
-                bound = np.inf if max_distance is None else max_distance
+                bound = None if max_distance is None else max_distance
                 out[~close], _ = self._sample_tree.query(p[~close], k=1, distance_upper_bound=bound)
         if close.any():
-            pc = p[close]
-            _, ic = self._sample_tree.query(pc, k=k, distance_upper_bound=near)
-            ic = ic.reshape(len(pc), k)
-            valid = ic < len(self.samples)
-            ic = np.where(valid, ic, ic[:, :1])
+            pc, ic = p[close], ic[close]
+            ic = np.where(ic < len(self.samples), ic, ic[:, :1])
             tri = self._triangles[self.sample_faces[ic]]  # [M, k, 3, 3]
             d = distance_to_triangles(np.repeat(pc, k, axis=0), tri.reshape(-1, 3, 3)).reshape(len(pc), k)
             out[close] = d.min(1)
