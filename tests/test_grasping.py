@@ -190,23 +190,31 @@ def test_capped_signed_distances_are_the_capped_full_ones(bundle, cylinder):
     assert m["max_depth_mm"] == metrics_mod.max_penetration_depth_mm(sd[0])
 
 
-def test_sample_lookup_finds_the_nearest_sample_of_the_grid_node(bundle, cylinder):
+def test_plane_distance_is_to_the_plane_of_the_grid_nodes_nearest_sample(bundle, cylinder):
+    """On the grid: the signed distance to the tangent plane of the sample nearest the point's grid node, and that
+    sample's normal; off it (band exceeded on any axis): 1 m and a zero normal."""
     obj, _ = grasping.prepare_object(bundle, cylinder)
-    samples, _, tree = obj.samples_net("right")
-    lookup = obj.sample_lookup("right", resolution=0.0025, band=0.04)
+    samples, normals, tree = obj.samples_net("right")
+    signed = obj.plane_distance("right", resolution=0.0025, band=0.04)
     lo = samples.min(0) - 0.04
     shape = np.ceil((samples.max(0) + 0.04 - lo) / 0.0025).astype(np.int64) + 1
     rng = np.random.default_rng(4)
     pts = torch.as_tensor(rng.uniform(lo - 0.03, lo + shape * 0.0025 + 0.03, (4000, 3)), dtype=torch.float32)
-    idx, on_grid = lookup(pts.reshape(40, 100, 3))
-    assert idx.shape == on_grid.shape == (40, 100) and idx.dtype == torch.int64
+    sd, n = signed(pts.reshape(40, 100, 3))
+    assert sd.shape == (40, 100) and n.shape == (40, 100, 3)
     ijk = torch.round((pts - torch.as_tensor(lo, dtype=torch.float32)) / 0.0025).long().numpy()
     inside = ((ijk >= 0) & (ijk < shape)).all(1)
     assert 0.2 < inside.mean() < 0.9
-    node = lo + 0.0025 * np.clip(ijk, 0, shape - 1)  # off the grid: the nearest border node
-    _, expected = tree.query(node, k=1)
-    assert np.array_equal(on_grid.reshape(-1).numpy(), inside)
-    assert np.array_equal(idx.reshape(-1).numpy(), expected)
+    _, nearest = tree.query(lo + 0.0025 * ijk[inside], k=1)
+    p = pts.numpy()[inside]
+    want = ((p - samples[nearest]) * normals[nearest]).sum(1)
+    np.testing.assert_allclose(sd.reshape(-1).numpy()[inside], want, atol=1e-6)
+    np.testing.assert_allclose(n.reshape(-1, 3).numpy()[inside], normals[nearest], atol=1e-6)
+    assert np.all(sd.reshape(-1).numpy()[~inside] == 1.0) and np.all(n.reshape(-1, 3).numpy()[~inside] == 0.0)
+    x = pts[:8].clone().requires_grad_(True)  # differentiable in the points: the gradient is the normal
+    signed(x)[0].sum().backward()
+    torch.testing.assert_close(x.grad, signed(pts[:8])[1])
+
 
 def test_missing_checkpoint_is_model_unavailable(tmp_path, cylinder):
     b = ModelBundle.load()

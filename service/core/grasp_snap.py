@@ -89,17 +89,31 @@ def vertex_scores(sd: torch.Tensor, *, band: float, deeper: float, cap: float, w
     return table.index_select(0, bucket.view(-1).long()).view(sd.shape)
 
 
-_MEMBERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_LEVELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def level_members(hand: SkinnedHand) -> tuple[list[list[int]], list[torch.Tensor]]:
-    """The finger levels of ``hand`` ([level][finger] joints) and, per level, which of its joints' subtrees each
-    vertex's dominant joint is in ([V, n] bool, one-hot: the fingers are disjoint); built once per hand."""
-    if hand not in _MEMBERS:
+@dataclass(frozen=True)
+class FingerLevel:
+    """One depth level of the fingers, as the snap scales it: its joints (one per finger), their columns in the
+    15-joint finger pose, which of the joints' subtrees each vertex's dominant joint is in ([V, n] one-hot: the
+    fingers are disjoint) and whether a vertex moves with the level at all ([V])."""
+
+    joints: list[int]
+    cols: torch.Tensor
+    member: torch.Tensor
+    moved: torch.Tensor
+
+
+def finger_levels(hand: SkinnedHand) -> list[FingerLevel]:
+    """The finger levels of ``hand`` (proximal joints first), built once per hand."""
+    if hand not in _LEVELS:
         levels, subtree = joint_levels(hand.parents)
-        _MEMBERS[hand] = levels, [torch.as_tensor(np.stack([np.isin(hand.vertex_link, subtree[j]) for j in lvl], 1))
-                                  for lvl in levels]
-    return _MEMBERS[hand]
+        out = []
+        for lvl in levels:
+            member = torch.as_tensor(np.stack([np.isin(hand.vertex_link, subtree[j]) for j in lvl], 1))
+            out.append(FingerLevel(list(lvl), torch.tensor([j - 1 for j in lvl]), member, member.any(1)))
+        _LEVELS[hand] = out
+    return _LEVELS[hand]
 
 
 def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int],
@@ -113,13 +127,21 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int],
     of points; ``forbidden`` (optional) marks vertices that must not be where they are (inside the receptacle) —
     they score as penetrating."""
     c = config
-    levels, member = level_members(hand)
-    member = [m.to(go.dtype) for m in member]
-    scales = torch.as_tensor(list(c.scales), dtype=go.dtype)
+    dtype = go.dtype
+    levels = finger_levels(hand)
+    scales = torch.as_tensor(list(c.scales), dtype=dtype)
     k = len(scales)
     b = go.shape[0]
     rows = torch.arange(b)
     a_i, b_i = palm_pair
+    shifts = torch.as_tensor(list(c.shifts_mm), dtype=dtype)[None, :, None] * 1e-3
+    normal = torch.as_tensor(list(c.normal_mm), dtype=dtype)[None, :, None] * 1e-3
+    # per level, the finger pose of each candidate is the current one times these (the level's joints scaled)
+    factors = []
+    for lvl in levels:
+        f = torch.ones(k, 15, 1, dtype=dtype)
+        f[:, lvl.cols] = scales[:, None, None]
+        factors.append(f)
 
     def score(v: torch.Tensor) -> torch.Tensor:
         sd, _ = signed_distance(v)
@@ -132,7 +154,7 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int],
     def first(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The indices of each row's True entries, padded to the longest row [B, R], and their validity."""
         idx = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :max(int(mask.sum(1).max()), 1)]
-        return idx, mask.gather(1, idx).to(go.dtype)
+        return idx, mask.gather(1, idx).to(dtype)
 
     with torch.no_grad():
         go, hp, tr = go.clone(), hp.clone().reshape(b, 15, 3), tr.clone()
@@ -146,20 +168,18 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int],
             # no candidate moves a vertex farther from the surface than reach_m into the band: score the rest only
             near = sd0.abs() < c.reach_m
             idx, valid = first(near)
-            moves = torch.stack([d * (s * 1e-3) for s in c.shifts_mm] + [n_deep * (s * 1e-3) for s in c.normal_mm], 1)
+            moves = torch.cat([d[:, None] * shifts, n_deep[:, None] * normal], 1)  # [B, M, 3]
             sm = score(v0.gather(1, idx[..., None].expand(-1, -1, 3))[:, None] + moves[:, :, None]) * valid[:, None]
             total = sm.sum(-1) - CAP_PENALTY * (sm <= CAP_SCORE).any(-1).to(sm.dtype)
             tr = tr + moves[rows, total.argmax(1)]
             tr_k = tr.repeat_interleave(k, 0)
-            for lvl, mem in zip(levels, member, strict=True):
-                idx, valid = first(near & (mem.sum(1) > 0)[None])  # near vertices that this level's joints move
-                cols = [j - 1 for j in lvl]
-                cand = hp[:, None].repeat(1, k, 1, 1)  # [B, K, 15, 3]
-                cand[:, :, cols] = cand[:, :, cols] * scales[None, :, None, None]
-                v = hand.vertex_rows(go_k, cand.reshape(b * k, 45), tr_k, idx)  # [B, R, K, 3]
-                s = (score(v) * valid[..., None]).transpose(1, 2)  # [B, K, R]
-                m = mem.index_select(0, idx.reshape(-1)).view(b, idx.shape[1], -1)  # [B, R, n]
-                over = ((s <= CAP_SCORE).to(s.dtype) @ m) > 0  # [B, K, n]: a vertex of the joint past the cap
-                best = (s @ m - CAP_PENALTY * over.to(s.dtype)).argmax(1)  # [B, n]
-                hp[:, cols] = hp[:, cols] * scales[best][..., None]
+            for lvl, factor in zip(levels, factors, strict=True):
+                idx, valid = first(near & lvl.moved[None])  # near vertices that this level's joints move
+                cand = (hp[:, None] * factor).reshape(b * k, 45)  # [B·K, 45]
+                v = hand.vertex_rows(go_k, cand, tr_k, idx)  # [B, R, K, 3]
+                s = score(v) * valid[..., None]  # [B, R, K]
+                m = lvl.member.index_select(0, idx.reshape(-1)).view(b, idx.shape[1], -1).transpose(1, 2).to(dtype)
+                over = (m @ (s <= CAP_SCORE).to(dtype)) > 0  # [B, n, K]: a vertex of the joint past the cap
+                best = (m @ s - CAP_PENALTY * over.to(dtype)).argmax(2)  # [B, n]
+                hp[:, lvl.cols] = hp[:, lvl.cols] * scales[best][..., None]
     return go, hp.reshape(b, 45), tr

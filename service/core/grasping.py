@@ -184,12 +184,13 @@ class GraspObject:
             setattr(self, key, (n_t, (torch.as_tensor(s, dtype=torch.float32) * n_t).sum(-1)))
         return getattr(self, key)
 
-    def sample_lookup(self, side: str, resolution: float = 0.0025, band: float = 0.04
-                      ) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
-        """Nearest surface sample of network-frame points, by a voxel grid of precomputed nearest-sample indices
-        (built once per object and side, ``band`` around the surface): [..., 3] → ([...] sample indices,
-        [...] on-grid mask)."""
-        key = f"_lookup_{side}"
+    def plane_distance(self, side: str, resolution: float = 0.0025, band: float = 0.04
+                       ) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+        """The polish's signed distance of network-frame points [..., 3]: to the tangent plane of the surface
+        sample nearest their voxel's centre, and that sample's outward normal (→ [...], [..., 3]). The voxel grid of
+        nearest-sample indices is built once per object and side, ``band`` around the surface; points off it get
+        1 m (far) and a zero normal. Differentiable in the points."""
+        key = f"_plane_distance_{side}"
         if not hasattr(self, key):
             s, _, tree = self.samples_net(side)
             lo = s.min(0) - band
@@ -197,35 +198,37 @@ class GraspObject:
             axes = [lo[i] + resolution * np.arange(shape[i]) for i in range(3)]
             nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
             _, nearest = tree.query(nodes, k=1)
-            # a ring of cells around the grid holds ~(index of the nearest grid cell's sample): points off the grid
-            # land there (clamped), and the sign of what they find says so
-            ringed = np.pad(nearest.astype(np.int32).reshape(shape), 1, mode="edge")
-            inner = np.zeros(ringed.shape, dtype=bool)
-            inner[1:-1, 1:-1, 1:-1] = True
-            grid = torch.as_tensor(np.where(inner, ringed, ~ringed).reshape(-1))
+            # a ring of cells around the grid points off it (clamped there) to an extra plane 0·x = −1: 1 m out
+            grid = torch.as_tensor(np.pad(nearest.astype(np.int32).reshape(shape), 1, constant_values=len(s))
+                                   .reshape(-1))
+            normals, offsets = self.sample_planes(side)
+            normals = torch.cat([normals, torch.zeros(1, 3)])
+            offsets = torch.cat([offsets, torch.full((1,), -1.0)])
             lo_t = torch.as_tensor(lo, dtype=torch.float32)
             hi_t = torch.as_tensor(shape, dtype=torch.float32)  # the far ring
-            strides = torch.as_tensor([ringed.shape[1] * ringed.shape[2], ringed.shape[2], 1], dtype=torch.float32)
+            strides = torch.as_tensor([(shape[1] + 2) * (shape[2] + 2), shape[2] + 2, 1], dtype=torch.float32)
             if len(grid) > 2**24:  # cell numbers past float32's exact integers
                 strides = strides.double()
             first = float(strides.sum())  # the cell of grid node (0, 0, 0)
             repeated = [(lo_t, hi_t)]  # lo and hi repeated for the most points yet; fewer points use views of them
 
-            def lookup(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            def signed(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
                 # flat [N·3] operands (lo, hi repeated per point): broadcasting over a last axis of 3 is slow
                 x = p.detach().float().reshape(-1)
                 lo_r, hi_r = repeated[0]
                 if x.numel() > lo_r.numel():
                     lo_r, hi_r = lo_t.repeat(x.numel() // 3), hi_t.repeat(x.numel() // 3)
                     repeated[0] = lo_r, hi_r
-                lo_r, hi_r = lo_r[:x.numel()], hi_r[:x.numel()]
-                ijk = torch.sub(x, lo_r).div_(resolution).round_().clamp_min_(-1.0)
-                torch.minimum(ijk, hi_r, out=ijk)
+                ijk = torch.sub(x, lo_r[:x.numel()]).div_(resolution).round_().clamp_min_(-1.0)
+                torch.minimum(ijk, hi_r[:x.numel()], out=ijk)
                 cell = (ijk.view(-1, 3).to(strides.dtype) @ strides).add_(first).long().clamp_(0, len(grid) - 1)
                 found = grid.index_select(0, cell)  # (NaN coordinates: cell 0, a ring cell)
-                return (found ^ (found >> 31)).long().view(p.shape[:-1]), (found >= 0).view(p.shape[:-1])
+                # (index_select: several times faster than advanced indexing)
+                n = normals.index_select(0, found).view(p.shape).to(p.dtype)
+                plane = torch.einsum("...i,...i->...", p, n) - offsets.index_select(0, found).view(p.shape[:-1])
+                return plane, n
 
-            setattr(self, key, lookup)
+            setattr(self, key, signed)
         return getattr(self, key)
 
     def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
@@ -427,18 +430,9 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
            receptacle_sdf: ReceptacleSDF | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Test-time contact/penetration polish in the network frame (see the module docstring) → (go, hp, tr)."""
     c = config
-    lookup = obj.sample_lookup(side)
-    normals_t, offsets_t = (t.to(go.dtype) for t in obj.sample_planes(side))  # (no copy for float32)
+    signed = obj.plane_distance(side)
     mirror = torch.as_tensor(MIRROR, dtype=go.dtype)
     origin = torch.as_tensor(obj.origin, dtype=go.dtype)
-
-    def signed(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Point-to-plane signed distance to the nearest sample [...] (off the grid: 1 m, far) and its normal."""
-        idx, on_grid = lookup(v)
-        flat = idx.reshape(-1)  # (index_select: several times faster than advanced indexing)
-        n = normals_t.index_select(0, flat).view(v.shape)
-        plane = torch.einsum("...i,...i->...", v, n) - offsets_t.index_select(0, flat).view(idx.shape)
-        return torch.where(on_grid, plane, torch.ones_like(plane)), n
 
     def to_world(v: torch.Tensor) -> torch.Tensor:
         return (v * mirror if side == "left" else v) + origin
