@@ -112,6 +112,8 @@ def finger_levels(hand: SkinnedHand) -> list[FingerLevel]:
         for lvl in levels:
             member = torch.as_tensor(np.stack([np.isin(hand.vertex_link, subtree[j]) for j in lvl], 1))
             out.append(FingerLevel(list(lvl), torch.tensor([j - 1 for j in lvl]), member, member.any(1)))
+            if len(out) > 1 and bool((out[-1].moved & ~out[-2].moved).any()):
+                raise ValueError("a finger level moves vertices that the level above it does not")
         _LEVELS[hand] = out
     return _LEVELS[hand]
 
@@ -136,6 +138,9 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int],
     a_i, b_i = palm_pair
     shifts = torch.as_tensor(list(c.shifts_mm), dtype=dtype)[None, :, None] * 1e-3
     normal = torch.as_tensor(list(c.normal_mm), dtype=dtype)[None, :, None] * 1e-3
+    # how many levels move each vertex: the vertices a level moves are those with at least its depth
+    depth = torch.stack([lvl.moved for lvl in levels]).sum(0).to(torch.int8)
+    thresholds = torch.arange(1, len(levels) + 2, dtype=torch.int8)  # near; near and moved by level 1, 2, ...
     # per level, the finger pose of each candidate is the current one times these (the level's joints scaled)
     factors = []
     for lvl in levels:
@@ -151,11 +156,6 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int],
             s = s - (1.0 + c.w_deep) * forbidden(v).to(s.dtype)
         return s
 
-    def first(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The indices of each row's True entries, padded to the longest row [B, R], and their validity."""
-        idx = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :max(int(mask.sum(1).max()), 1)]
-        return idx, mask.gather(1, idx).to(dtype)
-
     with torch.no_grad():
         go, hp, tr = go.clone(), hp.clone().reshape(b, 15, 3), tr.clone()
         go_k = go.repeat_interleave(k, 0)
@@ -167,14 +167,22 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int],
             n_deep = n0[rows, sd0.argmin(1)]
             # no candidate moves a vertex farther from the surface than reach_m into the band: score the rest only
             near = sd0.abs() < c.reach_m
-            idx, valid = first(near)
+            # one sort serves every stage: near vertices first, those that more levels move before the others, so
+            # that each stage's vertices (near and moved by its level) are a prefix of every row
+            key = near.to(torch.int8) * (depth + 1)
+            order = torch.argsort(key, dim=1, descending=True, stable=True)
+            key = key.gather(1, order)
+            counts = (key[:, :, None] >= thresholds).sum(1).amax(0).clamp_min(1).tolist()
+            # each stage's vertices (0: palm, ℓ: finger level ℓ), padded to the longest row [B, R], and validity
+            stages = [(order[:, :r], (key[:, :r] >= t).to(dtype)) for r, t in zip(counts, thresholds, strict=True)]
+            idx, valid = stages[0]
             moves = torch.cat([d[:, None] * shifts, n_deep[:, None] * normal], 1)  # [B, M, 3]
             sm = score(v0.gather(1, idx[..., None].expand(-1, -1, 3))[:, None] + moves[:, :, None]) * valid[:, None]
             total = sm.sum(-1) - CAP_PENALTY * (sm <= CAP_SCORE).any(-1).to(sm.dtype)
             tr = tr + moves[rows, total.argmax(1)]
             tr_k = tr.repeat_interleave(k, 0)
-            for lvl, factor in zip(levels, factors, strict=True):
-                idx, valid = first(near & lvl.moved[None])  # near vertices that this level's joints move
+            for stage, (lvl, factor) in enumerate(zip(levels, factors, strict=True), 1):
+                idx, valid = stages[stage]  # near vertices that this level's joints move
                 cand = (hp[:, None] * factor).reshape(b * k, 45)  # [B·K, 45]
                 v = hand.vertex_rows(go_k, cand, tr_k, idx)  # [B, R, K, 3]
                 s = score(v) * valid[..., None]  # [B, R, K]
