@@ -438,15 +438,23 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         return (v * mirror if side == "left" else v) + origin
 
     inner = torch.as_tensor(hand.inner)
-    go0, hp0, tr0 = go.detach().clone(), hp.detach().clone(), tr.detach().clone()
-    go_, hp_, tr_ = (x.detach().clone().requires_grad_(True) for x in (go, hp, tr))
-    opt = torch.optim.Adam([{"params": [go_], "lr": c.lr_orient}, {"params": [tr_], "lr": c.lr_transl},
-                            {"params": [hp_], "lr": c.lr_pose}], fused=True)  # one kernel per step and group
+    # the parameters as one [B, 51] tensor (go, hp, tr), with per-column learning rates and prior weights: Adam
+    # written out on it is a handful of operations per step, torch's optimiser (three groups) several times more
+    x0 = torch.cat([go, hp, tr], 1).detach()
+    x = x0.clone().requires_grad_(True)
+
+    def per_column(values: tuple[float, float, float]) -> torch.Tensor:
+        return torch.cat([torch.full((n,), v, dtype=go.dtype) for n, v in zip((3, 45, 3), values, strict=True)])
+
+    lr = per_column((c.lr_orient, c.lr_pose, c.lr_transl))
+    prior = per_column((c.w_pose_prior, c.w_pose_prior, c.w_transl_prior))
+    m1, m2 = torch.zeros_like(x0), torch.zeros_like(x0)
+    beta1, beta2, eps = 0.9, 0.999, 1e-8  # torch.optim.Adam's defaults
     decay = (1.0 - c.final_lr_fraction) / max(c.steps - 1, 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 1.0 - decay * k)
     target = target_dir / target_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     attract = None
-    for _ in range(c.steps):
+    for k in range(c.steps):
+        go_, hp_, tr_ = x[:, :3], x[:, 3:48], x[:, 48:]
         verts = hand.skinned(go_, hp_, tr_)
         sd, _ = signed(verts)  # [B, V]
         if attract is None:
@@ -456,17 +464,18 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         loss_att = (attract * torch.relu(sd - c.attract_target_m)).sum(1)
         d = hand.palm_direction(verts)
         loss_dir = 1.0 - (d * target).sum(-1)
-        loss_prior = ((hp_ - hp0) ** 2).sum(1) + ((go_ - go0) ** 2).sum(1)
-        loss_tr = ((tr_ - tr0) ** 2).sum(1)
-        loss = (c.w_pen * loss_pen + c.w_attract * loss_att + c.w_dir * loss_dir + c.w_pose_prior * loss_prior
-                + c.w_transl_prior * loss_tr)
+        loss = (c.w_pen * loss_pen + c.w_attract * loss_att + c.w_dir * loss_dir
+                + (prior * (x - x0) ** 2).sum(1))
         if receptacle_sdf is not None:
             loss = loss + c.w_receptacle * torch.relu(-receptacle_sdf(to_world(verts))).sum(1)
-        opt.zero_grad()
-        loss.sum().backward()
-        opt.step()
-        sched.step()
-    go, hp, tr = go_.detach(), hp_.detach(), tr_.detach()
+        (grad,) = torch.autograd.grad(loss.sum(), x)
+        with torch.no_grad():
+            m1.mul_(beta1).add_(grad, alpha=1.0 - beta1)
+            m2.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+            step = lr * ((1.0 - decay * k) / (1.0 - beta1 ** (k + 1)))
+            x.sub_(step * m1 / (m2.sqrt() / (1.0 - beta2 ** (k + 1)) ** 0.5 + eps))
+    x = x.detach()
+    go, hp, tr = x[:, :3].contiguous(), x[:, 3:48].contiguous(), x[:, 48:].contiguous()
     if c.align_direction:
         go, tr = align_palm_direction(hand, go, hp, tr, target, signed)
     if c.snap is not None:
@@ -635,10 +644,12 @@ def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: n
     timing["polish"] = (t4 - t3) * 1000.0
 
     gw, hw, tw = to_world_mano(spec, obj, hand, go.double().numpy(), hp.double().numpy(), tr.double().numpy())
-    model = spec.right if hand == "right" else spec.left
     with torch.no_grad():
-        verts = _mano(model, torch.as_tensor(gw, dtype=dtype), torch.as_tensor(hw, dtype=dtype),
-                      torch.as_tensor(tw, dtype=dtype)).double().numpy()
+        if hand == "right":  # the lean forward of MANO_RIGHT, in the network frame (world − origin)
+            verts = spec.skinned(go, hp, tr).double().numpy() + obj.origin
+        else:
+            verts = _mano(spec.left, torch.as_tensor(gw, dtype=dtype), torch.as_tensor(hw, dtype=dtype),
+                          torch.as_tensor(tw, dtype=dtype)).double().numpy()
     palm = spec.palm_direction(verts)
     err = metrics_mod.direction_error_deg(-a, palm)
     err = np.atleast_1d(np.asarray(err, dtype=np.float64))
