@@ -139,3 +139,18 @@ def test_vertex_rows_are_the_forward_at_those_rows(hands, correctives):
     assert part.shape == (b, r, k, 3)
     for i in range(b):
         torch.testing.assert_close(part[i], full[i][:, rows[i]].transpose(0, 1), atol=2e-6, rtol=0)
+
+
+@pytest.mark.parametrize("correctives", [False, True])
+def test_forward_from_rotation_matrices_is_the_axis_angle_forward(hands, correctives):
+    """RefineNet's iterations skin from the 6D's matrices: the same vertices as from the matching axis-angles."""
+    from service.core import rotations
+
+    model = copy.deepcopy(hands["right"].model)
+    if correctives:
+        model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(5))
+    lean = SkinnedHand(model)
+    go, hp, tr = _params(3, seed=12)
+    rot = rotations.axis_angle_to_matrix(torch.cat([go, hp], 1).reshape(3, 16, 3))
+    with torch.no_grad():
+        torch.testing.assert_close(lean.from_rotations(rot, tr), lean(go, hp, tr), atol=2e-6, rtol=0)

@@ -415,10 +415,10 @@ def refine_grasps(refinenet, hand: HandSpec, obj: GraspObject, side: str, go: to
     transl = tr
     with torch.no_grad():
         for i in range(n_iters):
-            if i > 0:
-                p = decode_hand_6d(pose6d, transl)
-                go, hp, tr = p.global_orient, p.hand_pose, p.transl
-            verts = hand.skinned(go, hp, tr)
+            if i == 0:
+                verts = hand.skinned(go, hp, tr)
+            else:  # (skinned from the 6D's matrices: no axis-angle round trip)
+                verts = hand.skinned.from_rotations(rotations.cgrasp_6d_to_matrix(pose6d.reshape(b, -1, 6)), transl)
             h2o = torch.as_tensor(obj.point_distance(verts.numpy(), side), dtype=verts.dtype)
             pose6d, transl = refinenet.step(h2o, pose6d, transl)
         p = decode_hand_6d(pose6d, transl)

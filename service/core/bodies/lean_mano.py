@@ -78,8 +78,17 @@ class SkinnedHand(torch.nn.Module):
 
     def forward_autograd(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """:meth:`forward` in differentiable torch operations (pose blend shapes included)."""
-        b, nj = go.shape[0], self.n_joints
-        local_t = self._local(go, hp)
+        return self._posed(self._local(go, hp), tr)
+
+    def from_rotations(self, rot: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+        """Vertices [B,V,3] from the joints' local rotation matrices [B,J,3,3] (MANO's joint order: root, then
+        the fingers) and the translation: no axis-angle round trip for callers that hold matrices."""
+        local_t = torch.nn.functional.pad(rot[:, self.order].transpose(2, 3), (0, 1, 0, 1)) + self.bottom
+        return self._posed(local_t, tr)
+
+    def _posed(self, local_t: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
+        """Transposed local transforms [B,J,4,4] (level order) and translation → vertices [B,V,3]."""
+        b, nj = local_t.shape[0], self.n_joints
         g = self._chain(local_t, tr)
         out = self._skin(g)
         if self.posedirs.numel():
