@@ -225,7 +225,7 @@ class GraspObject:
                 found = grid.index_select(0, cell)  # (NaN coordinates: cell 0, a ring cell)
                 # (index_select: several times faster than advanced indexing)
                 n = normals.index_select(0, found).view(p.shape).to(p.dtype)
-                plane = torch.einsum("...i,...i->...", p, n) - offsets.index_select(0, found).view(p.shape[:-1])
+                plane = torch.linalg.vecdot(p, n) - offsets.index_select(0, found).view(p.shape[:-1])
                 return plane, n
 
             setattr(self, key, signed)
