@@ -202,15 +202,20 @@ def test_plane_distance_is_to_the_plane_of_the_grid_nodes_nearest_sample(bundle,
     pts = torch.as_tensor(rng.uniform(lo - 0.03, lo + shape * 0.0025 + 0.03, (4000, 3)), dtype=torch.float32)
     sd, n = signed(pts.reshape(40, 100, 3))
     assert sd.shape == (40, 100) and n.shape == (40, 100, 3)
-    ijk = torch.round((pts - torch.as_tensor(lo, dtype=torch.float32)) / 0.0025).long().numpy()
+    u = (pts.double().numpy() - lo) / 0.0025
+    ijk = np.round(u).astype(np.int64)
     inside = ((ijk >= 0) & (ijk < shape)).all(1)
     assert 0.2 < inside.mean() < 0.9
+    clear = (np.abs(u - np.floor(u) - 0.5) > 1e-4).all(1)  # not on a voxel boundary, where rounding may go either way
+    inside, pts = inside[clear], pts[torch.as_tensor(clear)]
+    sd, n = sd.reshape(-1)[torch.as_tensor(clear)], n.reshape(-1, 3)[torch.as_tensor(clear)]
+    ijk = ijk[clear]
     _, nearest = tree.query(lo + 0.0025 * ijk[inside], k=1)
     p = pts.numpy()[inside]
     want = ((p - samples[nearest]) * normals[nearest]).sum(1)
-    np.testing.assert_allclose(sd.reshape(-1).numpy()[inside], want, atol=1e-6)
-    np.testing.assert_allclose(n.reshape(-1, 3).numpy()[inside], normals[nearest], atol=1e-6)
-    assert np.all(sd.reshape(-1).numpy()[~inside] == 1.0) and np.all(n.reshape(-1, 3).numpy()[~inside] == 0.0)
+    np.testing.assert_allclose(sd.numpy()[inside], want, atol=1e-6)
+    np.testing.assert_allclose(n.numpy()[inside], normals[nearest], atol=1e-6)
+    assert np.all(sd.numpy()[~inside] == 1.0) and np.all(n.numpy()[~inside] == 0.0)
     x = pts[:8].clone().requires_grad_(True)  # differentiable in the points: the gradient is the normal
     signed(x)[0].sum().backward()
     torch.testing.assert_close(x.grad, signed(pts[:8])[1])

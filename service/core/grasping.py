@@ -204,27 +204,33 @@ class GraspObject:
             normals, offsets = self.sample_planes(side)
             normals = torch.cat([normals, torch.zeros(1, 3)])
             offsets = torch.cat([offsets, torch.full((1,), -1.0)])
-            lo_t = torch.as_tensor(lo, dtype=torch.float32)
-            hi_t = torch.as_tensor(shape, dtype=torch.float32)  # the far ring
+            # a point's ring-grid coordinates (node (0, 0, 0) is cell (1, 1, 1)) are round(x / resolution + shift),
+            # clamped to the ring [0, shape + 1]; its cell number is their dot product with the strides
+            shift_t = torch.as_tensor(1.0 - lo / resolution, dtype=torch.float32)
+            hi_t = torch.as_tensor(shape + 1, dtype=torch.float32)
             strides = torch.as_tensor([(shape[1] + 2) * (shape[2] + 2), shape[2] + 2, 1], dtype=torch.float32)
-            if len(grid) > 2**24:  # cell numbers past float32's exact integers
+            wide = len(grid) > 2**24  # cell numbers past float32's exact integers
+            if wide:
                 strides = strides.double()
-            first = float(strides.sum())  # the cell of grid node (0, 0, 0)
-            repeated = [(lo_t, hi_t)]  # lo and hi repeated for the most points yet; fewer points use views of them
+            repeated = [(shift_t, hi_t)]  # shift and hi repeated for the most points yet; fewer points use views
 
             def signed(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-                # flat [N·3] operands (lo, hi repeated per point): broadcasting over a last axis of 3 is slow
-                x = p.detach().float().reshape(-1)
-                lo_r, hi_r = repeated[0]
-                if x.numel() > lo_r.numel():
-                    lo_r, hi_r = lo_t.repeat(x.numel() // 3), hi_t.repeat(x.numel() // 3)
-                    repeated[0] = lo_r, hi_r
-                ijk = torch.sub(x, lo_r[:x.numel()]).div_(resolution).round_().clamp_min_(-1.0)
+                # flat [N·3] operands (shift, hi repeated per point): broadcasting over a last axis of 3 is slow
+                x = p.detach().reshape(-1)
+                if x.dtype != torch.float32:
+                    x = x.float()
+                shift_r, hi_r = repeated[0]
+                if x.numel() > shift_r.numel():
+                    shift_r, hi_r = shift_t.repeat(x.numel() // 3), hi_t.repeat(x.numel() // 3)
+                    repeated[0] = shift_r, hi_r
+                ijk = torch.add(shift_r[:x.numel()], x, alpha=1.0 / resolution).round_().clamp_min_(0.0)
                 torch.minimum(ijk, hi_r[:x.numel()], out=ijk)
-                cell = (ijk.view(-1, 3).to(strides.dtype) @ strides).add_(first).long().clamp_(0, len(grid) - 1)
-                found = grid.index_select(0, cell)  # (NaN coordinates: cell 0, a ring cell)
-                # (index_select: several times faster than advanced indexing)
-                n = normals.index_select(0, found).view(p.shape).to(p.dtype)
+                ijk = ijk.view(-1, 3)
+                cell = ((ijk.double() if wide else ijk) @ strides).long().clamp_(0, len(grid) - 1)  # (NaN: 0)
+                found = grid.index_select(0, cell)  # (index_select: several times faster than advanced indexing)
+                n = normals.index_select(0, found).view(p.shape)
+                if n.dtype != p.dtype:
+                    n = n.to(p.dtype)
                 plane = torch.linalg.vecdot(p, n) - offsets.index_select(0, found).view(p.shape[:-1])
                 return plane, n
 
