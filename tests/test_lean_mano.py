@@ -122,13 +122,18 @@ def test_hand_written_backward_passes_gradcheck_and_matches_autograd(hands):
         torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
 
 
+def _lean(hands, correctives: bool, seed: int):
+    """The right stand-in hand (given random pose correctives, which it lacks, if asked) and its lean forward."""
+    model = copy.deepcopy(hands["right"].model)
+    if correctives:
+        model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(seed))
+    return model, SkinnedHand(model)
+
+
 @pytest.mark.parametrize("correctives", [False, True])
 def test_vertex_rows_are_the_forward_at_those_rows(hands, correctives):
     """The snap's subset forward: B row sets × K poses each → the full forward's vertices at those rows."""
-    model = copy.deepcopy(hands["right"].model)
-    if correctives:
-        model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(4))
-    lean = SkinnedHand(model)
+    model, lean = _lean(hands, correctives, seed=4)
     b, k, r = 2, 3, 50
     go, hp, tr = _params(b * k, seed=11)
     rows = torch.stack([torch.randperm(model.v_template.shape[0], generator=torch.Generator().manual_seed(i))[:r]
@@ -146,10 +151,7 @@ def test_forward_from_rotation_matrices_is_the_axis_angle_forward(hands, correct
     """RefineNet's iterations skin from the 6D's matrices: the same vertices as from the matching axis-angles."""
     from service.core import rotations
 
-    model = copy.deepcopy(hands["right"].model)
-    if correctives:
-        model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(5))
-    lean = SkinnedHand(model)
+    _, lean = _lean(hands, correctives, seed=5)
     go, hp, tr = _params(3, seed=12)
     rot = rotations.axis_angle_to_matrix(torch.cat([go, hp], 1).reshape(3, 16, 3))
     with torch.no_grad():
