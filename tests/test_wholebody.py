@@ -237,6 +237,8 @@ def test_hand_chain_jacobian_matches_finite_differences(bundle, side):
 def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
     """Four fingers pressed up to 5 mm into a box come mostly out and keep lying on it (the thumb, which touches
     nothing, closes on the box meanwhile: the hand moves)."""
+    from dataclasses import replace
+
     body = bundle.bodies.get(BODY)
     start = standing(bundle)
     sets = index_sets(bundle, BODY, "right")
@@ -261,16 +263,19 @@ def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
         params.setdefault(k, torch.zeros(1, size))
     params.pop("betas")
     params.pop("expression")
-    trace: list = []
-    out, iters = wo.contact_stage(poser, params, sets, surf, "right", wo.PROFILES["fast"], trace=trace)
-    with torch.no_grad():
-        after = poser.hand(out)[0].numpy()
-    sd = exact.signed_distance(after)
     assert n_before > 30
-    assert int((sd <= -0.001).sum()) <= n_before // 4, f"{int((sd <= -0.001).sum())} vertices deeper than 1 mm"
-    assert int((sd <= 0.001).sum()) >= 40  # still lying on it
-    assert np.linalg.norm(after - hand, axis=1).mean() < 0.03
-    assert iters == wo.PROFILES["fast"].contact_iterations and len(trace) == iters
+    # the default, and the Levenberg–Marquardt steps on the pressed hand itself (no snap before them)
+    for cfg in (wo.CONTACT, replace(wo.CONTACT, pre_snap=None)):
+        trace: list = []
+        out, iters = wo.contact_stage(poser, params, sets, surf.fresh(), "right", wo.PROFILES["fast"], trace=trace,
+                                      config=cfg)
+        with torch.no_grad():
+            after = poser.hand(out)[0].numpy()
+        sd = exact.signed_distance(after)
+        assert int((sd <= -0.001).sum()) <= n_before // 4, f"{int((sd <= -0.001).sum())} vertices deeper than 1 mm"
+        assert int((sd <= 0.001).sum()) >= 40  # still lying on it
+        assert np.linalg.norm(after - hand, axis=1).mean() < 0.03
+        assert iters == wo.PROFILES["fast"].contact_iterations and len(trace) == iters
     assert trace[-1 - wo.CONTACT.cleanup]["cost"][0] < 0.5 * trace[0]["cost"][0]  # before the clean-up re-weighs
 
 
@@ -303,8 +308,9 @@ def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
     exact = MeshSDF(plate.vertices, plate.faces)
     grid = ReceptacleDistanceField(plate, resolution=0.003, band=0.04)
     deep, touching = {}, {}
-    for name, cfg in (("kept", replace(wo.CONTACT, release_at=(), snap=None)),
-                      ("released", replace(wo.CONTACT, release_at=(3, 12), snap=None)), ("snapped", wo.CONTACT)):
+    for name, cfg in (("kept", replace(wo.CONTACT, release_at=(), snap=None, pre_snap=None)),
+                      ("released", replace(wo.CONTACT, release_at=(3, 12), snap=None, pre_snap=None)),
+                      ("snapped", wo.CONTACT)):
         surf = wo.ObjectSurface(plate.vertices, plate.faces, grid, metric=exact.signed_distance)
         out, _ = wo.contact_stage(poser, params, sets, surf, "right", wo.PROFILES["fast"], config=cfg)
         with torch.no_grad():
@@ -314,6 +320,93 @@ def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
     assert deep["kept"] >= 5, deep  # locked
     assert deep["released"] <= 1 and deep["snapped"] <= 1, deep
     assert touching["snapped"] >= 2 * touching["released"], touching
+
+
+def _curled_hand(bundle):
+    """A standing body's right hand with index to ring slightly curled: (subset model, parameters, sets, vertices)."""
+    body = bundle.bodies.get(BODY)
+    sets = index_sets(bundle, BODY, "right")
+    params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in standing(bundle).items()}
+    for k, size in wo.SMPLX_PARAMS.items():
+        params.setdefault(k, torch.zeros(1, size))
+    params.pop("betas")
+    params.pop("expression")
+    curl = torch.zeros(15, 3)
+    curl[:12, 2] = 0.3
+    params["right_hand_pose"] = curl.reshape(1, 45)
+    model = SubsetSmplx(body, sets.hand, batch=1)
+    with torch.no_grad():
+        hand = model(**params)[0][0].numpy()
+    return model, params, sets, hand
+
+
+def _surface(mesh: trimesh.Trimesh) -> tuple[wo.ObjectSurface, MeshSDF]:
+    exact = MeshSDF(mesh.vertices, mesh.faces)
+    grid = ReceptacleDistanceField(mesh, resolution=0.003, band=0.04)
+    return wo.ObjectSurface(mesh.vertices, mesh.faces, grid, metric=exact.signed_distance), exact
+
+
+def test_snap_keeps_a_hand_that_touches_nothing(bundle):
+    """With nothing within reach every candidate scores the same; the snap then keeps the pose (the first
+    candidate, the most open scale, would open every finger by half and shift the hand)."""
+    from dataclasses import replace
+
+    model, params, sets, hand = _curled_hand(bundle)
+    box = trimesh.creation.box((0.05, 0.05, 0.05))
+    box.apply_translation(hand.mean(0) + np.array([0.0, 0.0, -0.3]))
+    surf, _ = _surface(box)
+    out = wo.snap_hand(model, params, sets, "right", surf, wo.FINAL_SNAP)
+    for key in ("right_hand_pose", "body_pose"):
+        assert torch.equal(out[key], params[key]), key
+    moved = wo.snap_hand(model, params, sets, "right", surf, replace(wo.FINAL_SNAP, prefer_still=False))
+    assert float((moved["right_hand_pose"] - params["right_hand_pose"]).abs().max()) > 0.1
+
+
+def test_snap_moves_a_hand_out_along_the_object_normal(bundle):
+    """A wall 2 mm into the index finger's outer side: neither finger curls nor shifts along the palm direction
+    take it out; the whole hand moved along the wall's normal does, and the finger keeps lying on the wall."""
+    from dataclasses import replace
+
+    model, params, sets, hand = _curled_hand(bundle)
+    index, middle = hand[sets.finger == 0], hand[sets.finger == 1]
+    side = float(np.sign(index[:, 1].mean() - middle[:, 1].mean()))  # from the middle finger towards the index
+    edge = index[:, 1].max() if side > 0 else index[:, 1].min()
+    x0, x1 = index[:, 0].min(), index[:, 0].max()
+    wall = trimesh.creation.box((x1 - x0, 0.03, 0.06))
+    wall.apply_translation([(x0 + x1) / 2, edge + side * (0.015 - 0.002), index[:, 2].mean()])
+    wall = wall.subdivide().subdivide().subdivide()
+    counts = {}
+    for name, normal in (("without", ()), ("with", (1.0, 2.0, 4.0))):
+        surf, exact = _surface(wall)
+        out = wo.snap_hand(model, params, sets, "right", surf, replace(wo.PRE_SNAP, normal_mm=normal))
+        with torch.no_grad():
+            sd = exact.signed_distance(model(**out)[0][0].numpy())
+        counts[name] = int((sd <= -0.001).sum()), int((sd <= 0.001).sum())
+    sd0 = exact.signed_distance(hand)
+    assert int((sd0 <= -0.001).sum()) >= 10
+    assert counts["without"][0] >= 5, counts  # stuck
+    assert counts["with"][0] <= 2 and counts["with"][1] >= 25, counts
+
+
+def test_snap_metric_is_the_metrics_distance_near_the_surface(bundle):
+    """The snap's distances equal the metrics' own within 4 mm of the object (every score threshold), and beyond
+    that keep the sign, capped at 5 mm."""
+    from service.core.grasping import prepare_object
+    from service.core.wholebody import object_grid, snap_metric
+
+    mug = scenes.sample_scene().object  # thin walls, a handle: where an inside test on a grid would go wrong
+    gobj, _ = prepare_object(bundle, mug)
+    fn = snap_metric(gobj, object_grid(bundle, mug))
+    rng = np.random.default_rng(0)
+    surface, _ = trimesh.sample.sample_surface(mug, 3000, seed=1)
+    points = surface + rng.uniform(-0.012, 0.012, surface.shape)
+    exact = gobj.signed_distance(points, max_distance=0.005)
+    fast = fn(points)
+    near = np.abs(exact) < 0.004
+    assert near.sum() > 500 and (~near).sum() > 500
+    np.testing.assert_allclose(fast[near], exact[near])
+    assert np.mean(np.sign(fast[~near]) == np.sign(exact[~near])) > 0.99
+    np.testing.assert_allclose(np.abs(fast[~near]), np.abs(exact[~near]))
 
 
 def test_hand_translation_through_the_arm(bundle):

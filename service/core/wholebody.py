@@ -121,7 +121,31 @@ def object_surface(bundle, object_mesh: trimesh.Trimesh) -> opt_mod.ObjectSurfac
     return _derived(bundle, key, lambda: opt_mod.ObjectSurface(
         gobj.mesh.vertices, gobj.mesh.faces, object_grid(bundle, object_mesh),
         reference=lambda x: gobj.signed_distance(x, max_distance=0.02),
-        metric=lambda x: gobj.signed_distance(x, max_distance=0.005)))
+        metric=snap_metric(gobj, object_grid(bundle, object_mesh))))
+
+
+SNAP_EXACT_M = 0.004  # the snap's distances: the metrics' own within this of the surface (every score threshold)
+SNAP_CAP_M = 0.005
+
+
+def snap_metric(gobj, grid, exact_m: float = SNAP_EXACT_M, cap_m: float = SNAP_CAP_M):
+    """The signed distance the contact stage's snap scores with (numpy, m, magnitudes capped at ``cap_m``): the
+    metrics' own (exact distance, ray-parity inside test) for points within ``exact_m`` of the surface, where all of
+    the snap's score thresholds lie; farther points take the sign of the object's grid ``grid``, since the exact
+    inside test is most of the cost and there only tells a capped depth from a capped distance."""
+
+    def fn(x: np.ndarray) -> np.ndarray:
+        p = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        d = gobj.unsigned_distance(p, max_distance=cap_m)
+        near = d < exact_m
+        inside = np.zeros(len(p), dtype=bool)
+        if near.any():
+            inside[near] = gobj.sdf.contains(p[near])
+        if (~near).any():
+            inside[~near] = np.asarray(grid.signed_distance(p[~near])).reshape(-1) < 0.0
+        return np.where(inside, -d, d)
+
+    return fn
 
 
 def index_sets(bundle, body_model: str, side: str) -> opt_mod.BodyIndexSets:

@@ -615,14 +615,19 @@ class ContactConfig:
     cleanup_margin_mm: float = 0.6
     cleanup_pen_factor: float = 30.0  # the push is this much stronger in the clean-up
     cleanup_band_mm: float = 1.0
-    snap: HandSnapConfig | None = field(default_factory=lambda: HandSnapConfig())  # the discrete settle at the end
+    snap: HandSnapConfig | None = field(default_factory=lambda: FINAL_SNAP)  # the discrete settle at the end
+    coarse: tuple[HandSnapConfig, ...] = field(default_factory=lambda: COARSE_SNAP)  # snaps before ``snap`` (only
+    # with it) that also reward vertices a few mm outside: fingers opened by the earlier snap close again
+    pre_snap: HandSnapConfig | None = field(default_factory=lambda: PRE_SNAP)  # a snap before the Levenberg–Marquardt
+    # steps: opens locked fingers and moves a stuck hand out, so that the steps start from a free hand
 
 
 @dataclass(frozen=True)
 class HandSnapConfig:
     """Candidates and scoring of :func:`snap_hand` (distances in mm). A vertex scores +1 in the metrics' contact
     band (−1, +1], −``w_deep`` at 1 mm or deeper, a further −``w_deeper`` past ``deeper_mm``, and −(1 + ``w_deep``)
-    inside the receptacle; a candidate leaving a vertex past ``cap_mm`` loses to every one that does not."""
+    inside the receptacle; a candidate leaving a vertex past ``cap_mm`` loses to every one that does not. With
+    ``reward_out_mm`` the +1 reaches that far outside (a coarse round: fingers a few mm off close in)."""
 
     rounds: int = 2
     scales: tuple[float, ...] = (0.5, 0.65, 0.8, 0.86, 0.91, 0.96, 1.0, 1.04, 1.09, 1.15, 1.25, 1.35, 1.5)
@@ -632,8 +637,19 @@ class HandSnapConfig:
     w_deeper: float = 12.0
     cap_mm: float = 3.0
     reach_mm: float = 10.0  # a round scores only the vertices this close to the surface at its start
+    reward_out_mm: float | None = None  # a vertex scores +1 up to this far outside (None: the band's 1 mm)
+    levels: tuple[int, ...] = (0, 1, 2)  # the finger depth levels each round scales, in this order
+    angles_rad: tuple[float, ...] | None = None  # instead of ``scales``: each joint turned by these angles about
+    # its own axis (> 0 further, as scales > 1)
+    normal_mm: tuple[float, ...] = ()  # also the whole hand along the object's outward normal at its deepest vertices
+    prefer_still: bool = True  # on equal scores keep the candidate nearest to no change (else the first: the most
+    # open scale, the most negative shift, even for a finger with nothing near)
 
 
+PRE_SNAP = HandSnapConfig(rounds=1, normal_mm=(1.0, 2.0, 4.0))
+COARSE_SNAP = (HandSnapConfig(rounds=1, reward_out_mm=4.0, w_deep=5.5),
+               HandSnapConfig(rounds=1, reward_out_mm=2.0, w_deep=5.5))
+FINAL_SNAP = HandSnapConfig(w_deep=6.5, normal_mm=(0.5, 1.0))
 CONTACT = ContactConfig()
 
 
@@ -745,7 +761,11 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
     no local step brings them out (a pure push of 40 iterations leaves 1.4 % of the vertices 1–2 mm deep). The
     last ``cleanup`` iterations only push out (30× stronger) and hold what touches. Then ``snap`` (a
     :class:`HandSnapConfig`; None: off) runs :func:`snap_hand`, which opens locked fingers as far as it pays and
-    curls the others onto the surface, scored on the metrics' distances with ≥ 1 mm vertices weighing −8.
+    curls the others onto the surface, scored on the metrics' distances. By default three snaps frame the
+    steps: ``pre_snap`` (one round, ≥ 1 mm weighing −8, moves out along the object's normal of 1–4 mm) frees
+    locked fingers and a stuck hand first, so that the steps start from a free hand; after them the ``coarse``
+    rounds (+1 up to 4, then 2 mm outside, −5.5) close the fingers the first snap opened, and ``snap`` (two
+    rounds, −6.5, normal moves of 0.5–1 mm) settles them on the ±1 mm band.
 
     Measured on the 12 results of ``eval wholebody --configs 6 --samples 2`` (the shipped networks, the guides of
     208b5b9), all from the same stage-2 bodies (contact 0.141, penetration 2.01 %): this stage with neither release
@@ -761,6 +781,22 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
     0.1 % and every hand touches. Letting the hand in instead (push weight 1, no clean-up, no snap) gives 0.146 /
     3.8 %, and 0.19 at 6.4 %: contact 0.3 is out of reach at penetration ≤ 0.7 % with these guides and this rigid
     hand.
+
+    The three snaps, measured on stage-2 bodies kept from c51363d's ``eval wholebody --configs 6 --samples 2``
+    (set A, stage 2: 0.152 / 2.63 %) and, as a check set not tuned on, spots 6–11 of the 12-spot set at seed 1
+    (set B, 0.104 / 2.00 %), contact / hand–object penetration: the single snap at −8 A 0.088 / 0.50 %,
+    B 0.051 / 0.27 % (at −6: 0.103 / 0.69 %, 0.059 / 0.37 %); equal scores keeping the pose 0.091 / 0.50 %,
+    0.054 / 0.28 %; snap, steps, two coarse rounds and the snap (all at −6 after the first) 0.099 / 0.47 %,
+    0.067 / 0.33 %; with the first snap's normal moves 0.098 / 0.38 %, 0.068 / 0.31 %; at −4.5 coarse, −5.5 last
+    (and those normal moves) 0.114 / 0.59 %, 0.070 / 0.34 %, body–receptacle 0.08 / 0.19 % as before, for
+    ≈0.3 s more per sample (five snap rounds, ≈0.45 s, instead of two). In the full pipeline (9fb652c's guides,
+    ``--profile fast``) that setting gave 0.106 / 0.50 % at seed 0 but 0.125 / 0.77 % at seed 1 (other yaws;
+    the single snap: 0.092 / 0.51 %, 0.088 / 0.54 %), so the default weighs −5.5 coarse, −6.5 last: 0.101 /
+    0.43 % and 0.116 / 0.58 % (one coarse round to 3 mm instead: 0.094 / 0.37 %, 0.107 / 0.49 %). Tried and not
+    kept (on the same contact-per-penetration line or below it, on sets A and B): the levels distal first, fixed
+    angle steps instead of scales, fewer scales or scoring only vertices within 5 mm (≈0.1 s faster, 0.01–0.015
+    less contact), 16 or 12 iterations, a weaker push (``w_pen`` 10), more attraction, a weaker finger prior, no
+    iterations at all (0.098 / 0.62 %), three rounds in the last snap.
     """
     c = config or CONTACT
     n = params["transl"].shape[0]
@@ -784,6 +820,8 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
         bp[:, [sh - 1, el - 1, wr - 1]] = th[:, :3]
         return {**p, "body_pose": bp.reshape(n, 63), hand_key: th[:, 3:].reshape(n, 45)}
 
+    if c.pre_snap is not None:
+        params = snap_hand(model, params, sets, side, object_field, c.pre_snap, receptacle_field=receptacle_field)
     theta0 = get_theta(params).clone()
     r0_t = axis_angle_to_matrix(theta0).transpose(-1, -2)
     prior_w = torch.cat([torch.full((3,), c.w_arm), torch.full((3,), c.w_arm), torch.full((3,), c.w_wrist),
@@ -936,7 +974,8 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
             progress("optimisation:contact", it + 1, total)
     params = set_theta(params, theta)
     if c.snap is not None:
-        params = snap_hand(model, params, sets, side, object_field, c.snap, receptacle_field=receptacle_field)
+        for snap in (*c.coarse, c.snap):
+            params = snap_hand(model, params, sets, side, object_field, snap, receptacle_field=receptacle_field)
     return {k: v.detach().to(out_dtype) for k, v in params.items()}, it + 1
 
 
@@ -958,8 +997,10 @@ def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyInd
     hand translates without turning, to first order), the best shift kept; then each depth level of the fingers
     (proximal, middle, distal): every finger's joint scaled by each of ``scales`` (< 1 opens, > 1 curls), all
     candidates posed in one batch, each joint keeping the scale that scores best over the vertices it moves.
-    Distances are ``object_field.metric`` (the metrics' own signed distance, numpy, m), else ``reference``,
-    else the field itself."""
+    With ``normal_mm`` the shifts also include moves out along the object's mean normal at the hand's deepest
+    vertices (a hand stuck sideways in the object, which no curl or palm shift frees). Equal scores keep the
+    candidate nearest to no change (``prefer_still``). Distances are ``object_field.metric`` (the metrics' own
+    signed distance within a few mm, numpy, m), else ``reference``, else the field itself."""
     c = config
     n = params["transl"].shape[0]
     hand_key = f"{side}_hand_pose"
@@ -969,6 +1010,8 @@ def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyInd
             with torch.no_grad():
                 return object_field(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
     models = {1: model}
+    fresh = getattr(object_field, "fresh", None)
+    normal_field = fresh() if fresh is not None else object_field  # its own lookups: the caller's stay as they are
 
     def forward(p: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         k = p["transl"].shape[0] // n
@@ -983,7 +1026,7 @@ def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyInd
             pts = v.detach()[torch.as_tensor(mask)]
             sd = 1000.0 * np.asarray(dist_fn(pts.double().numpy()), dtype=np.float64).reshape(-1)
             sc = vertex_scores(torch.as_tensor(sd), band=1.0, deeper=c.deeper_mm, cap=c.cap_mm, w_deep=c.w_deep,
-                               w_deeper=c.w_deeper).numpy()
+                               w_deeper=c.w_deeper, reward_out=c.reward_out_mm).numpy()
             if receptacle_field is not None:
                 with torch.no_grad():
                     sc = sc - (1.0 + c.w_deep) * (receptacle_field(pts.float()) < 0.0).numpy()
@@ -1000,7 +1043,16 @@ def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyInd
     palm = finger_of < 0
     front, back = torch.as_tensor(np.flatnonzero(palm & inner)), torch.as_tensor(np.flatnonzero(palm & ~inner))
     scales = np.asarray(c.scales, dtype=np.float64)
+    angles = None if c.angles_rad is None else torch.as_tensor(c.angles_rad, dtype=params["transl"].dtype)
+    scales_t = torch.as_tensor(scales, dtype=params["transl"].dtype)
+    steps = np.abs(np.log(scales)) if angles is None else np.abs(np.asarray(c.angles_rad, dtype=np.float64))
+    # equal scores: the candidate nearest to no change (else argmax takes the first, the most open, even for a
+    # finger with nothing near)
+    tie = 1e-3 * steps / max(float(steps.max()), 1e-12) if c.prefer_still else np.zeros_like(steps)
+    shift_tie = (1e-3 * np.abs(np.asarray(c.shifts_mm)) / max(float(np.abs(c.shifts_mm).max()), 1e-12)
+                 if c.prefer_still and len(c.shifts_mm) else 0.0)
     shifts = torch.as_tensor(c.shifts_mm, dtype=params["transl"].dtype) * 1e-3
+    normal_steps = torch.as_tensor(c.normal_mm, dtype=params["transl"].dtype) * 1e-3
     rows = torch.arange(n)
     p = dict(params)
     with torch.no_grad():
@@ -1014,30 +1066,60 @@ def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyInd
                 else:
                     d = v0[:, front].mean(1) - v0[:, back].mean(1)
                 d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-                m = len(shifts)
-                moves = (d[:, None] * shifts[None, :, None]).reshape(n * m, 3)
+                moves = d[:, None] * shifts[None, :, None]  # [n, m, 3]
+                if len(normal_steps):  # and out along the object's mean normal at the deepest vertices
+                    nd = _out_direction(normal_field, v0, sd0, c.cap_mm)
+                    moves = torch.cat([moves, nd[:, None] * normal_steps[None, :, None]], 1)
+                m = moves.shape[1]
+                moves = moves.reshape(n * m, 3)
+                shift_tie_all = np.concatenate([np.broadcast_to(shift_tie, (len(shifts),)),
+                                                1e-3 * np.abs(np.asarray(c.normal_mm)) / 10.0]) if c.prefer_still \
+                    else 0.0
                 arm = arm_translation(model, p, side).repeat_interleave(m, 0)
                 cand = translate_hand({key: v.repeat_interleave(m, 0) for key, v in p.items()}, side, arm, moves)
                 v, _ = forward(cand)
-                s = score(v, np.repeat(near, m, 0)).reshape(n, m, h).sum(-1)
+                s = score(v, np.repeat(near, m, 0)).reshape(n, m, h).sum(-1) - shift_tie_all
                 best = torch.as_tensor(s.argmax(1))
                 p = translate_hand(p, side, arm.reshape(n, m, 3, 3, 3)[rows, best], moves.reshape(n, m, 3)[rows, best])
             hp = p[hand_key].reshape(n, 15, 3).clone()
-            k = len(scales)
-            for lvl in range(3):
+            for lvl in c.levels:
                 cols = [3 * f + lvl for f in range(5)]
+                if angles is not None:  # each joint turned by fixed angles about its own axis: factors 1 + δ/θ
+                    theta = hp[:, cols].norm(dim=-1).clamp_min(1e-3)  # [n, 5]
+                    fac = 1.0 + angles[None, :, None] / theta[:, None, :]  # [n, k, 5]
+                else:
+                    fac = scales_t[None, :, None].expand(n, -1, 5)
+                k = fac.shape[1]
                 cand_hp = hp[:, None].repeat(1, k, 1, 1)
-                cand_hp[:, :, cols] = cand_hp[:, :, cols] * torch.as_tensor(scales, dtype=hp.dtype)[None, :, None, None]
+                cand_hp[:, :, cols] = cand_hp[:, :, cols] * fac[..., None]
                 cand = {key: v.repeat_interleave(k, 0) for key, v in p.items()}
                 cand[hand_key] = cand_hp.reshape(n * k, 45)
                 v, _ = forward(cand)
                 moved = level_of >= lvl  # the vertices this level's joints move (palm: −1)
                 s = score(v, np.repeat(near & moved[None], k, 0)).reshape(n, k, h)
                 for f in range(5):
-                    best = s[:, :, (finger_of == f) & moved].sum(-1).argmax(1)  # [n]
-                    hp[:, 3 * f + lvl] = hp[:, 3 * f + lvl] * torch.as_tensor(scales[best], dtype=hp.dtype)[:, None]
+                    total = s[:, :, (finger_of == f) & moved].sum(-1) - tie  # [n, k]
+                    best = torch.as_tensor(total.argmax(1))
+                    hp[:, 3 * f + lvl] = hp[:, 3 * f + lvl] * fac[rows, best, f][:, None]
             p = {**p, hand_key: hp.reshape(n, 45)}
     return p
+
+
+def _out_direction(object_field, v: torch.Tensor, sd_mm: np.ndarray, cap_mm: float) -> torch.Tensor:
+    """Unit directions [n, 3]: the mean outward normal (field gradient) over each sample's vertices at 1 mm or
+    deeper, weighted by depth (capped at ``cap_mm``); where none is that deep, over those within 1 mm (zero where
+    neither: no move)."""
+    sd = torch.as_tensor(sd_mm, dtype=v.dtype)
+    w = (-sd).clamp(min=0.0, max=cap_mm) * (sd <= -1.0)
+    w = torch.where(w.sum(1, keepdim=True) > 0, w, (sd.abs() <= 1.0).to(v.dtype))
+    sel = torch.nonzero(w > 0, as_tuple=True)  # only these vertices' gradients are needed
+    out = torch.zeros(v.shape[0], 3, dtype=v.dtype)
+    if len(sel[0]):
+        x = v.detach()[sel].float().requires_grad_(True)
+        with torch.enable_grad():
+            (g,) = torch.autograd.grad(object_field(x).sum(), x)
+        out.index_add_(0, sel[0], w[sel][:, None] * g.to(v.dtype))
+    return out / out.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
 ARM_DAMPING_M2 = 1e-4  # bounds the arm's turn to about 50 rad per metre of hand translation along a straight arm
