@@ -288,3 +288,14 @@ def test_prometheus_metrics_count_requests_by_route():
     assert 'grasp_http_request_duration_seconds_bucket{le="0.5",method="POST",route="/v1/reaching-field"}' in text
     assert 'grasp_mesh_cache{what="hits"} 1.0' in text
     assert 'grasp_jobs{status="queued"} 0.0' in text
+
+
+def test_the_startup_heap_is_frozen_while_the_app_runs():
+    """The collector's full passes skip what startup loaded (imports, models) while the app serves; shutdown
+    unfreezes it."""
+    import gc
+
+    gc.unfreeze()
+    with make_client():
+        assert gc.get_freeze_count() > 10_000
+    assert gc.get_freeze_count() == 0

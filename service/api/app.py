@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, FastAPI
@@ -53,10 +54,15 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
         if app.state.jobs is None:
             app.state.jobs = embedded_backend(settings)
         app.state.jobs.start()
+        # the startup heap (imports, models: some 250k objects) lives as long as the process; frozen, the
+        # collector's full passes no longer walk it (150-220 ms each here, which parsing a large mesh request
+        # triggers about once per request)
+        gc.freeze()
         try:
             yield
         finally:
             app.state.jobs.stop()
+            gc.unfreeze()
 
     app = FastAPI(title="Whole-body grasp service", version=__version__, description=DESCRIPTION,
                   lifespan=lifespan)

@@ -6,6 +6,7 @@ themselves; each is called as ``handler(request, ctx)`` and returns a JSON-able 
 
 from __future__ import annotations
 
+import gc
 import importlib
 import logging
 import os
@@ -118,6 +119,7 @@ def run_worker(db_path: str | Path, handler_specs: dict[str, str], *, bundle_fac
     store = JobStore(db_path)
     handlers = {kind: load_handler(spec) for kind, spec in handler_specs.items()}
     bundle = bundle_factory()  # models load once per worker process
+    gc.freeze()  # (as the API process does: the collector's full passes skip the startup heap)
     worker = worker_name()
     log.info("worker %s serving %s", worker, ", ".join(handlers) or "nothing")
     while stop is None or not stop.is_set():
