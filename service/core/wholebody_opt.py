@@ -638,9 +638,6 @@ class HandSnapConfig:
     cap_mm: float = 3.0
     reach_mm: float = 10.0  # a round scores only the vertices this close to the surface at its start
     reward_out_mm: float | None = None  # a vertex scores +1 up to this far outside (None: the band's 1 mm)
-    levels: tuple[int, ...] = (0, 1, 2)  # the finger depth levels each round scales, in this order
-    angles_rad: tuple[float, ...] | None = None  # instead of ``scales``: each joint turned by these angles about
-    # its own axis (> 0 further, as scales > 1)
     normal_mm: tuple[float, ...] = ()  # also the whole hand along the object's outward normal at its deepest vertices
     prefer_still: bool = True  # on equal scores keep the candidate nearest to no change (else the first: the most
     # open scale, the most negative shift, even for a finger with nothing near)
@@ -1043,14 +1040,16 @@ def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyInd
     palm = finger_of < 0
     front, back = torch.as_tensor(np.flatnonzero(palm & inner)), torch.as_tensor(np.flatnonzero(palm & ~inner))
     scales = np.asarray(c.scales, dtype=np.float64)
-    angles = None if c.angles_rad is None else torch.as_tensor(c.angles_rad, dtype=params["transl"].dtype)
     scales_t = torch.as_tensor(scales, dtype=params["transl"].dtype)
-    steps = np.abs(np.log(scales)) if angles is None else np.abs(np.asarray(c.angles_rad, dtype=np.float64))
-    # equal scores: the candidate nearest to no change (else argmax takes the first, the most open, even for a
-    # finger with nothing near)
-    tie = 1e-3 * steps / max(float(steps.max()), 1e-12) if c.prefer_still else np.zeros_like(steps)
-    shift_tie = (1e-3 * np.abs(np.asarray(c.shifts_mm)) / max(float(np.abs(c.shifts_mm).max()), 1e-12)
-                 if c.prefer_still and len(c.shifts_mm) else 0.0)
+    # equal scores: the candidate nearest to no change (else argmax takes the first, the most open scale or the
+    # most negative shift, even for a finger with nothing near); the palm's moves are the shifts, then the normal's
+    steps = np.abs(np.log(scales))
+    tie = 1e-3 * steps / max(float(steps.max()), 1e-12)
+    shift_mm = np.abs(np.asarray(c.shifts_mm, dtype=np.float64))
+    move_tie = np.concatenate([1e-3 * shift_mm / max(float(shift_mm.max(initial=0.0)), 1e-12),
+                               1e-3 * np.abs(np.asarray(c.normal_mm, dtype=np.float64)) / 10.0])
+    if not c.prefer_still:
+        tie, move_tie = np.zeros_like(tie), np.zeros_like(move_tie)
     shifts = torch.as_tensor(c.shifts_mm, dtype=params["transl"].dtype) * 1e-3
     normal_steps = torch.as_tensor(c.normal_mm, dtype=params["transl"].dtype) * 1e-3
     rows = torch.arange(n)
@@ -1072,23 +1071,16 @@ def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyInd
                     moves = torch.cat([moves, nd[:, None] * normal_steps[None, :, None]], 1)
                 m = moves.shape[1]
                 moves = moves.reshape(n * m, 3)
-                shift_tie_all = np.concatenate([np.broadcast_to(shift_tie, (len(shifts),)),
-                                                1e-3 * np.abs(np.asarray(c.normal_mm)) / 10.0]) if c.prefer_still \
-                    else 0.0
                 arm = arm_translation(model, p, side).repeat_interleave(m, 0)
                 cand = translate_hand({key: v.repeat_interleave(m, 0) for key, v in p.items()}, side, arm, moves)
                 v, _ = forward(cand)
-                s = score(v, np.repeat(near, m, 0)).reshape(n, m, h).sum(-1) - shift_tie_all
+                s = score(v, np.repeat(near, m, 0)).reshape(n, m, h).sum(-1) - move_tie
                 best = torch.as_tensor(s.argmax(1))
                 p = translate_hand(p, side, arm.reshape(n, m, 3, 3, 3)[rows, best], moves.reshape(n, m, 3)[rows, best])
             hp = p[hand_key].reshape(n, 15, 3).clone()
-            for lvl in c.levels:
+            for lvl in range(3):
                 cols = [3 * f + lvl for f in range(5)]
-                if angles is not None:  # each joint turned by fixed angles about its own axis: factors 1 + δ/θ
-                    theta = hp[:, cols].norm(dim=-1).clamp_min(1e-3)  # [n, 5]
-                    fac = 1.0 + angles[None, :, None] / theta[:, None, :]  # [n, k, 5]
-                else:
-                    fac = scales_t[None, :, None].expand(n, -1, 5)
+                fac = scales_t[None, :, None].expand(n, -1, 5)
                 k = fac.shape[1]
                 cand_hp = hp[:, None].repeat(1, k, 1, 1)
                 cand_hp[:, :, cols] = cand_hp[:, :, cols] * fac[..., None]
