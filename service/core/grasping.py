@@ -46,7 +46,6 @@ import numpy as np
 import torch
 import trimesh
 from pykdtree.kdtree import KDTree
-from scipy.spatial import cKDTree
 
 from service.core import bps as bps_mod
 from service.core import metrics as metrics_mod
@@ -165,13 +164,13 @@ class GraspObject:
         p = np.asarray(net, dtype=np.float64)
         return (p * MIRROR if side == "left" else p) + self.origin
 
-    def samples_net(self, side: str) -> tuple[np.ndarray, np.ndarray, cKDTree]:
+    def samples_net(self, side: str) -> tuple[np.ndarray, np.ndarray, KDTree]:
         """Surface samples, their outward normals and a kd-tree in the network frame of ``side``."""
         key = f"_samples_{side}"
         if not hasattr(self, key):
             s = self.to_net(self.samples, side)
             n = self.sample_normals * MIRROR if side == "left" else self.sample_normals
-            setattr(self, key, (s, n, cKDTree(s)))
+            setattr(self, key, (s, n, KDTree(np.ascontiguousarray(s), leafsize=16)))
         return getattr(self, key)
 
     def sample_planes(self, side: str) -> tuple[torch.Tensor, torch.Tensor]:
