@@ -173,16 +173,6 @@ class GraspObject:
             setattr(self, key, (s, n, KDTree(np.ascontiguousarray(s), leafsize=16)))
         return getattr(self, key)
 
-    def sample_planes(self, side: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each surface sample's tangent plane n·x = offset in the network frame of ``side``: (n [S,3], offset [S]),
-        float32."""
-        key = f"_planes_{side}"
-        if not hasattr(self, key):
-            s, n, _ = self.samples_net(side)
-            n_t = torch.as_tensor(n, dtype=torch.float32)
-            setattr(self, key, (n_t, (torch.as_tensor(s, dtype=torch.float32) * n_t).sum(-1)))
-        return getattr(self, key)
-
     def plane_distance(self, side: str, resolution: float = 0.0025, band: float = 0.04
                        ) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
         """The polish's signed distance of network-frame points [..., 3]: to the tangent plane of the surface
@@ -191,7 +181,7 @@ class GraspObject:
         1 m (far) and a zero normal. Differentiable in the points."""
         key = f"_plane_distance_{side}"
         if not hasattr(self, key):
-            s, _, tree = self.samples_net(side)
+            s, n_s, tree = self.samples_net(side)
             lo = s.min(0) - band
             shape = np.ceil((s.max(0) + band - lo) / resolution).astype(np.int64) + 1
             axes = [lo[i] + resolution * np.arange(shape[i]) for i in range(3)]
@@ -200,9 +190,10 @@ class GraspObject:
             # a ring of cells around the grid points off it (clamped there) to an extra plane 0·x = −1: 1 m out
             grid = torch.as_tensor(np.pad(nearest.astype(np.int32).reshape(shape), 1, constant_values=len(s))
                                    .reshape(-1))
-            normals, offsets = self.sample_planes(side)
-            normals = torch.cat([normals, torch.zeros(1, 3)])
-            offsets = torch.cat([offsets, torch.full((1,), -1.0)])
+            # each sample's tangent plane n·x = offset, and the far plane
+            normals = torch.cat([torch.as_tensor(n_s, dtype=torch.float32), torch.zeros(1, 3)])
+            offsets = torch.cat([(torch.as_tensor(s, dtype=torch.float32) * normals[:-1]).sum(-1),
+                                 torch.full((1,), -1.0)])
             # a point's ring-grid coordinates (node (0, 0, 0) is cell (1, 1, 1)) are round(x / resolution + shift),
             # clamped to the ring [0, shape + 1]; its cell number is their dot product with the strides
             shift_t = torch.as_tensor(1.0 - lo / resolution, dtype=torch.float32)
