@@ -1,12 +1,20 @@
-"""The snap against an analytic plane: it must bring a hovering hand onto the surface and lift a pressed-in one."""
+"""The snap against an analytic plane: it must bring a hovering hand onto the surface and lift a pressed-in one,
+and its compiled posing and receptacle lookup must agree with the torch forwards they stand in for."""
+
+import copy
 
 import numpy as np
 import pytest
 import torch
+import trimesh
 
+from service.core import grasp_snap as S
 from service.core import grasping
+from service.core.bodies.lean_mano import SkinnedHand
 from service.core.bundle import ModelBundle
-from service.core.grasp_snap import CAP_SCORE, SnapConfig, joint_levels, snap_grasps, vertex_scores
+from service.core.geometry.distance_field import ReceptacleDistanceField
+from service.core.grasp_snap import CAP_SCORE, ForbiddenGrid, SnapConfig, joint_levels, snap_grasps, vertex_scores
+from service.core.plane_grid import PlaneGrid
 
 
 @pytest.fixture(scope="module")
@@ -24,12 +32,9 @@ def _setup(spec):
     return go, hp, tr, v, d
 
 
-def _plane(d: torch.Tensor, height: float):
-    """Half-space {x·d ≥ height}: the object, below the palm (normal −d, towards the hand)."""
-    def signed(p: torch.Tensor):
-        sd = height - p @ d
-        return sd, (-d).expand(p.shape)
-    return signed
+def _plane(d: torch.Tensor, height: float) -> PlaneGrid:
+    """Half-space {x·d ≥ height}: the object, below the palm (outward normal −d, towards the hand)."""
+    return PlaneGrid.half_space(-d.numpy(), -height)
 
 
 def _counts(sd: torch.Tensor) -> tuple[int, int]:
@@ -84,3 +89,86 @@ def test_a_wide_reward_band_brings_a_far_hand_in(spec):
     band_wide, deep_wide = _counts(signed(spec.skinned(*wide)[0])[0])
     assert band_fine == 0
     assert band_wide > 5 and deep_wide <= 2  # measured 8 and 0 (a curled hand on a plane: the palm and knuckles)
+
+
+def test_half_space_grid_is_the_plane_distance(spec):
+    _, _, _, v, d = _setup(spec)
+    sd, n = _plane(d, 0.01)(v)
+    torch.testing.assert_close(sd, 0.01 - v @ d, atol=1e-6, rtol=0)
+    torch.testing.assert_close(n, (-d).expand(v.shape))
+
+
+@pytest.mark.parametrize("correctives", [False, True])
+def test_compiled_posing_matches_the_lean_forward(spec, correctives):
+    """The snap poses vertices itself (one pose at a time, and every candidate of a level at once): the same
+    vertices as the lean MANO forward, with pose blend shapes too (the stand-in has none: given random ones)."""
+    model = copy.deepcopy(spec.right.model)
+    if correctives:
+        model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(2))
+    lean = SkinnedHand(model)
+    h = S.snap_hand(lean)
+    assert h.pose_dirs.shape[0] == (lean.rest_vertices.shape[0] if correctives else 0)
+    g = torch.Generator().manual_seed(5)
+    go, hp = torch.randn(4, 3, generator=g), 0.6 * torch.randn(4, 45, generator=g)
+    tr = 0.1 * torch.randn(4, 3, generator=g)
+    with torch.no_grad():
+        ref = lean(go, hp, tr).double().numpy()
+    nj, nv = len(h.parents), len(h.rest_vertices)
+    rot, glob, pos = np.empty((4, nj, 3, 3)), np.empty((4, nj, 3, 3)), np.empty((4, nj, 3))
+    for b in range(4):
+        out = np.empty((nv, 3))
+        S.posed_vertices(go[b].double().numpy(), hp[b].double().numpy().reshape(15, 3), tr[b].double().numpy(),
+                         h.rest_vertices, h.rest_joints, h.parents, h.weight_joints, h.weights, h.pose_dirs,
+                         rot[b], glob[b], pos[b], out)
+        np.testing.assert_allclose(out, ref[b], atol=2e-6)
+    if not correctives:  # the candidates' vectorised skinning: the four poses as four candidates of one vertex
+        glob_k, pos_k = np.ascontiguousarray(glob.transpose(1, 2, 3, 0)), np.ascontiguousarray(pos.transpose(1, 2, 0))
+        ox, oy, oz = np.empty(4), np.empty(4), np.empty(4)
+        for i in (0, 300, nv - 1):
+            S._vertex_candidates(i, h.rest_vertices, h.rest_joints, h.weight_joints, h.weights, glob_k, pos_k, ox, oy,
+                                 oz)
+            np.testing.assert_allclose(np.stack([ox, oy, oz], 1), ref[:, i], atol=2e-6)
+
+
+def test_forbidden_grid_lookup_is_the_receptacle_field():
+    """The snap's trilinear lookup of a receptacle grid gives the field's own (grid_sample) values, inside, outside
+    and past the grid's border, in both hands' frames."""
+    box = trimesh.creation.box(extents=(0.6, 0.4, 0.05))
+    box.apply_translation([0.1, 0.0, 0.7])
+    field = ReceptacleDistanceField(box)
+    rng = np.random.default_rng(0)
+    world = np.vstack([rng.uniform(field.lo - 0.05, field.hi + 0.05, size=(300, 3)),
+                       box.vertices + rng.normal(scale=0.004, size=box.vertices.shape)])
+    ref = field.signed_distance(world)
+    origin = np.array([0.05, -0.02, 0.75])
+    for mirror in (False, True):
+        local = (world - origin) * (np.array([-1.0, 1.0, 1.0]) if mirror else 1.0)
+        got = np.array([S._trilinear((-x if mirror else x) + origin[0], y + origin[1], z + origin[2], field.values_zyx,
+                                     field.lo, 1.0 / field.resolution) for x, y, z in local])
+        np.testing.assert_allclose(got, ref, atol=1e-5)
+        inside = np.array([S._inside(x, y, z, field.values_zyx, field.lo, 1.0 / field.resolution, mirror, origin)
+                           for x, y, z in local])
+        assert inside.any() and not inside.all()
+        np.testing.assert_array_equal(inside, ref < 0)
+
+
+def test_forbidden_vertices_score_as_penetrating(spec):
+    """A hand 1.8 mm above the object, with a receptacle filling everything beyond 0.5 mm above the object's
+    surface: without it the snap brings vertices into the contact band; with it, those vertices would be in the
+    receptacle, and it brings in fewer and puts none into the receptacle that were not there."""
+    go, hp, tr, v, d = _setup(spec)
+    height = float((v @ d).max()) + 0.0018
+    plane = _plane(d, height)
+    # the receptacle {x·d ≥ height − 0.5 mm} as a grid: its signed distance is (height − 0.5 mm) − x·d
+    lo, res = v.numpy().min(0) - 0.03, 0.002
+    shape = np.ceil((v.numpy().max(0) + 0.03 - lo) / res).astype(int) + 1
+    nodes = np.stack(np.meshgrid(*[lo[a] + res * np.arange(shape[a]) for a in range(3)], indexing="ij"), -1)
+    volume = ((height - 0.0005) - nodes @ d.numpy().astype(np.float64)).astype(np.float32).transpose(2, 1, 0).copy()
+    forbidden = ForbiddenGrid(volume, lo, 1.0 / res, mirror_x=False, origin=np.zeros(3))
+    free = snap_grasps(spec.skinned, spec.palm_pair, plane, go, hp, tr, SnapConfig())
+    held = snap_grasps(spec.skinned, spec.palm_pair, plane, go, hp, tr, SnapConfig(), forbidden=forbidden)
+    band_free, _ = _counts(plane(spec.skinned(*free)[0])[0])
+    band_held, _ = _counts(plane(spec.skinned(*held)[0])[0])
+    in_receptacle = lambda p: int((((height - 0.0005) - spec.skinned(*p)[0] @ d) < 0).sum())  # noqa: E731
+    assert band_held < band_free
+    assert in_receptacle(held) <= in_receptacle((go, hp, tr))

@@ -131,22 +131,6 @@ def _lean(hands, correctives: bool, seed: int):
 
 
 @pytest.mark.parametrize("correctives", [False, True])
-def test_vertex_rows_are_the_forward_at_those_rows(hands, correctives):
-    """The snap's subset forward: B row sets × K poses each → the full forward's vertices at those rows."""
-    model, lean = _lean(hands, correctives, seed=4)
-    b, k, r = 2, 3, 50
-    go, hp, tr = _params(b * k, seed=11)
-    rows = torch.stack([torch.randperm(model.v_template.shape[0], generator=torch.Generator().manual_seed(i))[:r]
-                        for i in range(b)])
-    with torch.no_grad():
-        full = lean(go, hp, tr).view(b, k, -1, 3)
-        part = lean.vertex_rows(go, hp, tr, rows)
-    assert part.shape == (b, r, k, 3)
-    for i in range(b):
-        torch.testing.assert_close(part[i], full[i][:, rows[i]].transpose(0, 1), atol=2e-6, rtol=0)
-
-
-@pytest.mark.parametrize("correctives", [False, True])
 def test_forward_from_rotation_matrices_is_the_axis_angle_forward(hands, correctives):
     """RefineNet's iterations skin from the 6D's matrices: the same vertices as from the matching axis-angles."""
     from service.core import rotations

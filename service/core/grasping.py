@@ -52,8 +52,10 @@ from service.core import metrics as metrics_mod
 from service.core import rotations
 from service.core.bodies.lean_mano import SkinnedHand
 from service.core.cgrasp import decode_hand_6d, direction_condition
+from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.mesh import content_hash
-from service.core.grasp_snap import SnapConfig, snap_grasps
+from service.core.grasp_snap import ForbiddenGrid, SnapConfig, snap_grasps
+from service.core.plane_grid import PlaneGrid
 from service.core.sdf import MeshSDF, distance_to_triangles
 
 NETWORKS = ("cgrasp", "cgrasp_baseline")
@@ -64,7 +66,6 @@ SAMPLE_SPACING_M = 0.0015
 OFFICIAL_PALM_PAIR = (216, 220)
 METRIC_OUTSIDE_CAP_M = 0.005  # > the contact threshold (1 mm): see grasp_metrics
 
-ReceptacleSDF = Callable[[torch.Tensor], torch.Tensor]
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -173,58 +174,13 @@ class GraspObject:
             setattr(self, key, (s, n, KDTree(np.ascontiguousarray(s), leafsize=16)))
         return getattr(self, key)
 
-    def plane_distance(self, side: str, resolution: float = 0.0025, band: float = 0.04
-                       ) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
-        """The polish's signed distance of network-frame points [..., 3]: to the tangent plane of the surface
-        sample nearest their voxel's centre, and that sample's outward normal (→ [...], [..., 3]). The voxel grid of
-        nearest-sample indices is built once per object and side, ``band`` around the surface; points off it get
-        1 m (far) and a zero normal. Differentiable in the points."""
+    def plane_distance(self, side: str, resolution: float = 0.0025, band: float = 0.04) -> PlaneGrid:
+        """The polish's signed distance of network-frame points (:class:`PlaneGrid`: the tangent plane of the
+        surface sample nearest their voxel's centre, ``band`` around the surface), built once per object and side."""
         key = f"_plane_distance_{side}"
         if not hasattr(self, key):
             s, n_s, tree = self.samples_net(side)
-            lo = s.min(0) - band
-            shape = np.ceil((s.max(0) + band - lo) / resolution).astype(np.int64) + 1
-            axes = [lo[i] + resolution * np.arange(shape[i]) for i in range(3)]
-            nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-            _, nearest = tree.query(nodes, k=1)
-            # a ring of cells around the grid points off it (clamped there) to an extra plane 0·x = −1: 1 m out
-            grid = torch.as_tensor(np.pad(nearest.astype(np.int32).reshape(shape), 1, constant_values=len(s))
-                                   .reshape(-1))
-            # each sample's tangent plane n·x = offset, and the far plane
-            normals = torch.cat([torch.as_tensor(n_s, dtype=torch.float32), torch.zeros(1, 3)])
-            offsets = torch.cat([(torch.as_tensor(s, dtype=torch.float32) * normals[:-1]).sum(-1),
-                                 torch.full((1,), -1.0)])
-            # a point's ring-grid coordinates (node (0, 0, 0) is cell (1, 1, 1)) are round(x / resolution + shift),
-            # clamped to the ring [0, shape + 1]; its cell number is their dot product with the strides
-            shift_t = torch.as_tensor(1.0 - lo / resolution, dtype=torch.float32)
-            hi_t = torch.as_tensor(shape + 1, dtype=torch.float32)
-            strides = torch.as_tensor([(shape[1] + 2) * (shape[2] + 2), shape[2] + 2, 1], dtype=torch.float32)
-            wide = len(grid) > 2**24  # cell numbers past float32's exact integers
-            if wide:
-                strides = strides.double()
-            repeated = [(shift_t, hi_t)]  # shift and hi repeated for the most points yet; fewer points use views
-
-            def signed(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-                # flat [N·3] operands (shift, hi repeated per point): broadcasting over a last axis of 3 is slow
-                x = p.detach().reshape(-1)
-                if x.dtype != torch.float32:
-                    x = x.float()
-                shift_r, hi_r = repeated[0]
-                if x.numel() > shift_r.numel():
-                    shift_r, hi_r = shift_t.repeat(x.numel() // 3), hi_t.repeat(x.numel() // 3)
-                    repeated[0] = shift_r, hi_r
-                ijk = torch.add(shift_r[:x.numel()], x, alpha=1.0 / resolution).round_().clamp_min_(0.0)
-                torch.minimum(ijk, hi_r[:x.numel()], out=ijk)
-                ijk = ijk.view(-1, 3)
-                cell = ((ijk.double() if wide else ijk) @ strides).long().clamp_(0, len(grid) - 1)  # (NaN: 0)
-                found = grid.index_select(0, cell)  # (index_select: several times faster than advanced indexing)
-                n = normals.index_select(0, found).view(p.shape)
-                if n.dtype != p.dtype:
-                    n = n.to(p.dtype)
-                plane = torch.linalg.vecdot(p, n) - offsets.index_select(0, found).view(p.shape[:-1])
-                return plane, n
-
-            setattr(self, key, signed)
+            setattr(self, key, PlaneGrid.from_samples(s, n_s, resolution, band, tree=tree))
         return getattr(self, key)
 
     def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
@@ -423,7 +379,7 @@ def refine_grasps(refinenet, hand: HandSpec, obj: GraspObject, side: str, go: to
 
 def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
            target_dir: torch.Tensor, *, config: PolishConfig = PolishConfig(),
-           receptacle_sdf: ReceptacleSDF | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+           receptacle_sdf: ReceptacleDistanceField | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Test-time contact/penetration polish in the network frame (see the module docstring) → (go, hp, tr)."""
     c = config
     signed = obj.plane_distance(side)
@@ -475,12 +431,12 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     if c.align_direction:
         go, tr = align_palm_direction(hand, go, hp, tr, target, signed)
     if c.snap is not None:
-        def inside_receptacle(v: torch.Tensor) -> torch.Tensor:
-            return receptacle_sdf(to_world(v)) < 0
-
+        forbidden = None
+        if receptacle_sdf is not None:
+            forbidden = ForbiddenGrid(receptacle_sdf.values_zyx, receptacle_sdf.lo, 1.0 / receptacle_sdf.resolution,
+                                      mirror_x=side == "left", origin=obj.origin)
         for snap in (*c.coarse, c.snap):
-            go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap,
-                                     forbidden=inside_receptacle if receptacle_sdf is not None else None)
+            go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap, forbidden=forbidden)
     return go, hp, tr
 
 
@@ -578,7 +534,7 @@ def bundle_basis(bundle) -> np.ndarray:
 
 def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: np.ndarray, hand: str = "right", *,
                     seed: int = 0, refine: bool = True, polish: bool = True, network: str = "cgrasp",
-                    receptacle_sdf: ReceptacleSDF | None = None,
+                    receptacle_sdf: ReceptacleDistanceField | None = None,
                     object_pose: tuple[np.ndarray, np.ndarray] | None = None, with_metrics: bool = True,
                     depth_along_approach: bool = False, polish_config: PolishConfig | None = None) -> GraspSet:
     """N grasps of ``object_mesh`` (world frame), one per approach direction [N, 3] (unit, object → hand).

@@ -69,6 +69,10 @@ class SkinnedHand(torch.nn.Module):
         self.n_joints = len(parents)
         self.parents = parents
         self.vertex_link = w.argmax(1).numpy()  # each vertex's dominant joint
+        # the rest hand in MANO's own terms (joint order), for compiled searches that pose a few vertices at a time
+        self.rest_vertices, self.rest_joints = v.double().numpy(), j.double().numpy()
+        self.lbs_weights = w.double().numpy()
+        self.pose_dirs = model.posedirs.detach().double().numpy() if has_pd else None  # [9(J−1), 3V]
 
     def forward(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Vertices [B,V,3] of the posed hand (axis-angle root and finger rotations, translation)."""
@@ -97,19 +101,6 @@ class SkinnedHand(torch.nn.Module):
             blend = (self.w_ordered @ g[:, :, :3].reshape(b, nj, 9)).reshape(b, -1, 3, 3)  # Σ_k w_ik G_kᵀ
             out = out + (dv[..., None] * blend).sum(2)
         return out
-
-    def vertex_rows(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        """Some vertices of B·K poses (``rows`` [B,R] vertex indices, shared by each row's K poses; parameters
-        [B·K, ·], row-major) → [B,R,K,3]. A search over many poses scores a few hundred vertices, not all."""
-        b, r = rows.shape
-        k = go.shape[0] // b
-        if self.posedirs.numel():  # pose blend shapes: the full forward
-            v = self.forward_autograd(go, hp, tr).view(b, k, -1, 3)
-            return v.gather(2, rows[:, None, :, None].expand(b, k, r, 3)).transpose(1, 2).contiguous()
-        g = self._chain(self._local(go, hp), tr)
-        g = g.reshape(b, k, -1, 3).permute(0, 2, 1, 3).reshape(b, -1, k * 3)  # [B, 4J, K·3]
-        coef = self.coef.index_select(0, rows.reshape(-1)).view(b, r, -1)
-        return (coef @ g).view(b, r, k, 3)  # one [R,4J]×[4J,3K] product per row set
 
     def _local(self, go: torch.Tensor, hp: torch.Tensor) -> torch.Tensor:
         """Axis-angle root and finger rotations → the transposed local transforms [B,J,4,4] in level order."""

@@ -172,6 +172,12 @@ class ReceptacleDistanceField:
                                               padding_mode="border", align_corners=True)
         return out.reshape(shape).to(points.dtype)
 
+    @property
+    def values_zyx(self) -> np.ndarray:
+        """The grid's signed distances, z first: [Z, Y, X], node [k, j, i] at lo + resolution·(i, j, k) (a
+        contiguous float32 view)."""
+        return self._volume[0, 0].numpy()
+
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """NumPy convenience wrapper of :meth:`__call__`."""
         with torch.no_grad():
