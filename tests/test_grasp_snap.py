@@ -10,10 +10,11 @@ import trimesh
 
 from service.core import grasp_snap as S
 from service.core import grasping
+from service.core.bodies import hand_kernels as K
 from service.core.bodies.lean_mano import SkinnedHand
 from service.core.bundle import ModelBundle
-from service.core.geometry.distance_field import ReceptacleDistanceField
-from service.core.grasp_snap import CAP_SCORE, ForbiddenGrid, SnapConfig, joint_levels, snap_grasps, vertex_scores
+from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField, trilinear
+from service.core.grasp_snap import CAP_SCORE, SnapConfig, joint_levels, snap_grasps, vertex_scores
 from service.core.plane_grid import PlaneGrid
 
 
@@ -106,7 +107,7 @@ def test_compiled_posing_matches_the_lean_forward(spec, correctives):
     if correctives:
         model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(2))
     lean = SkinnedHand(model)
-    h = S.snap_hand(lean)
+    h = K.compiled_hand(lean)
     assert h.pose_dirs.shape[0] == (lean.rest_vertices.shape[0] if correctives else 0)
     g = torch.Generator().manual_seed(5)
     go, hp = torch.randn(4, 3, generator=g), 0.6 * torch.randn(4, 45, generator=g)
@@ -117,7 +118,7 @@ def test_compiled_posing_matches_the_lean_forward(spec, correctives):
     rot, glob, pos = np.empty((4, nj, 3, 3)), np.empty((4, nj, 3, 3)), np.empty((4, nj, 3))
     for b in range(4):
         out = np.empty((nv, 3))
-        S.posed_vertices(go[b].double().numpy(), hp[b].double().numpy().reshape(15, 3), tr[b].double().numpy(),
+        K.posed_vertices(go[b].double().numpy(), hp[b].double().numpy().reshape(15, 3), tr[b].double().numpy(),
                          h.rest_vertices, h.rest_joints, h.parents, h.weight_joints, h.weights, h.pose_dirs,
                          rot[b], glob[b], pos[b], out)
         np.testing.assert_allclose(out, ref[b], atol=2e-6)
@@ -125,7 +126,7 @@ def test_compiled_posing_matches_the_lean_forward(spec, correctives):
         glob_k, pos_k = np.ascontiguousarray(glob.transpose(1, 2, 3, 0)), np.ascontiguousarray(pos.transpose(1, 2, 0))
         ox, oy, oz = np.empty(4), np.empty(4), np.empty(4)
         for i in (0, 300, nv - 1):
-            S._vertex_candidates(i, h.rest_vertices, h.rest_joints, h.weight_joints, h.weights, glob_k, pos_k, ox, oy,
+            K.skin_candidates(i, h.rest_vertices, h.rest_joints, h.weight_joints, h.weights, glob_k, pos_k, ox, oy,
                                  oz)
             np.testing.assert_allclose(np.stack([ox, oy, oz], 1), ref[:, i], atol=2e-6)
 
@@ -143,7 +144,7 @@ def test_forbidden_grid_lookup_is_the_receptacle_field():
     origin = np.array([0.05, -0.02, 0.75])
     for mirror in (False, True):
         local = (world - origin) * (np.array([-1.0, 1.0, 1.0]) if mirror else 1.0)
-        got = np.array([S._trilinear((-x if mirror else x) + origin[0], y + origin[1], z + origin[2], field.values_zyx,
+        got = np.array([trilinear((-x if mirror else x) + origin[0], y + origin[1], z + origin[2], field.values_zyx,
                                      field.lo, 1.0 / field.resolution) for x, y, z in local])
         np.testing.assert_allclose(got, ref, atol=1e-5)
         inside = np.array([S._inside(x, y, z, field.values_zyx, field.lo, 1.0 / field.resolution, mirror, origin)

@@ -25,7 +25,7 @@ farther into the band); a finger level's candidates score only those of them tha
 The search is compiled (numba): a round poses and scores some 25–30k candidate vertices, each a few dozen flops and
 two table lookups (:func:`~service.core.plane_grid.plane_signed`), which as batched torch operations cost more in
 dispatch than in arithmetic at the batch sizes the service sees. Posing is MANO's own linear-blend skinning, with pose
-blend shapes where the asset has them (:class:`SnapHand`).
+blend shapes where the asset has them (:mod:`service.core.bodies.hand_kernels`).
 """
 
 from __future__ import annotations
@@ -38,8 +38,10 @@ import numba
 import numpy as np
 import torch
 
+from service.core.bodies.hand_kernels import compiled_hand, pose_joints, posed_vertices, skin_candidates, skin_vertex
 from service.core.bodies.kinematics import depth_levels
 from service.core.bodies.lean_mano import SkinnedHand
+from service.core.geometry.distance_field import ForbiddenGrid, trilinear
 from service.core.plane_grid import PlaneGrid, plane_signed
 
 CAP_SCORE = -1000.0  # added to the score of a vertex past ``cap_m``: finds them again among the scores
@@ -94,50 +96,32 @@ def vertex_scores(sd: torch.Tensor, *, band: float, deeper: float, cap: float, w
 
 
 @dataclass(frozen=True)
-class SnapHand:
-    """The hand as the compiled search poses it (MANO joint order, float64): rest vertices and joints, skinning
-    weights as per-vertex lists of (joint, weight), pose blend shapes per vertex ([V, 3, 9(J−1)]; empty without
-    them), and per finger level its five joints' pose columns and each vertex's finger (−1: not moved)."""
+class SnapLevels:
+    """The finger levels as the compiled search scales them: per level, its five joints' columns in the finger
+    pose [15] ([L, F]) and each vertex's finger (−1: the level does not move it) ([L, V]), and per vertex how many
+    levels move it ([V]; the levels are nested)."""
 
-    rest_vertices: np.ndarray
-    rest_joints: np.ndarray
-    parents: np.ndarray
-    weight_joints: np.ndarray  # int64 [V, W] (padded with joint 0 at weight 0)
-    weights: np.ndarray  # [V, W]
-    pose_dirs: np.ndarray  # [V, 3, 9(J−1)] or [0, 3, 0]
-    level_cols: np.ndarray  # int64 [L, F]: columns of the finger pose [15] scaled per level and finger
-    finger_of: np.ndarray  # int64 [L, V]
-    depth: np.ndarray  # int64 [V]: how many levels move each vertex (they are nested)
+    level_cols: np.ndarray
+    finger_of: np.ndarray
+    depth: np.ndarray
 
 
-_HANDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_LEVELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
-def snap_hand(hand: SkinnedHand) -> SnapHand:
-    """The :class:`SnapHand` of ``hand``, built once per hand."""
-    if hand not in _HANDS:
+def snap_levels(hand: SkinnedHand) -> SnapLevels:
+    """The :class:`SnapLevels` of ``hand``, built once per hand."""
+    if hand not in _LEVELS:
         levels, subtree = joint_levels(hand.parents)
-        if any(p >= k for k, p in enumerate(hand.parents) if k):
-            raise ValueError("the snap needs every joint's parent before it in the joint order")
         finger_of = np.full((len(levels), len(hand.vertex_link)), -1, dtype=np.int64)
         for li, lvl in enumerate(levels):
             for f, j in enumerate(lvl):
                 finger_of[li, np.isin(hand.vertex_link, subtree[j])] = f
             if li and bool(((finger_of[li] >= 0) & (finger_of[li - 1] < 0)).any()):
                 raise ValueError("a finger level moves vertices that the level above it does not")
-        w = hand.lbs_weights
-        width = int((w > 0).sum(1).max())
-        wj = np.argsort(-w, axis=1, kind="stable")[:, :width]
-        pd = hand.pose_dirs
-        pd = (np.zeros((0, 3, 0)) if pd is None
-              else np.ascontiguousarray(pd.reshape(pd.shape[0], -1, 3).transpose(1, 2, 0)))
-        _HANDS[hand] = SnapHand(
-            rest_vertices=hand.rest_vertices, rest_joints=hand.rest_joints,
-            parents=np.asarray(hand.parents, dtype=np.int64), weight_joints=np.ascontiguousarray(wj),
-            weights=np.ascontiguousarray(np.take_along_axis(w, wj, 1)), pose_dirs=pd,
-            level_cols=np.asarray([[j - 1 for j in lvl] for lvl in levels], dtype=np.int64), finger_of=finger_of,
-            depth=(finger_of >= 0).sum(0).astype(np.int64))
-    return _HANDS[hand]
+        _LEVELS[hand] = SnapLevels(np.asarray([[j - 1 for j in lvl] for lvl in levels], dtype=np.int64), finger_of,
+                                   (finger_of >= 0).sum(0).astype(np.int64))
+    return _LEVELS[hand]
 
 
 def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int], surface: PlaneGrid, go: torch.Tensor,
@@ -150,147 +134,17 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int], surface: PlaneGri
     frame; ``forbidden`` (optional) a signed-distance grid that vertices must stay out of (the receptacle): those
     inside score as penetrating."""
     c = config
-    h = snap_hand(hand)
+    lv = snap_levels(hand)
     hp_out = hp.detach().double().numpy().reshape(-1, 15, 3).copy()
     tr_out = tr.detach().double().numpy().copy()
     f = forbidden or ForbiddenGrid.none()
-    _snap(go.detach().double().numpy(), hp_out, tr_out, h.rest_vertices, h.rest_joints, h.parents,
-          h.weight_joints, h.weights, h.pose_dirs, h.level_cols, h.finger_of, h.depth, int(palm_pair[0]),
-          int(palm_pair[1]), *surface.arrays(), np.asarray(c.scales, dtype=np.float64),
+    _snap(go.detach().double().numpy(), hp_out, tr_out, *compiled_hand(hand).arrays(), lv.level_cols, lv.finger_of,
+          lv.depth, int(palm_pair[0]), int(palm_pair[1]), *surface.arrays(), np.asarray(c.scales, dtype=np.float64),
           np.asarray(c.shifts_mm, dtype=np.float64) * 1e-3, np.asarray(c.normal_mm, dtype=np.float64) * 1e-3,
           c.band_m, c.band_m if c.reward_out_m is None else c.reward_out_m, c.deeper_m, c.cap_m, c.w_deep,
-          c.w_deeper, c.reach_m, int(c.rounds), f.volume, f.lo, f.inv_res, f.mirror_x, f.origin)
+          c.w_deeper, c.reach_m, int(c.rounds), *f.arrays())
     return (go.clone(), torch.from_numpy(hp_out.reshape(-1, 45)).to(hp.dtype),
             torch.from_numpy(tr_out).to(tr.dtype))
-
-
-@dataclass(frozen=True)
-class ForbiddenGrid:
-    """A signed-distance grid (trilinear, clamped at its border) that the snap keeps vertices out of, with the map
-    from the hand's frame to the grid's: world = (x mirrored if ``mirror_x``) + ``origin``."""
-
-    volume: np.ndarray  # float32 [Z, Y, X], z first as torch's grid_sample takes it (empty: nothing forbidden)
-    lo: np.ndarray  # [3] world position of node (0, 0, 0)
-    inv_res: float
-    mirror_x: bool
-    origin: np.ndarray
-
-    @classmethod
-    def none(cls) -> ForbiddenGrid:
-        return cls(np.zeros((0, 0, 0), np.float32), np.zeros(3), 1.0, False, np.zeros(3))
-
-
-@numba.njit(cache=True)
-def _trilinear(x: float, y: float, z: float, volume, lo, inv_res) -> float:
-    """The grid's value at (x, y, z): trilinear between nodes, coordinates clamped to the grid (as ``grid_sample``
-    with border padding and aligned corners)."""
-    nz, ny, nx = volume.shape
-    qx = min(max((x - lo[0]) * inv_res, 0.0), nx - 1.0)
-    qy = min(max((y - lo[1]) * inv_res, 0.0), ny - 1.0)
-    qz = min(max((z - lo[2]) * inv_res, 0.0), nz - 1.0)
-    i, j, k = min(int(qx), nx - 2), min(int(qy), ny - 2), min(int(qz), nz - 2)
-    ux, uy, uz = qx - i, qy - j, qz - k
-    out = 0.0
-    for di in range(2):
-        wx = ux if di else 1.0 - ux
-        for dj in range(2):
-            wy = uy if dj else 1.0 - uy
-            for dk in range(2):
-                out += wx * wy * (uz if dk else 1.0 - uz) * volume[k + dk, j + dj, i + di]
-    return out
-
-
-@numba.njit(cache=True)
-def _rodrigues(ax: float, ay: float, az: float, r: np.ndarray) -> None:
-    """R = cos θ·I + (sin θ/θ)·[ω]× + (2 sin²(θ/2)/θ²)·ωωᵀ into r [3, 3] (θ clamped at 1e-12)."""
-    theta = np.sqrt(max(ax * ax + ay * ay + az * az, 1e-24))
-    half = np.sin(0.5 * theta) / theta
-    cos, a, bb = np.cos(theta), np.sin(theta) / theta, 2.0 * half * half
-    w = (ax, ay, az)
-    for i in range(3):
-        for j in range(3):
-            r[i, j] = bb * w[i] * w[j] + (cos if i == j else 0.0)
-    r[0, 1] -= a * az
-    r[0, 2] += a * ay
-    r[1, 0] += a * az
-    r[1, 2] -= a * ax
-    r[2, 0] -= a * ay
-    r[2, 1] += a * ax
-
-
-@numba.njit(cache=True)
-def _pose(go, hp, tr, rest_joints, parents, rot, glob, pos) -> None:
-    """Local rotations rot [J,3,3], global rotations glob [J,3,3] and joint positions pos [J,3] of one pose."""
-    _rodrigues(go[0], go[1], go[2], rot[0])
-    for k in range(1, len(parents)):
-        _rodrigues(hp[k - 1, 0], hp[k - 1, 1], hp[k - 1, 2], rot[k])
-    glob[0] = rot[0]
-    for r in range(3):
-        pos[0, r] = rest_joints[0, r] + tr[r]
-    for k in range(1, len(parents)):
-        p = parents[k]
-        for r in range(3):
-            acc = pos[p, r]
-            for c in range(3):
-                glob[k, r, c] = (glob[p, r, 0] * rot[k, 0, c] + glob[p, r, 1] * rot[k, 1, c]
-                                 + glob[p, r, 2] * rot[k, 2, c])
-                acc += glob[p, r, c] * (rest_joints[k, c] - rest_joints[p, c])
-            pos[k, r] = acc
-
-
-@numba.njit(cache=True, inline="always")
-def _vertex(i, rest_vertices, rest_joints, weight_joints, weights, pose_dirs, rot, glob, pos
-            ) -> tuple[float, float, float]:
-    """Vertex i of the posed hand: LBS, with pose blend shapes where the hand has them."""
-    vx, vy, vz = rest_vertices[i, 0], rest_vertices[i, 1], rest_vertices[i, 2]
-    if pose_dirs.shape[0]:
-        for k in range(1, rot.shape[0]):
-            for r in range(3):
-                for s in range(3):
-                    feat = rot[k, r, s] - (1.0 if r == s else 0.0)
-                    row = (k - 1) * 9 + r * 3 + s
-                    vx += feat * pose_dirs[i, 0, row]
-                    vy += feat * pose_dirs[i, 1, row]
-                    vz += feat * pose_dirs[i, 2, row]
-    ox, oy, oz = 0.0, 0.0, 0.0
-    for m in range(weight_joints.shape[1]):
-        w = weights[i, m]
-        if w == 0.0:
-            continue
-        k = weight_joints[i, m]
-        dx, dy, dz = vx - rest_joints[k, 0], vy - rest_joints[k, 1], vz - rest_joints[k, 2]
-        ox += w * (pos[k, 0] + glob[k, 0, 0] * dx + glob[k, 0, 1] * dy + glob[k, 0, 2] * dz)
-        oy += w * (pos[k, 1] + glob[k, 1, 0] * dx + glob[k, 1, 1] * dy + glob[k, 1, 2] * dz)
-        oz += w * (pos[k, 2] + glob[k, 2, 0] * dx + glob[k, 2, 1] * dy + glob[k, 2, 2] * dz)
-    return ox, oy, oz
-
-
-@numba.njit(cache=True)
-def posed_vertices(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs, rot, glob, pos,
-                   out) -> None:
-    """All vertices of one pose (go [3], hp [15, 3], tr [3]) into out [V, 3]; rot, glob, pos take its joints."""
-    _pose(go, hp, tr, rest_joints, parents, rot, glob, pos)
-    for i in range(len(rest_vertices)):
-        out[i, 0], out[i, 1], out[i, 2] = _vertex(i, rest_vertices, rest_joints, weight_joints, weights, pose_dirs,
-                                                  rot, glob, pos)
-
-
-@numba.njit(cache=True, inline="always")
-def _vertex_candidates(i, rest_vertices, rest_joints, weight_joints, weights, glob_k, pos_k, ox, oy, oz) -> None:
-    """Vertex i under every candidate pose (joints' global rotations [J,3,3,K] and positions [J,3,K], candidates
-    last so that the loop over them vectorises) into ox, oy, oz [K]: :func:`_vertex` without pose blend shapes."""
-    vx, vy, vz = rest_vertices[i, 0], rest_vertices[i, 1], rest_vertices[i, 2]
-    ox[:], oy[:], oz[:] = 0.0, 0.0, 0.0
-    for m in range(weight_joints.shape[1]):
-        w = weights[i, m]
-        if w == 0.0:
-            continue
-        j = weight_joints[i, m]
-        dx, dy, dz = vx - rest_joints[j, 0], vy - rest_joints[j, 1], vz - rest_joints[j, 2]
-        for k in range(len(ox)):
-            ox[k] += w * (pos_k[j, 0, k] + glob_k[j, 0, 0, k] * dx + glob_k[j, 0, 1, k] * dy + glob_k[j, 0, 2, k] * dz)
-            oy[k] += w * (pos_k[j, 1, k] + glob_k[j, 1, 0, k] * dx + glob_k[j, 1, 1, k] * dy + glob_k[j, 1, 2, k] * dz)
-            oz[k] += w * (pos_k[j, 2, k] + glob_k[j, 2, 0, k] * dx + glob_k[j, 2, 1, k] * dy + glob_k[j, 2, 2, k] * dz)
 
 
 @numba.njit(cache=True, inline="always")
@@ -305,7 +159,7 @@ def _score(x, y, z, grid, planes, shift, hi, strides, inv_res, table, edges) -> 
 def _inside(x, y, z, volume, lo, inv_res, mirror_x, origin) -> bool:
     """Whether a point of the hand's frame is inside the forbidden grid (a call of its own, kept out of the hot
     loops when nothing is forbidden)."""
-    return _trilinear((-x if mirror_x else x) + origin[0], y + origin[1], z + origin[2], volume, lo, inv_res) < 0.0
+    return trilinear((-x if mirror_x else x) + origin[0], y + origin[1], z + origin[2], volume, lo, inv_res) < 0.0
 
 
 @numba.njit(cache=True)
@@ -375,7 +229,7 @@ def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weight
                     hp_k[:] = hp[b]
                     for f in range(n_f):
                         hp_k[level_cols[lvl, f]] *= scales[k]
-                    _pose(go[b], hp_k, tr[b], rest_joints, parents, rot[k], glob[k], pos[k])
+                    pose_joints(go[b], hp_k, tr[b], rest_joints, parents, rot[k], glob[k], pos[k])
                     for j in range(n_j):
                         for r in range(3):
                             pos_k[j, r, k] = pos[k, j, r]
@@ -389,10 +243,10 @@ def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weight
                         continue
                     if blend:
                         for k in range(n_k):
-                            ox[k], oy[k], oz[k] = _vertex(i, rest_vertices, rest_joints, weight_joints, weights,
+                            ox[k], oy[k], oz[k] = skin_vertex(i, rest_vertices, rest_joints, weight_joints, weights,
                                                           pose_dirs, rot[k], glob[k], pos[k])
                     else:
-                        _vertex_candidates(i, rest_vertices, rest_joints, weight_joints, weights, glob_k, pos_k, ox,
+                        skin_candidates(i, rest_vertices, rest_joints, weight_joints, weights, glob_k, pos_k, ox,
                                            oy, oz)
                     for k in range(n_k):
                         s = _score(ox[k], oy[k], oz[k], grid, planes, shift, hi, strides, inv_res, table, edges)

@@ -12,7 +12,8 @@ RefineNet runs as the reference does — the h2o distances recomputed before ite
 the 2048 object points instead of a dense [B, V, 2048] distance matrix (same values).
 
 Polish (``polish=True``, on by default; held-out figures in ``benchmarks/cgrasp_eval.json`` and the README): four
-batched Adam steps on each grasp's global orientation, translation and finger pose, against
+Adam steps on each grasp's global orientation, translation and finger pose (compiled: :mod:`service.core.grasp_polish`),
+against
 
 * penetration — hand vertices more than 0.8 mm inside the object (linear, plus a quadratic term that holds back the
   deepest ones);
@@ -52,9 +53,10 @@ from service.core import metrics as metrics_mod
 from service.core import rotations
 from service.core.bodies.lean_mano import SkinnedHand
 from service.core.cgrasp import decode_hand_6d, direction_condition
-from service.core.geometry.distance_field import ReceptacleDistanceField
+from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
 from service.core.geometry.mesh import content_hash
-from service.core.grasp_snap import ForbiddenGrid, SnapConfig, snap_grasps
+from service.core.grasp_polish import adam_polish
+from service.core.grasp_snap import SnapConfig, snap_grasps
 from service.core.plane_grid import PlaneGrid
 from service.core.sdf import MeshSDF, distance_to_triangles
 
@@ -383,58 +385,22 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     """Test-time contact/penetration polish in the network frame (see the module docstring) → (go, hp, tr)."""
     c = config
     signed = obj.plane_distance(side)
-    mirror = torch.as_tensor(MIRROR, dtype=go.dtype)
-    origin = torch.as_tensor(obj.origin, dtype=go.dtype)
 
-    def to_world(v: torch.Tensor) -> torch.Tensor:
-        return (v * mirror if side == "left" else v) + origin
+    def per_column(values: tuple[float, float, float]) -> np.ndarray:
+        return np.concatenate([np.full(n, v) for n, v in zip((3, 45, 3), values, strict=True)])
 
-    inner = torch.as_tensor(hand.inner)
-    # the parameters as one [B, 51] tensor (go, hp, tr), with per-column learning rates and prior weights: Adam
-    # written out on it is a handful of operations per step, torch's optimiser (three groups) several times more
-    x0 = torch.cat([go, hp, tr], 1).detach()
-    x = x0.clone().requires_grad_(True)
-
-    def per_column(values: tuple[float, float, float]) -> torch.Tensor:
-        return torch.cat([torch.full((n,), v, dtype=go.dtype) for n, v in zip((3, 45, 3), values, strict=True)])
-
-    lr = per_column((c.lr_orient, c.lr_pose, c.lr_transl))
-    prior = per_column((c.w_pose_prior, c.w_pose_prior, c.w_transl_prior))
-    m1, m2 = torch.zeros_like(x0), torch.zeros_like(x0)
-    beta1, beta2, eps = 0.9, 0.999, 1e-8  # torch.optim.Adam's defaults
-    decay = (1.0 - c.final_lr_fraction) / max(c.steps - 1, 1)
+    forbidden = ForbiddenGrid.of(receptacle_sdf, mirror_x=side == "left", origin=obj.origin)
+    go, hp, tr = adam_polish(hand.skinned, hand.palm_pair, hand.inner, signed, go, hp, tr, target_dir, steps=c.steps,
+                             lr=per_column((c.lr_orient, c.lr_pose, c.lr_transl)),
+                             prior=per_column((c.w_pose_prior, c.w_pose_prior, c.w_transl_prior)),
+                             final_lr_fraction=c.final_lr_fraction, pen_margin=c.pen_margin_m,
+                             pen_quadratic=c.pen_quadratic, attract_radius=c.attract_radius_m,
+                             attract_target=c.attract_target_m, w_pen=c.w_pen, w_attract=c.w_attract, w_dir=c.w_dir,
+                             w_receptacle=c.w_receptacle, forbidden=forbidden)
     target = target_dir / target_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    attract = None
-    for k in range(c.steps):
-        go_, hp_, tr_ = x[:, :3], x[:, 3:48], x[:, 48:]
-        verts = hand.skinned(go_, hp_, tr_)
-        sd, _ = signed(verts)  # [B, V]
-        if attract is None:
-            attract = (inner[None] & (sd.detach().abs() < c.attract_radius_m)).to(go.dtype)
-        pen = torch.relu(-sd - c.pen_margin_m)
-        loss_pen = pen.sum(1) + c.pen_quadratic * (pen ** 2).sum(1)
-        loss_att = (attract * torch.relu(sd - c.attract_target_m)).sum(1)
-        d = hand.palm_direction(verts)
-        loss_dir = 1.0 - (d * target).sum(-1)
-        loss = (c.w_pen * loss_pen + c.w_attract * loss_att + c.w_dir * loss_dir
-                + (prior * (x - x0) ** 2).sum(1))
-        if receptacle_sdf is not None:
-            loss = loss + c.w_receptacle * torch.relu(-receptacle_sdf(to_world(verts))).sum(1)
-        (grad,) = torch.autograd.grad(loss.sum(), x)
-        with torch.no_grad():
-            m1.mul_(beta1).add_(grad, alpha=1.0 - beta1)
-            m2.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
-            step = lr * ((1.0 - decay * k) / (1.0 - beta1 ** (k + 1)))
-            x.sub_(step * m1 / (m2.sqrt() / (1.0 - beta2 ** (k + 1)) ** 0.5 + eps))
-    x = x.detach()
-    go, hp, tr = x[:, :3].contiguous(), x[:, 3:48].contiguous(), x[:, 48:].contiguous()
     if c.align_direction:
         go, tr = align_palm_direction(hand, go, hp, tr, target, signed)
     if c.snap is not None:
-        forbidden = None
-        if receptacle_sdf is not None:
-            forbidden = ForbiddenGrid(receptacle_sdf.values_zyx, receptacle_sdf.lo, 1.0 / receptacle_sdf.resolution,
-                                      mirror_x=side == "left", origin=obj.origin)
         for snap in (*c.coarse, c.snap):
             go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap, forbidden=forbidden)
     return go, hp, tr

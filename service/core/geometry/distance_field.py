@@ -23,6 +23,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass
 
+import numba
 import numpy as np
 import torch
 import trimesh
@@ -182,3 +183,83 @@ class ReceptacleDistanceField:
         """NumPy convenience wrapper of :meth:`__call__`."""
         with torch.no_grad():
             return self(torch.as_tensor(np.asarray(points, dtype=np.float32))).numpy()
+
+
+@dataclass(frozen=True)
+class ForbiddenGrid:
+    """A signed-distance grid (trilinear, clamped at its border) that the snap and the polish keep vertices out of,
+    with the map from the hand's frame to the grid's: world = (x mirrored if ``mirror_x``) + ``origin``."""
+
+    volume: np.ndarray  # float32 [Z, Y, X], z first as torch's grid_sample takes it (empty: nothing forbidden)
+    lo: np.ndarray  # [3] world position of node (0, 0, 0)
+    inv_res: float
+    mirror_x: bool
+    origin: np.ndarray
+
+    @classmethod
+    def none(cls) -> ForbiddenGrid:
+        return cls(np.zeros((0, 0, 0), np.float32), np.zeros(3), 1.0, False, np.zeros(3))
+
+    @classmethod
+    def of(cls, field: ReceptacleDistanceField | None, *, mirror_x: bool, origin: np.ndarray) -> ForbiddenGrid:
+        """The grid of ``field`` (None: nothing forbidden) seen from a frame with world = (x mirrored if
+        ``mirror_x``) + ``origin``."""
+        if field is None:
+            return cls.none()
+        return cls(field.values_zyx, field.lo, 1.0 / field.resolution, mirror_x, np.asarray(origin, np.float64))
+
+    def arrays(self) -> tuple:
+        """The fields in the kernels' argument order."""
+        return self.volume, self.lo, self.inv_res, self.mirror_x, self.origin
+
+
+@numba.njit(cache=True)
+def trilinear(x: float, y: float, z: float, volume, lo, inv_res) -> float:
+    """The grid's value at (x, y, z): trilinear between nodes, coordinates clamped to the grid (as ``grid_sample``
+    with border padding and aligned corners)."""
+    nz, ny, nx = volume.shape
+    qx = min(max((x - lo[0]) * inv_res, 0.0), nx - 1.0)
+    qy = min(max((y - lo[1]) * inv_res, 0.0), ny - 1.0)
+    qz = min(max((z - lo[2]) * inv_res, 0.0), nz - 1.0)
+    i, j, k = min(int(qx), nx - 2), min(int(qy), ny - 2), min(int(qz), nz - 2)
+    ux, uy, uz = qx - i, qy - j, qz - k
+    out = 0.0
+    for di in range(2):
+        wx = ux if di else 1.0 - ux
+        for dj in range(2):
+            wy = uy if dj else 1.0 - uy
+            for dk in range(2):
+                out += wx * wy * (uz if dk else 1.0 - uz) * volume[k + dk, j + dj, i + di]
+    return out
+
+
+
+
+@numba.njit(cache=True)
+def trilinear_gradient(x: float, y: float, z: float, volume, lo, inv_res) -> tuple[float, float, float, float]:
+    """:func:`trilinear` and its gradient in (x, y, z) → (value, ∂x, ∂y, ∂z); zero along an axis where the point is
+    past the grid's border (as ``grid_sample``'s gradient with border padding)."""
+    nz, ny, nx = volume.shape
+    q = ((x - lo[0]) * inv_res, (y - lo[1]) * inv_res, (z - lo[2]) * inv_res)
+    n = (nx, ny, nz)
+    qc = np.empty(3)
+    live = np.empty(3)
+    idx = np.empty(3, np.int64)
+    for a in range(3):
+        qc[a] = min(max(q[a], 0.0), n[a] - 1.0)
+        live[a] = 1.0 if 0.0 < q[a] < n[a] - 1.0 else 0.0
+        idx[a] = min(int(qc[a]), n[a] - 2)
+    ux, uy, uz = qc[0] - idx[0], qc[1] - idx[1], qc[2] - idx[2]
+    val, gx, gy, gz = 0.0, 0.0, 0.0, 0.0
+    for di in range(2):
+        wx, sx = (ux, 1.0) if di else (1.0 - ux, -1.0)
+        for dj in range(2):
+            wy, sy = (uy, 1.0) if dj else (1.0 - uy, -1.0)
+            for dk in range(2):
+                wz, sz = (uz, 1.0) if dk else (1.0 - uz, -1.0)
+                c = volume[idx[2] + dk, idx[1] + dj, idx[0] + di]
+                val += wx * wy * wz * c
+                gx += sx * wy * wz * c
+                gy += wx * sy * wz * c
+                gz += wx * wy * sz * c
+    return val, gx * inv_res * live[0], gy * inv_res * live[1], gz * inv_res * live[2]
