@@ -5,6 +5,10 @@ where an asset has them), written as scalar loops over joints and vertices: the 
 thousands of candidate vertices per round, and the polish's gradient steps back-propagate through the kinematic tree,
 where batched torch operations at batch sizes of 1–16 cost more in dispatch than in arithmetic. Everything is float64,
 MANO's joint order (each joint's parent before it), axis-angle rotations.
+
+Numba caches compiled functions per source file: a kernel elsewhere that inlines one of these keeps its cached copy
+when only this file changes. After editing it, delete ``service/core/__pycache__/*.nb[ic]`` (a fresh checkout has
+no cache).
 """
 
 from __future__ import annotations
