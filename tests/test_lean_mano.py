@@ -106,22 +106,6 @@ def test_lean_forward_on_an_uneven_tree_matches_a_joint_by_joint_chain():
         torch.testing.assert_close(lean(go, hp, tr), ref, atol=1e-5, rtol=1e-5)
 
 
-def test_hand_written_backward_passes_gradcheck_and_matches_autograd(hands):
-    lean = copy.deepcopy(SkinnedHand(hands["right"].model)).double()
-    go, hp, tr = (t.double() for t in _params(2, seed=13))
-    hp[0, 3:6] = 0.0  # a joint at zero rotation
-    x = [t.clone().requires_grad_(True) for t in (go, hp, tr)]
-    assert torch.autograd.gradcheck(lambda *p: lean(*p)[:, ::53], x, eps=1e-6, atol=1e-6)
-    weights = torch.randn(2, lean.coef.shape[0], 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
-    grads = []
-    for fwd in (lean, lean.forward_autograd):
-        x = [t.clone().requires_grad_(True) for t in (go, hp, tr)]
-        (fwd(*x) * weights).sum().backward()
-        grads.append([t.grad for t in x])
-    for a, b in zip(*grads, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
-
-
 def _lean(hands, correctives: bool, seed: int):
     """The right stand-in hand (given random pose correctives, which it lacks, if asked) and its lean forward."""
     model = copy.deepcopy(hands["right"].model)

@@ -16,7 +16,7 @@ Each round:
    deepest vertex (``normal_mm``); the best shift for the whole hand is kept.
 2. **Fingers**, one depth level of the kinematic tree at a time (proximal, middle, distal joints): every finger's
    joint at that level scaled by each of ``scales`` (its axis-angle times s: < 1 opens the finger, > 1 curls it),
-   all candidates posed in one batched forward; each joint keeps the scale that scores best on the vertices it
+   all candidates posed together; each joint keeps the scale that scores best on the vertices it
    moves. The fingers' subtrees are disjoint, so the choices are independent.
 
 Only vertices within ``reach_m`` of the surface at the round's start are scored (no candidate brings a vertex from

@@ -1,7 +1,7 @@
-"""A lean MANO forward for zero betas: the few batched operations that refine and polish need at every step.
+"""A lean MANO forward for zero betas: the few batched operations that RefineNet's iterations and the polish need.
 
-The ``smplx`` forward (and a joint-by-joint chain) costs hundreds of tiny tensor operations per call; at batch 1
-the polish pays for each of them twice (forward and backward). This forward chains the kinematic tree one depth
+The ``smplx`` forward (and a joint-by-joint chain) costs hundreds of tiny tensor operations per call. This forward
+chains the kinematic tree one depth
 level at a time (MANO: root, then five fingers × three levels, so three batched products) and skins in a single
 matrix product, by writing linear-blend skinning as
 
@@ -9,7 +9,8 @@ matrix product, by writing linear-blend skinning as
 
 — linear in the joints' global affine transforms (G_k, P_k), with coefficients w_ik (v_i − J_k) that depend only on
 the rest mesh and are precomputed. Pose blend shapes (zero for the stand-in hand) add Σ_k w_ik G_k Δv_i where an
-asset has them. Same vertices as the ``smplx`` MANO forward to float round-off (tested).
+asset has them. Same vertices as the ``smplx`` MANO forward to float round-off (tested). The polish's gradient
+steps and the snap pose the hand with compiled loops instead (:mod:`service.core.bodies.hand_kernels`).
 """
 
 from __future__ import annotations
@@ -75,13 +76,7 @@ class SkinnedHand(torch.nn.Module):
         self.pose_dirs = model.posedirs.detach().double().numpy() if has_pd else None  # [9(J−1), 3V]
 
     def forward(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
-        """Vertices [B,V,3] of the posed hand (axis-angle root and finger rotations, translation)."""
-        if self.posedirs.numel() or not (torch.is_grad_enabled() and any(t.requires_grad for t in (go, hp, tr))):
-            return self.forward_autograd(go, hp, tr)  # (without gradients it is the cheaper of the two)
-        return _LeanSkin.apply(go, hp, tr, self)
-
-    def forward_autograd(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
-        """:meth:`forward` in differentiable torch operations (pose blend shapes included)."""
+        """Vertices [B,V,3] of the posed hand (axis-angle root and finger rotations, translation); differentiable."""
         return self._posed(self._local(go, hp), tr)
 
     def from_rotations(self, rot: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
@@ -122,65 +117,6 @@ class SkinnedHand(torch.nn.Module):
         b = g.shape[0]
         g2 = g.reshape(b, -1, 3).transpose(0, 1).reshape(-1, 3 * b)
         return (self.coef @ g2).view(-1, b, 3).transpose(0, 1).contiguous()
-
-
-class _LeanSkin(torch.autograd.Function):
-    """:meth:`SkinnedHand.forward_autograd` without pose blend shapes, with a hand-written backward: one autograd
-    node instead of about forty, which is most of the cost of a polish step at batch 1."""
-
-    @staticmethod
-    def forward(ctx, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, hand: SkinnedHand) -> torch.Tensor:
-        b, nj = go.shape[0], hand.n_joints
-        aa = torch.cat([go, hp], 1).reshape(b, nj, 3)[:, hand.order]  # level order
-        t2 = (aa * aa).sum(-1, keepdim=True)
-        theta = t2.clamp_min(1e-24).sqrt()
-        half = torch.sin(0.5 * theta) / theta
-        sin, cos = torch.sin(theta), torch.cos(theta)
-        a, bb = sin / theta, 2.0 * half * half
-        outer = (aa[..., :, None] * aa[..., None, :]).flatten(-2)
-        feats = torch.cat([cos, aa * a, outer * bb], -1)  # as _rodrigues_features
-        local_t = (feats @ hand.rodrigues_map).view(b, nj, 4, 4) + hand.bottom
-        g = hand._chain(local_t, tr)
-        ctx.hand = hand
-        ctx.save_for_backward(aa, t2, theta, half, sin, cos, a, bb, local_t, g)
-        return hand._skin(g)
-
-    @staticmethod
-    def backward(ctx, grad_out: torch.Tensor):
-        aa, t2, theta, half, sin, cos, a, bb, local_t, g = ctx.saved_tensors
-        hand: SkinnedHand = ctx.hand
-        b, nj = aa.shape[:2]
-        # skinning: out[b, v, r] = Σ_{k,c} coef[v, (k, c)] g[b, k, c, r]
-        grad_v = grad_out.transpose(0, 1).reshape(-1, 3 * b)  # [V, 3B]
-        grad_g = (hand.coef.T @ grad_v).view(nj, 4, b, 3).permute(2, 0, 1, 3)  # [B,J,4,3]
-        # chain, deepest level first: G = L @ P (P: the parent level's transforms)
-        grad_local = torch.empty_like(local_t)
-        bounds = [(0, 1), *hand.slices]
-        for d in range(len(hand.slices), 0, -1):
-            (s, e), (ps, pe), gather = bounds[d], bounds[d - 1], hand.gathers[d - 1]
-            grad_level = grad_g[:, s:e]
-            parent = g[:, ps:pe] if gather is None else g[:, ps:pe][:, gather]
-            grad_local[:, s:e] = grad_level @ parent.transpose(2, 3)
-            grad_parent = local_t[:, s:e].transpose(2, 3) @ grad_level
-            if gather is not None:
-                grad_g[:, ps:pe].index_add_(1, gather, grad_parent)
-            elif pe - ps == 1:  # broadcast from a single parent
-                grad_g[:, ps:pe] += grad_parent.sum(1, keepdim=True)
-            else:
-                grad_g[:, ps:pe] += grad_parent
-        grad_local[:, :1] = torch.nn.functional.pad(grad_g[:, :1], (0, 1))
-        grad_tr = grad_g[:, 0, 3]
-        # Rodrigues features [cos θ, a·ω, bb·ωωᵀ], a = sin θ/θ, bb = 2·(sin(θ/2)/θ)²
-        gf = grad_local.reshape(b, nj, 16) @ hand.rodrigues_map.T  # [B,J,13]
-        g_cos, g_a, g_outer = gf[..., :1], gf[..., 1:4], gf[..., 4:].reshape(b, nj, 3, 3)
-        sym = (g_outer + g_outer.transpose(2, 3)) @ aa[..., None]  # [B,J,3,1]
-        d_a = (cos - a) / theta
-        d_bb = 4.0 * half * (0.5 * torch.cos(0.5 * theta) - half) / theta
-        g_theta = (d_a * (aa * g_a).sum(-1, keepdim=True) + d_bb * 0.5 * (sym[..., 0] * aa).sum(-1, keepdim=True)
-                   - sin * g_cos)
-        grad_aa = a * g_a + bb * sym[..., 0] + (g_theta / theta * (t2 > 1e-24).to(aa.dtype)) * aa
-        grad_full = grad_aa[:, hand.inverse_order].reshape(b, -1)
-        return grad_full[:, :3], grad_full[:, 3:], grad_tr, None
 
 
 def _rodrigues_features(aa: torch.Tensor) -> torch.Tensor:
