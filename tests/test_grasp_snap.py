@@ -101,8 +101,8 @@ def test_half_space_grid_is_the_plane_distance(spec):
 
 @pytest.mark.parametrize("correctives", [False, True])
 def test_compiled_posing_matches_the_lean_forward(spec, correctives):
-    """The snap poses vertices itself (one pose at a time, and every candidate of a level at once): the same
-    vertices as the lean MANO forward, with pose blend shapes too (the stand-in has none: given random ones)."""
+    """The snap and the polish pose vertices themselves: the same vertices as the lean MANO forward, with pose blend
+    shapes too (the stand-in has none: given random ones)."""
     model = copy.deepcopy(spec.right.model)
     if correctives:
         model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(2))
@@ -122,13 +122,7 @@ def test_compiled_posing_matches_the_lean_forward(spec, correctives):
                          h.rest_vertices, h.rest_joints, h.parents, h.weight_joints, h.weights, h.pose_dirs,
                          rot[b], glob[b], pos[b], out)
         np.testing.assert_allclose(out, ref[b], atol=2e-6)
-    if not correctives:  # the candidates' vectorised skinning: the four poses as four candidates of one vertex
-        glob_k, pos_k = np.ascontiguousarray(glob.transpose(1, 2, 3, 0)), np.ascontiguousarray(pos.transpose(1, 2, 0))
-        ox, oy, oz = np.empty(4), np.empty(4), np.empty(4)
-        for i in (0, 300, nv - 1):
-            K.skin_candidates(i, h.rest_vertices, h.rest_joints, h.weight_joints, h.weights, glob_k, pos_k, ox, oy,
-                                 oz)
-            np.testing.assert_allclose(np.stack([ox, oy, oz], 1), ref[:, i], atol=2e-6)
+
 
 
 def test_forbidden_grid_lookup_is_the_receptacle_field():

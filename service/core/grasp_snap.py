@@ -38,7 +38,7 @@ import numba
 import numpy as np
 import torch
 
-from service.core.bodies.hand_kernels import compiled_hand, pose_joints, posed_vertices, skin_candidates, skin_vertex
+from service.core.bodies.hand_kernels import compiled_hand, pose_joints, posed_vertices, skin_vertex
 from service.core.bodies.kinematics import depth_levels
 from service.core.bodies.lean_mano import SkinnedHand
 from service.core.geometry.distance_field import ForbiddenGrid, trilinear
@@ -183,9 +183,6 @@ def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weight
     sums, over = np.empty((n_f, n_k)), np.empty((n_f, n_k), np.bool_)
     totals, capped = np.empty(n_m), np.empty(n_m, np.bool_)
     hp_k = np.empty((15, 3))
-    glob_k, pos_k = np.empty((n_j, 3, 3, n_k)), np.empty((n_j, 3, n_k))
-    ox, oy, oz = np.empty(n_k), np.empty(n_k), np.empty(n_k)
-    blend = pose_dirs.shape[0] > 0
     for b in range(go.shape[0]):
         for _ in range(rounds):
             posed_vertices(go[b], hp[b], tr[b], rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs,
@@ -230,27 +227,17 @@ def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weight
                     for f in range(n_f):
                         hp_k[level_cols[lvl, f]] *= scales[k]
                     pose_joints(go[b], hp_k, tr[b], rest_joints, parents, rot[k], glob[k], pos[k])
-                    for j in range(n_j):
-                        for r in range(3):
-                            pos_k[j, r, k] = pos[k, j, r]
-                            for c in range(3):
-                                glob_k[j, r, c, k] = glob[k, j, r, c]
                 sums[:], over[:] = 0.0, False
                 for q in range(n_near):
                     i = near[q]
                     f = finger_of[lvl, i]
                     if depth[i] <= lvl or f < 0:
                         continue
-                    if blend:
-                        for k in range(n_k):
-                            ox[k], oy[k], oz[k] = skin_vertex(i, rest_vertices, rest_joints, weight_joints, weights,
-                                                          pose_dirs, rot[k], glob[k], pos[k])
-                    else:
-                        skin_candidates(i, rest_vertices, rest_joints, weight_joints, weights, glob_k, pos_k, ox,
-                                           oy, oz)
                     for k in range(n_k):
-                        s = _score(ox[k], oy[k], oz[k], grid, planes, shift, hi, strides, inv_res, table, edges)
-                        if forbid and _inside(ox[k], oy[k], oz[k], volume, vol_lo, vol_inv_res, mirror_x, origin):
+                        x, y, z = skin_vertex(i, rest_vertices, rest_joints, weight_joints, weights, pose_dirs, rot[k],
+                                              glob[k], pos[k])
+                        s = _score(x, y, z, grid, planes, shift, hi, strides, inv_res, table, edges)
+                        if forbid and _inside(x, y, z, volume, vol_lo, vol_inv_res, mirror_x, origin):
                             s -= forbid_w
                         sums[f, k] += s
                         over[f, k] |= s <= CAP_SCORE

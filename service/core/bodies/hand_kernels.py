@@ -100,9 +100,8 @@ def pose_joints(go, hp, tr, rest_joints, parents, rot, glob, pos) -> None:
 
 
 @numba.njit(cache=True, inline="always")
-def skin_vertex(i, rest_vertices, rest_joints, weight_joints, weights, pose_dirs, rot, glob, pos
-            ) -> tuple[float, float, float]:
-    """Vertex i of the posed hand: LBS, with pose blend shapes where the hand has them."""
+def blended_rest(i, rest_vertices, pose_dirs, rot) -> tuple[float, float, float]:
+    """Rest vertex i plus its pose blend shapes (Σ_j (R_j − I)·P_ij; none when the hand has none)."""
     vx, vy, vz = rest_vertices[i, 0], rest_vertices[i, 1], rest_vertices[i, 2]
     if pose_dirs.shape[0]:
         for k in range(1, rot.shape[0]):
@@ -113,6 +112,14 @@ def skin_vertex(i, rest_vertices, rest_joints, weight_joints, weights, pose_dirs
                     vx += feat * pose_dirs[i, 0, row]
                     vy += feat * pose_dirs[i, 1, row]
                     vz += feat * pose_dirs[i, 2, row]
+    return vx, vy, vz
+
+
+@numba.njit(cache=True, inline="always")
+def skin_vertex(i, rest_vertices, rest_joints, weight_joints, weights, pose_dirs, rot, glob, pos
+            ) -> tuple[float, float, float]:
+    """Vertex i of the posed hand: LBS, with pose blend shapes where the hand has them."""
+    vx, vy, vz = blended_rest(i, rest_vertices, pose_dirs, rot)
     ox, oy, oz = 0.0, 0.0, 0.0
     for m in range(weight_joints.shape[1]):
         w = weights[i, m]
@@ -134,24 +141,6 @@ def posed_vertices(go, hp, tr, rest_vertices, rest_joints, parents, weight_joint
     for i in range(len(rest_vertices)):
         out[i, 0], out[i, 1], out[i, 2] = skin_vertex(i, rest_vertices, rest_joints, weight_joints, weights, pose_dirs,
                                                   rot, glob, pos)
-
-
-@numba.njit(cache=True, inline="always")
-def skin_candidates(i, rest_vertices, rest_joints, weight_joints, weights, glob_k, pos_k, ox, oy, oz) -> None:
-    """Vertex i under every candidate pose (joints' global rotations [J,3,3,K] and positions [J,3,K], candidates
-    last so that the loop over them vectorises) into ox, oy, oz [K]: :func:`skin_vertex` without pose blend shapes."""
-    vx, vy, vz = rest_vertices[i, 0], rest_vertices[i, 1], rest_vertices[i, 2]
-    ox[:], oy[:], oz[:] = 0.0, 0.0, 0.0
-    for m in range(weight_joints.shape[1]):
-        w = weights[i, m]
-        if w == 0.0:
-            continue
-        j = weight_joints[i, m]
-        dx, dy, dz = vx - rest_joints[j, 0], vy - rest_joints[j, 1], vz - rest_joints[j, 2]
-        for k in range(len(ox)):
-            ox[k] += w * (pos_k[j, 0, k] + glob_k[j, 0, 0, k] * dx + glob_k[j, 0, 1, k] * dy + glob_k[j, 0, 2, k] * dz)
-            oy[k] += w * (pos_k[j, 1, k] + glob_k[j, 1, 0, k] * dx + glob_k[j, 1, 1, k] * dy + glob_k[j, 1, 2, k] * dz)
-            oz[k] += w * (pos_k[j, 2, k] + glob_k[j, 2, 0, k] * dx + glob_k[j, 2, 1, k] * dy + glob_k[j, 2, 2, k] * dz)
 
 
 @numba.njit(cache=True)
@@ -196,16 +185,7 @@ def params_backward(go, hp, rest_vertices, rest_joints, parents, weight_joints, 
         gx, gy, gz = grad_v[i, 0], grad_v[i, 1], grad_v[i, 2]
         if gx == 0.0 and gy == 0.0 and gz == 0.0:
             continue
-        vx, vy, vz = rest_vertices[i, 0], rest_vertices[i, 1], rest_vertices[i, 2]
-        if blend:
-            for k in range(1, n_j):
-                for r in range(3):
-                    for s in range(3):
-                        feat = rot[k, r, s] - (1.0 if r == s else 0.0)
-                        row = (k - 1) * 9 + r * 3 + s
-                        vx += feat * pose_dirs[i, 0, row]
-                        vy += feat * pose_dirs[i, 1, row]
-                        vz += feat * pose_dirs[i, 2, row]
+        vx, vy, vz = blended_rest(i, rest_vertices, pose_dirs, rot)
         bx, by, bz = 0.0, 0.0, 0.0  # the gradient of the blended rest vertex: Σ_k w_k G_kᵀ g
         for m in range(weight_joints.shape[1]):
             w = weights[i, m]
