@@ -291,11 +291,16 @@ def test_prometheus_metrics_count_requests_by_route():
 
 
 def test_the_startup_heap_is_frozen_while_the_app_runs():
-    """The collector's full passes skip what startup loaded (imports, models) while the app serves; shutdown
-    unfreezes it."""
+    """The collector's full passes skip what startup loaded (imports, models) and its young generation is collected
+    less often while the app serves; shutdown restores both."""
     import gc
 
+    from service.heap import YOUNG_THRESHOLD
+
     gc.unfreeze()
+    before = gc.get_threshold()
     with make_client():
         assert gc.get_freeze_count() > 10_000
+        assert gc.get_threshold()[0] == YOUNG_THRESHOLD != before[0]
     assert gc.get_freeze_count() == 0
+    assert gc.get_threshold() == before

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gc
 from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, FastAPI
@@ -14,6 +13,7 @@ from service.api.limits import BodySizeLimit
 from service.api.metrics import Metrics, MetricsMiddleware
 from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, wholebody
 from service.core.bundle import ModelBundle
+from service.heap import freeze_startup_heap, thaw
 from service.jobs.backend import JobBackend
 from service.jobs.embedded import EmbeddedBackend
 from service.jobs.kinds import JOB_KINDS
@@ -54,15 +54,12 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
         if app.state.jobs is None:
             app.state.jobs = embedded_backend(settings)
         app.state.jobs.start()
-        # the startup heap (imports, models: some 250k objects) lives as long as the process; frozen, the
-        # collector's full passes no longer walk it (150-220 ms each here, which parsing a large mesh request
-        # triggers about once per request)
-        gc.freeze()
+        thresholds = freeze_startup_heap()  # (service.heap: the collector's cost per large request)
         try:
             yield
         finally:
             app.state.jobs.stop()
-            gc.unfreeze()
+            thaw(thresholds)
 
     app = FastAPI(title="Whole-body grasp service", version=__version__, description=DESCRIPTION,
                   lifespan=lifespan)

@@ -6,7 +6,6 @@ themselves; each is called as ``handler(request, ctx)`` and returns a JSON-able 
 
 from __future__ import annotations
 
-import gc
 import importlib
 import logging
 import os
@@ -21,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from service.core.errors import CoreError
+from service.heap import freeze_startup_heap
 from service.jobs.backend import Progress
 from service.jobs.states import JobStatus
 from service.jobs.store import JobStore, as_json
@@ -119,7 +119,7 @@ def run_worker(db_path: str | Path, handler_specs: dict[str, str], *, bundle_fac
     store = JobStore(db_path)
     handlers = {kind: load_handler(spec) for kind, spec in handler_specs.items()}
     bundle = bundle_factory()  # models load once per worker process
-    gc.freeze()  # (as the API process does: the collector's full passes skip the startup heap)
+    freeze_startup_heap()  # (as the API process does: service.heap)
     worker = worker_name()
     log.info("worker %s serving %s", worker, ", ".join(handlers) or "nothing")
     while stop is None or not stop.is_set():
