@@ -240,6 +240,26 @@ def test_cgrasp_sampling_is_seeded_and_forward_trains():
     assert net.dec_trans.weight.grad is not None
 
 
+def test_cgrasp_decodes_the_same_from_an_objects_precomputed_terms():
+    """The service computes the decoder's BPS products once per object: the same samples to float round-off, for
+    trained statistics too (random batch-norm buffers and affine parameters)."""
+    torch.manual_seed(0)
+    net = CGrasp()
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            torch.nn.init.uniform_(m.weight, 0.5, 1.5)
+            torch.nn.init.uniform_(m.bias, -0.2, 0.2)
+    bps, d = torch.rand(4096), torch.nn.functional.normalize(torch.randn(6, 3), dim=-1)
+    ref = net.sample(bps.expand(6, -1), d, generator=torch.Generator().manual_seed(3))
+    got = net.sample(bps.expand(6, -1), d, generator=torch.Generator().manual_seed(3), terms=net.object_terms(bps))
+    assert set(got) == set(ref)
+    for k in ref:
+        torch.testing.assert_close(got[k], ref[k], atol=1e-5, rtol=1e-5)
+    assert net.training  # sample restores the mode
+
+
 def _toy_hand_model(n_calls: list):
     base = torch.linspace(-0.05, 0.05, 778 * 3).reshape(778, 3)
 

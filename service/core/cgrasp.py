@@ -140,6 +140,46 @@ class CGrasp(nn.Module):
             "rotmats": hand.rotmats, "pose6d": pose6d, "dist": self.dec_features(h), "z": z,
         }
 
+    @torch.no_grad()
+    def object_terms(self, bps_object: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The decoder's first-layer products with one object's BPS [4096] (eval mode, biases included): the same
+        for every latent and direction, so a service computes them once per object (:meth:`sample`'s ``terms``).
+        They are most of the decoder's weights (the BPS columns of both residual blocks' input layers)."""
+        n_bps, lat = bps_object.shape[-1], self.latent_dim
+        bn = self.dec_bn1
+        scale = bn.weight[:n_bps] / torch.sqrt(bn.running_var[:n_bps] + bn.eps)
+        o_bps = (bps_object.reshape(1, n_bps) - bn.running_mean[:n_bps]) * scale + bn.bias[:n_bps]
+        cols = slice(lat, lat + n_bps)
+        return {f"{name}.{fc}": F.linear(o_bps, getattr(rb, fc).weight[:, cols], getattr(rb, fc).bias)
+                for name, rb in (("rb1", self.dec_rb1), ("rb2", self.dec_rb2)) for fc in ("fc1", "fc3")}
+
+    def decode_with_terms(self, z: torch.Tensor, terms: dict[str, torch.Tensor],
+                          dir_hand: torch.Tensor) -> dict[str, torch.Tensor]:
+        """:meth:`decode` for one object whose :meth:`object_terms` are given (eval mode; the same outputs to float
+        round-off)."""
+        n_bps, lat = self.dec_bn1.num_features - dir_hand.shape[1], self.latent_dim
+        bn = self.dec_bn1
+        d = slice(n_bps, None)
+        o_dir = (dir_hand - bn.running_mean[d]) * (bn.weight[d] / torch.sqrt(bn.running_var[d] + bn.eps)) + bn.bias[d]
+
+        def first(rb: ResBlock, name: str, tail: torch.Tensor) -> torch.Tensor:
+            # x = [z | BPS | tail]: the BPS columns' product is the object's term
+            parts = []
+            for fc in ("fc1", "fc3"):
+                w = getattr(rb, fc).weight
+                parts.append(F.linear(z, w[:, :lat]) + F.linear(tail, w[:, lat + n_bps:]) + terms[f"{name}.{fc}"])
+            return rb.finish(*parts)
+
+        h = first(self.dec_rb1, "rb1", o_dir)
+        h = first(self.dec_rb2, "rb2", torch.cat([o_dir, h], dim=1))
+        pose6d = self.dec_pose(h)
+        transl = self.dec_trans(h)
+        hand = decode_hand_6d(pose6d, transl)
+        return {
+            "global_orient": hand.global_orient, "hand_pose": hand.hand_pose, "transl": hand.transl,
+            "rotmats": hand.rotmats, "pose6d": pose6d, "dist": self.dec_features(h), "z": z,
+        }
+
     def forward(self, bps_object: torch.Tensor, verts2obj: torch.Tensor,
                 dir_hand: torch.Tensor) -> dict[str, torch.Tensor]:
         """Training pass: encode, reparameterised sample, decode; adds ``mean`` and ``std`` of q(z)."""
@@ -150,12 +190,16 @@ class CGrasp(nn.Module):
 
     @torch.no_grad()
     def sample(self, bps_object: torch.Tensor, dir_hand: torch.Tensor,
-               generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Inference: z ~ N(0, I) from ``generator`` (seeded by the caller) and decode in eval mode."""
+               generator: torch.Generator | None = None,
+               terms: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """Inference: z ~ N(0, I) from ``generator`` (seeded by the caller) and decode in eval mode; with ``terms``
+        (:meth:`object_terms` of the one object every row of ``bps_object`` shows) without the BPS products."""
         was_training = self.training
         self.eval()
         z = torch.randn(bps_object.shape[0], self.latent_dim, generator=generator, dtype=bps_object.dtype)
         try:
+            if terms is not None:
+                return self.decode_with_terms(z.to(dir_hand.device), terms, dir_hand)
             return self.decode(z.to(bps_object.device), bps_object, dir_hand)
         finally:
             self.train(was_training)

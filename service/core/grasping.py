@@ -42,6 +42,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 import numpy as np
 import torch
@@ -61,6 +62,7 @@ from service.core.plane_grid import PlaneGrid
 from service.core.sdf import MeshSDF, distance_to_triangles
 
 NETWORKS = ("cgrasp", "cgrasp_baseline")
+T = TypeVar("T")
 CONDITIONED = {"cgrasp": True, "cgrasp_baseline": False}
 MIRROR = np.array([-1.0, 1.0, 1.0])
 SAMPLE_SPACING_M = 0.0015
@@ -184,6 +186,13 @@ class GraspObject:
             s, n_s, tree = self.samples_net(side)
             setattr(self, key, PlaneGrid.from_samples(s, n_s, resolution, band, tree=tree))
         return getattr(self, key)
+
+    def cached(self, key: str, build: Callable[[], T]) -> T:
+        """``build()`` once per object and key: per-object values of the networks (the decoder's BPS terms)."""
+        store = self.__dict__.setdefault("_cached", {})
+        if key not in store:
+            store[key] = build()
+        return store[key]
 
     def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
         """Unsigned distance of network-frame points [..., 3] to the nearest of the 2048 object points (h2o)."""
@@ -542,7 +551,10 @@ def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: n
     a_net = torch.as_tensor(a, dtype=dtype)  # network-frame orientation = world orientation (mirrored for left)
     cond = direction_condition(a_net, hand) if CONDITIONED[network] else torch.zeros(n, 3, dtype=dtype)
     gen = torch.Generator().manual_seed(int(seed))
-    out = net.sample(bps_t, cond, generator=gen)
+    # the decoder's products with this object's BPS (most of its weights), computed once per object
+    terms = obj.cached(f"decoder-terms:{provenance}:{network}:{hand}",
+                       lambda: net.object_terms(torch.as_tensor(obj.bps[hand], dtype=dtype)))
+    out = net.sample(bps_t, cond, generator=gen, terms=terms)
     go, hp, tr = out["global_orient"], out["hand_pose"], out["transl"]
     t2 = time.perf_counter()
     timing["cgrasp"] = (t2 - t1) * 1000.0

@@ -27,7 +27,12 @@ class ResBlock(nn.Module):
         self.ll = nn.LeakyReLU(negative_slope=0.2)
 
     def forward(self, x: torch.Tensor, final_nl: bool = True) -> torch.Tensor:
-        skip = self.ll(self.fc3(x)) if self.fin != self.fout else x
-        h = self.bn2(self.fc2(self.ll(self.bn1(self.fc1(x)))))
+        return self.finish(self.fc1(x), self.fc3(x) if self.fin != self.fout else x, final_nl)
+
+    def finish(self, fc1_x: torch.Tensor, skip_x: torch.Tensor, final_nl: bool = True) -> torch.Tensor:
+        """The block from fc1(x) and fc3(x) (x itself when Fin = Fout), for callers that form those products in
+        parts."""
+        skip = self.ll(skip_x) if self.fin != self.fout else skip_x
+        h = self.bn2(self.fc2(self.ll(self.bn1(fc1_x))))
         out = skip + h
         return self.ll(out) if final_nl else out
