@@ -297,10 +297,10 @@ def test_the_startup_heap_is_frozen_while_the_app_runs():
 
     from service.heap import YOUNG_THRESHOLD
 
-    gc.unfreeze()
-    before = gc.get_threshold()
+    gc.unfreeze()  # (as another open app would leave them)
+    gc.set_threshold(700, 10, 10)
     with make_client():
         assert gc.get_freeze_count() > 10_000
-        assert gc.get_threshold()[0] == YOUNG_THRESHOLD != before[0]
+        assert gc.get_threshold() == (YOUNG_THRESHOLD, 10, 10)
     assert gc.get_freeze_count() == 0
-    assert gc.get_threshold() == before
+    assert gc.get_threshold() == (700, 10, 10)

@@ -125,3 +125,33 @@ def test_polish_steps_bring_a_hovering_hand_onto_a_sphere_and_keep_its_palm_dire
     assert band(sd1) > band(sd0)
     assert int((sd1 <= -0.001).sum()) <= max(int((sd0 <= -0.001).sum()), 20)
     assert float((spec.palm_direction(v1) * target).sum()) > np.cos(np.radians(5.0))
+
+
+def test_warm_up_compiles_the_kernels_that_requests_use():
+    """In a fresh process, after :func:`grasping.warm_up` a polished grasp (either hand, with a receptacle too)
+    compiles nothing more: the warm-up met the same specialisations as requests do."""
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent("""
+        import numpy as np, trimesh
+        from service.core import grasp_polish, grasp_snap, grasping
+        from service.core.bundle import ModelBundle
+        from service.core.geometry.distance_field import ReceptacleDistanceField
+        b = ModelBundle.load(torch_threads=1)
+        assert grasping.warm_up(b) is not None
+        kernels = (grasp_snap._snap, grasp_polish._adam)
+        before = [len(k.signatures) for k in kernels]
+        mug = trimesh.creation.cylinder(radius=0.04, height=0.1)
+        mug.apply_translation([0.0, 0.0, 0.85])
+        shelf = trimesh.creation.box(extents=(0.5, 0.4, 0.02))
+        shelf.apply_translation([0.0, 0.0, 0.79])
+        for hand in ("right", "left"):
+            grasping.generate_grasps(b, mug, np.array([[0.0, -1.0, 0.0]]), hand, with_metrics=False,
+                                     receptacle_sdf=ReceptacleDistanceField(shelf))
+        print(before, [len(k.signatures) for k in kernels])
+        assert before == [1, 1] and [len(k.signatures) for k in kernels] == before
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr

@@ -12,6 +12,7 @@ from service.api.errors import install_error_handlers
 from service.api.limits import BodySizeLimit
 from service.api.metrics import Metrics, MetricsMiddleware
 from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, wholebody
+from service.core import grasping
 from service.core.bundle import ModelBundle
 from service.heap import freeze_startup_heap, thaw
 from service.jobs.backend import JobBackend
@@ -51,6 +52,7 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
             app.state.bundle = ModelBundle.load(device=settings.device, model_dir=settings.model_dir,
                                                 cache_size=settings.mesh_cache_size,
                                                 torch_threads=settings.torch_threads)
+        grasping.warm_up(app.state.bundle)
         if app.state.jobs is None:
             app.state.jobs = embedded_backend(settings)
         app.state.jobs.start()

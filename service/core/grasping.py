@@ -39,9 +39,10 @@ report says which) and the exact distance to the triangles of the nearest surfac
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
 import numpy as np
@@ -62,6 +63,7 @@ from service.core.plane_grid import PlaneGrid
 from service.core.sdf import MeshSDF, distance_to_triangles
 
 NETWORKS = ("cgrasp", "cgrasp_baseline")
+log = logging.getLogger("service.core")
 T = TypeVar("T")
 CONDITIONED = {"cgrasp": True, "cgrasp_baseline": False}
 MIRROR = np.array([-1.0, 1.0, 1.0])
@@ -481,6 +483,33 @@ def grasp_metrics(obj: GraspObject, vertices: np.ndarray, approach: np.ndarray, 
 # ------------------------------------------------------------------------------------------------------------------
 # The entry point
 # ------------------------------------------------------------------------------------------------------------------
+
+def warm_up(bundle) -> float | None:
+    """Compile the polish's kernels, or load them from numba's cache (``service/core/__pycache__``), so that the
+    first request does not wait for them: about 20 s on a fresh checkout, 0.4 s after. Returns the seconds, or None
+    (logged) when it failed: then only the first grasp pays for it (missing hand assets are reported there)."""
+    try:
+        return _warm_up(bundle)
+    except Exception:
+        log.exception("warming the grasp kernels failed")
+        return None
+
+
+def _warm_up(bundle) -> float:
+    t0 = time.perf_counter()
+    spec = hand_spec(bundle)
+    go, hp, tr = torch.zeros(1, 3), torch.zeros(1, 45), torch.zeros(1, 3)
+    target = spec.palm_direction(spec.skinned(go, hp, tr))
+    surface = PlaneGrid.half_space(-target[0].numpy(), 1.0)  # a plane far from the hand
+    c = PolishConfig()
+    snap_grasps(spec.skinned, spec.palm_pair, surface, go, hp, tr, replace(c.snap, rounds=1))
+    adam_polish(spec.skinned, spec.palm_pair, spec.inner, surface, go, hp, tr, target, steps=1, lr=np.zeros(51),
+                prior=np.zeros(51), final_lr_fraction=c.final_lr_fraction, pen_margin=c.pen_margin_m,
+                pen_quadratic=c.pen_quadratic, attract_radius=c.attract_radius_m, attract_target=c.attract_target_m,
+                w_pen=c.w_pen, w_attract=c.w_attract, w_dir=c.w_dir, w_receptacle=c.w_receptacle)
+    log.info("grasp kernels ready in %.1f s", time.perf_counter() - t0)
+    return time.perf_counter() - t0
+
 
 def prepare_object(bundle, object_mesh: trimesh.Trimesh, object_pose: tuple[np.ndarray, np.ndarray] | None = None
                    ) -> tuple[GraspObject, bool]:

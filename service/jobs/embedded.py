@@ -25,10 +25,18 @@ log = logging.getLogger("service.jobs")
 
 
 def bundle_loader(device: str, model_dir: str | None, cache_size: int, torch_threads: int = 0):
+    """A worker's bundle factory: the models, and the grasp kernels compiled (or loaded from cache) before the
+    first job."""
+    from service.core import grasping
     from service.core.bundle import ModelBundle
 
-    return lambda: ModelBundle.load(device=device, model_dir=Path(model_dir) if model_dir else None,
-                                    cache_size=cache_size, torch_threads=torch_threads)
+    def load() -> ModelBundle:
+        bundle = ModelBundle.load(device=device, model_dir=Path(model_dir) if model_dir else None,
+                                  cache_size=cache_size, torch_threads=torch_threads)
+        grasping.warm_up(bundle)
+        return bundle
+
+    return load
 
 
 def _worker_process(db_path: str, handler_specs: dict[str, str], bundle_args: tuple, stop, parent_pid: int) -> None:
