@@ -385,7 +385,9 @@ def refine_grasps(refinenet, hand: HandSpec, obj: GraspObject, side: str, go: to
             else:  # (skinned from the 6D's matrices: no axis-angle round trip)
                 verts = hand.skinned.from_rotations(rotations.cgrasp_6d_to_matrix(pose6d.reshape(b, -1, 6)), transl)
             h2o = torch.as_tensor(obj.point_distance(verts.numpy(), side), dtype=verts.dtype)
-            pose6d, transl = refinenet.step(h2o, pose6d, transl)
+            # (the network on its device; hand, distances and the rest of the pipeline on the CPU)
+            dev = refinenet.bn1.weight.device
+            pose6d, transl = (t.cpu() for t in refinenet.step(h2o.to(dev), pose6d.to(dev), transl.to(dev)))
         p = decode_hand_6d(pose6d, transl)
     return p.global_orient, p.hand_pose, p.transl
 
@@ -579,12 +581,13 @@ def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: n
     bps_t = torch.as_tensor(obj.bps[hand], dtype=dtype)[None].expand(n, -1)
     a_net = torch.as_tensor(a, dtype=dtype)  # network-frame orientation = world orientation (mirrored for left)
     cond = direction_condition(a_net, hand) if CONDITIONED[network] else torch.zeros(n, 3, dtype=dtype)
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = torch.Generator().manual_seed(int(seed))  # (latents drawn on the CPU: the same on any device)
+    dev = net.dec_bn1.weight.device
     # the decoder's products with this object's BPS (most of its weights), computed once per object
     terms = obj.cached(f"decoder-terms:{provenance}:{network}:{hand}",
-                       lambda: net.object_terms(torch.as_tensor(obj.bps[hand], dtype=dtype)))
-    out = net.sample(bps_t, cond, generator=gen, terms=terms)
-    go, hp, tr = out["global_orient"], out["hand_pose"], out["transl"]
+                       lambda: net.object_terms(torch.as_tensor(obj.bps[hand], dtype=dtype, device=dev)))
+    out = net.sample(bps_t.to(dev), cond.to(dev), generator=gen, terms=terms)
+    go, hp, tr = out["global_orient"].cpu(), out["hand_pose"].cpu(), out["transl"].cpu()
     t2 = time.perf_counter()
     timing["cgrasp"] = (t2 - t1) * 1000.0
     if rnet is not None:
