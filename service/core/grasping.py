@@ -62,9 +62,10 @@ from service.core.grasp_snap import SnapConfig, snap_grasps
 from service.core.plane_grid import PlaneGrid
 from service.core.sdf import MeshSDF, distance_to_triangles
 
-NETWORKS = ("cgrasp", "cgrasp_baseline")
 log = logging.getLogger("service.core")
 T = TypeVar("T")
+
+NETWORKS = ("cgrasp", "cgrasp_baseline")
 CONDITIONED = {"cgrasp": True, "cgrasp_baseline": False}
 MIRROR = np.array([-1.0, 1.0, 1.0])
 SAMPLE_SPACING_M = 0.0015
@@ -111,6 +112,19 @@ class PolishConfig:
     align_direction: bool = True  # turn each hand so that its palm direction is the requested one, then snap
     coarse: tuple[SnapConfig, ...] = COARSE_SNAP  # wide snap rounds before ``snap``: far fingers and the palm in
     snap: SnapConfig | None = FINE_SNAP  # the discrete settle afterwards (None: off, and no ``coarse`` either)
+
+    def adam_arguments(self) -> dict:
+        """The schedule and loss of the Adam steps as :func:`~service.core.grasp_polish.adam_polish` takes them
+        (learning rates and prior weights per parameter column: root 3, fingers 45, translation 3)."""
+        def per_column(values: tuple[float, float, float]) -> np.ndarray:
+            return np.concatenate([np.full(n, v) for n, v in zip((3, 45, 3), values, strict=True)])
+
+        return dict(steps=self.steps, lr=per_column((self.lr_orient, self.lr_pose, self.lr_transl)),
+                    prior=per_column((self.w_pose_prior, self.w_pose_prior, self.w_transl_prior)),
+                    final_lr_fraction=self.final_lr_fraction, pen_margin=self.pen_margin_m,
+                    pen_quadratic=self.pen_quadratic, attract_radius=self.attract_radius_m,
+                    attract_target=self.attract_target_m, w_pen=self.w_pen, w_attract=self.w_attract,
+                    w_dir=self.w_dir, w_receptacle=self.w_receptacle)
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -399,17 +413,9 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     c = config
     signed = obj.plane_distance(side)
 
-    def per_column(values: tuple[float, float, float]) -> np.ndarray:
-        return np.concatenate([np.full(n, v) for n, v in zip((3, 45, 3), values, strict=True)])
-
     forbidden = ForbiddenGrid.of(receptacle_sdf, mirror_x=side == "left", origin=obj.origin)
-    go, hp, tr = adam_polish(hand.skinned, hand.palm_pair, hand.inner, signed, go, hp, tr, target_dir, steps=c.steps,
-                             lr=per_column((c.lr_orient, c.lr_pose, c.lr_transl)),
-                             prior=per_column((c.w_pose_prior, c.w_pose_prior, c.w_transl_prior)),
-                             final_lr_fraction=c.final_lr_fraction, pen_margin=c.pen_margin_m,
-                             pen_quadratic=c.pen_quadratic, attract_radius=c.attract_radius_m,
-                             attract_target=c.attract_target_m, w_pen=c.w_pen, w_attract=c.w_attract, w_dir=c.w_dir,
-                             w_receptacle=c.w_receptacle, forbidden=forbidden)
+    go, hp, tr = adam_polish(hand.skinned, hand.palm_pair, hand.inner, signed, go, hp, tr, target_dir,
+                             **c.adam_arguments(), forbidden=forbidden)
     target = target_dir / target_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     if c.align_direction:
         go, tr = align_palm_direction(hand, go, hp, tr, target, signed)
@@ -503,12 +509,9 @@ def _warm_up(bundle) -> float:
     go, hp, tr = torch.zeros(1, 3), torch.zeros(1, 45), torch.zeros(1, 3)
     target = spec.palm_direction(spec.skinned(go, hp, tr))
     surface = PlaneGrid.half_space(-target[0].numpy(), 1.0)  # a plane far from the hand
-    c = PolishConfig()
+    c = PolishConfig(steps=1)
     snap_grasps(spec.skinned, spec.palm_pair, surface, go, hp, tr, replace(c.snap, rounds=1))
-    adam_polish(spec.skinned, spec.palm_pair, spec.inner, surface, go, hp, tr, target, steps=1, lr=np.zeros(51),
-                prior=np.zeros(51), final_lr_fraction=c.final_lr_fraction, pen_margin=c.pen_margin_m,
-                pen_quadratic=c.pen_quadratic, attract_radius=c.attract_radius_m, attract_target=c.attract_target_m,
-                w_pen=c.w_pen, w_attract=c.w_attract, w_dir=c.w_dir, w_receptacle=c.w_receptacle)
+    adam_polish(spec.skinned, spec.palm_pair, spec.inner, surface, go, hp, tr, target, **c.adam_arguments())
     log.info("grasp kernels ready in %.1f s", time.perf_counter() - t0)
     return time.perf_counter() - t0
 
