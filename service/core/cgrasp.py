@@ -132,6 +132,10 @@ class CGrasp(nn.Module):
         x0 = torch.cat([z, o], dim=1)
         h = self.dec_rb1(x0)
         h = self.dec_rb2(torch.cat([x0, h], dim=1))
+        return self._heads(h, z)
+
+    def _heads(self, h: torch.Tensor, z: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The decoder's output heads on its last hidden layer h [B, 512]."""
         pose6d = self.dec_pose(h)
         transl = self.dec_trans(h)
         hand = decode_hand_6d(pose6d, transl)
@@ -172,13 +176,7 @@ class CGrasp(nn.Module):
 
         h = first(self.dec_rb1, "rb1", o_dir)
         h = first(self.dec_rb2, "rb2", torch.cat([o_dir, h], dim=1))
-        pose6d = self.dec_pose(h)
-        transl = self.dec_trans(h)
-        hand = decode_hand_6d(pose6d, transl)
-        return {
-            "global_orient": hand.global_orient, "hand_pose": hand.hand_pose, "transl": hand.transl,
-            "rotmats": hand.rotmats, "pose6d": pose6d, "dist": self.dec_features(h), "z": z,
-        }
+        return self._heads(h, z)
 
     def forward(self, bps_object: torch.Tensor, verts2obj: torch.Tensor,
                 dir_hand: torch.Tensor) -> dict[str, torch.Tensor]:
