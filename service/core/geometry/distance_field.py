@@ -217,28 +217,13 @@ class ForbiddenGrid:
 def trilinear(x: float, y: float, z: float, volume, lo, inv_res) -> float:
     """The grid's value at (x, y, z): trilinear between nodes, coordinates clamped to the grid (as ``grid_sample``
     with border padding and aligned corners)."""
-    nz, ny, nx = volume.shape
-    qx = min(max((x - lo[0]) * inv_res, 0.0), nx - 1.0)
-    qy = min(max((y - lo[1]) * inv_res, 0.0), ny - 1.0)
-    qz = min(max((z - lo[2]) * inv_res, 0.0), nz - 1.0)
-    i, j, k = min(int(qx), nx - 2), min(int(qy), ny - 2), min(int(qz), nz - 2)
-    ux, uy, uz = qx - i, qy - j, qz - k
-    out = 0.0
-    for di in range(2):
-        wx = ux if di else 1.0 - ux
-        for dj in range(2):
-            wy = uy if dj else 1.0 - uy
-            for dk in range(2):
-                out += wx * wy * (uz if dk else 1.0 - uz) * volume[k + dk, j + dj, i + di]
-    return out
-
-
+    return trilinear_gradient(x, y, z, volume, lo, inv_res)[0]
 
 
 @numba.njit(cache=True)
 def trilinear_gradient(x: float, y: float, z: float, volume, lo, inv_res) -> tuple[float, float, float, float]:
-    """:func:`trilinear` and its gradient in (x, y, z) → (value, ∂x, ∂y, ∂z); zero along an axis where the point is
-    past the grid's border (as ``grid_sample``'s gradient with border padding)."""
+    """:func:`trilinear`'s value and its gradient in (x, y, z) → (value, ∂x, ∂y, ∂z); the gradient is zero along
+    an axis where the point is past the grid's border (as ``grid_sample``'s with border padding)."""
     nz, ny, nx = volume.shape
     q = ((x - lo[0]) * inv_res, (y - lo[1]) * inv_res, (z - lo[2]) * inv_res)
     n = (nx, ny, nz)
