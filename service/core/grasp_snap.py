@@ -81,14 +81,23 @@ def joint_levels(parents: Sequence[int]) -> tuple[list[list[int]], list[np.ndarr
     return levels, subtree
 
 
+def score_bins(*, band: float, deeper: float, cap: float, w_deep: float, w_deeper: float,
+               reward_out: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The snap's scoring rule as bins: a signed distance past i of the four ``edges`` scores ``table[i]`` (see
+    :func:`vertex_scores`)."""
+    deep = -w_deep - w_deeper
+    return (np.array([-cap, -deeper, -band, band if reward_out is None else reward_out]),
+            np.array([CAP_SCORE + deep, deep, -w_deep, 1.0, 0.0]))
+
+
 def vertex_scores(sd: torch.Tensor, *, band: float, deeper: float, cap: float, w_deep: float, w_deeper: float,
                   reward_out: float | None = None) -> torch.Tensor:
     """Each vertex's snap score from its signed distance (any unit, the thresholds' own): +1 in (−band,
     reward_out] (default: band), −w_deep at −band or deeper, a further −w_deeper at −deeper, and ``CAP_SCORE``
     more past −cap, which finds such vertices again among the scores."""
-    edges = (-cap, -deeper, -band, band if reward_out is None else reward_out)
-    deep = -w_deep - w_deeper
-    table = torch.tensor([CAP_SCORE + deep, deep, -w_deep, 1.0, 0.0], dtype=sd.dtype)
+    edges, values = score_bins(band=band, deeper=deeper, cap=cap, w_deep=w_deep, w_deeper=w_deeper,
+                               reward_out=reward_out)
+    table = torch.as_tensor(values, dtype=sd.dtype)
     bucket = (sd > edges[0]).to(torch.uint8)  # edges[i − 1] < sd ≤ edges[i] → bucket i (faster than bucketize)
     for e in edges[1:]:
         bucket += sd > e
@@ -138,11 +147,12 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int], surface: PlaneGri
     hp_out = hp.detach().double().numpy().reshape(-1, 15, 3).copy()
     tr_out = tr.detach().double().numpy().copy()
     f = forbidden or ForbiddenGrid.none()
+    edges, table = score_bins(band=c.band_m, deeper=c.deeper_m, cap=c.cap_m, w_deep=c.w_deep, w_deeper=c.w_deeper,
+                              reward_out=c.reward_out_m)
     _snap(go.detach().double().numpy(), hp_out, tr_out, *compiled_hand(hand).arrays(), lv.level_cols, lv.finger_of,
           lv.depth, int(palm_pair[0]), int(palm_pair[1]), *surface.arrays(), np.asarray(c.scales, dtype=np.float64),
           np.asarray(c.shifts_mm, dtype=np.float64) * 1e-3, np.asarray(c.normal_mm, dtype=np.float64) * 1e-3,
-          c.band_m, c.band_m if c.reward_out_m is None else c.reward_out_m, c.deeper_m, c.cap_m, c.w_deep,
-          c.w_deeper, c.reach_m, int(c.rounds), *f.arrays())
+          edges, table, 1.0 + c.w_deep, c.reach_m, int(c.rounds), *f.arrays())
     return (go.clone(), torch.from_numpy(hp_out.reshape(-1, 45)).to(hp.dtype),
             torch.from_numpy(tr_out).to(tr.dtype))
 
@@ -164,17 +174,14 @@ def _inside(x, y, z, volume, lo, inv_res, mirror_x, origin) -> bool:
 
 @numba.njit(cache=True)
 def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs, level_cols, finger_of,
-          depth, palm_a, palm_b, grid, planes, shift, hi, strides, inv_res, scales, shifts, normal_steps, band,
-          reward_out, deeper, cap, w_deep, w_deeper, reach, rounds, volume, vol_lo, vol_inv_res, mirror_x,
-          origin) -> None:
-    """The snap's rounds (see the module docstring) on every grasp; updates hp [B,15,3] and tr [B,3] in place."""
+          depth, palm_a, palm_b, grid, planes, shift, hi, strides, inv_res, scales, shifts, normal_steps, edges,
+          table, forbid_w, reach, rounds, volume, vol_lo, vol_inv_res, mirror_x, origin) -> None:
+    """The snap's rounds (see the module docstring) on every grasp, vertices scored by the bins of
+    :func:`score_bins` (less ``forbid_w`` inside the forbidden grid); updates hp [B,15,3] and tr [B,3] in place."""
     n_j, n_v = len(parents), len(rest_vertices)
     n_lvl, n_f = level_cols.shape
     n_k, n_m = len(scales), len(shifts) + len(normal_steps)
-    edges = np.array([-cap, -deeper, -band, reward_out])
-    deep = -w_deep - w_deeper
-    table = np.array([CAP_SCORE + deep, deep, -w_deep, 1.0, 0.0])
-    forbid, forbid_w = volume.shape[0] > 0, 1.0 + w_deep
+    forbid = volume.shape[0] > 0
     # the joints of every candidate pose; a vertex is posed and scored under all candidates in turn, so that the
     # grid cells it looks up stay in cache
     rot, glob, pos = np.empty((n_k, n_j, 3, 3)), np.empty((n_k, n_j, 3, 3)), np.empty((n_k, n_j, 3))
@@ -187,16 +194,14 @@ def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weight
         for _ in range(rounds):
             posed_vertices(go[b], hp[b], tr[b], rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs,
                            rot[0], glob[0], pos[0], v0)
-            deepest, deepest_sd, n_near = 0, np.inf, 0
+            plane, deepest_sd, n_near = 0, np.inf, 0  # (plane: the deepest vertex's)
             for i in range(n_v):
-                sd, _ = plane_signed(v0[i, 0], v0[i, 1], v0[i, 2], grid, planes, shift, hi, strides, inv_res)
+                sd, pf = plane_signed(v0[i, 0], v0[i, 1], v0[i, 2], grid, planes, shift, hi, strides, inv_res)
                 if sd < deepest_sd:
-                    deepest, deepest_sd = i, sd
+                    plane, deepest_sd = pf, sd
                 if abs(sd) < reach:  # no candidate brings a vertex from farther into the band
                     near[n_near] = i
                     n_near += 1
-            _, plane = plane_signed(v0[deepest, 0], v0[deepest, 1], v0[deepest, 2], grid, planes, shift, hi,
-                                    strides, inv_res)
             d = v0[palm_b] - v0[palm_a]
             d /= max(np.sqrt((d * d).sum()), 1e-12)
             for m in range(len(shifts)):
