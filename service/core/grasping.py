@@ -185,30 +185,30 @@ class GraspObject:
         p = np.asarray(net, dtype=np.float64)
         return (p * MIRROR if side == "left" else p) + self.origin
 
-    def samples_net(self, side: str) -> tuple[np.ndarray, np.ndarray, KDTree]:
-        """Surface samples, their outward normals and a kd-tree in the network frame of ``side``."""
-        key = f"_samples_{side}"
-        if not hasattr(self, key):
-            s = self.to_net(self.samples, side)
-            n = self.sample_normals * MIRROR if side == "left" else self.sample_normals
-            setattr(self, key, (s, n, KDTree(np.ascontiguousarray(s), leafsize=16)))
-        return getattr(self, key)
-
-    def plane_distance(self, side: str, resolution: float = 0.0025, band: float = 0.04) -> PlaneGrid:
-        """The polish's signed distance of network-frame points (:class:`PlaneGrid`: the tangent plane of the
-        surface sample nearest their voxel's centre, ``band`` around the surface), built once per object and side."""
-        key = f"_plane_distance_{side}"
-        if not hasattr(self, key):
-            s, n_s, tree = self.samples_net(side)
-            setattr(self, key, PlaneGrid.from_samples(s, n_s, resolution, band, tree=tree))
-        return getattr(self, key)
-
     def cached(self, key: str, build: Callable[[], T]) -> T:
-        """``build()`` once per object and key: per-object values of the networks (the decoder's BPS terms)."""
+        """``build()`` once per object and key: the per-side frames, grids and network terms derived from it."""
         store = self.__dict__.setdefault("_cached", {})
         if key not in store:
             store[key] = build()
         return store[key]
+
+    def samples_net(self, side: str) -> tuple[np.ndarray, np.ndarray, KDTree]:
+        """Surface samples, their outward normals and a kd-tree in the network frame of ``side``."""
+        def build() -> tuple[np.ndarray, np.ndarray, KDTree]:
+            s = self.to_net(self.samples, side)
+            n = self.sample_normals * MIRROR if side == "left" else self.sample_normals
+            return s, n, KDTree(np.ascontiguousarray(s), leafsize=16)
+
+        return self.cached(f"samples:{side}", build)
+
+    def plane_distance(self, side: str, resolution: float = 0.0025, band: float = 0.04) -> PlaneGrid:
+        """The polish's signed distance of network-frame points (:class:`PlaneGrid`: the tangent plane of the
+        surface sample nearest their voxel's centre, ``band`` around the surface), built once per object and side."""
+        def build() -> PlaneGrid:
+            s, n_s, tree = self.samples_net(side)
+            return PlaneGrid.from_samples(s, n_s, resolution, band, tree=tree)
+
+        return self.cached(f"plane-distance:{side}:{resolution}:{band}", build)
 
     def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
         """Unsigned distance of network-frame points [..., 3] to the nearest of the 2048 object points (h2o)."""

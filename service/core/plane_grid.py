@@ -7,7 +7,7 @@ millimetre of the true distance near a smooth surface, which is where the polish
 grid find an extra plane 0·x = −1: 1 m out, with a zero normal.
 
 The same lookup is written twice: in torch (:meth:`PlaneGrid.__call__`, batched and differentiable, for gradient
-steps) and as a scalar numba function (:func:`plane_signed`, for the snap's compiled search).
+steps) and as a scalar numba function (:func:`plane_signed`, for the compiled snap and polish steps).
 """
 
 from __future__ import annotations
@@ -71,7 +71,9 @@ class PlaneGrid:
         self._strides_t = torch.from_numpy(self.strides).to(torch.float64 if self._wide else torch.float32)
         self._repeated = (self._shift_t, self._hi_t)  # repeated for the most points yet; fewer points use views
         # for plane_signed: normal and offset side by side (one cache line per lookup)
-        self._planes = np.ascontiguousarray(np.hstack([self.normals, self.offsets[:, None]]), dtype=np.float32)
+        planes = np.ascontiguousarray(np.hstack([self.normals, self.offsets[:, None]]), dtype=np.float32)
+        self._arrays = (self.grid, planes, self.shift.astype(np.float64), self.hi.astype(np.float64), self.strides,
+                        1.0 / self.resolution)
 
     def __call__(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # flat [N·3] operands (shift, hi repeated per point): broadcasting over a last axis of 3 is slow
@@ -95,8 +97,7 @@ class PlaneGrid:
 
     def arrays(self) -> tuple:
         """The fields :func:`plane_signed` takes, in its order."""
-        return (self.grid, self._planes, self.shift.astype(np.float64), self.hi.astype(np.float64), self.strides,
-                1.0 / self.resolution)
+        return self._arrays
 
 
 @numba.njit(cache=True, inline="always")
