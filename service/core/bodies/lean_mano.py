@@ -1,9 +1,8 @@
 """A lean MANO forward for zero betas: the few batched operations that RefineNet's iterations and the polish need.
 
 The ``smplx`` forward (and a joint-by-joint chain) costs hundreds of tiny tensor operations per call. This forward
-chains the kinematic tree one depth
-level at a time (MANO: root, then five fingers × three levels, so three batched products) and skins in a single
-matrix product, by writing linear-blend skinning as
+chains the kinematic tree one depth level at a time (MANO: root, then five fingers × three levels, so three batched
+products) and skins in a single matrix product, by writing linear-blend skinning as
 
     v'_i = Σ_k w_ik (G_k (v_i − J_k) + P_k) = Σ_{k,c} w_ik (v_i − J_k)_c · G_k[:, c] + Σ_k w_ik P_k
 
@@ -36,7 +35,6 @@ class SkinnedHand(torch.nn.Module):
             raise ValueError("the kinematic tree has joints not reachable from the root")
         pos = {k: i for lvl in levels for i, k in enumerate(lvl)}
         self.register_buffer("order", torch.tensor(order, dtype=torch.long))
-        self.register_buffer("inverse_order", torch.argsort(self.order))
         # per level: its slice of ``order`` and the positions of its parents in the level above (None where a
         # slice or a broadcast of the level above gives them)
         self.slices: list[tuple[int, int]] = []
