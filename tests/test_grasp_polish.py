@@ -1,6 +1,5 @@
 """The compiled polish steps against torch's autograd of the same loss, and the result of a polish on a sphere."""
 
-import copy
 
 import numpy as np
 import pytest
@@ -9,11 +8,11 @@ import trimesh
 
 from service.core import grasping
 from service.core.bodies import hand_kernels as K
-from service.core.bodies.lean_mano import SkinnedHand
 from service.core.bundle import ModelBundle
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
 from service.core.grasp_polish import adam_polish, vertex_gradient
 from service.core.plane_grid import PlaneGrid
+from tests.conftest import lean_hand
 
 W = dict(pen_margin=0.0008, pen_quadratic=250.0, attract_radius=0.04, attract_target=-0.0004, w_pen=5.0,
          w_attract=2.0, w_dir=100.0, w_receptacle=5.0)
@@ -62,10 +61,7 @@ def _torch_loss(lean, spec, surface, field, mirror, origin, go, hp, tr, target, 
 def test_compiled_gradient_is_the_autograd_gradient(spec, case):
     """Loss and its gradient in (go, hp, tr), from the vertex terms back through skinning and the kinematic tree,
     as torch's autograd gives them for the same loss."""
-    model = copy.deepcopy(spec.right.model)
-    if case == "correctives":
-        model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(1))
-    lean = SkinnedHand(model)
+    _, lean = lean_hand(spec.right.model, correctives=case == "correctives", seed=1)
     h = K.compiled_hand(lean)
     surface = _sphere(spec, gap=-0.003)  # pressed 3 mm into the palm
     field, mirror, origin = None, case == "receptacle-mirrored", np.array([0.02, 0.01, -0.01])

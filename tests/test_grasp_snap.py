@@ -1,7 +1,6 @@
 """The snap against an analytic plane: it must bring a hovering hand onto the surface and lift a pressed-in one,
 and its compiled posing and receptacle lookup must agree with the torch forwards they stand in for."""
 
-import copy
 
 import numpy as np
 import pytest
@@ -11,11 +10,11 @@ import trimesh
 from service.core import grasp_snap as S
 from service.core import grasping
 from service.core.bodies import hand_kernels as K
-from service.core.bodies.lean_mano import SkinnedHand
 from service.core.bundle import ModelBundle
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField, trilinear
 from service.core.grasp_snap import CAP_SCORE, SnapConfig, joint_levels, snap_grasps, vertex_scores
 from service.core.plane_grid import PlaneGrid
+from tests.conftest import lean_hand
 
 
 @pytest.fixture(scope="module")
@@ -103,10 +102,7 @@ def test_half_space_grid_is_the_plane_distance(spec):
 def test_compiled_posing_matches_the_lean_forward(spec, correctives):
     """The snap and the polish pose vertices themselves: the same vertices as the lean MANO forward, with pose blend
     shapes too (the stand-in has none: given random ones)."""
-    model = copy.deepcopy(spec.right.model)
-    if correctives:
-        model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(2))
-    lean = SkinnedHand(model)
+    _, lean = lean_hand(spec.right.model, correctives=correctives, seed=2)
     h = K.compiled_hand(lean)
     assert h.pose_dirs.shape[0] == (lean.rest_vertices.shape[0] if correctives else 0)
     g = torch.Generator().manual_seed(5)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import copy
-
 import pytest
 import torch
 
@@ -11,6 +9,7 @@ from service.core.bodies import assets as A
 from service.core.bodies.kinematics import depth_levels
 from service.core.bodies.lean_mano import SkinnedHand
 from service.core.bodies.models import ManoHand
+from tests.conftest import lean_hand
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +46,7 @@ def test_lean_forward_matches_smplx(hands, side, batch):
 
 
 def test_lean_forward_with_pose_blend_shapes_matches_smplx(hands):
-    model = copy.deepcopy(hands["right"].model)  # the stand-in has no pose correctives: give it some
-    g = torch.Generator().manual_seed(3)
-    model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=g)
-    lean = SkinnedHand(model)
+    model, lean = lean_hand(hands["right"].model, correctives=True, seed=3)
     assert lean.posedirs.numel()
     go, hp, tr = _params(4, seed=7)
     with torch.no_grad():
@@ -106,20 +102,12 @@ def test_lean_forward_on_an_uneven_tree_matches_a_joint_by_joint_chain():
         torch.testing.assert_close(lean(go, hp, tr), ref, atol=1e-5, rtol=1e-5)
 
 
-def _lean(hands, correctives: bool, seed: int):
-    """The right stand-in hand (given random pose correctives, which it lacks, if asked) and its lean forward."""
-    model = copy.deepcopy(hands["right"].model)
-    if correctives:
-        model.posedirs = 0.01 * torch.randn(model.posedirs.shape, generator=torch.Generator().manual_seed(seed))
-    return model, SkinnedHand(model)
-
-
 @pytest.mark.parametrize("correctives", [False, True])
 def test_forward_from_rotation_matrices_is_the_axis_angle_forward(hands, correctives):
     """RefineNet's iterations skin from the 6D's matrices: the same vertices as from the matching axis-angles."""
     from service.core import rotations
 
-    _, lean = _lean(hands, correctives, seed=5)
+    _, lean = lean_hand(hands["right"].model, correctives=correctives, seed=5)
     go, hp, tr = _params(3, seed=12)
     rot = rotations.axis_angle_to_matrix(torch.cat([go, hp], 1).reshape(3, 16, 3))
     with torch.no_grad():
