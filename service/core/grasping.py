@@ -512,8 +512,9 @@ def _warm_up(bundle) -> float:
     c = PolishConfig(steps=1)
     snap_grasps(spec.skinned, spec.palm_pair, surface, go, hp, tr, replace(c.snap, rounds=1))
     adam_polish(spec.skinned, spec.palm_pair, spec.inner, surface, go, hp, tr, target, **c.adam_arguments())
-    log.info("grasp kernels ready in %.1f s", time.perf_counter() - t0)
-    return time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    log.info("grasp kernels ready in %.1f s", seconds)
+    return seconds
 
 
 def prepare_object(bundle, object_mesh: trimesh.Trimesh, object_pose: tuple[np.ndarray, np.ndarray] | None = None
