@@ -43,6 +43,7 @@ def test_cube_of_points_half_inside_a_box(box_sdf):
     # along an oblique approach the hand has to travel 9.5 mm / cos(45°)
     oblique = metrics.penetration_depth_mm(pts, [1, 0, 1], box_sdf)
     assert oblique == pytest.approx(9.5 * math.sqrt(2), abs=0.05)
+    assert metrics.penetration_exit_depth_mm(pts, [1, 0, 1], box_sdf) == pytest.approx(oblique, abs=0.05)
 
 
 def test_points_outside_have_no_penetration(box_sdf):
@@ -69,6 +70,9 @@ def test_depth_clears_concave_objects_without_reentering():
     # leaves it only after 30 mm
     res = metrics.penetration_depth_along(pts, [1, 0, 0], sdf)
     assert res.converged and res.depth_mm == pytest.approx(30.0, abs=0.05)
+    # the lenient reading: only the two vertices inside at the start, each until it is out (15 mm for the first)
+    assert metrics.penetration_exit_depth_mm(pts, [1, 0, 0], sdf) == pytest.approx(15.0, abs=0.05)
+    assert metrics.penetration_exit_depth_mm(pts + np.array([0.0, 0.0, 0.1]), [1, 0, 0], sdf) == 0.0
 
 
 def test_penetration_volume_of_overlapping_boxes():

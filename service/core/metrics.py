@@ -114,6 +114,27 @@ def penetration_depth_mm(hand_vertices, approach_direction, object_sdf: MeshSDF,
     return penetration_depth_along(hand_vertices, approach_direction, object_sdf, **kwargs).depth_mm
 
 
+def penetration_exit_depth_mm(hand_vertices, approach_direction, object_sdf: MeshSDF, *, tolerance: float = 1e-5,
+                              max_iterations: int = 500) -> float:
+    """The most any vertex inside the object must travel along ``approach_direction`` to leave it, in mm: the lenient
+    reading of the paper's depth, which resolves the penetrations the hand has and ignores what it would sweep into
+    on the way (:func:`penetration_depth_along` counts those). Each inside vertex is sphere-traced on its own."""
+    v = _np(hand_vertices).reshape(-1, 3)
+    a = _unit(_np(approach_direction).reshape(3))
+    sd = object_sdf.signed_distance(v, max_distance=0.02)
+    idx = np.flatnonzero(sd < 0.0)
+    if not len(idx):
+        return 0.0
+    t, d = np.zeros(len(idx)), sd[idx]
+    for _ in range(max_iterations):
+        going = d < -tolerance
+        if not going.any():
+            break
+        t[going] -= d[going]
+        d[going] = object_sdf.signed_distance(v[idx[going]] + t[going, None] * a, max_distance=0.02)
+    return float(t.max() * 1000.0)
+
+
 # ------------------------------------------------------------------------------------------------------------------
 # Penetration volume by voxelisation
 # ------------------------------------------------------------------------------------------------------------------

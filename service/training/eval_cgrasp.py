@@ -9,15 +9,16 @@ own latent; the same seeds serve every configuration, so "+ polish" polishes exa
 
 Figures (DESIGN §7): direction error (mean / median / p90, degrees); contact ratio; penetration % (vertices ≥ 1 mm
 inside); penetration volume (1 mm voxels, cm³, on the first ``volume_per_object`` grasps of each object, since
-voxelising is slow); penetration depth along the approach direction (the paper's, mm) and max depth (deepest
-vertex, mm); diversity (cm, DESIGN §7 / paper): for each object, all its grasps aligned at the same wrist (MANO
-root joint) position and palm orientation — the palm direction turned onto a common axis, the roll about it free —
-mean pairwise vertex distance, averaged over objects. Beside it, labelled as such, the finger articulation alone
-(the whole root rotation undone) over the same grasps and over the samples of one request, with its ceiling: the
-flat hand against the closed fist under that alignment (about 4.7 cm for the stand-in hand), so no set of grasps
-can reach the paper's 6.7 cm there, which is why the paper's figures must leave the roll free;
-inference time per grasp (network + RefineNet + polish, batches of ``batch``;
-metrics excluded).
+voxelising is slow); penetration depth along the approach direction (the paper's text, mm: the whole hand until
+nothing is inside, and the lenient reading, each vertex inside until it is out) and max depth (deepest vertex, mm:
+ObMan's penetration depth, which the paper cites and whose scale its figures have); diversity (cm, DESIGN §7 /
+paper): for each object, all its grasps aligned at the same wrist (MANO root joint) position and palm orientation —
+the palm direction turned onto a common axis, the roll about it free — mean pairwise vertex distance, averaged over
+objects. Beside it, labelled as such, the finger articulation alone (the whole root rotation undone) over the same
+grasps and over the samples of one request, with its ceiling: the flat hand against the closed fist under that
+alignment (about 4.7 cm for the stand-in hand), so no set of grasps can reach the paper's 6.7 cm there, which is why
+the paper's figures must leave the roll free; inference time per grasp (network + RefineNet + polish, batches of
+``batch``; metrics excluded).
 """
 
 from __future__ import annotations
@@ -90,6 +91,7 @@ class ConfigResult:
     contact: list[float] = field(default_factory=list)
     penetration_pct: list[float] = field(default_factory=list)
     depth_mm: list[float] = field(default_factory=list)
+    exit_depth_mm: list[float] = field(default_factory=list)
     max_depth_mm: list[float] = field(default_factory=list)
     volume_cm3: list[float] = field(default_factory=list)
     diversity_cm: list[float] = field(default_factory=list)
@@ -110,6 +112,7 @@ class ConfigResult:
             "penetration_volume_cm3": mean(self.volume_cm3),
             "volume_grasps": len(self.volume_cm3),
             "penetration_depth_mm": mean(self.depth_mm),
+            "penetration_exit_depth_mm": mean(self.exit_depth_mm),
             "max_depth_mm": mean(self.max_depth_mm),
             "diversity_cm": mean(self.diversity_cm),
             "diversity_articulation_cm": mean(self.diversity_articulation_cm),
@@ -200,6 +203,7 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
             req_dirs = dirs[np.asarray(req_all)]
             for i in range(min(depth_per_object, len(verts))):  # sphere tracing is slow: a subset
                 res.depth_mm.append(metrics.penetration_depth_mm(verts[i], req_dirs[i], prepared))
+                res.exit_depth_mm.append(metrics.penetration_exit_depth_mm(verts[i], req_dirs[i], prepared))
             for i in range(min(volume_per_object, len(verts))):
                 res.volume_cm3.append(penetration_volume_cm3(prepared, verts[i], spec.faces["right"]))
             wrist, rot = _wrist_and_rotation(spec, mano_all)
@@ -338,6 +342,7 @@ def format_tables(report: dict) -> str:
              row("penetration %", lambda c: f"{c['penetration_pct']:.2f}"),
              row("penetration volume cm³", lambda c: f"{c['penetration_volume_cm3']:.2f} (n={c['volume_grasps']})"),
              row("penetration depth mm (along approach)", lambda c: f"{c['penetration_depth_mm']:.2f}"),
+             row("  the same, inside vertices only", lambda c: f"{c['penetration_exit_depth_mm']:.2f}"),
              row("max depth mm (deepest vertex)", lambda c: f"{c['max_depth_mm']:.2f}"),
              row("diversity cm (wrist + palm direction aligned)", lambda c: f"{c['diversity_cm']:.2f}"),
              row("finger articulation cm (root rotation undone; ceiling {:.2f})".format(
