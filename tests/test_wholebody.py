@@ -87,9 +87,34 @@ def test_hand_reaches_the_guide(bundle, side):
     after = np.linalg.norm(guide_from_pose(bundle, res.params, side) - guide, axis=-1).mean()
     assert before > 0.05
     assert after < 0.003, f"hand still {after * 1000:.1f} mm from the guide"
+    assert abs(_lowest_z(body, res.params)) < 0.02
+
+
+def _lowest_z(body, params: dict) -> float:
     with torch.no_grad():
-        low = body(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in res.params.items()}).vertices[..., 2].min()
-    assert abs(float(low)) < 0.02
+        verts = body(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in params.items()}).vertices
+    return float(verts[..., 2].min())
+
+
+def test_fast_profile_keeps_the_body_on_the_floor_under_a_high_guide(bundle):
+    """The published |lowest z| weight (1, against 20 for the hand) lets a body rise to a guide above its reach;
+    the fast profile holds the lowest vertex on the floor and reaches with the pose instead."""
+    from dataclasses import replace
+
+    body = bundle.bodies.get(BODY)
+    start = standing(bundle)
+    guide = guide_from_pose(bundle, start, "right")
+    guide[..., 2] += 0.6  # the rest-pose (T-pose) hand, 60 cm higher: the arm raised and the hand turned
+    inp = wo.OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+                               object_centre=guide.mean(1), horizontal_directions=np.array([[0.0, -1.0, 0.0]]),
+                               side="right")
+    fast = wo.PROFILES["fast"].capped(150)
+    floating = wo.optimise(body, sets_for(bundle, "right"), inp, None, replace(fast, floored=False))
+    floored = wo.optimise(body, sets_for(bundle, "right"), inp, None, fast)
+    assert _lowest_z(body, floating.params) > 0.03
+    assert abs(_lowest_z(body, floored.params)) < 0.005
+    reach = np.linalg.norm(guide_from_pose(bundle, floored.params, "right") - guide, axis=-1).mean()
+    assert reach < 0.03, f"hand {reach * 1000:.1f} mm from the guide"
 
 
 def test_body_pushed_out_of_a_wall(bundle):
@@ -432,6 +457,7 @@ def test_profiles():
     assert (paper.lr, paper.stage1_iterations, paper.stage2_iterations, paper.subset) == (0.01, 800, 700, False)
     assert fast.subset and fast.early_stop and fast.stage1_iterations <= 300 and fast.stage2_iterations <= 200
     assert fast.capped(5).stage1_iterations == 5
+    assert fast.floored and not paper.floored
     with pytest.raises(Exception, match="profile"):
         wo.get_profile("slowest")
 

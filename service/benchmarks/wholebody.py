@@ -74,23 +74,26 @@ def spots(n: int, seed: int = 0) -> list[Spot]:
 
 
 def body_diversity_cm(bundle, samples) -> float:
-    """Pose diversity of a spot's bodies (DESIGN §7): aligned at the grasping wrist and its orientation."""
-    from service.core.bodies.hands import global_rotations
+    """Pose diversity of a spot's bodies (DESIGN §7, as for hands): aligned at the grasping wrist and its palm
+    direction (the roll about it free), mean pairwise vertex distance."""
+    from service.core import metrics
+    from service.core.bodies.hands import correspondence
     from service.core.bodies.joints import LEFT_WRIST, RIGHT_WRIST
+    from service.core.grasping import hand_spec
 
     if len(samples) < 2:
         return float("nan")
-    from service.core import metrics
-
     d = [s.as_dict()["smplx"] for s in samples]
     body = bundle.bodies.get(d[0]["body_model"])
     params = {k: torch.as_tensor(np.array([x[k] for x in d]), dtype=torch.float32) for k in d[0]
               if k not in ("gender", "body_model")}
     with torch.no_grad():
         out = body(**params)
-    wrist = RIGHT_WRIST if samples[0].mano["side"] == "right" else LEFT_WRIST
-    rot = global_rotations(out.full_pose)[:, wrist]
-    return metrics.pose_diversity_cm(out.vertices.numpy(), out.joints[:, wrist].numpy(), rot.numpy())
+    side = samples[0].mano["side"]
+    hand = out.vertices[:, correspondence(bundle.bodies.annotations(d[0]["body_model"]), side)].numpy()
+    wrist = RIGHT_WRIST if side == "right" else LEFT_WRIST
+    frames = metrics.palm_direction_frames(hand_spec(bundle).palm_direction(hand))
+    return metrics.pose_diversity_cm(out.vertices.numpy(), out.joints[:, wrist].numpy(), frames)
 
 
 def warm_caches(bundle, spot: Spot) -> float:

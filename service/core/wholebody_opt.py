@@ -25,13 +25,16 @@ the others in the batch.
 
 Profiles: ``paper`` — 800 + 700 Adam iterations at lr 0.01 over the full vertex set, as published; ``fast`` (the
 default) — lr 0.02, at most 300 + 200 iterations that stop when the objective stops improving, and
-:class:`~service.core.bodies.subset.SubsetSmplx` skinning only the vertices the losses read. ``fast`` adds a short
-third stage, *hand contact* (:func:`contact_stage`): Levenberg–Marquardt over the grasping hand's fingers, wrist,
-elbow and shoulder against the object's exact near-surface signed distance (:class:`ObjectSurface`) —
+:class:`~service.core.bodies.subset.SubsetSmplx` skinning only the vertices the losses read; its stage 1 holds the
+body on the floor (``floored``: every vertex set moved down by its lowest floor vertex's height, differentiably, as
+FLEX floors its bodies), where the published |lowest z| at weight 1 against the hand's 20 let a body rise to a guide
+it could not reach standing (3 of 48 samples of ``eval wholebody``, seeds 0 and 1 with 6 configurations and seed 2
+with 12, rose 7.3–12.6 cm; floored, every |lowest z| is within 0.6 cm, at the same metrics and time). ``fast`` adds
+a short third stage, *hand contact* (:func:`contact_stage`): Levenberg–Marquardt over the grasping hand's fingers,
+wrist, elbow and shoulder against the object's exact near-surface signed distance (:class:`ObjectSurface`) —
 penetration pushed out, near palm-side vertices pulled onto the surface, a prior to the stage-2 pose — and then a
 discrete *snap* (:func:`snap_hand`): palm shifts and per-joint finger scalings, each kept where it scores best on
-the metrics' own distances.
-"""
+the metrics' own distances. """
 
 from __future__ import annotations
 
@@ -67,7 +70,8 @@ HAND_DONE_M = 0.0002  # stage 2 may stop once every sample's hand is this close 
 
 @dataclass(frozen=True)
 class Profile:
-    """How the optimisation is run; the objective is the same for every profile."""
+    """How the optimisation is run; the objective is the same for every profile, but ``floored`` makes its floor
+    term a constraint."""
 
     name: str
     lr: float
@@ -79,6 +83,7 @@ class Profile:
     rel_tol: float = 1e-3  # stop when every sample improved by less than this fraction over check_every steps
     subset: bool = False
     contact_iterations: int = 0
+    floored: bool = False  # stage 1 holds the lowest vertex on z = 0 instead of weighing |lowest z| by 1
 
     def capped(self, max_iterations: int | None) -> Profile:
         """The profile with each stage capped at ``max_iterations`` (None: unchanged)."""
@@ -95,7 +100,7 @@ class Profile:
 PROFILES: dict[str, Profile] = {
     "paper": Profile("paper", lr=0.01, stage1_iterations=800, stage2_iterations=700),
     "fast": Profile("fast", lr=0.02, stage1_iterations=300, stage2_iterations=200, early_stop=True, subset=True,
-                    contact_iterations=24),
+                    contact_iterations=24, floored=True),
 }
 
 
@@ -331,8 +336,17 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
 
     cut_cache: dict = {}
 
+    def floored(out: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Every vertex set moved down by the lowest floor vertex's height [N] (differentiably), and that height."""
+        lift = out["floor"][..., 2].min(1).values
+        drop = torch.zeros(n, 1, 3, dtype=lift.dtype)
+        drop[:, 0, 2] = lift
+        return {k: v - drop for k, v in out.items()}, lift
+
     def stage1_terms(p: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         out = poser(p)
+        if profile.floored:
+            out, _ = floored(out)
         return {
             "penetration": penetration_terms(field_fn(out["simplified"]), edges, cache=cut_cache),
             "floor": out["floor"][..., 2].min(1).values.abs(),
@@ -361,10 +375,14 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
         if stop(it, loss):
             break
     iters["stage1"] = it + 1
-    timings["stage1"] = time.perf_counter() - t0
     stage1_values = {k: v.detach().numpy().astype(np.float64) for k, v in terms.items()}
     for k in free1:
         params[k] = params[k].detach()
+    if profile.floored:  # the lift the losses took off, now in the parameters
+        with torch.no_grad():
+            params["transl"] = params["transl"].clone()
+            params["transl"][:, 2] -= floored(poser(params))[1]
+    timings["stage1"] = time.perf_counter() - t0
 
     # ---- stage 2: the grasping arm (and its fingers)
     t0 = time.perf_counter()
