@@ -15,7 +15,8 @@ BETA_LIMIT = 5.0  # shape coefficients are standard deviations; beyond ±5 bodie
 
 
 class OptimizationIn(BaseModel):
-    """How hard to optimise: ``fast`` (default, early stopping) or ``paper`` (800 + 700 Adam steps as published)."""
+    """How hard to optimise: ``fast`` (default: early stopping, the body held on the floor, a hand-contact stage) or
+    ``paper`` (800 + 700 Adam steps as published)."""
 
     model_config = ConfigDict(extra="forbid")
 
