@@ -34,7 +34,8 @@ a short third stage, *hand contact* (:func:`contact_stage`): Levenberg–Marquar
 wrist, elbow and shoulder against the object's exact near-surface signed distance (:class:`ObjectSurface`) —
 penetration pushed out, near palm-side vertices pulled onto the surface, a prior to the stage-2 pose — and then a
 discrete *snap* (:func:`snap_hand`): palm shifts and per-joint finger scalings, each kept where it scores best on
-the metrics' own distances. """
+the metrics' own distances.
+"""
 
 from __future__ import annotations
 
