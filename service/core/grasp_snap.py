@@ -172,6 +172,17 @@ def _inside(x, y, z, volume, lo, inv_res, mirror_x, origin) -> bool:
     return trilinear((-x if mirror_x else x) + origin[0], y + origin[1], z + origin[2], volume, lo, inv_res) < 0.0
 
 
+@numba.njit(cache=True, inline="always")
+def _best(totals, capped) -> int:
+    """The candidate with the highest total, those with a vertex past the cap penalised by ``CAP_PENALTY``."""
+    best, best_total = 0, -np.inf
+    for m in range(len(totals)):
+        total = totals[m] - (CAP_PENALTY if capped[m] else 0.0)
+        if total > best_total:
+            best, best_total = m, total
+    return best
+
+
 @numba.njit(cache=True)
 def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs, level_cols, finger_of,
           depth, palm_a, palm_b, grid, planes, shift, hi, strides, inv_res, scales, shifts, normal_steps, edges,
@@ -208,7 +219,8 @@ def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weight
                 moves[m] = d * shifts[m]
             for m in range(len(normal_steps)):
                 moves[len(shifts) + m] = planes[plane, :3] * normal_steps[m]
-            # the palm: the best move of the whole hand
+            # the palm: the best move of the whole hand (the score-and-forbid lines here and in the finger loop are
+            # written out: as one inlined helper the snap measured 1.8x slower)
             totals[:], capped[:] = 0.0, False
             for q in range(n_near):
                 i = near[q]
@@ -219,12 +231,7 @@ def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weight
                         s -= forbid_w
                     totals[m] += s
                     capped[m] |= s <= CAP_SCORE
-            best, best_total = 0, -np.inf
-            for m in range(n_m):
-                total = totals[m] - (CAP_PENALTY if capped[m] else 0.0)
-                if total > best_total:
-                    best, best_total = m, total
-            tr[b] += moves[best]
+            tr[b] += moves[_best(totals, capped)]
             # the fingers, one level at a time: every finger's joint at the level scaled by each candidate
             for lvl in range(n_lvl):
                 for k in range(n_k):
@@ -247,9 +254,4 @@ def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weight
                         sums[f, k] += s
                         over[f, k] |= s <= CAP_SCORE
                 for f in range(n_f):
-                    best, best_total = 0, -np.inf
-                    for k in range(n_k):
-                        total = sums[f, k] - (CAP_PENALTY if over[f, k] else 0.0)
-                        if total > best_total:
-                            best, best_total = k, total
-                    hp[b, level_cols[lvl, f]] *= scales[best]
+                    hp[b, level_cols[lvl, f]] *= scales[_best(sums[f], over[f])]
