@@ -1,7 +1,6 @@
 """The snap against an analytic plane: it must bring a hovering hand onto the surface and lift a pressed-in one,
 and its compiled posing and receptacle lookup must agree with the torch forwards they stand in for."""
 
-
 import numpy as np
 import pytest
 import torch
@@ -118,7 +117,6 @@ def test_compiled_posing_matches_the_lean_forward(spec, correctives):
                          h.rest_vertices, h.rest_joints, h.parents, h.weight_joints, h.weights, h.pose_dirs,
                          rot[b], glob[b], pos[b], out)
         np.testing.assert_allclose(out, ref[b], atol=2e-6)
-
 
 
 def test_forbidden_grid_lookup_is_the_receptacle_field():
