@@ -402,6 +402,24 @@ def eval_wholebody(profiles: tuple[str, ...], configs: int, samples: int, seed: 
         click.echo(f"wrote {render_grid(results, preview)}")
 
 
+@evaluate.command("contact-ceiling")
+@click.option("--configs", default=6, show_default=True, help="Scene configurations, as eval wholebody's.")
+@click.option("--samples", default=2, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path), default=None)
+def eval_contact_ceiling(configs: int, samples: int, seed: int, json_out: Path | None) -> None:
+    """Whole-body contact with the guide picked in hindsight (a body from every CGrasp candidate), and the contact
+    ratio at thresholds of 1–5 mm: where DESIGN's 0.3 lies."""
+    from service.benchmarks.wholebody import contact_ceiling, format_ceiling
+
+    doc = contact_ceiling(n_configs=configs, samples=samples, seed=seed)
+    click.echo(format_ceiling(doc))
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(doc, indent=1) + "\n")
+        click.echo(f"wrote {json_out}")
+
+
 @main.command()
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), default=Path("demo-out"),
               show_default=True, help="Folder for result.json, scene.glb and preview.png.")

@@ -460,6 +460,32 @@ def test_profiles():
     assert fast.floored and not paper.floored
     with pytest.raises(Exception, match="profile"):
         wo.get_profile("slowest")
+    assert wo.get_profile(fast) is fast
+
+
+def test_eval_runs_paper_with_the_contact_stage_after_it():
+    from service.benchmarks.wholebody import _run_profile, summarise
+
+    run = _run_profile("paper")
+    paper = wo.PROFILES["paper"]
+    assert (run.name, run.lr, run.stage1_iterations, run.stage2_iterations, run.subset, run.floored) == \
+        (paper.name, paper.lr, paper.stage1_iterations, paper.stage2_iterations, paper.subset, paper.floored)
+    assert run.contact_iterations == wo.PROFILES["fast"].contact_iterations > 0 == paper.contact_iterations
+    assert _run_profile("flex") is wo.PROFILES["fast"]
+
+    def record(profile: str, time_s: float, contact: float) -> dict:
+        return {"profile": profile, "time_s": time_s, "cpu_s": time_s, "body_receptacle_penetration_pct": 0.1,
+                "hand_object_penetration_pct": 0.5, "hand_object_contact_ratio": contact,
+                "hand_match_error_mm": 1.0, "lowest_vertex_z_m": 0.0, "touching": True}
+
+    records = [record("fast", 2.0, 0.1), record("fast_stages_1_2", 2.0, 0.15), record("paper", 20.0, 0.15),
+               record("paper_contact", 20.5, 0.1)]
+    per_spot = [{"spot": "a", "profile": p, "diversity_cm": d}
+                for p, d in (("fast", 50.0), ("paper", 40.0), ("paper_contact", 41.0))]
+    rows = {r["profile"]: r for r in summarise(records, per_spot, ["fast", "paper", "paper_contact"])}
+    assert (rows["paper"]["body_diversity_cm"], rows["paper_contact"]["body_diversity_cm"]) == (40.0, 41.0)
+    assert rows["paper"]["time_ratio_vs_fast"] == 10.0 and rows["paper_contact"]["time_ratio_vs_fast"] == 10.25
+    assert rows["paper_contact"]["hand_object_contact_ratio"] == 0.1
 
 
 @pytest.mark.slow
@@ -471,6 +497,8 @@ def test_fast_profile_stands_and_touches(bundle, side):
     except ModelUnavailable:
         pytest.skip("no cgrasp/refinenet/creach checkpoints in this checkout")
     s = res.samples[0]
+    stages = [s.timings[f"optimisation_{k}_ms"] for k in ("stage1", "stage2", "contact")]
+    assert all(t > 0 for t in stages) and sum(stages) <= s.timings["optimisation_ms"]
     assert abs(s.metrics["lowest_vertex_z_m"]) < 0.01
     assert s.metrics["touching"]
     assert s.metrics["body_receptacle_penetration_pct"] < 2.0

@@ -5,7 +5,10 @@ arm, a counter under a wall cabinet, a low stool and a footstool — object heig
 held-out families (mug, wine glass, pan), each turned by a seeded yaw, and the hand alternating right/left. Every
 profile runs on the same spots with the same seeds, so ``fast`` and ``paper`` start from the same ReachingField
 draws and guiding hands and differ only in the optimiser; ``flex`` is the FLEX-like baseline of
-:func:`service.core.wholebody.synthesize_flex_like`.
+:func:`service.core.wholebody.synthesize_flex_like`. Two rows come from other rows' runs: ``fast_stages_1_2``
+(fast's bodies before its contact stage) and ``paper_contact`` (paper's bodies after the same contact stage, the
+like-for-like comparison with ``fast``; the ``paper`` row is the published result, timed without that stage). The
+preview grid's paper tiles show the bodies after the contact stage (it moves only the grasping arm and fingers).
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from service.core import scenes
 
 PROFILES = ("fast", "paper", "flex")
 FAMILIES = ("mug", "wine_glass", "pan")
+CONTACT_THRESHOLDS_MM = (1.0, 2.0, 3.0, 5.0)
+PENETRATION_LIMIT_PCT = 0.7  # DESIGN §8, body–receptacle and hand–object
 
 
 @dataclass
@@ -54,6 +59,19 @@ def _spot_table() -> list[tuple[str, Callable[[], trimesh.Trimesh], float, str, 
     ]
 
 
+def _run_profile(name: str):
+    """What the eval runs for a profile: ``paper`` with fast's contact stage appended, so that one run gives the
+    published result (its stage 2) and, for a like-for-like comparison with ``fast``, the same stage after it;
+    ``flex`` optimises with ``fast``."""
+    from dataclasses import replace
+
+    from service.core.wholebody_opt import get_profile
+
+    if name == "paper":
+        return replace(get_profile("paper"), contact_iterations=get_profile("fast").contact_iterations)
+    return get_profile("fast" if name == "flex" else name)
+
+
 def spots(n: int, seed: int = 0) -> list[Spot]:
     """The first ``n`` spots (ordered so that any prefix mixes furniture and heights; past 12 the table cycles with
     new object instances and yaws)."""
@@ -73,9 +91,9 @@ def spots(n: int, seed: int = 0) -> list[Spot]:
     return out
 
 
-def body_diversity_cm(bundle, samples) -> float:
+def body_diversity_cm(bundle, samples, before_contact: bool = False) -> float:
     """Pose diversity of a spot's bodies (DESIGN §7, as for hands): aligned at the grasping wrist and its palm
-    direction (the roll about it free), mean pairwise vertex distance."""
+    direction (the roll about it free), mean pairwise vertex distance. ``before_contact``: of the stage-2 bodies."""
     from service.core import metrics
     from service.core.bodies.hands import correspondence
     from service.core.bodies.joints import LEFT_WRIST, RIGHT_WRIST
@@ -83,7 +101,7 @@ def body_diversity_cm(bundle, samples) -> float:
 
     if len(samples) < 2:
         return float("nan")
-    d = [s.as_dict()["smplx"] for s in samples]
+    d = [s.smplx_before_contact if before_contact else s.smplx for s in samples]
     body = bundle.bodies.get(d[0]["body_model"])
     params = {k: torch.as_tensor(np.array([x[k] for x in d]), dtype=torch.float32) for k in d[0]
               if k not in ("gender", "body_model")}
@@ -151,7 +169,7 @@ def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0,
             fn = synthesize_flex_like if prof == "flex" else synthesize_wholebody
             try:
                 res = fn(bundle, spot.object, spot.receptacle, spot.hand, num_samples=samples, seed=seed + i,
-                         profile="fast" if prof == "flex" else prof, refine=refine)
+                         profile=_run_profile(prof), refine=refine)
             except ModelUnavailable as exc:
                 skipped[prof] = exc.message
                 log(f"skipping {prof}: {exc.message}")
@@ -163,23 +181,35 @@ def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0,
                 continue
             per_sample_s = res.timings["total_ms"] / 1000.0 / len(res.samples)
             cpu_s = res.timings["cpu_total_ms"] / 1000.0 / len(res.samples)
+            contact_s = res.timings.get("optimisation_contact_ms", 0.0) / 1000.0 / len(res.samples)
             for s in res.samples:
                 base = {"spot": spot.name, "hand": spot.hand, "family": spot.family, "time_s": per_sample_s,
                         "cpu_s": cpu_s,
                         "object_height_m": float(spot.object.bounds[:, 2].mean()),
                         "translated_back": s.translated_back}
+                if prof == "paper":  # the published result is the run's stage 2; its time leaves the contact out
+                    records.append({**base, "profile": "paper", "time_s": per_sample_s - contact_s,
+                                    "cpu_s": cpu_s - contact_s, **s.metrics_before_contact})
+                    records.append({**base, "profile": "paper_contact", **s.metrics})
+                    continue
                 records.append({**base, "profile": prof, **s.metrics})
                 if s.metrics_before_contact is not None and prof == "fast":  # same run, stage-2 result
                     records.append({**base, "profile": "fast_stages_1_2", **s.metrics_before_contact})
-            div = body_diversity_cm(bundle, res.samples)
+            staged = res.samples[0].smplx_before_contact is not None
+            div = body_diversity_cm(bundle, res.samples, before_contact=staged and prof == "paper")
             per_spot.append({"spot": spot.name, "profile": prof, "diversity_cm": div, "time_s": per_sample_s,
                              "cache_build_ms": cold_ms,
                              "timings_ms": res.timings, "iterations": res.iterations})
+            if staged and prof in ("fast", "paper"):  # the other row of the same run
+                per_spot.append({"spot": spot.name, "profile": "fast_stages_1_2" if prof == "fast" else
+                                 "paper_contact", "diversity_cm": body_diversity_cm(
+                                     bundle, res.samples, before_contact=prof == "fast")})
             kept[(i, prof)] = res.samples
             bar.update(1)
     bar.close()
-    shown = [p for p in ("fast", "fast_stages_1_2", "paper", "flex") if p in profiles or
-             (p == "fast_stages_1_2" and "fast" in profiles)]
+    derived = {"fast_stages_1_2": "fast", "paper_contact": "paper"}
+    shown = [p for p in ("fast", "fast_stages_1_2", "paper", "paper_contact", "flex")
+             if p in profiles or derived.get(p) in profiles]
     summary = summarise(records, per_spot, shown)
     networks = {a["id"]: a["sha256"] for a in bundle.describe() if a["kind"] == "network"}
     doc = {"summary": summary, "spots": per_spot, "records": records, "skipped": skipped,
@@ -196,8 +226,8 @@ def summarise(records: list[dict], per_spot: list[dict], profiles) -> list[dict]
         rs = [r for r in records if r["profile"] == prof]
         if not rs:
             continue
-        src = "fast" if prof == "fast_stages_1_2" else prof
-        div = [p["diversity_cm"] for p in per_spot if p["profile"] == src and "diversity_cm" in p
+        src = {"fast_stages_1_2": "fast", "paper_contact": "paper"}.get(prof, prof)
+        div = [p["diversity_cm"] for p in per_spot if p["profile"] == prof and "diversity_cm" in p
                and not math.isnan(p["diversity_cm"])]
 
         def mean(key: str, rs=rs) -> float:
@@ -239,6 +269,83 @@ def format_table(results: dict) -> str:
     lines.append(f"({s['configs']} configurations x {s['samples']} samples, seed {s['seed']}, 1 torch thread, "
                  f"{s['cpu_count']} CPUs, load average at the end {s['load_average'][0]:.1f}, "
                  f"wall {s['wall_s'] / 60:.1f} min)")
+    return "\n".join(lines)
+
+
+def contact_ceiling(n_configs: int = 6, samples: int = 2, seed: int = 0, bundle=None) -> dict:
+    """How much hand–object contact the fast pipeline reaches when its guide is picked in hindsight: on the spots
+    and seeds of :func:`run`, a body is optimised from *every* CGrasp candidate of each sample; per sample the
+    chosen candidate's figures and the best contact of any candidate with both penetrations within the limit (an
+    oracle, picking by the exact final metric); and the chosen results' contact ratio at several thresholds."""
+    from scipy.stats import spearmanr
+    from tqdm import tqdm
+
+    from service.core.bodies.hands import correspondence
+    from service.core.bundle import ModelBundle
+    from service.core.grasping import prepare_object
+    from service.core.wholebody import synthesize_wholebody
+
+    torch.set_num_threads(1)
+    bundle = bundle or ModelBundle.load(torch_threads=1)
+    rows, chosen_sd = [], []
+    t0 = time.perf_counter()
+    for i, spot in enumerate(tqdm(spots(n_configs, seed), unit="spot", desc="contact ceiling")):
+        warm_caches(bundle, spot)
+        res = synthesize_wholebody(bundle, spot.object, spot.receptacle, spot.hand, num_samples=samples,
+                                   seed=seed + i, every_candidate=True)
+        gobj, _ = prepare_object(bundle, spot.object)
+        hand_idx = correspondence(bundle.bodies.annotations(res.samples[0].smplx["body_model"]), spot.hand)
+        k = res.samples[0].guide["candidates"]
+        for s in range(samples):
+            group = res.samples[s * k:(s + 1) * k]
+            m = [g.metrics for g in group]
+            within = [x["hand_object_contact_ratio"] for x in m
+                      if max(x["hand_object_penetration_pct"], x["body_receptacle_penetration_pct"])
+                      <= PENETRATION_LIMIT_PCT]
+            j = next(c for c, g in enumerate(group) if g.guide["chosen"])
+            chosen_sd.append(1000.0 * gobj.signed_distance(group[j].body_vertices[hand_idx], max_distance=0.02))
+            rows.append({"spot": spot.name, "sample": s, "chosen": j,
+                         "guide_contact": [g.guide["contact_ratio"] for g in group],
+                         "contact": [x["hand_object_contact_ratio"] for x in m],
+                         "hand_object_penetration_pct": [x["hand_object_penetration_pct"] for x in m],
+                         "body_receptacle_penetration_pct": [x["body_receptacle_penetration_pct"] for x in m],
+                         "best_contact_within_limits": max(within, default=0.0)})
+    sd = np.stack(chosen_sd)
+    most = [int(np.argmax(r["guide_contact"])) for r in rows]  # the alternative ranking: the guide's own contact
+    summary = {
+        "samples": len(rows), "candidates": k,
+        "chosen_contact": float(np.mean([r["contact"][r["chosen"]] for r in rows])),
+        "chosen_hand_object_penetration_pct": float(np.mean([r["hand_object_penetration_pct"][r["chosen"]]
+                                                             for r in rows])),
+        "best_of_candidates_contact": float(np.mean([r["best_contact_within_limits"] for r in rows])),
+        "best_single_sample_contact": float(max(r["best_contact_within_limits"] for r in rows)),
+        "most_guide_contact": {
+            "contact": float(np.mean([r["contact"][j] for r, j in zip(rows, most, strict=True)])),
+            "hand_object_penetration_pct": float(np.mean([r["hand_object_penetration_pct"][j]
+                                                          for r, j in zip(rows, most, strict=True)]))},
+        "guide_to_final_contact_spearman": float(np.nanmean([spearmanr(r["guide_contact"], r["contact"])[0]
+                                                             for r in rows])),
+        "chosen_contact_by_threshold_mm": {f"{t:g}": float((sd <= t).mean()) for t in CONTACT_THRESHOLDS_MM},
+        "settings": {"configs": n_configs, "samples": samples, "seed": seed, "wall_s": time.perf_counter() - t0},
+    }
+    return {"summary": summary, "samples": rows}
+
+
+def format_ceiling(doc: dict) -> str:
+    s = doc["summary"]
+    lines = [f"{r['spot']} #{r['sample']}: chosen {r['contact'][r['chosen']]:.3f} "
+             f"({r['hand_object_penetration_pct'][r['chosen']]:.2f} %), best of {s['candidates']} within the limits "
+             f"{r['best_contact_within_limits']:.3f}" for r in doc["samples"]]
+    lines.append(f"{s['samples']} samples: contact {s['chosen_contact']:.3f} at hand–object penetration "
+                 f"{s['chosen_hand_object_penetration_pct']:.2f} %; best of {s['candidates']} candidates with both "
+                 f"penetrations <= {PENETRATION_LIMIT_PCT} % (picked in hindsight) "
+                 f"{s['best_of_candidates_contact']:.3f}, best single sample {s['best_single_sample_contact']:.3f}")
+    alt = s["most_guide_contact"]
+    lines.append(f"choosing the candidate with the most contact of its own instead: {alt['contact']:.3f} at "
+                 f"{alt['hand_object_penetration_pct']:.2f} % (rank correlation of a candidate's contact with its "
+                 f"result's, within a sample: {s['guide_to_final_contact_spearman']:.2f})")
+    lines.append("contact ratio by threshold: " + ", ".join(
+        f"{t} mm {v:.3f}" for t, v in s["chosen_contact_by_threshold_mm"].items()))
     return "\n".join(lines)
 
 

@@ -56,6 +56,7 @@ class WholeBodySample:
     hand_faces: np.ndarray
     guide: dict = field(default_factory=dict)  # the chosen candidate: index, its grasp metrics, direction error
     metrics_before_contact: dict | None = None  # the same figures after stage 2, when a contact stage ran
+    smplx_before_contact: dict | None = None  # ... and the stage-2 parameters (for evals; not in as_dict)
 
     def as_dict(self) -> dict:
         d = {"smplx": self.smplx, "mano": self.mano, "approach_direction": self.approach_direction.tolist(),
@@ -185,23 +186,24 @@ def rank_candidates(touching: np.ndarray, inside_receptacle: np.ndarray, penetra
                        np.asarray(inside_receptacle), ~np.asarray(touching, dtype=bool)))
 
 
-def choose_guides(grasps, receptacle_field, n: int, k: int) -> tuple[np.ndarray, list[dict]]:
-    """The best of each consecutive group of ``k`` candidates of a GraspSet (n groups) → indices, ranking info."""
+def choose_guides(grasps, receptacle_field, n: int, k: int, every: bool = False) -> tuple[np.ndarray, list[dict]]:
+    """The best of each consecutive group of ``k`` candidates of a GraspSet (n groups) → indices, ranking info.
+    With ``every``, all n·k candidates, the info's ``chosen`` marking each group's best."""
     v = torch.as_tensor(grasps.vertices, dtype=torch.float32)
     with torch.no_grad():
         inside = (receptacle_field(v) < -0.001).sum(-1).numpy() if receptacle_field is not None else np.zeros(len(v))
     contact = np.array([m.get("contact_ratio", 0.0) for m in grasps.metrics])
     pen = np.array([m.get("penetration_pct", 0.0) for m in grasps.metrics])
     err = np.asarray(grasps.direction_error_deg)
-    chosen, info = [], []
+    best = []
     for i in range(n):
         sl = slice(i * k, (i + 1) * k)
-        order = rank_candidates(contact[sl] > 0, inside[sl], pen[sl], err[sl])
-        j = i * k + int(order[0])
-        chosen.append(j)
-        info.append({"candidate": int(order[0]), "candidates": k, "direction_error_deg": float(err[j]),
-                     "receptacle_vertices_inside": int(inside[j]), **grasps.metrics[j]})
-    return np.asarray(chosen), info
+        best.append(i * k + int(rank_candidates(contact[sl] > 0, inside[sl], pen[sl], err[sl])[0]))
+    chosen = np.arange(n * k) if every else np.asarray(best)
+    info = [{"candidate": int(j % k), "candidates": k, "direction_error_deg": float(err[j]),
+             "receptacle_vertices_inside": int(inside[j]), **({"chosen": j in best} if every else {}),
+             **grasps.metrics[j]} for j in chosen]
+    return chosen, info
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -268,14 +270,17 @@ def _grasps(bundle, object_mesh, dirs: np.ndarray, hand: str, seed: int, network
 
 def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
                          num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
-                         profile: str = "fast", max_iterations: int | None = None,
+                         profile: str | opt_mod.Profile = "fast", max_iterations: int | None = None,
                          obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
-                         candidates: int = CANDIDATES_PER_SAMPLE, refine: bool = True) -> WholeBodyResult:
+                         candidates: int = CANDIDATES_PER_SAMPLE, refine: bool = True,
+                         every_candidate: bool = False) -> WholeBodyResult:
     """Whole-body grasps of ``object_mesh`` resting on ``receptacle_mesh`` (world frame, z-up, metres).
 
     ``progress(stage, iteration, total)`` is called often (it may raise to cancel). Raises :class:`CoreError`
     subclasses for bad or unreachable input (``Unreachable`` from the ReachingField), ``ModelUnavailable``
-    without checkpoints.
+    without checkpoints. ``every_candidate`` (for evals) optimises a body for each of a sample's ``candidates``
+    guiding hands, not only the ranked best: ``num_samples·candidates`` results, grouped by sample, each
+    ``guide["chosen"]`` saying whether it is the one the service would return.
     """
     _check(hand, num_samples)
     prof = opt_mod.get_profile(profile).capped(max_iterations)
@@ -299,7 +304,9 @@ def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
     t0 = time.perf_counter()
     grasps = _grasps(bundle, object_mesh, np.repeat(dirs, candidates, axis=0), hand, seed, "cgrasp", refine,
                      sc.field)
-    chosen, guide_info = choose_guides(grasps, sc.field, num_samples, candidates)
+    chosen, guide_info = choose_guides(grasps, sc.field, num_samples, candidates, every=every_candidate)
+    if every_candidate:
+        dirs, hor = np.repeat(dirs, candidates, axis=0), np.repeat(hor, candidates, axis=0)
     timings["grasp"] = time.perf_counter() - t0
     report("grasp", 1, 1)
     return _reach_optimise_measure(bundle, sc, object_mesh, hand, dirs, hor, grasps, chosen, guide_info, gender,
@@ -316,7 +323,7 @@ def random_directions(n: int, rng: np.random.Generator, elevation_deg: tuple[flo
 
 def synthesize_flex_like(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
                          num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
-                         profile: str = "fast", max_iterations: int | None = None,
+                         profile: str | opt_mod.Profile = "fast", max_iterations: int | None = None,
                          obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
                          initialisations: int = CANDIDATES_PER_SAMPLE, refine: bool = True) -> WholeBodyResult:
     """The FLEX-like baseline for the sample-efficiency comparison: no ReachingField and no direction control.
@@ -388,6 +395,7 @@ def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np
         keep = np.array([g * select + int(np.argmin(res.final_loss[g * select:(g + 1) * select]))
                          for g in range(n // select)])
     timings["optimisation"] = time.perf_counter() - t0
+    timings.update({f"optimisation_{stage}": t for stage, t in res.timings_s.items()})
 
     k = len(keep)
     report("metrics", 0, k)
@@ -400,11 +408,13 @@ def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np
     timings["cpu_total"] = time.process_time() - start[1]  # CPU seconds of this process (1 torch thread)
     ms = {f"{key}_ms": 1000.0 * v for key, v in timings.items()}
     per_sample = {key: v / k for key, v in ms.items()}
-    before = [None] * k
+    before, before_smplx = [None] * k, [None] * k
     if res.params_before_contact is not None:  # for comparisons; not part of the timed pipeline
         pb = {key: v[keep] for key, v in {**res.params, **res.params_before_contact}.items()}
         before, _ = _measure(bundle, body, body_model, sets, pb, sc.scene, object_mesh, guide_v[keep], sc.centre,
                              hand, lambda *a: None)
+        before_smplx = [{key: np.asarray(v[i]).tolist() for key, v in pb.items()} | dict(gender=reach.gender,
+                        body_model=body_model) for i in range(k)]
     hand_faces = np.asarray(grasps.faces)
     out = []
     for i, j in enumerate(keep):
@@ -414,7 +424,7 @@ def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np
             smplx=smplx, mano=dict(guide_mano[j]), approach_direction=dirs[j], metrics=mets[i],
             timings=per_sample, objective=float(res.objective[j]), translated_back=bool(res.translated_back[j]),
             body_vertices=verts[i], body_faces=body.faces, hand_vertices=guide_v[j], hand_faces=hand_faces,
-            guide=guide_info[j], metrics_before_contact=before[i]))
+            guide=guide_info[j], metrics_before_contact=before[i], smplx_before_contact=before_smplx[i]))
     return WholeBodyResult(samples=out, profile=prof.name, seed=seed, hand=hand, timings=ms,
                            reaching_field=rf_stats, iterations=res.iterations)
 

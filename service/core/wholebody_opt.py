@@ -105,9 +105,12 @@ PROFILES: dict[str, Profile] = {
 }
 
 
-def get_profile(name: str) -> Profile:
+def get_profile(name: str | Profile) -> Profile:
+    """The named profile (a :class:`Profile` passes through: evals run variants of the named ones)."""
     from service.core.errors import CoreError
 
+    if isinstance(name, Profile):
+        return name
     if name not in PROFILES:
         raise CoreError(f"unknown optimisation profile {name!r}; known: {sorted(PROFILES)}", field="profile",
                         code="unknown_profile")
