@@ -508,3 +508,20 @@ def test_fast_profile_stands_and_touches(bundle, side):
     parts = dict(scene_meshes(bundle, d, scene.object, scene.receptacle))
     assert isinstance(parts["body"], trimesh.Trimesh)
     assert np.abs(np.asarray(parts["body"].vertices) - s.body_vertices).max() < 1e-4
+
+
+@pytest.mark.slow
+def test_every_candidate_returns_a_body_per_candidate_and_marks_the_chosen_one(bundle):
+    scene = scenes.sample_scene()
+    kw = dict(num_samples=1, seed=0, candidates=3, max_iterations=2)
+    try:
+        ranked = synthesize_wholebody(bundle, scene.object, scene.receptacle, "right", **kw)
+    except ModelUnavailable:
+        pytest.skip("no cgrasp/refinenet/creach checkpoints in this checkout")
+    every = synthesize_wholebody(bundle, scene.object, scene.receptacle, "right", every_candidate=True, **kw)
+    assert [s.guide["candidate"] for s in every.samples] == [0, 1, 2]
+    chosen = [s for s in every.samples if s.guide["chosen"]]
+    assert len(chosen) == 1 and chosen[0].guide["candidate"] == ranked.samples[0].guide["candidate"]
+    assert np.allclose(chosen[0].hand_vertices, ranked.samples[0].hand_vertices)
+    assert all(np.allclose(s.approach_direction, ranked.samples[0].approach_direction) for s in every.samples)
+    assert len({s.mano["hand_pose"][0] for s in every.samples}) == 3  # three different guiding hands
