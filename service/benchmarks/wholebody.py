@@ -282,7 +282,7 @@ def contact_ceiling(n_configs: int = 6, samples: int = 2, seed: int = 0, bundle=
 
     from service.core.bodies.hands import correspondence
     from service.core.bundle import ModelBundle
-    from service.core.grasping import prepare_object
+    from service.core.grasping import hand_spec, prepare_object
     from service.core.wholebody import synthesize_wholebody
 
     torch.set_num_threads(1)
@@ -311,6 +311,11 @@ def contact_ceiling(n_configs: int = 6, samples: int = 2, seed: int = 0, bundle=
                          "body_receptacle_penetration_pct": [x["body_receptacle_penetration_pct"] for x in m],
                          "best_contact_within_limits": max(within, default=0.0)})
     sd = np.stack(chosen_sd)
+    spec = hand_spec(bundle)
+    rest = trimesh.Trimesh(spec.right(betas=torch.zeros(1, 10)).vertices[0].detach().numpy(), spec.right.faces,
+                           process=False)
+    area = np.zeros(len(rest.vertices))  # a third of each adjacent face's area, in the rest hand
+    np.add.at(area, rest.faces.ravel(), np.repeat(rest.area_faces / 3.0, 3))
     most = [int(np.argmax(r["guide_contact"])) for r in rows]  # the alternative ranking: the guide's own contact
     summary = {
         "samples": len(rows), "candidates": k,
@@ -326,6 +331,9 @@ def contact_ceiling(n_configs: int = 6, samples: int = 2, seed: int = 0, bundle=
         "guide_to_final_contact_spearman": float(np.nanmean([spearmanr(r["guide_contact"], r["contact"])[0]
                                                              for r in rows])),
         "chosen_contact_by_threshold_mm": {f"{t:g}": float((sd <= t).mean()) for t in CONTACT_THRESHOLDS_MM},
+        "chosen_contact_area_weighted": float(((sd <= 1.0) * area).sum(1).mean() / area.sum()),
+        "hand_vertices": int(sd.shape[1]), "palmar_vertices": int(spec.inner.sum()),
+        "palmar_area_fraction": float(area[spec.inner].sum() / area.sum()),
         "settings": {"configs": n_configs, "samples": samples, "seed": seed, "wall_s": time.perf_counter() - t0},
     }
     return {"summary": summary, "samples": rows}
@@ -346,6 +354,9 @@ def format_ceiling(doc: dict) -> str:
                  f"result's, within a sample: {s['guide_to_final_contact_spearman']:.2f})")
     lines.append("contact ratio by threshold: " + ", ".join(
         f"{t} mm {v:.3f}" for t, v in s["chosen_contact_by_threshold_mm"].items()))
+    lines.append(f"weighted by vertex area: {s['chosen_contact_area_weighted']:.3f}; the hand has "
+                 f"{s['palmar_vertices']} palmar vertices of {s['hand_vertices']} ({s['palmar_area_fraction']:.0%} "
+                 f"of its area), and 0.3 is {round(0.3 * s['hand_vertices'])} vertices")
     return "\n".join(lines)
 
 
