@@ -31,6 +31,7 @@ PROFILES = ("fast", "paper", "flex")
 FAMILIES = ("mug", "wine_glass", "pan")
 CONTACT_THRESHOLDS_MM = (1.0, 2.0, 3.0, 5.0)
 PENETRATION_LIMIT_PCT = 0.7  # DESIGN §8, body–receptacle and hand–object
+DERIVED_ROWS = {"fast_stages_1_2": "fast", "paper_contact": "paper"}  # rows measured in another profile's run
 
 
 @dataclass
@@ -195,21 +196,21 @@ def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0,
                 records.append({**base, "profile": prof, **s.metrics})
                 if s.metrics_before_contact is not None and prof == "fast":  # same run, stage-2 result
                     records.append({**base, "profile": "fast_stages_1_2", **s.metrics_before_contact})
+            final = body_diversity_cm(bundle, res.samples)
             staged = res.samples[0].smplx_before_contact is not None
-            div = body_diversity_cm(bundle, res.samples, before_contact=staged and prof == "paper")
-            per_spot.append({"spot": spot.name, "profile": prof, "diversity_cm": div, "time_s": per_sample_s,
-                             "cache_build_ms": cold_ms,
+            derived = next((d for d, src in DERIVED_ROWS.items() if src == prof and staged), None)
+            stage2 = body_diversity_cm(bundle, res.samples, before_contact=True) if derived else final
+            per_spot.append({"spot": spot.name, "profile": prof, "diversity_cm": stage2 if prof == "paper" else final,
+                             "time_s": per_sample_s, "cache_build_ms": cold_ms,
                              "timings_ms": res.timings, "iterations": res.iterations})
-            if staged and prof in ("fast", "paper"):  # the other row of the same run
-                per_spot.append({"spot": spot.name, "profile": "fast_stages_1_2" if prof == "fast" else
-                                 "paper_contact", "diversity_cm": body_diversity_cm(
-                                     bundle, res.samples, before_contact=prof == "fast")})
+            if derived:  # the other row of the same run
+                per_spot.append({"spot": spot.name, "profile": derived,
+                                 "diversity_cm": final if prof == "paper" else stage2})
             kept[(i, prof)] = res.samples
             bar.update(1)
     bar.close()
-    derived = {"fast_stages_1_2": "fast", "paper_contact": "paper"}
     shown = [p for p in ("fast", "fast_stages_1_2", "paper", "paper_contact", "flex")
-             if p in profiles or derived.get(p) in profiles]
+             if p in profiles or DERIVED_ROWS.get(p) in profiles]
     summary = summarise(records, per_spot, shown)
     networks = {a["id"]: a["sha256"] for a in bundle.describe() if a["kind"] == "network"}
     doc = {"summary": summary, "spots": per_spot, "records": records, "skipped": skipped,
@@ -226,7 +227,7 @@ def summarise(records: list[dict], per_spot: list[dict], profiles) -> list[dict]
         rs = [r for r in records if r["profile"] == prof]
         if not rs:
             continue
-        src = {"fast_stages_1_2": "fast", "paper_contact": "paper"}.get(prof, prof)
+        src = DERIVED_ROWS.get(prof, prof)
         div = [p["diversity_cm"] for p in per_spot if p["profile"] == prof and "diversity_cm" in p
                and not math.isnan(p["diversity_cm"])]
 

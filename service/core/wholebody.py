@@ -408,20 +408,21 @@ def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np
     timings["cpu_total"] = time.process_time() - start[1]  # CPU seconds of this process (1 torch thread)
     ms = {f"{key}_ms": 1000.0 * v for key, v in timings.items()}
     per_sample = {key: v / k for key, v in ms.items()}
+    def smplx_of(p: dict, i: int) -> dict:  # sample i's JSON-able world SMPL-X
+        return {key: np.asarray(v[i]).tolist() for key, v in p.items()} | dict(gender=reach.gender,
+                                                                              body_model=body_model)
+
     before, before_smplx = [None] * k, [None] * k
     if res.params_before_contact is not None:  # for comparisons; not part of the timed pipeline
         pb = {key: v[keep] for key, v in {**res.params, **res.params_before_contact}.items()}
         before, _ = _measure(bundle, body, body_model, sets, pb, sc.scene, object_mesh, guide_v[keep], sc.centre,
                              hand, lambda *a: None)
-        before_smplx = [{key: np.asarray(v[i]).tolist() for key, v in pb.items()} | dict(gender=reach.gender,
-                        body_model=body_model) for i in range(k)]
+        before_smplx = [smplx_of(pb, i) for i in range(k)]
     hand_faces = np.asarray(grasps.faces)
     out = []
     for i, j in enumerate(keep):
-        smplx = {key: np.asarray(v[i]).tolist() for key, v in params.items()}
-        smplx.update(gender=reach.gender, body_model=body_model)
         out.append(WholeBodySample(
-            smplx=smplx, mano=dict(guide_mano[j]), approach_direction=dirs[j], metrics=mets[i],
+            smplx=smplx_of(params, i), mano=dict(guide_mano[j]), approach_direction=dirs[j], metrics=mets[i],
             timings=per_sample, objective=float(res.objective[j]), translated_back=bool(res.translated_back[j]),
             body_vertices=verts[i], body_faces=body.faces, hand_vertices=guide_v[j], hand_faces=hand_faces,
             guide=guide_info[j], metrics_before_contact=before[i], smplx_before_contact=before_smplx[i]))
