@@ -184,6 +184,25 @@ def _arrays(root):
     return out
 
 
+def test_quads_split_along_the_shorter_diagonal_and_ties_the_same_way_on_every_machine():
+    from service.assets.anny_source import split_quads
+
+    # quad a=0 b=1 c=2 d=3 of a unit square: the diagonals tie; nudging a vertex by float round-off keeps a–c
+    square = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    quad = np.array([[0, 1, 2, 3]])
+    for nudge in (0.0, 1e-15, -1e-15):
+        v = square.copy()
+        v[2, 0] += nudge
+        assert split_quads(v, quad).tolist() == [[0, 1, 2], [2, 3, 0]]
+    # a clearly shorter b–d diagonal is taken, and both triangles keep the quad's winding
+    kite = square.copy()
+    kite[2] = [3.0, 3.0, 0.0]
+    tris = split_quads(kite, quad)
+    assert tris.tolist() == [[0, 1, 3], [3, 1, 2]]
+    normals = np.cross(kite[tris[:, 1]] - kite[tris[:, 0]], kite[tris[:, 2]] - kite[tris[:, 0]])
+    assert (normals[:, 2] > 0).all()
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not HAS_ANNY, reason="build-assets needs the assets extra (pip install -e '.[assets]': anny)")
 def test_build_assets_is_reproducible(tmp_path):
@@ -203,7 +222,8 @@ def test_build_assets_is_reproducible(tmp_path):
     card2 = json.loads((tmp_path / "small2" / "model_card.json").read_text())
     assert card1["files"] == card2["files"]  # byte-identical files
     assert card1["command"].endswith("--samples 40")
-    # the shipped settings reproduce the committed arrays (float tolerance for other CPUs' round-off)
+    # the shipped settings reproduce the committed arrays: faces exactly (ties of a quad's diagonals split the
+    # same way on every CPU), floats to a tolerance for other CPUs' round-off
     build(BuildConfig(out_dir=tmp_path / "full", previews=False), log=lambda *_: None)
     new, old = _arrays(tmp_path / "full"), _arrays(STANDIN)
     assert new.keys() == old.keys()

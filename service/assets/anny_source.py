@@ -1,8 +1,9 @@
 """What the stand-in body takes from Anny: rest meshes of sampled adults posed into SMPL-X's canonical T-pose, the
 bone heads that become SMPL-X joints, and the skinning weights regrouped onto SMPL-X joints.
 
-Only this module imports ``anny`` (the ``assets`` extra). Anny's default topology and rig are used (DESIGN §11);
-its SMPL/SMPL-X topologies need non-commercial files and are never touched.
+Only this module imports ``anny`` (the ``assets`` extra). Anny's default topology and rig are used (DESIGN §11),
+loaded as quads and split into triangles here (:func:`split_quads`); its SMPL/SMPL-X topologies need non-commercial
+files and are never touched.
 
 Frames: Anny's rest is z-up, facing −y, an A-pose; its ``.L`` side is at +x, which is SMPL-X's left. We pose the
 rest into a T-pose in Anny's frame (arms along ±x, palms down, fingers straight in the palm plane) with Anny's own
@@ -67,13 +68,14 @@ def joint_groups() -> dict[str, list[str]]:
 
 
 def load_anny():
-    """Anny's default full-body model in float64 (the first construction builds a cache, about a minute)."""
+    """Anny's default full-body model in float64, its faces kept as quads (the first construction builds a cache,
+    about a minute)."""
     import torch
 
     os.environ.setdefault("ANNY_CACHE_DIR", str(Path.home() / ".cache" / "anny"))
     import anny
 
-    model = anny.Anny()
+    model = anny.Anny(topology="anny-quads")
     return model.to(dtype=torch.float64)
 
 
@@ -257,4 +259,20 @@ def smplx_weights(model) -> np.ndarray:
 
 
 def faces(model) -> np.ndarray:
-    return model.get_triangular_faces().detach().numpy().astype(np.int64)
+    """The model's triangles: its quads split by :func:`split_quads` on the rest mesh."""
+    return split_quads(model.template_vertices.detach().numpy(), model.faces.detach().numpy())
+
+
+def split_quads(vertices: np.ndarray, quads: np.ndarray, rel_tol: float = 1e-9) -> np.ndarray:
+    """Quads [Q, 4] (a, b, c, d) → triangles [2Q, 3], each quad along its shorter diagonal, as Anny's own split
+    does: (a, b, c), (c, d, a) for a–c, else (a, b, d), (d, b, c). Diagonals equal to within ``rel_tol`` (symmetric
+    quads, where Anny's own choice follows the last bits of a CPU's arithmetic) take a–c, so the split is the same
+    on every machine."""
+    v = np.asarray(vertices, dtype=np.float64)
+    q = np.asarray(quads, dtype=np.int64)
+    ac = ((v[q[:, 0]] - v[q[:, 2]]) ** 2).sum(1)
+    bd = ((v[q[:, 1]] - v[q[:, 3]]) ** 2).sum(1)
+    along_bd = bd < ac * (1.0 - rel_tol)
+    tris = np.where(along_bd[:, None, None], np.stack([q[:, [0, 1, 3]], q[:, [3, 1, 2]]], 1),
+                    np.stack([q[:, [0, 1, 2]], q[:, [2, 3, 0]]], 1))
+    return tris.reshape(-1, 3)

@@ -589,7 +589,8 @@ def build(cfg: BuildConfig, log=print) -> dict:
             "anny code": "Apache-2.0 (NAVER Corp.)",
             "anny / MakeHuman assets": "CC0-1.0",
         },
-        "source": {"package": "anny", "version": A.anny_version(), "topology": "default", "rig": "default"},
+        "source": {"package": "anny", "version": A.anny_version(),
+                   "topology": "default (as quads, split by service.assets.anny_source.split_quads)", "rig": "default"},
         "command": "grasp-service build-assets" + ("" if out == default_out_dir() else f" --out {out}")
                    + ("" if cfg.seed == BuildConfig.seed else f" --seed {cfg.seed}")
                    + ("" if cfg.samples == BuildConfig.samples else f" --samples {cfg.samples}"),
