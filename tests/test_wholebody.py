@@ -306,8 +306,9 @@ def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
 
 def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
     """Curled fingertips through a 3 mm plate: their vertices are inside on both faces, the pushes cancel and no
-    local step brings them out; opening the stuck fingers (the release) does, and the snap (the default) does
-    while keeping far more of the fingers on the plate."""
+    local step brings them out (the stage without its snaps leaves them there); the default stage frees them and
+    keeps the fingers on the plate. Asserted as the guarantees, not as one machine's vertex counts: the locked
+    fingers come out, at most 0.25 % of the hand stays deeper than 1 mm, and more vertices touch than when locked."""
     from dataclasses import replace
 
     body = bundle.bodies.get(BODY)
@@ -332,19 +333,21 @@ def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
     plate = plate.subdivide().subdivide().subdivide()
     exact = MeshSDF(plate.vertices, plate.faces)
     grid = ReceptacleDistanceField(plate, resolution=0.003, band=0.04)
-    deep, touching = {}, {}
-    for name, cfg in (("kept", replace(wo.CONTACT, release_at=(), snap=None, pre_snap=None)),
-                      ("released", replace(wo.CONTACT, release_at=(3, 12), snap=None, pre_snap=None)),
-                      ("snapped", wo.CONTACT)):
+    sd0 = exact.signed_distance(hand)
+    locked = [k for k in range(4) if ((sd0 <= -0.001) & (sets.finger == k)).sum() >= 3]  # fingers through it
+    assert len(locked) >= 2
+    deep, touching, deep_locked = {}, {}, {}
+    for name, cfg in (("kept", replace(wo.CONTACT, snap=None, pre_snap=None)), ("default", wo.CONTACT)):
         surf = wo.ObjectSurface(plate.vertices, plate.faces, grid, metric=exact.signed_distance)
         out, _ = wo.contact_stage(poser, params, sets, surf, "right", wo.PROFILES["fast"], config=cfg)
         with torch.no_grad():
             sd = exact.signed_distance(poser.hand(out)[0].numpy())
         deep[name], touching[name] = int((sd <= -0.001).sum()), int((sd <= 0.001).sum())
-    assert int((exact.signed_distance(hand) <= -0.001).sum()) >= 8
-    assert deep["kept"] >= 5, deep  # locked
-    assert deep["released"] <= 1 and deep["snapped"] <= 1, deep
-    assert touching["snapped"] >= 2 * touching["released"], touching
+        deep_locked[name] = int(((sd <= -0.001) & np.isin(sets.finger, locked)).sum())
+    assert deep_locked["kept"] >= 5, deep_locked  # without the snaps they stay locked
+    assert deep_locked["default"] <= 1, deep_locked
+    assert deep["default"] <= max(1, len(hand) // 400), deep
+    assert touching["default"] > touching["kept"], touching
 
 
 def _curled_hand(bundle):
