@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from service.core import scenes
+from service.procedural import scenes
 
 HERE = Path(__file__).parent
 

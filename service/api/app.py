@@ -12,8 +12,8 @@ from service.api.errors import install_error_handlers
 from service.api.limits import BodySizeLimit
 from service.api.metrics import Metrics, MetricsMiddleware
 from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, wholebody
-from service.core import grasping
 from service.core.bundle import ModelBundle
+from service.core.grasp import pipeline as grasping
 from service.heap import freeze_startup_heap, thaw
 from service.jobs.backend import JobBackend
 from service.jobs.embedded import EmbeddedBackend

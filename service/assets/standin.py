@@ -45,6 +45,7 @@ from service.core.bodies.joints import (
     smplx_mirror_permutation,
 )
 from service.core.checksums import sha256_file
+from service.core.paths import STANDIN_DIR
 
 GENDERS = ("neutral", "female", "male")
 NUM_BETAS = 10
@@ -627,4 +628,4 @@ def build(cfg: BuildConfig, log=print) -> dict:
 
 
 def default_out_dir() -> Path:
-    return Path(__file__).resolve().parents[2] / "models" / "bodies" / "standin"
+    return STANDIN_DIR

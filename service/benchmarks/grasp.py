@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from service.training.objects import generate, list_objects
+from service.procedural.objects import generate, list_objects
 
 TARGETS_MS = {1: 50.0, 16: 250.0}  # issue #4, on a 2-core CPU machine
 

@@ -15,13 +15,13 @@ import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from service.core import scenes
+from service.core.paths import REPO_ROOT
+from service.procedural import scenes
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = REPO_ROOT
 
 
 @dataclass

@@ -17,10 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from service.core import scenes
 from service.core.geometry.raycast import RayCaster
 from service.core.geometry.scene import ObstacleScene
 from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
+from service.procedural import scenes
 
 
 class RebuildingCaster:

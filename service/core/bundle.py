@@ -16,6 +16,7 @@ from service.core.device import resolve_device
 from service.core.errors import ModelUnavailable
 from service.core.geometry.raycast import RayCaster
 from service.core.geometry.scene import SceneCache
+from service.core.paths import CHECKPOINT_DIR, REPO_ROOT
 
 
 def ray_engine_works() -> bool:
@@ -27,14 +28,13 @@ def ray_engine_works() -> bool:
         return False
 
 
-CHECKPOINT_DIR = Path(__file__).resolve().parents[2] / "models" / "checkpoints"
 
 # name -> (official file name in GRASP_MODEL_DIR or None, "module:loader" returning (net, LoadReport))
 NETWORKS: dict[str, tuple[str | None, str]] = {
-    "cgrasp": ("cgrasp.pt", "service.core.cgrasp:load_cgrasp"),
-    "cgrasp_baseline": (None, "service.core.cgrasp:load_cgrasp"),
-    "refinenet": ("refinenet.pt", "service.core.refinenet:load_refinenet"),
-    "creach": ("creach.pt", "service.core.creach:load_creach"),
+    "cgrasp": ("cgrasp.pt", "service.core.nets.cgrasp:load_cgrasp"),
+    "cgrasp_baseline": (None, "service.core.nets.cgrasp:load_cgrasp"),
+    "refinenet": ("refinenet.pt", "service.core.nets.refinenet:load_refinenet"),
+    "creach": ("creach.pt", "service.core.nets.creach:load_creach"),
 }
 
 
@@ -47,7 +47,6 @@ def network_path(name: str, model_dir: Path | None = None, checkpoint_dir: Path 
     return checkpoint_dir / f"{name}.pt", "standin"
 
 
-REPO_ROOT = CHECKPOINT_DIR.parents[1]
 
 
 def public_path(path: str | Path, model_dir: Path | None = None) -> str:

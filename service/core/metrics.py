@@ -1,6 +1,6 @@
 """Quality metrics of grasps and reaches, exactly as DESIGN §7 defines them; shared by the API, eval and tests.
 
-Signed distances are negative inside (see :mod:`service.core.sdf`). Inputs are numpy arrays (torch tensors are
+Signed distances are negative inside (see :mod:`service.core.geometry.sdf`). Inputs are numpy arrays (torch tensors are
 accepted and converted), outputs plain floats or float arrays in the units named by each function.
 
 * contact ratio — fraction of hand vertices with signed distance to the object ≤ 1 mm.
@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from service.core.sdf import MeshSDF
+from service.core.geometry.sdf import MeshSDF
 
 CONTACT_THRESHOLD_M = 0.001
 PENETRATION_THRESHOLD_M = 0.001

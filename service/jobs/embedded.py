@@ -27,8 +27,8 @@ log = logging.getLogger("service.jobs")
 def bundle_loader(device: str, model_dir: str | None, cache_size: int, torch_threads: int = 0):
     """A worker's bundle factory: the models, and the grasp kernels compiled (or loaded from cache) before the
     first job."""
-    from service.core import grasping
     from service.core.bundle import ModelBundle
+    from service.core.grasp import pipeline as grasping
 
     def load() -> ModelBundle:
         bundle = ModelBundle.load(device=device, model_dir=Path(model_dir) if model_dir else None,

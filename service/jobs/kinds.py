@@ -3,5 +3,5 @@
 from __future__ import annotations
 
 JOB_KINDS: dict[str, str] = {
-    "wholebody": "service.jobs.handlers:wholebody",
+    "wholebody": "service.usecases.wholebody:wholebody",
 }

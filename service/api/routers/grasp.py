@@ -9,16 +9,17 @@ import numpy as np
 from fastapi import APIRouter, Depends
 
 from service.api.deps import get_bundle, get_mesh_limits, get_settings
-from service.api.scene_input import prepare_object, prepare_obstacles
-from service.api.schemas.common import ERROR_RESPONSES, ErrorResponse
-from service.api.schemas.grasp import GraspMetricsOut, GraspOut, GraspRequest, GraspResponse, ManoOut
-from service.core import grasping
 from service.core.bundle import ModelBundle
 from service.core.errors import CoreError
 from service.core.geometry import mesh as meshes
 from service.core.geometry.mesh import MeshLimits
+from service.core.grasp import pipeline as grasping
 from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
+from service.schemas.bodies import ManoOut
+from service.schemas.common import ERROR_RESPONSES, ErrorResponse
+from service.schemas.grasp import GraspMetricsOut, GraspOut, GraspRequest, GraspResponse
 from service.settings import Settings
+from service.usecases.scene_input import prepare_object, prepare_obstacles
 
 router = APIRouter(tags=["grasp"])
 

@@ -10,10 +10,10 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse
 from sse_starlette.sse import EventSourceResponse
 
-from service.api.schemas.common import ErrorResponse
-from service.api.schemas.jobs import JobList, JobOut, JobStatusName
 from service.jobs.backend import JobBackend, JobRecord
 from service.jobs.states import JobStatus
+from service.schemas.common import ErrorResponse
+from service.schemas.jobs import JobList, JobOut, JobStatusName
 
 router = APIRouter(tags=["jobs"])
 

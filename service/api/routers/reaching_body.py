@@ -9,11 +9,11 @@ import numpy as np
 from fastapi import APIRouter, Depends
 
 from service.api.deps import get_bundle, get_settings
-from service.api.schemas.common import ERROR_RESPONSES
-from service.api.schemas.reaching_body import ReachingBodyOut, ReachingBodyRequest, ReachingBodyResponse
 from service.core.bundle import ModelBundle
 from service.core.errors import CoreError
-from service.core.reaching import reaching_bodies
+from service.core.reach.pipeline import reaching_bodies
+from service.schemas.common import ERROR_RESPONSES
+from service.schemas.reaching_body import ReachingBodyOut, ReachingBodyRequest, ReachingBodyResponse
 from service.settings import Settings
 
 router = APIRouter(tags=["reaching body"])

@@ -7,19 +7,19 @@ import time
 from fastapi import APIRouter, Depends
 
 from service.api.deps import get_bundle, get_mesh_limits, get_settings
-from service.api.scene_input import prepare_object, prepare_obstacles, repair_stats
-from service.api.schemas.common import ERROR_RESPONSES
-from service.api.schemas.reaching_field import (
+from service.core.bundle import ModelBundle
+from service.core.errors import CoreError
+from service.core.geometry.mesh import MeshLimits
+from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
+from service.schemas.common import ERROR_RESPONSES
+from service.schemas.reaching_field import (
     DirectionSample,
     FieldOut,
     ReachingFieldRequest,
     ReachingFieldResponse,
 )
-from service.core.bundle import ModelBundle
-from service.core.errors import CoreError
-from service.core.geometry.mesh import MeshLimits
-from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
 from service.settings import Settings
+from service.usecases.scene_input import prepare_object, prepare_obstacles, repair_stats
 
 router = APIRouter(tags=["reaching field"])
 

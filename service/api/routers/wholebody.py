@@ -10,19 +10,19 @@ from fastapi.responses import Response
 from service.api.deps import get_bundle, get_mesh_limits, get_settings
 from service.api.errors import error_response
 from service.api.routers.jobs import get_jobs, submit_job
-from service.api.scene_input import prepare_object, prepare_obstacles
-from service.api.schemas.common import ERROR_RESPONSES, ErrorResponse
-from service.api.schemas.jobs import JobAccepted
-from service.api.schemas.wholebody import WholeBodyJobOut, WholeBodyRequest
 from service.core.bundle import ModelBundle, network_path
 from service.core.errors import CoreError, ModelUnavailable
+from service.core.export import scene_glb, scene_png
 from service.core.geometry.mesh import MeshLimits
 from service.core.reaching_field import compute_reaching_field
-from service.core.scene_files import scene_glb, scene_png
 from service.jobs.backend import JobBackend, JobRecord
-from service.jobs.handlers import NETWORKS_USED, wholebody_scene
 from service.jobs.states import JobStatus
+from service.schemas.common import ERROR_RESPONSES, ErrorResponse
+from service.schemas.jobs import JobAccepted
+from service.schemas.wholebody import WholeBodyJobOut, WholeBodyRequest
 from service.settings import Settings
+from service.usecases.scene_input import prepare_object, prepare_obstacles
+from service.usecases.wholebody import NETWORKS_USED, wholebody_scene
 
 router = APIRouter(tags=["whole body"])
 KIND = "wholebody"
@@ -81,7 +81,7 @@ def _scene_parts(job_id: str, sample: int, jobs: JobBackend, bundle: ModelBundle
     if sample >= len(samples):
         return error_response(404, "sample_not_found", f"job {job_id} has {len(samples)} samples; there is no "
                               f"sample {sample}", {"samples": len(samples), "sample": sample})
-    from service.core.wholebody import scene_meshes  # the pipeline module, imported on first use
+    from service.core.wholebody.pipeline import scene_meshes  # the pipeline module, imported on first use
 
     scene = wholebody_scene(job.request)
     parts = scene_meshes(bundle, samples[sample], scene.object, scene.receptacle)

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from service.core.errors import CoreError
+from service.core.paths import STANDIN_DIR
 
-STANDIN_DIR = Path(__file__).resolve().parents[3] / "models" / "bodies" / "standin"
 GENDERS = ("neutral", "female", "male")
 SIDES = ("right", "left")
 STANDIN_LICENCE = "Apache-2.0 (built from anny: Apache-2.0 code, CC0 MakeHuman assets)"

@@ -15,7 +15,7 @@ at T-junctions, scanned furniture has open sheets. So the inside is decided on v
 
 Values are clamped to ``±band`` (far from the surface only the sign matters to a penetration loss). They carry
 an error of about half the sample spacing plus trilinear interpolation, and, within one cell of convex edges, the
-sign of the nearest sample's face; reported metrics use exact distances instead (:mod:`service.core.sdf`).
+sign of the nearest sample's face; reported metrics use exact distances instead (:mod:`service.core.geometry.sdf`).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import torch
 import trimesh
 from scipy import ndimage
 
-from service.core.sdf import distance_to_triangles
+from service.core.geometry.sdf import distance_to_triangles
 
 
 @dataclass(frozen=True)

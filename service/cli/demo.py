@@ -1,0 +1,64 @@
+"""``grasp-service demo``: the bundled sample scene (a mug on a shelf unit) end to end, no server needed."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+METRIC_LABELS = (
+    ("body_receptacle_penetration_pct", "body–receptacle penetration", "%"),
+    ("hand_object_penetration_pct", "hand–object penetration", "%"),
+    ("hand_object_contact_ratio", "hand–object contact ratio", ""),
+    ("hand_match_error_mm", "hand match error", "mm"),
+    ("lowest_vertex_z_m", "lowest vertex z", "m"),
+    ("gaze_angle_deg", "gaze angle", "°"),
+    ("touching", "hand touches the object", ""),
+)
+
+
+def run_demo(out_dir: Path, *, hand: str = "right", num_samples: int = 1, seed: int = 0, profile: str = "fast",
+             gender: str = "neutral", log=print) -> dict:
+    """Synthesise whole-body grasps of the sample scene; write result.json, scene.glb and preview.png (sample 0)
+    into ``out_dir``; returns the result dict."""
+    import torch
+
+    from service.core.bundle import ModelBundle
+    from service.core.export import scene_glb, scene_png
+    from service.core.wholebody.pipeline import scene_meshes, synthesize_wholebody
+    from service.procedural.scenes import sample_scene
+
+    torch.set_num_threads(1)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    bundle = ModelBundle.load(torch_threads=1)
+    scene = sample_scene()
+    t1 = time.perf_counter()
+    log(f"scene: {scene.name} — object {len(scene.object.faces)} faces at "
+        f"z {scene.object.bounds[0][2]:.2f}–{scene.object.bounds[1][2]:.2f} m, receptacle "
+        f"{len(scene.receptacle.faces)} faces; {hand} hand, {num_samples} sample(s), profile {profile}, seed {seed}")
+    result = synthesize_wholebody(bundle, scene.object, scene.receptacle, hand, num_samples=num_samples, seed=seed,
+                                  gender=gender, profile=profile)
+    t2 = time.perf_counter()
+    doc = {"scene": scene.name, **result.as_dict(), "timing_ms": {"load": 1000 * (t1 - t0),
+                                                                 "synthesis": 1000 * (t2 - t1)}}
+    (out_dir / "result.json").write_text(json.dumps(doc, indent=1) + "\n")
+    parts = scene_meshes(bundle, result.samples[0].as_dict(), scene.object, scene.receptacle)
+    (out_dir / "scene.glb").write_bytes(scene_glb(parts))
+    (out_dir / "preview.png").write_bytes(scene_png(parts, size=360,
+                                                  approach_direction=result.samples[0].approach_direction))
+    for i, s in enumerate(result.samples):
+        log(f"sample {i}: approach direction {np.round(s.approach_direction, 3).tolist()}, "
+            f"translated back: {s.translated_back}")
+        for key, label, unit in METRIC_LABELS:
+            v = s.metrics[key]
+            text = str(v) if isinstance(v, bool) else f"{v:.3f}"
+            log(f"  {label:<28} {text} {unit}".rstrip())
+    log("stage timings (ms, whole batch): " + ", ".join(f"{k[:-3]} {v:.0f}" for k, v in result.timings.items()))
+    log(f"optimisation iterations: {result.iterations}")
+    log(f"wrote {out_dir / 'result.json'}, {out_dir / 'scene.glb'} (glTF y-up: a root rotation from the z-up "
+        f"world), {out_dir / 'preview.png'}")
+    return doc

@@ -1,0 +1,12 @@
+"""Where the repository's shipped files live (models, datasets), resolved from the package's own location."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+MODELS_DIR = REPO_ROOT / "models"
+CHECKPOINT_DIR = MODELS_DIR / "checkpoints"
+STANDIN_DIR = MODELS_DIR / "bodies" / "standin"
+BPS_BASIS_PATH = MODELS_DIR / "bps" / "basis.npz"
+DATASETS_DIR = REPO_ROOT / "datasets"

@@ -1,0 +1,95 @@
+"""Schemas of ``POST /v1/wholebody`` and of the whole-body job result."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from service.schemas.bodies import Gender, ManoOut, SmplxOut
+from service.schemas.common import Hand, MeshIn, ObjectIn, ReceptacleIn, Vec3
+from service.schemas.jobs import JobOut
+
+BETAS = 10
+BETA_LIMIT = 5.0  # shape coefficients are standard deviations; beyond ±5 bodies are not human
+
+
+class OptimizationIn(BaseModel):
+    """How hard to optimise: ``fast`` (default: early stopping, the body held on the floor, a hand-contact stage) or
+    ``paper`` (800 + 700 Adam steps as published)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    profile: Literal["fast", "paper"] = "fast"
+    max_iterations: int | None = Field(
+        None, ge=1, le=5000, description="Cap on the iterations of each optimisation stage (a quick, rougher run).")
+
+
+class WholeBodyRequest(BaseModel):
+    """A whole-body grasp job: an object resting on a receptacle, the grasping hand, how many avatars."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    object: ObjectIn
+    receptacle: ReceptacleIn
+    obstacles: list[MeshIn] = Field(default_factory=list, max_length=64,
+                                    description="Extra meshes the arm and body must avoid, like the receptacle.")
+    hand: Hand = "right"
+    num_samples: int = Field(1, ge=1, description="Avatars to synthesise, each from its own reaching direction.")
+    seed: int | None = Field(None, ge=0, le=2**63 - 1,
+                             description="Makes the job reproducible; without it the job id picks one (reported).")
+    gender: Gender = "neutral"
+    betas: list[float] | None = Field(None, description=f"{BETAS} SMPL-X shape coefficients (default: zeros).")
+    optimization: OptimizationIn = Field(default_factory=OptimizationIn)
+    wait_s: float = Field(0.0, ge=0.0, le=60.0,
+                          description="Wait up to this long for the job to finish; a finished job is answered "
+                                      "200 with the job, otherwise 202. Not part of the job's request.")
+
+    @field_validator("betas")
+    @classmethod
+    def _betas(cls, v: list[float] | None) -> list[float] | None:
+        if v is None:
+            return v
+        if len(v) != BETAS:
+            raise ValueError(f"betas needs exactly {BETAS} values, got {len(v)}")
+        if not all(abs(b) <= BETA_LIMIT for b in v):  # also rejects NaN
+            raise ValueError(f"betas must be finite and within ±{BETA_LIMIT}")
+        return v
+
+    def job_request(self) -> dict:
+        """What the job stores (and Idempotency-Key compares): the request as sent, without ``wait_s``."""
+        return self.model_dump(mode="json", exclude={"wait_s"}, exclude_none=True)
+
+
+class WholeBodySample(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    smplx: SmplxOut
+    mano: ManoOut
+    approach_direction: Vec3 = Field(description="Unit vector from the object centre towards where the hand comes "
+                                                 "from (the sampled ReachingField ray).")
+    metrics: dict[str, Any] = Field(description="Body–receptacle and hand–object penetration %, contact ratio, hand "
+                                                "match error, |lowest vertex z|, gaze angle, whether it touches.")
+    timings: dict[str, float] = Field(description="Milliseconds per stage (a batch's stages shared by its samples).")
+    objective: float = Field(description="Final value of the optimisation objective.")
+    translated_back: bool = Field(description="Whether the body was restarted 1 m back from the receptacle.")
+
+
+class WholeBodyResult(BaseModel):
+    """The ``result`` of a succeeded whole-body job."""
+
+    model_config = ConfigDict(extra="allow")
+
+    samples: list[WholeBodySample]
+    seed: int = Field(description="The seed used (the request's, or the one the job id picked).")
+    profile: str
+    iterations: dict[str, Any] = Field(description="Optimisation iterations run per stage.")
+    reaching_field: dict[str, Any] = Field(description="Statistics of the ReachingField the directions came from.")
+    models: list[dict[str, Any]] = Field(description="The networks and body assets used, with provenance.")
+    timing_ms: dict[str, float]
+
+
+class WholeBodyJobOut(JobOut):
+    """A whole-body job; ``result`` once it has succeeded."""
+
+    result: WholeBodyResult | None = None

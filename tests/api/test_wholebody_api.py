@@ -1,0 +1,197 @@
+"""``POST /v1/wholebody`` at submit time: validation (422 with the field), reachability, checkpoints (503),
+Idempotency-Key, the queue limit (429), cancelling a queued job, and the scene-file routes' errors.
+
+No worker runs here (``workers=0``), so every accepted job stays queued; running jobs are in test_wholebody_e2e.py.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.api.app import create_app
+from service.core.bundle import ModelBundle
+from service.core.nets.cgrasp import CGrasp
+from service.core.nets.checkpoints import save_checkpoint
+from service.core.nets.creach import CReach
+from service.core.nets.refinenet import RefineNet
+from service.procedural import scenes
+from service.settings import Settings
+from tests.helpers.clients import error, mesh_json, set_field
+from tests.helpers.paths import ROOT
+
+SHELF = json.loads((ROOT / "openapi/examples/reaching_field_shelf.json").read_text())
+REQUEST = {"object": SHELF["object"], "receptacle": SHELF["receptacle"], "hand": "right", "num_samples": 1,
+           "seed": 3, "optimization": {"profile": "fast", "max_iterations": 40}}
+
+
+@pytest.fixture(scope="module")
+def checkpoint_dir(tmp_path_factory) -> Path:
+    """Randomly initialised networks in the shipped layouts: real checkpoint files (submission only checks them)."""
+    d = tmp_path_factory.mktemp("checkpoints")
+    for name, net in (("cgrasp", CGrasp()), ("refinenet", RefineNet()), ("creach", CReach())):
+        save_checkpoint(net, d / f"{name}.pt")
+    return d
+
+
+def client_with(checkpoints: Path, **settings) -> TestClient:
+    settings.setdefault("data_dir", tempfile.mkdtemp(prefix="grasp-wholebody-"))
+    settings.setdefault("workers", 0)
+    s = Settings(**settings)
+    bundle = ModelBundle.load(device="cpu", cache_size=8)
+    bundle.checkpoint_dir = checkpoints
+    return TestClient(create_app(s, bundle=bundle))
+
+
+@pytest.fixture(scope="module")
+def client(checkpoint_dir):
+    with client_with(checkpoint_dir, queue_limit=64) as c:
+        yield c
+
+
+def test_submit_answers_202_with_location_and_a_queued_job(client):
+    r = client.post("/v1/wholebody", json=REQUEST)
+    assert r.status_code == 202, r.text
+    body = r.json()
+    assert set(body) == {"job_id", "status", "links"} and body["status"] == "queued"
+    assert r.headers["location"] == body["links"]["self"] == f"/v1/jobs/{body['job_id']}"
+    job = client.get(body["links"]["self"]).json()
+    assert job["kind"] == "wholebody" and job["status"] == "queued" and job["result"] is None
+    assert job["created_at"].endswith("Z") and job["started_at"] is None
+    assert client.post("/wholebody", json={**REQUEST, "seed": 4}).status_code == 202  # unversioned alias
+    client.delete(body["links"]["self"])
+
+
+def test_the_bundled_example_is_a_valid_reachable_request(client):
+    example = json.loads((ROOT / "openapi/examples/wholebody_shelf.json").read_text())
+    assert example["object"]["mesh"]["format"] == "ply"  # binary PLY, as the README recommends for big meshes
+    r = client.post("/v1/wholebody", json=example)
+    assert r.status_code == 202, r.text
+    client.delete(r.headers["location"])
+
+
+BAD = [
+    ("missing receptacle", lambda b: b.pop("receptacle"), "invalid_request", "receptacle"),
+    ("bad hand", set_field("hand", "both"), "invalid_request", "hand"),
+    ("zero samples", set_field("num_samples", 0), "invalid_request", "num_samples"),
+    ("too many samples", set_field("num_samples", 17), "too_many_samples", "num_samples"),
+    ("nine betas", set_field("betas", [0.0] * 9), "invalid_request", "betas"),
+    ("huge beta", set_field("betas", [0.0] * 9 + [40.0]), "invalid_request", "betas"),
+    ("unknown gender", set_field("gender", "robot"), "invalid_request", "gender"),
+    ("unknown profile", set_field("optimization.profile", "slow"), "invalid_request", "optimization.profile"),
+    ("zero iterations", set_field("optimization.max_iterations", 0), "invalid_request", "optimization.max_iterations"),
+    ("wait too long", set_field("wait_s", 3600), "invalid_request", "wait_s"),
+    ("unknown field", set_field("colour", "red"), "invalid_request", "colour"),
+    ("non-finite vertex", set_field("object.mesh.vertices.3", [0.0, float("nan"), 0.0]), "non_finite",
+     "object.mesh.vertices[3]"),
+    ("face index out of range", set_field("receptacle.mesh.faces.2", [0, 1, 100000]), "face_index_out_of_range",
+     "receptacle.mesh.faces[2]"),
+    ("object in millimetres", set_field("object.mesh", mesh_json(scenes.cup(40.0, 100.0))), "implausible_scale",
+     "object.mesh"),
+    ("not a rotation", set_field("object.pose.rotation", [[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "invalid_pose",
+     "object.pose.rotation"),
+    ("degenerate obstacle",
+     set_field("obstacles", [{"vertices": [[0, 0, 0], [1, 0, 0], [2, 0, 0]], "faces": [[0, 1, 2]]}]),
+     "degenerate_mesh", "obstacles[0]"),
+    ("undecodable receptacle", set_field("receptacle.mesh", {"data": "@@@@ not base64", "format": "ply"}),
+     "undecodable_mesh", "receptacle.mesh.data"),
+    ("closed box around the object", set_field("obstacles", [mesh_json(scenes.box((0.4, 0.4, 0.4), (0, -0.05, 0.95)))]),
+     "unreachable", None),
+]
+
+
+@pytest.mark.parametrize(("name", "mutate", "code", "field"), BAD, ids=[b[0] for b in BAD])
+def test_bad_input_is_refused_at_submit_and_queues_nothing(client, name, mutate, code, field):
+    before = len(client.get("/v1/jobs?limit=500").json()["jobs"])
+    body = json.dumps(_mutated(mutate))  # json.dumps writes NaN/Infinity literals, as sloppy clients do
+    err = error(client.post("/v1/wholebody", content=body, headers={"content-type": "application/json"}), 422, code,
+                field)
+    if code == "unreachable":
+        assert err["details"]["filter"] == "arm_direction"
+    assert len(client.get("/v1/jobs?limit=500").json()["jobs"]) == before
+
+
+def _mutated(mutate) -> dict:
+    body = json.loads(json.dumps(REQUEST))
+    mutate(body)
+    return body
+
+
+def test_malformed_json_is_400(client):
+    error(client.post("/v1/wholebody", content=b'{"object": [', headers={"content-type": "application/json"}), 400,
+          "malformed_json")
+
+
+def test_a_missing_checkpoint_is_503_before_anything_is_queued(tmp_path):
+    with client_with(tmp_path) as c:
+        err = error(c.post("/v1/wholebody", json=REQUEST), 503, "model_unavailable")
+        assert err["details"]["network"] in ("cgrasp", "refinenet", "creach")
+        assert c.get("/v1/jobs").json()["jobs"] == []
+
+
+def test_idempotency_key_same_request_same_job_other_request_409(client):
+    h = {"Idempotency-Key": "shelf-order-1"}
+    a = client.post("/v1/wholebody", json=REQUEST, headers=h)
+    b = client.post("/v1/wholebody", json={**REQUEST, "wait_s": 0.2}, headers=h)  # wait_s is not part of the job
+    assert a.status_code == b.status_code == 202
+    assert a.json()["job_id"] == b.json()["job_id"] and b.headers["idempotent-replayed"] == "true"
+    assert "idempotent-replayed" not in a.headers
+    c = client.post("/v1/wholebody", json={**REQUEST, "hand": "left"}, headers=h)
+    error(c, 409, "idempotency_conflict")
+    other = client.post("/v1/wholebody", json=REQUEST, headers={"Idempotency-Key": "shelf-order-2"})
+    assert other.json()["job_id"] != a.json()["job_id"]
+    for job_id in (a.json()["job_id"], other.json()["job_id"]):
+        client.delete(f"/v1/jobs/{job_id}")
+
+
+def test_wait_s_on_a_job_that_cannot_finish_returns_202_after_waiting(client):
+    r = client.post("/v1/wholebody", json={**REQUEST, "seed": 11, "wait_s": 0.5})
+    assert r.status_code == 202 and r.json()["status"] == "queued"
+    client.delete(r.headers["location"])
+
+
+def test_cancel_a_queued_job_at_once_then_its_scene_is_409(client):
+    job_id = client.post("/v1/wholebody", json={**REQUEST, "seed": 5}).json()["job_id"]
+    error(client.get(f"/v1/jobs/{job_id}/scene.glb"), 409, "job_not_succeeded")
+    error(client.get(f"/v1/jobs/{job_id}/preview.png"), 409, "job_not_succeeded")
+    r = client.delete(f"/v1/jobs/{job_id}")
+    assert r.status_code == 200 and r.json()["status"] == "cancelled" and r.json()["finished_at"]
+    assert client.get(f"/v1/jobs/{job_id}").json()["status"] == "cancelled"
+    error(client.delete(f"/v1/jobs/{job_id}"), 409, "job_finished")
+    err = error(client.get(f"/v1/jobs/{job_id}/scene.glb?sample=0"), 409, "job_not_succeeded")
+    assert err["details"]["status"] == "cancelled"
+
+
+def test_scene_routes_of_an_unknown_job_are_404(client):
+    error(client.get("/v1/jobs/nope/scene.glb"), 404, "job_not_found")
+    error(client.get("/v1/jobs/nope/preview.png"), 404, "job_not_found")
+    error(client.get("/v1/jobs/nope/scene.glb?sample=-1"), 422, "invalid_request", "query.sample")
+
+
+def test_a_full_queue_is_429_with_retry_after(checkpoint_dir):
+    with client_with(checkpoint_dir, queue_limit=3) as c:
+        codes = [c.post("/v1/wholebody", json={**REQUEST, "seed": s}) for s in range(4)]
+        assert [r.status_code for r in codes] == [202, 202, 202, 429]
+        err = error(codes[-1], 429, "queue_full")
+        assert err["details"]["limit"] == 3 and int(codes[-1].headers["retry-after"]) >= 1
+        c.delete(codes[0].headers["location"])  # a cancelled job frees its place
+        assert c.post("/v1/wholebody", json={**REQUEST, "seed": 9}).status_code == 202
+
+
+def test_openapi_documents_the_routes(client):
+    paths = client.get("/openapi.json").json()["paths"]
+    assert {"/v1/wholebody", "/v1/jobs/{job_id}/scene.glb", "/v1/jobs/{job_id}/preview.png"} <= set(paths)
+    assert "/wholebody" not in paths
+    post = paths["/v1/wholebody"]["post"]
+    assert {"202", "200", "409", "422", "429", "503"} <= set(post["responses"])
+
+
+def test_scene_files_of_another_kind_of_job_are_409(client):
+    job, _ = client.app.state.jobs.store.submit("count", {"n": 1})  # a job of another kind, straight into the store
+    error(client.get(f"/v1/jobs/{job.job_id}/scene.glb"), 409, "not_a_scene_job")
+    error(client.get(f"/v1/jobs/{job.job_id}/preview.png?size=8"), 422, "invalid_request", "query.size")
+    client.delete(f"/v1/jobs/{job.job_id}")

@@ -1,0 +1,42 @@
+"""An app with the queue's test job kinds and a route that submits them through the real ``submit_job``.
+
+Run as a server for the fault tests: ``python -m tests.helpers.jobs_app PORT DATA_DIR``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from fastapi import APIRouter, Body, Depends, Header, Query, Request
+
+from service.api.app import create_app, embedded_backend
+from service.api.routers.jobs import get_jobs, submit_job
+from service.jobs.backend import JobBackend
+from service.settings import Settings
+from tests.helpers.job_kinds import TEST_KINDS
+
+
+def test_router() -> APIRouter:
+    router = APIRouter()
+
+    @router.post("/v1/test-jobs/{kind}", status_code=202)
+    async def submit(kind: str, request: Request, body: dict = Body(...),
+                     idempotency_key: str | None = Header(None), wait_s: float = Query(0.0, ge=0, le=60),
+                     jobs: JobBackend = Depends(get_jobs)):
+        return await submit_job(request, jobs, kind, body, idempotency_key=idempotency_key, wait_s=wait_s)
+
+    return router
+
+
+def make_app(settings: Settings):
+    app = create_app(settings, jobs_backend=embedded_backend(settings, TEST_KINDS))
+    app.include_router(test_router())
+    return app
+
+
+if __name__ == "__main__":
+    import uvicorn
+
+    port, data_dir = int(sys.argv[1]), sys.argv[2]
+    s = Settings(data_dir=data_dir, workers=1, job_heartbeat_timeout_s=5)
+    uvicorn.run(make_app(s), host="127.0.0.1", port=port, log_level="warning")

@@ -1,0 +1,155 @@
+"""The compiled polish steps against torch's autograd of the same loss, and the result of a polish on a sphere."""
+
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from service.core.bodies import hand_kernels as K
+from service.core.bundle import ModelBundle
+from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
+from service.core.geometry.plane_grid import PlaneGrid
+from service.core.grasp import pipeline as grasping
+from service.core.grasp.polish import adam_polish, vertex_gradient
+from tests.helpers.hands import lean_hand
+
+W = dict(pen_margin=0.0008, pen_quadratic=250.0, attract_radius=0.04, attract_target=-0.0004, w_pen=5.0,
+         w_attract=2.0, w_dir=100.0, w_receptacle=5.0)
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return grasping.hand_spec(ModelBundle.load(torch_threads=1))
+
+
+def _sphere(spec, radius: float = 0.04, gap: float = 0.002) -> PlaneGrid:
+    """The plane grid of a sphere ``gap`` in front of the rest hand's palm (at its palm-direction vertex)."""
+    with torch.no_grad():
+        v = spec.skinned(torch.zeros(1, 3), torch.zeros(1, 45), torch.zeros(1, 3))[0].double().numpy()
+    d = v[spec.palm_pair[1]] - v[spec.palm_pair[0]]
+    centre = v[spec.palm_pair[1]] + d / np.linalg.norm(d) * (radius + gap)
+    s = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    pts, face = trimesh.sample.sample_surface(s, 6000, seed=0)
+    return PlaneGrid.from_samples(pts + centre, s.face_normals[face], resolution=0.0025, band=0.04)
+
+
+def _params(seed: int, curl: float = 0.3):
+    """A pose near the rest hand, fingers curled by ``curl`` rad about each joint's z axis (towards the palm)."""
+    g = torch.Generator().manual_seed(seed)
+    hp = 0.1 * torch.randn(1, 45, generator=g)
+    hp.view(1, 15, 3)[..., 2] += curl
+    return 0.05 * torch.randn(1, 3, generator=g), hp, 0.003 * torch.randn(1, 3, generator=g)
+
+
+def _torch_loss(lean, spec, surface, field, mirror, origin, go, hp, tr, target, attract):
+    """The polish loss in torch operations (the module docstring of service.core.grasp.polish), without the prior."""
+    v = lean(go, hp, tr)
+    sd, _ = surface(v)
+    pen = torch.relu(-sd - W["pen_margin"])
+    loss = W["w_pen"] * (pen.sum() + W["pen_quadratic"] * (pen ** 2).sum())
+    loss = loss + W["w_attract"] * (attract * torch.relu(sd - W["attract_target"])).sum()
+    d = spec.palm_direction(v)
+    loss = loss + W["w_dir"] * (1.0 - (d * target).sum())
+    if field is not None:
+        m = torch.tensor([-1.0, 1.0, 1.0]) if mirror else torch.ones(3)
+        loss = loss + W["w_receptacle"] * torch.relu(-field(v * m + torch.as_tensor(origin, dtype=v.dtype))).sum()
+    return loss
+
+
+@pytest.mark.parametrize("case", ["object", "receptacle", "receptacle-mirrored", "correctives"])
+def test_compiled_gradient_is_the_autograd_gradient(spec, case):
+    """Loss and its gradient in (go, hp, tr), from the vertex terms back through skinning and the kinematic tree,
+    as torch's autograd gives them for the same loss."""
+    _, lean = lean_hand(spec.right.model, correctives=case == "correctives", seed=1)
+    h = K.compiled_hand(lean)
+    surface = _sphere(spec, gap=-0.003)  # pressed 3 mm into the palm
+    field, mirror, origin = None, case == "receptacle-mirrored", np.array([0.02, 0.01, -0.01])
+    if case.startswith("receptacle"):  # a slab through the hand, in the world frame of the polish
+        box = trimesh.creation.box(extents=(0.3, 0.3, 0.02))
+        box.apply_translation(np.array([0.06, 0.0, 0.012]) + origin)
+        field = ReceptacleDistanceField(box, resolution=0.005)
+    target = torch.tensor([0.0, -0.6, -0.8])
+    for seed in range(3):
+        go, hp, tr = _params(seed)
+        with torch.no_grad():
+            sd0, _ = surface(lean(go, hp, tr))
+        attract = torch.as_tensor(spec.inner) & (sd0[0].abs() < W["attract_radius"])
+        assert attract.any() and bool((sd0 < -W["pen_margin"]).any())  # every term of the loss is live
+        x = [t.clone().requires_grad_(True) for t in (go, hp, tr)]
+        ref = _torch_loss(lean, spec, surface, field, mirror, origin, *x, target, attract.float())
+        ref.backward()
+        want = torch.cat([t.grad[0] for t in x]).double().numpy()
+
+        nj, nv = len(h.parents), len(h.rest_vertices)
+        rot, glob, pos = np.empty((nj, 3, 3)), np.empty((nj, 3, 3)), np.empty((nj, 3))
+        v, grad_v = np.empty((nv, 3)), np.empty((nv, 3))
+        go_, hp_, tr_ = go[0].double().numpy(), hp[0].double().numpy().reshape(15, 3), tr[0].double().numpy()
+        K.posed_vertices(go_, hp_, tr_, *h.arrays(), rot, glob, pos, v)
+        chosen = np.zeros(nv, np.bool_)
+        f = ForbiddenGrid.of(field, mirror_x=mirror, origin=origin)
+        loss = vertex_gradient(v, target.double().numpy(), spec.palm_pair[0], spec.palm_pair[1], spec.inner, chosen,
+                               True, *surface.arrays(), *W.values(), *f.arrays(), grad_v)
+        np.testing.assert_array_equal(chosen, attract.numpy())
+        got = np.empty(51)
+        K.params_backward(go_, hp_, *h.arrays(), rot, glob, grad_v, np.empty((nj, 3, 3)), np.empty((nj, 3)),
+                          np.empty((nj, 3, 3)), got)
+        assert loss == pytest.approx(float(ref.detach()), rel=1e-4, abs=1e-6)
+        np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-3 * np.abs(want).max())
+
+
+def test_polish_steps_bring_a_hovering_hand_onto_a_sphere_and_keep_its_palm_direction(spec):
+    """Four steps (the service's schedule) on hands a few millimetres off a sphere: more vertices in the contact
+    band, few pressed in, the palm direction held on the target."""
+    surface = _sphere(spec, gap=0.004)
+    go, hp, tr = _params(0)
+    with torch.no_grad():
+        v = spec.skinned(go, hp, tr)
+    target = spec.palm_direction(v)
+    lr = np.concatenate([np.full(3, 0.045), np.full(45, 0.12), np.full(3, 0.003)])
+    prior = np.concatenate([np.full(48, 0.5), np.full(3, 100.0)])
+    out = adam_polish(spec.skinned, spec.palm_pair, spec.inner, surface, go, hp, tr, target, steps=4, lr=lr,
+                      prior=prior, final_lr_fraction=0.05, pen_margin=W["pen_margin"],
+                      pen_quadratic=W["pen_quadratic"], attract_radius=W["attract_radius"],
+                      attract_target=W["attract_target"], w_pen=W["w_pen"], w_attract=W["w_attract"],
+                      w_dir=W["w_dir"], w_receptacle=W["w_receptacle"])
+    with torch.no_grad():
+        sd0, _ = surface(v)
+        v1 = spec.skinned(*out)
+        sd1, _ = surface(v1)
+    band = lambda sd: int(((sd > -0.001) & (sd <= 0.001)).sum())  # noqa: E731
+    assert band(sd1) > band(sd0)
+    assert int((sd1 <= -0.001).sum()) <= max(int((sd0 <= -0.001).sum()), 20)
+    assert float((spec.palm_direction(v1) * target).sum()) > np.cos(np.radians(5.0))
+
+
+def test_warm_up_compiles_the_kernels_that_requests_use():
+    """In a fresh process, after :func:`grasping.warm_up` a polished grasp (either hand, with a receptacle too)
+    compiles nothing more: the warm-up met the same specialisations as requests do."""
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent("""
+        import numpy as np, trimesh
+        from service.core.grasp import polish as grasp_polish
+        from service.core.grasp import snap as grasp_snap
+        from service.core.grasp import pipeline as grasping
+        from service.core.bundle import ModelBundle
+        from service.core.geometry.distance_field import ReceptacleDistanceField
+        b = ModelBundle.load(torch_threads=1)
+        assert grasping.warm_up(b) is not None
+        kernels = (grasp_snap._snap, grasp_polish._adam)
+        before = [len(k.signatures) for k in kernels]
+        mug = trimesh.creation.cylinder(radius=0.04, height=0.1)
+        mug.apply_translation([0.0, 0.0, 0.85])
+        shelf = trimesh.creation.box(extents=(0.5, 0.4, 0.02))
+        shelf.apply_translation([0.0, 0.0, 0.79])
+        for hand in ("right", "left"):
+            grasping.generate_grasps(b, mug, np.array([[0.0, -1.0, 0.0]]), hand, with_metrics=False,
+                                     receptacle_sdf=ReceptacleDistanceField(shelf))
+        print(before, [len(k.signatures) for k in kernels])
+        assert before == [1, 1] and [len(k.signatures) for k in kernels] == before
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr

@@ -1,0 +1,151 @@
+"""The embedded job queue: states, progress, cancellation, idempotency, limits, retries, recovery, retention."""
+
+from __future__ import annotations
+
+import time
+from datetime import datetime
+
+import pytest
+
+from service.jobs.backend import IdempotencyConflict, JobFinished, JobNotFound, QueueFull
+from service.jobs.embedded import EmbeddedBackend
+from service.jobs.states import JobStatus, can_move
+from service.jobs.store import JobStore
+from tests.helpers.job_kinds import TEST_KINDS
+
+
+def wait_for(backend, job_id, statuses, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = backend.get(job_id)
+        if job.status in statuses:
+            return job
+        time.sleep(0.05)
+    raise AssertionError(f"job {job_id} still {backend.get(job_id).status} after {timeout} s")
+
+
+FINAL = {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED}
+
+
+@pytest.fixture(scope="module")
+def backend(tmp_path_factory):
+    b = EmbeddedBackend(tmp_path_factory.mktemp("jobs"), TEST_KINDS, workers=1, heartbeat_timeout_s=30)
+    b.start()
+    yield b
+    b.stop()
+
+
+def test_state_machine():
+    assert can_move(JobStatus.QUEUED, JobStatus.RUNNING)
+    assert can_move(JobStatus.RUNNING, JobStatus.QUEUED)  # a retry
+    assert not can_move(JobStatus.SUCCEEDED, JobStatus.RUNNING)
+    assert not can_move(JobStatus.CANCELLED, JobStatus.QUEUED)
+    assert all(s.final for s in FINAL) and not JobStatus.RUNNING.final
+
+
+def test_a_job_runs_to_success_with_progress_and_timestamps(backend):
+    job, created = backend.submit("count", {"n": 5})
+    assert created and job.status == JobStatus.QUEUED and job.created_at.endswith("Z")
+    done = wait_for(backend, job.job_id, FINAL)
+    assert done.status == JobStatus.SUCCEEDED, done.error
+    assert done.result["counted"] == 5 and done.result["attempt"] == 1
+    assert done.result["bundle"] == "ModelBundle"  # the worker loaded the models once, at start
+    assert done.progress.fraction == 1.0 and done.progress.stage == "done"
+    created_at, started, finished = (datetime.fromisoformat(t.replace("Z", "+00:00"))
+                                     for t in (done.created_at, done.started_at, done.finished_at))
+    assert created_at <= started <= finished
+
+
+def test_handler_errors_fail_the_job_with_a_reason(backend):
+    job, _ = backend.submit("fail", {})
+    done = wait_for(backend, job.job_id, FINAL)
+    assert done.status == JobStatus.FAILED
+    assert done.error["code"] == "internal_error" and "always fails" in done.error["message"]
+
+
+def test_cancel_while_running_stops_at_the_next_iteration(backend):
+    job, _ = backend.submit("count", {"n": 2000, "sleep": 0.01})
+    wait_for(backend, job.job_id, {JobStatus.RUNNING})
+    while backend.get(job.job_id).progress.iteration < 3:
+        time.sleep(0.02)
+    backend.cancel(job.job_id)
+    done = wait_for(backend, job.job_id, FINAL, timeout=10)
+    assert done.status == JobStatus.CANCELLED
+    assert done.progress.iteration < 2000
+    with pytest.raises(JobFinished):
+        backend.cancel(job.job_id)
+
+
+def test_unknown_job(backend):
+    with pytest.raises(JobNotFound):
+        backend.get("no-such-job")
+    with pytest.raises(JobNotFound):
+        backend.cancel("no-such-job")
+
+
+def test_worker_death_is_retried_and_then_fails_with_a_reason(backend):
+    job, _ = backend.submit("crash_once", {})
+    done = wait_for(backend, job.job_id, FINAL)
+    assert done.status == JobStatus.SUCCEEDED and done.result["attempt"] == 2
+    job, _ = backend.submit("crash", {})
+    done = wait_for(backend, job.job_id, FINAL, timeout=90)
+    assert done.status == JobStatus.FAILED and done.attempts == 3
+    assert done.error["code"] == "worker_died"
+    ok, _ = backend.submit("count", {"n": 2})  # and the queue still serves
+    assert wait_for(backend, ok.job_id, FINAL).status == JobStatus.SUCCEEDED
+
+
+def test_queued_jobs_cancel_at_once_and_limits_and_idempotency(tmp_path):
+    b = EmbeddedBackend(tmp_path, TEST_KINDS, workers=0, queue_limit=2)  # nobody runs jobs
+    b.start()
+    try:
+        a, created = b.submit("count", {"n": 1}, idempotency_key="k1")
+        again, created_again = b.submit("count", {"n": 1}, idempotency_key="k1")
+        assert created and not created_again and again.job_id == a.job_id
+        with pytest.raises(IdempotencyConflict):
+            b.submit("count", {"n": 2}, idempotency_key="k1")
+        b.submit("count", {"n": 3})
+        with pytest.raises(QueueFull) as full:
+            b.submit("count", {"n": 4})
+        assert full.value.retry_after_s >= 1 and full.value.limit == 2
+        cancelled = b.cancel(a.job_id)
+        assert cancelled.status == JobStatus.CANCELLED and cancelled.finished_at
+        b.submit("count", {"n": 5})  # a cancelled job frees its place
+        assert [j.request["n"] for j in b.list()] == [5, 3, 1]
+        assert [j.request["n"] for j in b.list(status=JobStatus.QUEUED)] == [5, 3]
+        with pytest.raises(ValueError):
+            b.submit("no-such-kind", {})
+    finally:
+        b.stop()
+
+
+def test_restart_recovers_jobs_left_running_by_a_dead_service(tmp_path):
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    job, _ = store.submit("count", {"n": 3})
+    store.claim("somehost-that-died:999999:abc", ["count"])  # a worker on a host that no longer heartbeats
+    with store._tx() as db:
+        db.execute("UPDATE jobs SET heartbeat = 0 WHERE job_id = ?", (job.job_id,))
+    dead_local, _ = store.submit("count", {"n": 2})
+    import socket
+
+    store.claim(f"{socket.gethostname()}:999999:abc", ["count"])  # a local pid that is not alive
+    assert store.get(job.job_id).status == JobStatus.RUNNING
+    b = EmbeddedBackend(tmp_path, TEST_KINDS, workers=1)
+    b.start()
+    try:
+        for j in (job, dead_local):
+            done = wait_for(b, j.job_id, FINAL)
+            assert done.status == JobStatus.SUCCEEDED and done.attempts == 2
+    finally:
+        b.stop()
+
+
+def test_finished_jobs_expire_after_their_ttl(tmp_path):
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    job, _ = store.submit("count", {"n": 1})
+    store.cancel(job.job_id)
+    assert store.expire(3600) == 0
+    time.sleep(0.05)
+    assert store.expire(0.01) == 1
+    with pytest.raises(JobNotFound):
+        store.get(job.job_id)
