@@ -1,0 +1,5 @@
+"""``python -m service.cli``: the ``grasp-service`` command."""
+
+from service.cli import main
+
+main()
