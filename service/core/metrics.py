@@ -238,12 +238,6 @@ def wrist_error_cm(target, achieved_wrist) -> np.ndarray | float:
     return float(d) if np.ndim(d) == 0 else d
 
 
-def vertex_pair_direction(vertices, from_index: int, to_index: int) -> np.ndarray:
-    """Unit vector v[to] − v[from] of [V, 3] or [N, V, 3] vertices (the palm direction from the annotated pair)."""
-    v = _np(vertices)
-    return _unit(v[..., to_index, :] - v[..., from_index, :])
-
-
 def summarize(values) -> dict[str, float]:
     """Mean, median, 90th percentile and count of a list of per-sample figures, for eval tables."""
     x = _np(values).ravel()

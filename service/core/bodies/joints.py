@@ -21,6 +21,10 @@ SMPLX_PARENTS: tuple[int, ...] = (
 )
 NUM_SMPLX_JOINTS = 55
 LEFT_WRIST, RIGHT_WRIST = 20, 21
+# each side's arm: collar, shoulder, elbow, wrist
+ARM_CHAIN: dict[str, tuple[int, int, int, int]] = {"right": (14, 17, 19, 21), "left": (13, 16, 18, 20)}
+WRIST: dict[str, int] = {side: chain[3] for side, chain in ARM_CHAIN.items()}
+ELBOW: dict[str, int] = {side: chain[2] for side, chain in ARM_CHAIN.items()}
 LEFT_HAND_JOINTS = tuple(range(25, 40))
 RIGHT_HAND_JOINTS = tuple(range(40, 55))
 

@@ -19,12 +19,7 @@ import torch
 
 from service.core.bodies.assets import BodyAsset, load_annotations, read_mano_pkl
 from service.core.bodies.joints import EXTRA_JOINT_KEYS, MANO_PARENTS, SMPLX_PARENTS
-
-SMPLX_PARAMS = {
-    "betas": 10, "global_orient": 3, "body_pose": 63, "left_hand_pose": 45, "right_hand_pose": 45,
-    "jaw_pose": 3, "leye_pose": 3, "reye_pose": 3, "expression": 10, "transl": 3,
-}
-MANO_PARAMS = {"betas": 10, "global_orient": 3, "hand_pose": 45, "transl": 3}
+from service.core.bodies.layout import MANO_PARAMS, SMPLX_PARAMS
 
 
 @dataclass

@@ -13,11 +13,9 @@ import numpy as np
 import torch
 
 from service.core.bodies.kinematics import KinematicTree, blend_skin
+from service.core.bodies.layout import full_pose
 from service.core.bodies.models import SmplxBody
 from service.core.rotations import axis_angle_to_matrix
-
-POSE_KEYS = ("global_orient", "body_pose", "jaw_pose", "leye_pose", "reye_pose", "left_hand_pose",
-             "right_hand_pose")
 
 
 class SubsetSmplx(torch.nn.Module):
@@ -55,14 +53,10 @@ class SubsetSmplx(torch.nn.Module):
         self.faces = body.faces
 
     def forward(self, **pose) -> tuple[torch.Tensor, torch.Tensor]:
-        """Vertices [B, S, 3] and joints [B, 55, 3] for the pose parameters of ``POSE_KEYS`` plus ``transl``."""
+        """Vertices [B, S, 3] and joints [B, 55, 3] for the SMPL-X pose parameters plus ``transl``."""
         b = self.batch
         dtype = self.shaped.dtype
-        parts = []
-        for key, n in zip(POSE_KEYS, (1, 21, 1, 1, 1, 15, 15), strict=True):
-            v = pose.get(key)
-            parts.append(torch.zeros(b, n, 3, dtype=dtype) if v is None else v.reshape(b, n, 3))
-        rot = axis_angle_to_matrix(torch.cat(parts, 1))  # [B, 55, 3, 3]
+        rot = axis_angle_to_matrix(full_pose(pose, b, dtype))  # [B, 55, 3, 3]
         g_rot, joints = self.tree.chain(rot, self.rest_joints)
         verts = self.shaped
         if self.has_posedirs:

@@ -53,6 +53,7 @@ from pykdtree.kdtree import KDTree
 from service.core import metrics as metrics_mod
 from service.core import rotations
 from service.core.bodies.lean_mano import SkinnedHand
+from service.core.bodies.palm import OFFICIAL_PALM_PAIR, palm_direction, palmar_vertices
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
 from service.core.geometry.mesh import content_hash
 from service.core.geometry.plane_grid import PlaneGrid
@@ -69,8 +70,6 @@ NETWORKS = ("cgrasp", "cgrasp_baseline")
 CONDITIONED = {"cgrasp": True, "cgrasp_baseline": False}
 MIRROR = np.array([-1.0, 1.0, 1.0])
 SAMPLE_SPACING_M = 0.0015
-# CGrasp's palm-direction pair on the licensed MANO mesh (research notes §3.1), used when an asset has no annotations
-OFFICIAL_PALM_PAIR = (216, 220)
 METRIC_OUTSIDE_CAP_M = 0.005  # > the contact threshold (1 mm): see grasp_metrics
 
 
@@ -292,28 +291,9 @@ class HandSpec:
     def n_vertices(self) -> int:
         return len(self.inner)
 
-    def palm_direction(self, vertices):
-        a, b = self.palm_pair
-        d = vertices[..., b, :] - vertices[..., a, :]
-        if isinstance(d, torch.Tensor):
-            return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
-
-
-def _inner_vertices(rest_v: np.ndarray, faces: np.ndarray, joints: np.ndarray, lbs: np.ndarray,
-                    palm_n: np.ndarray) -> np.ndarray:
-    """Palmar-side vertices of a rest hand: normals towards the palm side; for the thumb (joints 13–15), normals
-    towards the palm centre."""
-    normals = np.asarray(trimesh.Trimesh(rest_v, faces, process=False).vertex_normals)
-    link = lbs.argmax(1)
-    inner = normals @ palm_n > 0.35
-    centre = joints[[0, 1, 4, 7, 10]].mean(0) + 0.03 * palm_n
-    thumb = np.isin(link, (13, 14, 15))
-    to_c = centre - rest_v
-    to_c /= np.maximum(np.linalg.norm(to_c, axis=1, keepdims=True), 1e-12)
-    inner[thumb] = (normals[thumb] * to_c[thumb]).sum(1) > 0.2
-    far_from_wrist = np.linalg.norm(rest_v - joints[0], axis=1) > 0.035
-    return inner & (far_from_wrist | (link != 0))
+    def palm_direction(self, vertices: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        """Unit palm directions of this asset's hands [..., V, 3] → [..., 3]."""
+        return palm_direction(vertices, self.palm_pair)
 
 
 def hand_spec(bundle, provenance: str = "standin") -> HandSpec:
@@ -337,12 +317,9 @@ def hand_spec(bundle, provenance: str = "standin") -> HandSpec:
         faces_l = np.asarray(left.faces, dtype=np.int64)
         if len(cap):
             faces_l = np.vstack([faces_l, cap[:, [0, 2, 1]]])
-        a, b = pair
-        palm_n = rest_v[b] - rest_v[a]
-        palm_n /= np.linalg.norm(palm_n)
         lbs = right.model.lbs_weights.detach().double().numpy()
         return HandSpec(right=right, left=left, right_id=rid, left_id=lid, faces={"right": faces_r, "left": faces_l},
-                        palm_pair=pair, inner=_inner_vertices(rest_v, right.faces, joints, lbs, palm_n),
+                        palm_pair=pair, inner=palmar_vertices(rest_v, right.faces, joints, lbs, pair),
                         j0={"right": joints[0], "left": rl.joints[0, 0].double().numpy()},
                         skinned=SkinnedHand(right.model))
 

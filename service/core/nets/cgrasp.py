@@ -39,8 +39,6 @@ INTERACTION_VERTEX_IDS = (
     500, 508, 516, 537, 546, 555, 559, 564, 573, 589, 607, 609, 613, 618, 625, 658, 669, 672, 676, 690, 706, 710,
     712, 724, 733, 744, 749, 755, 763,
 )
-# CGrasp's hand-direction vertex pair: d = normalize(v[220] - v[216]) (research §3.1).
-DIRECTION_VERTEX_PAIR = (216, 220)
 
 
 @dataclass
@@ -71,15 +69,6 @@ def interaction_field(hand_vertices: torch.Tensor, object_points: torch.Tensor,
     nearest = torch.cdist(v, object_points).argmin(-1)
     picked = torch.gather(object_points, 1, nearest[..., None].expand(-1, -1, 3))
     return v - picked
-
-
-def hand_direction(hand_vertices: torch.Tensor,
-                   vertex_pair: tuple[int, int] = DIRECTION_VERTEX_PAIR) -> torch.Tensor:
-    """CGrasp's direction d = (v220 − v216)/‖·‖ of posed MANO vertices [B, V, 3] → [B, 3]; ``vertex_pair`` (i, j)
-    gives d ∝ v[j] − v[i] for another hand asset (the stand-in's: annotations ``mano.palm_direction_vertices``)."""
-    i, j = vertex_pair
-    d = hand_vertices[:, j] - hand_vertices[:, i]
-    return d / (d.norm(dim=-1, keepdim=True) + 1e-8)
 
 
 def direction_condition(approach_direction: torch.Tensor, side: str = "right") -> torch.Tensor:

@@ -17,6 +17,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from service.core import rotations
+from service.core.bodies.joints import ELBOW, WRIST
+from service.core.bodies.layout import split_full_pose
 from service.core.nets.checkpoints import LoadReport, load_strict
 from service.core.nets.resblock import ResBlock
 
@@ -27,15 +29,8 @@ ENC_IN = N_JOINTS * 6 + 3 + 1 + 3 + N_BETAS  # 347
 DEC_COND = 1 + 3 + N_BETAS + 1  # 15
 
 # SMPL-X joint indices used for the conditions (research notes CReach §1.3).
-WRIST = {"right": 21, "left": 20}
-ELBOW = {"right": 19, "left": 18}
 GRASP_TYPE = {"right": 0.0, "left": 1.0}
 
-# Slices of the 55-joint fullpose (0 global, 1–21 body, 22 jaw, 23/24 eyes, 25–39 left hand, 40–54 right hand).
-POSE_SLICES = {
-    "global_orient": slice(0, 1), "body_pose": slice(1, 22), "jaw_pose": slice(22, 23), "leye_pose": slice(23, 24),
-    "reye_pose": slice(24, 25), "left_hand_pose": slice(25, 40), "right_hand_pose": slice(40, 55),
-}
 
 
 def arm_direction(joints: torch.Tensor, side: str) -> torch.Tensor:
@@ -62,9 +57,7 @@ def decoder_input(wrist_height: torch.Tensor, direction: torch.Tensor, betas: to
 
 def split_fullpose(rotmats: torch.Tensor) -> dict[str, torch.Tensor]:
     """[B, 55, 3, 3] rotations → SMPL-X axis-angle parameters (global_orient [B,3], body_pose [B,63], ...)."""
-    b = rotmats.shape[0]
-    aa = rotations.matrix_to_axis_angle(rotmats)
-    return {name: aa[:, sl].reshape(b, -1) for name, sl in POSE_SLICES.items()}
+    return split_full_pose(rotations.matrix_to_axis_angle(rotmats))
 
 
 class CReach(nn.Module):

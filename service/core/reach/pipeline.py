@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from service.core import rotations
+from service.core.bodies.joints import ARM_CHAIN, ELBOW, WRIST
 from service.core.bodies.kinematics import SubsetSkinner
 from service.core.errors import CoreError
 from service.core.nets import creach
@@ -122,7 +123,7 @@ def measure_reach(body, params: dict[str, np.ndarray], targets: np.ndarray, hand
     with torch.no_grad():
         joints = body(**{k: torch.as_tensor(v, dtype=body.dtype) for k, v in params.items()}).joints.double()
     arm = creach.arm_direction(joints, hand).numpy()
-    wrist = joints[:, creach.WRIST[hand]].numpy()
+    wrist = joints[:, WRIST[hand]].numpy()
     return arm, np.linalg.norm(wrist - np.asarray(targets, dtype=np.float64), axis=1)
 
 
@@ -131,7 +132,6 @@ def measure_reach(body, params: dict[str, np.ndarray], targets: np.ndarray, hand
 # ----------------------------------------------------------------------------------------------------------------
 
 SPINE_JOINTS = (3, 6, 9)
-ARM_JOINTS = {"right": (14, 17, 19), "left": (13, 16, 18)}  # collar, shoulder, elbow of the reaching arm
 GENDERS = ("neutral", "female", "male")
 
 
@@ -213,14 +213,13 @@ def correct_reach(skin: SubsetSkinner, rotmats: torch.Tensor, transl: torch.Tens
     chain pelvis → spine1–3 → collar → shoulder → elbow → wrist is posed.
     """
     cfg = cfg or CorrectionConfig()
-    chain = torch.as_tensor((0, *SPINE_JOINTS, *ARM_JOINTS[hand], creach.WRIST[hand]))
+    chain = torch.as_tensor((0, *SPINE_JOINTS, *ARM_CHAIN[hand]))  # ... collar, shoulder, elbow, wrist
     n = len(rotmats)
     rest = skin.rest_joints(betas, torch.zeros(n, dtype=torch.long))[:, chain]
     rel = torch.cat([torch.zeros_like(rest[:, :1]), rest[:, 1:] - rest[:, :-1]], dim=1)
     root = rest[:, 0] + transl
     k3 = 3 * (len(chain) - 2)
-    prior = torch.tensor([cfg.spine_prior] * 3 * len(SPINE_JOINTS) + [cfg.arm_prior] * 3 * len(ARM_JOINTS[hand]),
-                         dtype=rotmats.dtype)
+    prior = torch.tensor([cfg.spine_prior] * 3 * len(SPINE_JOINTS) + [cfg.arm_prior] * 3 * 3, dtype=rotmats.dtype)
     args = (rel, root, targets, directions, cfg.direction_weight)
     local = rotmats[:, chain].clone()
     acc = torch.zeros(n, k3, dtype=local.dtype)  # accumulated increments (the prior's argument)
@@ -332,7 +331,7 @@ def reaching_bodies(bundle, targets, approach, hand: str, *, gender: str = "neut
     direction, and the floor is snapped again (exactly, on the full mesh). ``betas`` [10] or [N,10] (default 0).
     """
     t0 = time.perf_counter()
-    if hand not in creach.WRIST:
+    if hand not in WRIST:
         raise CoreError("hand must be 'right' or 'left'", field="hand", code="invalid_hand")
     targets = np.atleast_2d(np.asarray(targets, dtype=np.float64))
     approach = np.atleast_2d(np.asarray(approach, dtype=np.float64))
@@ -397,8 +396,8 @@ def reaching_bodies(bundle, targets, approach, hand: str, *, gender: str = "neut
         params["transl"][:, 2] -= verts_z
         joints[..., 2] -= verts_z[:, None]
         verts_z = np.zeros_like(verts_z)
-    wrist = joints[:, creach.WRIST[hand]]
-    arm = joints[:, creach.ELBOW[hand]] - wrist
+    wrist = joints[:, WRIST[hand]]
+    arm = joints[:, ELBOW[hand]] - wrist
     arm /= np.linalg.norm(arm, axis=1, keepdims=True) + 1e-12
     t4 = time.perf_counter()
     ms = 1000.0

@@ -50,8 +50,9 @@ import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from service.core.bodies.joints import LEFT_WRIST, RIGHT_WRIST
-from service.core.bodies.models import SMPLX_PARAMS, SmplxBody
+from service.core.bodies.joints import ARM_CHAIN, LEFT_WRIST, RIGHT_WRIST
+from service.core.bodies.layout import SMPLX_PARAMS, full_pose
+from service.core.bodies.models import SmplxBody
 from service.core.bodies.subset import SubsetSmplx
 from service.core.grasp.snap import vertex_scores
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
@@ -59,7 +60,6 @@ from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 Progress = Callable[[str, int, int], None]
 
 PEN_THRESHOLD = 0.005  # on the signed *squared* distance, m² (≈ 7 cm), as the reference
-ARM_JOINTS = {"right": (17, 19, 21), "left": (16, 18, 20)}  # shoulder, elbow, wrist
 WEIGHTS_STAGE1 = {"penetration": 1000.0, "floor": 1.0, "pose_prior": 20.0, "hand": 20.0, "gaze": 1.0,
                   "posture": 1.0}
 HAND_FACTOR_STAGE1 = 10.0
@@ -390,7 +390,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
 
     # ---- stage 2: the grasping arm (and its fingers)
     t0 = time.perf_counter()
-    sh, el, wr = ARM_JOINTS[side]
+    _, sh, el, wr = ARM_CHAIN[side]
     hand_key = f"{side}_hand_pose"
     bp = params["body_pose"].reshape(n, 21, 3)
     old = {j: bp[:, j - 1].clone() for j in (sh, el, wr)}
@@ -688,7 +688,7 @@ class _HandChain:
     def __init__(self, model: SubsetSmplx, side: str) -> None:
         self.model = model
         parents = model.parents.tolist()
-        sh, el, wr = ARM_JOINTS[side]
+        _, sh, el, wr = ARM_CHAIN[side]
         first = 25 if side == "left" else 40
         self.finger_joints = list(range(first, first + 15))
         self.joints = [sh, el, wr, *self.finger_joints]  # the optimised joints, in parameter order
@@ -712,12 +712,7 @@ class _HandChain:
         m = self.model
         b = m.batch
         dtype = m.shaped.dtype
-        parts = []
-        for key, n in (("global_orient", 1), ("body_pose", 21), ("jaw_pose", 1), ("leye_pose", 1), ("reye_pose", 1),
-                       ("left_hand_pose", 15), ("right_hand_pose", 15)):
-            v = p.get(key)
-            parts.append(torch.zeros(b, n, 3, dtype=dtype) if v is None else v.reshape(b, n, 3))
-        rot = axis_angle_to_matrix(torch.cat(parts, 1))
+        rot = axis_angle_to_matrix(full_pose(p, b, dtype))
         g_rot, joints = m.tree.chain(rot, m.rest_joints)
         rest = m.shaped
         if m.has_posedirs:
@@ -827,7 +822,7 @@ def contact_stage(poser: _Poser, params: dict[str, torch.Tensor], sets: BodyInde
     model = copy.deepcopy(model).to(dtype)
     params = {k: v.to(dtype) for k, v in params.items()}
     chain = _HandChain(model, side)
-    sh, el, wr = ARM_JOINTS[side]
+    _, sh, el, wr = ARM_CHAIN[side]
     kk = len(chain.joints)
 
     def get_theta(p: dict[str, torch.Tensor]) -> torch.Tensor:  # [N, K, 3]
@@ -1143,13 +1138,10 @@ def arm_translation(model: SubsetSmplx, params: dict[str, torch.Tensor], side: s
     """Joint-frame steps [B, 3, 3, 3] of the ``side`` shoulder, elbow and wrist per metre of hand translation
     (step_k = map[:, k] @ t): the least-norm shoulder and elbow turns ω that move the wrist by t, and the wrist
     turned back by −Σω so that the hand does not turn (all to first order; shorter along a nearly straight arm)."""
-    sh, el, wr = ARM_JOINTS[side]
+    _, sh, el, wr = ARM_CHAIN[side]
     b = model.batch
     dtype = model.shaped.dtype
-    parts = [params[key].reshape(b, size, 3).to(dtype) if key in params else torch.zeros(b, size, 3, dtype=dtype)
-             for key, size in (("global_orient", 1), ("body_pose", 21), ("jaw_pose", 1), ("leye_pose", 1),
-                               ("reye_pose", 1), ("left_hand_pose", 15), ("right_hand_pose", 15))]
-    g_rot, joints = model.tree.chain(axis_angle_to_matrix(torch.cat(parts, 1)), model.rest_joints)
+    g_rot, joints = model.tree.chain(axis_angle_to_matrix(full_pose(params, b, dtype)), model.rest_joints)
     a = torch.cat([-_skew(joints[:, wr] - joints[:, sh]), -_skew(joints[:, wr] - joints[:, el])], -1)  # [B, 3, 6]
     # [B, 6, 3]: world ω per unit t, damped where the arm is nearly straight (no turn moves the wrist along it)
     w = a.transpose(1, 2) @ torch.linalg.inv(a @ a.transpose(1, 2) + ARM_DAMPING_M2 * torch.eye(3, dtype=dtype))
@@ -1163,7 +1155,7 @@ def translate_hand(params: dict[str, torch.Tensor], side: str, arm: torch.Tensor
     t [B, 3] (m)."""
     steps = torch.einsum("bkij,bj->bki", arm, t.to(arm.dtype)).to(params["body_pose"].dtype)
     bp = params["body_pose"].reshape(-1, 21, 3).clone()
-    for i, j in enumerate(ARM_JOINTS[side]):
+    for i, j in enumerate(ARM_CHAIN[side][1:]):
         old = bp[:, j - 1]
         bp[:, j - 1] = _continue(matrix_to_axis_angle(axis_angle_to_matrix(old) @ axis_angle_to_matrix(steps[:, i])),
                                  old)

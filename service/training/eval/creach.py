@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from service.core import metrics
+from service.core.bodies.joints import WRIST
 from service.core.nets import creach
 from service.core.reach.pipeline import reaching_bodies
 from service.training.synth.reaches import HEIGHT_BANDS, load_split
@@ -111,7 +112,7 @@ def diversity_cm(bundle, req: EvalRequests, side: str, correct: bool, n_pairs: i
     with torch.no_grad():
         posed = body(**{k: torch.as_tensor(v, dtype=body.dtype) for k, v in r.params.items()})
     verts = posed.vertices.double().numpy().reshape(len(ids), samples, -1, 3)
-    wrists = posed.joints[:, creach.WRIST[side]].double().numpy().reshape(len(ids), samples, 3)
+    wrists = posed.joints[:, WRIST[side]].double().numpy().reshape(len(ids), samples, 3)
     eye = np.broadcast_to(np.eye(3), (samples, 3, 3))
     return float(np.mean([metrics.pose_diversity_cm(verts[i], wrists[i], eye) for i in range(len(ids))]))
 

@@ -53,6 +53,7 @@ import torch.nn.functional as F
 import trimesh
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from service.core.bodies.palm import palm_direction, palmar_vertices
 from service.core.checksums import sha256_file
 from service.core.geometry.sdf import MeshSDF
 
@@ -224,8 +225,7 @@ class HandKit:
             rest = hand(betas=torch.zeros(1, 10))
         self.rest_vertices = rest.vertices[0].double().numpy()
         self.rest_joints = rest.joints[0, :16].double().numpy()
-        a, b = self.palm_pair
-        self.palm_normal = _unit(self.rest_vertices[b] - self.rest_vertices[a])
+        self.palm_normal = palm_direction(self.rest_vertices, self.palm_pair)
         self.fingers = FingerModel(self.rest_joints, self.palm_normal)
         w = hand.model.lbs_weights.detach().numpy()
         self.link = w.argmax(1)  # the joint (0..15) each vertex follows most
@@ -234,16 +234,7 @@ class HandKit:
             self.finger_of_vertex[np.isin(self.link, FINGER_JOINTS[f])] = fi
         normals = trimesh.Trimesh(self.rest_vertices, self.faces, process=False).vertex_normals
         self.rest_normals = np.asarray(normals)
-        # inner surface: palmar side of palm and fingers; for the thumb, the side facing the palm centre
-        centre = self.rest_joints[[0, 1, 4, 7, 10]].mean(0) + 0.03 * self.palm_normal
-        inner = self.rest_normals @ self.palm_normal > 0.35
-        thumb = self.finger_of_vertex == FINGERS.index("thumb")
-        to_c = _unit(centre - self.rest_vertices)
-        inner[thumb] = (self.rest_normals[thumb] * to_c[thumb]).sum(1) > 0.2
-        wrist_x = self.rest_joints[0]
-        far_from_wrist = np.linalg.norm(self.rest_vertices - wrist_x, axis=1) > 0.035
-        inner &= far_from_wrist | (self.link != 0)
-        self.inner = inner
+        self.inner = inner = palmar_vertices(self.rest_vertices, self.faces, self.rest_joints, w, self.palm_pair)
         # contact regions per finger: inner vertices of the middle and distal links (thumb: all three)
         self.finger_regions = []
         for f in FINGERS:
@@ -259,12 +250,8 @@ class HandKit:
         out = self.hand(global_orient=global_orient, hand_pose=self.fingers.pose(params), transl=transl)
         return out.vertices, out.joints[:, :16]
 
-    def palm_direction(self, vertices):
-        a, b = self.palm_pair
-        d = vertices[..., b, :] - vertices[..., a, :]
-        if isinstance(d, torch.Tensor):
-            return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        return _unit(d)
+    def palm_direction(self, vertices: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        return palm_direction(vertices, self.palm_pair)
 
 
 # ------------------------------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from service.core.bodies.palm import palm_direction
 from service.core.checksums import sha256_file
 from service.core.nets.cgrasp import N_BPS, CGrasp, load_cgrasp
 from service.core.nets.checkpoints import save_checkpoint
@@ -98,11 +99,6 @@ def grasp_losses(pred_verts: torch.Tensor, batch: dict[str, torch.Tensor], hand:
         "dist_o": 30 * lam * ((dist.o2h - o2h_gt).abs() * w_o).mean(),
         "pen": pen_weight * lam * (F.relu(-dist.h2o_signed) * near).mean(),
     }
-
-
-def palm_direction(verts: torch.Tensor, pair: tuple[int, int]) -> torch.Tensor:
-    d = verts[:, pair[1]] - verts[:, pair[0]]
-    return d / d.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
 
 def _angle_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

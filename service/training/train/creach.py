@@ -31,6 +31,7 @@ import torch
 from torch.nn import functional as F
 
 from service.core import rotations
+from service.core.bodies.joints import ELBOW, WRIST
 from service.core.bodies.kinematics import SubsetSkinner
 from service.core.bodies.registry import BodyModels
 from service.core.checksums import sha256_file
@@ -160,8 +161,8 @@ def _side_select(x_right: torch.Tensor, x_left: torch.Tensor, grasp_type: torch.
 
 def reach_of(joints: torch.Tensor, grasp_type: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(reaching wrist [B,3], unit wrist→elbow [B,3]) of each sample's side."""
-    wrist = _side_select(joints[:, creach.WRIST["right"]], joints[:, creach.WRIST["left"]], grasp_type)
-    elbow = _side_select(joints[:, creach.ELBOW["right"]], joints[:, creach.ELBOW["left"]], grasp_type)
+    wrist = _side_select(joints[:, WRIST["right"]], joints[:, WRIST["left"]], grasp_type)
+    elbow = _side_select(joints[:, ELBOW["right"]], joints[:, ELBOW["left"]], grasp_type)
     d = elbow - wrist
     return wrist, d / (d.norm(dim=-1, keepdim=True) + 1e-8)
 

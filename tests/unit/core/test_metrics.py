@@ -10,6 +10,7 @@ import torch
 import trimesh
 
 from service.core import metrics
+from service.core.bodies.palm import palm_direction
 from service.core.geometry.sdf import MeshSDF
 
 BOX_HALF = np.array([0.05, 0.05, 0.05])
@@ -132,7 +133,7 @@ def test_torch_inputs_and_helpers():
     assert metrics.penetration_percentage(sd) == pytest.approx(100 / 3)
     v = np.zeros((2, 5, 3))
     v[:, 4] = [0, 2, 0]
-    np.testing.assert_allclose(metrics.vertex_pair_direction(v, 0, 4), [[0, 1, 0], [0, 1, 0]])
+    np.testing.assert_allclose(palm_direction(v, (0, 4)), [[0, 1, 0], [0, 1, 0]])
     s = metrics.summarize([1.0, 2.0, 3.0, 4.0])
     assert s["mean"] == 2.5 and s["median"] == 2.5 and s["n"] == 4 and s["p90"] == pytest.approx(3.7)
 

@@ -13,9 +13,10 @@ import pytest
 import torch
 
 from service.core import rotations
+from service.core.bodies.palm import OFFICIAL_PALM_PAIR, palm_direction
 from service.core.bundle import ModelBundle
 from service.core.errors import ModelUnavailable
-from service.core.nets.cgrasp import CGrasp, direction_condition, hand_direction, interaction_field, load_cgrasp
+from service.core.nets.cgrasp import CGrasp, direction_condition, interaction_field, load_cgrasp
 from service.core.nets.checkpoints import CheckpointError, load_strict, save_checkpoint
 from service.core.nets.creach import CReach, decoder_input, encoder_input, load_creach, split_fullpose
 from service.core.nets.refinenet import RefineNet, load_refinenet
@@ -344,7 +345,7 @@ def test_creach_encode_decode_and_condition_order():
 def test_cgrasp_helpers():
     verts = torch.zeros(2, 778, 3)
     verts[:, 220] = torch.tensor([0.0, 0.0, 2.0])
-    assert torch.allclose(hand_direction(verts), torch.tensor([0.0, 0.0, 1.0]).expand(2, 3), atol=1e-6)
+    assert torch.allclose(palm_direction(verts, OFFICIAL_PALM_PAIR), torch.tensor([0.0, 0.0, 1.0]).expand(2, 3))
     obj = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]]).expand(2, 2, 3)
     verts[:, 1] = torch.tensor([0.9, 0.1, 0.0])
     f = interaction_field(verts, obj)

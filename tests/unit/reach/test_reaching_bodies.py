@@ -9,10 +9,9 @@ import torch
 
 from service.core import rotations
 from service.core.bodies.joints import smplx_mirror_permutation
-from service.core.bodies.models import SMPLX_PARAMS
+from service.core.bodies.layout import SMPLX_PARAMS, SMPLX_POSE_KEYS
 from service.core.bundle import ModelBundle
 from service.core.errors import CoreError
-from service.core.nets import creach
 from service.core.reach.pipeline import SKINNERS, correct_reach, measure_reach, reaching_bodies
 from service.training.synth.reaches import elevation_band
 
@@ -80,7 +79,7 @@ def test_correction_of_a_mirrored_body_is_the_mirrored_correction(bundle):
     right = reaching_bodies(bundle, targets, approach, "right", seed=0, correct=False)
     body = bundle.bodies.get(right.body_model)
     skin = SKINNERS.get(body, bundle.bodies.annotations(right.body_model))
-    fp = np.concatenate([right.params[k] for k in creach.POSE_SLICES], axis=1).reshape(-1, 55, 3)
+    fp = np.concatenate([right.params[k] for k in SMPLX_POSE_KEYS], axis=1).reshape(-1, 55, 3)
     rot = rotations.axis_angle_to_matrix(torch.as_tensor(fp, dtype=torch.float32))
     transl = torch.as_tensor(right.params["transl"], dtype=torch.float32)
     betas = torch.zeros(len(rot), 10)

@@ -9,6 +9,7 @@ import torch
 import trimesh
 
 from service.core.bodies.hands import hand_on_body
+from service.core.bodies.layout import SMPLX_PARAMS
 from service.core.bodies.subset import SubsetSmplx
 from service.core.bundle import ModelBundle
 from service.core.errors import ModelUnavailable
@@ -284,7 +285,7 @@ def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
     n_before = int((exact.signed_distance(hand) <= -0.001).sum())
     poser = wo._Poser(body, sets, np.zeros((1, 10)), np.zeros((1, 10)), True)
     params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in start.items()}
-    for k, size in wo.SMPLX_PARAMS.items():
+    for k, size in SMPLX_PARAMS.items():
         params.setdefault(k, torch.zeros(1, size))
     params.pop("betas")
     params.pop("expression")
@@ -318,7 +319,7 @@ def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
     start["right_hand_pose"] = curl.reshape(1, 45)
     sets = index_sets(bundle, BODY, "right")
     params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in start.items()}
-    for k, size in wo.SMPLX_PARAMS.items():
+    for k, size in SMPLX_PARAMS.items():
         params.setdefault(k, torch.zeros(1, size))
     params.pop("betas")
     params.pop("expression")
@@ -355,7 +356,7 @@ def _curled_hand(bundle):
     body = bundle.bodies.get(BODY)
     sets = index_sets(bundle, BODY, "right")
     params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in standing(bundle).items()}
-    for k, size in wo.SMPLX_PARAMS.items():
+    for k, size in SMPLX_PARAMS.items():
         params.setdefault(k, torch.zeros(1, size))
     params.pop("betas")
     params.pop("expression")
