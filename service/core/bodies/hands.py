@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from service.core.bodies.joints import LEFT_WRIST, RIGHT_WRIST, SMPLX_PARENTS
+from service.core.bodies.kinematics import KinematicTree
 from service.core.bodies.models import ManoHand, SmplxBody
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -37,12 +38,7 @@ def _kabsch(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.T
 
 def global_rotations(full_pose: torch.Tensor, parents=SMPLX_PARENTS) -> torch.Tensor:
     """World rotation of every joint [B,J,3,3] from a full axis-angle pose [B, 3J]."""
-    b = full_pose.shape[0]
-    local = axis_angle_to_matrix(full_pose.reshape(b, -1, 3))
-    out = [local[:, 0]]
-    for j in range(1, local.shape[1]):
-        out.append(out[parents[j]] @ local[:, j])
-    return torch.stack(out, 1)
+    return KinematicTree(parents).rotations(axis_angle_to_matrix(full_pose.reshape(full_pose.shape[0], -1, 3)))
 
 
 def hand_on_body(body: SmplxBody, hand: ManoHand, body_params: dict, annotations: dict,

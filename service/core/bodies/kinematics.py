@@ -59,6 +59,22 @@ def depth_levels(parents: Sequence[int]) -> list[list[int]]:
         levels.append(nxt)
 
 
+def subtrees(parents: Sequence[int]) -> list[np.ndarray]:
+    """Each joint's subtree, itself included: the joints whose chain to the root passes through it."""
+    n = len(parents)
+    out = []
+    for j in range(n):
+        members = []
+        for k in range(n):
+            q = k
+            while q > 0 and q != j:
+                q = int(parents[q])
+            if q == j:
+                members.append(k)
+        out.append(np.asarray(members, dtype=np.int64))
+    return out
+
+
 class KinematicTree:
     """The SMPL-X kinematic tree and its forward kinematics, shared by :class:`SubsetSkinner` and
     :class:`~service.core.bodies.subset.SubsetSmplx`.
@@ -76,6 +92,14 @@ class KinematicTree:
         self.parents = torch.tensor(parents, dtype=torch.long)
         self.tables = _doubling_tables(parents)
         self.levels = [(torch.as_tensor(lvl), self.parents[lvl]) for lvl in depth_levels(parents)[1:]]
+
+    def rotations(self, rotmats: torch.Tensor) -> torch.Tensor:
+        """Local rotations [B,J,3,3] → global rotations [B,J,3,3], level by level."""
+        rot_all = torch.empty_like(rotmats)
+        rot_all[:, 0] = rotmats[:, 0]
+        for lv, p in self.levels:
+            rot_all[:, lv] = rot_all[:, p] @ rotmats[:, lv]
+        return rot_all
 
     def chain(self, rotmats: torch.Tensor, rest: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Local rotations [B,J,3,3] and rest joints [B,J,3] → (global rotations [B,J,3,3], joint positions

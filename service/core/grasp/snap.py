@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from service.core.bodies.hand_kernels import compiled_hand, pose_joints, posed_vertices, skin_vertex
-from service.core.bodies.kinematics import depth_levels
+from service.core.bodies.kinematics import depth_levels, subtrees
 from service.core.bodies.lean_mano import SkinnedHand
 from service.core.geometry.distance_field import ForbiddenGrid, trilinear
 from service.core.geometry.plane_grid import PlaneGrid, plane_signed
@@ -67,18 +67,7 @@ class SnapConfig:
 
 def joint_levels(parents: Sequence[int]) -> tuple[list[list[int]], list[np.ndarray]]:
     """Joints by depth below the root ([level][finger]) and, per joint, the joints of its subtree (itself included)."""
-    levels = depth_levels(list(parents))[1:]
-    subtree = []
-    for j in range(len(parents)):
-        members = []
-        for k in range(len(parents)):
-            q = k
-            while q > 0 and q != j:
-                q = parents[q]
-            if q == j:
-                members.append(k)
-        subtree.append(np.asarray(members))
-    return levels, subtree
+    return depth_levels(list(parents))[1:], subtrees(parents)
 
 
 def score_bins(*, band: float, deeper: float, cap: float, w_deep: float, w_deeper: float,

@@ -51,6 +51,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from service.core.bodies.joints import ARM_CHAIN, LEFT_WRIST, RIGHT_WRIST
+from service.core.bodies.kinematics import subtrees
 from service.core.bodies.layout import SMPLX_PARAMS, full_pose
 from service.core.bodies.models import SmplxBody
 from service.core.bodies.subset import SubsetSmplx
@@ -695,16 +696,9 @@ class _HandChain:
         w = model.weights  # [H, 55]
         self.used = torch.as_tensor(np.flatnonzero(w.sum(0).detach().numpy() > 0), dtype=torch.long)
         self.w = w[:, self.used]  # [H, U]
-        used = self.used.tolist()
-
-        def below(k: int, j: int) -> bool:
-            while j >= 0:
-                if j == k:
-                    return True
-                j = parents[j]
-            return False
-
-        mask = torch.tensor([[float(below(k, j)) for j in used] for k in self.joints], dtype=w.dtype)  # [K, U]
+        subtree = subtrees(parents)
+        mask = torch.tensor([[float(j in subtree[k]) for j in self.used.tolist()] for k in self.joints],
+                            dtype=w.dtype)  # [K, U]: joint j below (or at) joint k
         self.sub_w = torch.einsum("hu,ku->hku", self.w, mask)  # [H, K, U]
         self.sub_total = self.sub_w.sum(-1)  # [H, K]
 
