@@ -11,11 +11,11 @@ import trimesh
 
 from service.core.bodies import registry as body_registry
 from service.core.bodies.registry import BodyModels
+from service.core.cache import LRUCache
 from service.core.checksums import sha256_file
 from service.core.device import resolve_device
 from service.core.errors import ModelUnavailable
 from service.core.geometry.raycast import RayCaster
-from service.core.geometry.scene import SceneCache
 from service.core.paths import CHECKPOINT_DIR, REPO_ROOT
 
 
@@ -82,13 +82,13 @@ class ModelBundle:
 
     device: str = "cpu"
     model_dir: Path | None = None
-    scene_cache: SceneCache = field(default_factory=SceneCache)
+    scene_cache: LRUCache = field(default_factory=LRUCache)
     assets: list[AssetInfo] = field(default_factory=list)
     loaded: bool = False
     bodies: BodyModels | None = None  # SMPL-X / MANO models by asset id, built on first use
     checkpoint_dir: Path = CHECKPOINT_DIR
     # data core modules derive once per object or asset (grasping: prepared objects, hand specs), LRU by key
-    derived: SceneCache = field(default_factory=lambda: SceneCache(64), repr=False)
+    derived: LRUCache = field(default_factory=lambda: LRUCache(64), repr=False)
     _networks: dict = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -101,7 +101,7 @@ class ModelBundle:
             import torch
 
             torch.set_num_threads(torch_threads)
-        bundle = cls(device=str(resolve_device(device)), model_dir=model_dir, scene_cache=SceneCache(cache_size),
+        bundle = cls(device=str(resolve_device(device)), model_dir=model_dir, scene_cache=LRUCache(cache_size),
                      loaded=True)
         bundle.bodies = BodyModels(model_dir=model_dir, device=bundle.device)
         for asset in bundle.bodies.assets.values():  # cheap: files are hashed, no torch model is built here

@@ -10,9 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from service.core.cache import LRUCache
 from service.core.geometry import mesh as meshes
 from service.core.geometry.mesh import MeshLimits, RepairReport
-from service.core.geometry.scene import ObstacleScene, SceneCache
+from service.core.geometry.scene import ObstacleScene
 from service.schemas.common import MeshIn, ObjectIn, ReceptacleIn
 
 
@@ -42,7 +43,7 @@ def mesh_arrays(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[np.ndarra
 
 
 def prepare_object(obj: ObjectIn, *, limits: MeshLimits, field: str = "object",
-                   cache: SceneCache | None = None) -> PreparedObject:
+                   cache: LRUCache | None = None) -> PreparedObject:
     """The validated, repaired and posed object mesh; with ``cache``, the repair of a mesh sent before is reused
     (validation always runs; a failed repair is never cached). Callers must not modify the returned mesh."""
     v, f = mesh_arrays(obj.mesh, field=f"{field}.mesh", limits=limits)
@@ -80,7 +81,7 @@ def _mesh_key(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[str, tuple[
     return f"arrays:{meshes.content_hash(*arrays)}", arrays
 
 
-def prepare_obstacles(cache: SceneCache, receptacle: ReceptacleIn | None, obstacles: Sequence[MeshIn], *,
+def prepare_obstacles(cache: LRUCache, receptacle: ReceptacleIn | None, obstacles: Sequence[MeshIn], *,
                       limits: MeshLimits) -> tuple[ObstacleScene, bool]:
     """The obstacle scene of receptacle + obstacles, from the cache when the same meshes were sent before."""
     named: list[tuple[str, MeshIn]] = []

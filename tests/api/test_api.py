@@ -68,13 +68,13 @@ def test_receptacle_cache_hit_skips_the_build():
 def test_object_repair_is_cached_by_content_and_failures_are_not():
     from service.core.errors import MeshError
     from service.core.geometry.mesh import MeshLimits
-    from service.core.geometry.scene import SceneCache
+    from service.core.cache import LRUCache
     from service.schemas.common import ObjectIn
     from service.usecases.scene_input import prepare_object
 
     soup = scenes.cup()
     soup.unmerge_vertices()
-    cache = SceneCache(4)
+    cache = LRUCache(4)
     first, second = (prepare_object(ObjectIn(mesh=mesh_json(soup)), limits=MeshLimits(), cache=cache)
                      for _ in range(2))
     assert second.mesh is first.mesh and cache.hits == 1

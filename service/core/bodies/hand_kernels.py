@@ -13,13 +13,13 @@ no cache).
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import numba
 import numpy as np
 
 from service.core.bodies.lean_mano import SkinnedHand
+from service.core.cache import once_per
 
 
 @dataclass(frozen=True)
@@ -40,12 +40,10 @@ class CompiledHand:
         return (self.rest_vertices, self.rest_joints, self.parents, self.weight_joints, self.weights, self.pose_dirs)
 
 
-_HANDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
 def compiled_hand(hand: SkinnedHand) -> CompiledHand:
     """The :class:`CompiledHand` of ``hand``, built once per hand."""
-    if hand not in _HANDS:
+
+    def build() -> CompiledHand:
         if any(p >= k for k, p in enumerate(hand.parents) if k):
             raise ValueError("the compiled forward needs every joint's parent before it in the joint order")
         w = hand.lbs_weights
@@ -54,11 +52,12 @@ def compiled_hand(hand: SkinnedHand) -> CompiledHand:
         pd = hand.pose_dirs
         pd = (np.zeros((0, 3, 0)) if pd is None
               else np.ascontiguousarray(pd.reshape(pd.shape[0], -1, 3).transpose(1, 2, 0)))
-        _HANDS[hand] = CompiledHand(
+        return CompiledHand(
             rest_vertices=hand.rest_vertices, rest_joints=hand.rest_joints,
             parents=np.asarray(hand.parents, dtype=np.int64), weight_joints=np.ascontiguousarray(wj),
             weights=np.ascontiguousarray(np.take_along_axis(w, wj, 1)), pose_dirs=pd)
-    return _HANDS[hand]
+
+    return once_per(hand, "compiled-hand", build)
 
 
 @numba.njit(cache=True)

@@ -2,6 +2,6 @@
 
 from service.core.geometry.mesh import MeshLimits, RepairReport
 from service.core.geometry.raycast import RayCaster
-from service.core.geometry.scene import ObstacleScene, SceneCache
+from service.core.geometry.scene import ObstacleScene
 
-__all__ = ["MeshLimits", "ObstacleScene", "RayCaster", "RepairReport", "SceneCache"]
+__all__ = ["MeshLimits", "ObstacleScene", "RayCaster", "RepairReport"]

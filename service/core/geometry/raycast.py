@@ -1,7 +1,7 @@
 """Ray casting: one facade over Embree (embreex through trimesh) that answers batched any-hit queries.
 
 The acceleration structure is built once per mesh, when the caster is made; callers keep casters in a
-:class:`~service.core.geometry.scene.SceneCache` so that a receptacle sent again costs no rebuild.
+:class:`~service.core.cache.LRUCache` so that a receptacle sent again costs no rebuild.
 """
 
 from __future__ import annotations

@@ -4,8 +4,7 @@ kept in an LRU cache keyed by the content hash of the meshes as sent."""
 from __future__ import annotations
 
 import threading
-from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import trimesh
@@ -60,35 +59,3 @@ class ObstacleScene:
             if self._collider is None:
                 self._collider = Collider(self.mesh)
             return self._collider
-
-
-class SceneCache:
-    """Thread-safe LRU of :class:`ObstacleScene` by content key; size 0 disables caching."""
-
-    def __init__(self, maxsize: int = 32) -> None:
-        self.maxsize = maxsize
-        self._items: OrderedDict[str, ObstacleScene] = OrderedDict()
-        self._lock = threading.Lock()
-        self.hits = 0
-        self.misses = 0
-
-    def get_or_build(self, key: str, build: Callable[[], ObstacleScene]) -> tuple[ObstacleScene, bool]:
-        """Return the cached scene for ``key`` (and True), or build, store and return it (and False)."""
-        with self._lock:
-            scene = self._items.get(key)
-            if scene is not None:
-                self._items.move_to_end(key)
-                self.hits += 1
-                return scene, True
-            self.misses += 1
-        scene = build()
-        if self.maxsize > 0:
-            with self._lock:
-                self._items[key] = scene
-                self._items.move_to_end(key)
-                while len(self._items) > self.maxsize:
-                    self._items.popitem(last=False)
-        return scene, False
-
-    def __len__(self) -> int:
-        return len(self._items)

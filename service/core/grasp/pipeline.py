@@ -54,8 +54,8 @@ from service.core import metrics as metrics_mod
 from service.core import rotations
 from service.core.bodies.lean_mano import SkinnedHand
 from service.core.bodies.palm import OFFICIAL_PALM_PAIR, palm_direction, palmar_vertices
+from service.core.cache import mesh_key, once_per
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
-from service.core.geometry.mesh import content_hash
 from service.core.geometry.plane_grid import PlaneGrid
 from service.core.geometry.sdf import MeshSDF, distance_to_triangles
 from service.core.grasp.polish import adam_polish
@@ -184,13 +184,6 @@ class GraspObject:
         p = np.asarray(net, dtype=np.float64)
         return (p * MIRROR if side == "left" else p) + self.origin
 
-    def cached(self, key: str, build: Callable[[], T]) -> T:
-        """``build()`` once per object and key: the per-side frames, grids and network terms derived from it."""
-        store = self.__dict__.setdefault("_cached", {})
-        if key not in store:
-            store[key] = build()
-        return store[key]
-
     def samples_net(self, side: str) -> tuple[np.ndarray, np.ndarray, KDTree]:
         """Surface samples, their outward normals and a kd-tree in the network frame of ``side``."""
         def build() -> tuple[np.ndarray, np.ndarray, KDTree]:
@@ -198,7 +191,7 @@ class GraspObject:
             n = self.sample_normals * MIRROR if side == "left" else self.sample_normals
             return s, n, KDTree(np.ascontiguousarray(s), leafsize=16)
 
-        return self.cached(f"samples:{side}", build)
+        return once_per(self, f"samples:{side}", build)
 
     def plane_distance(self, side: str, resolution: float = 0.0025, band: float = 0.04) -> PlaneGrid:
         """The polish's signed distance of network-frame points (:class:`PlaneGrid`: the tangent plane of the
@@ -207,7 +200,7 @@ class GraspObject:
             s, n_s, tree = self.samples_net(side)
             return PlaneGrid.from_samples(s, n_s, resolution, band, tree=tree)
 
-        return self.cached(f"plane-distance:{side}:{resolution}:{band}", build)
+        return once_per(self, f"plane-distance:{side}:{resolution}:{band}", build)
 
     def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
         """Unsigned distance of network-frame points [..., 3] to the nearest of the 2048 object points (h2o)."""
@@ -263,10 +256,9 @@ class GraspObject:
 
 def object_key(mesh: trimesh.Trimesh, rotation: np.ndarray | None, translation: np.ndarray | None) -> str:
     """Cache key of a prepared object: mesh content and pose."""
-    parts = [content_hash(np.asarray(mesh.vertices), np.asarray(mesh.faces))]
-    for a in (rotation, translation):
-        parts.append("-" if a is None else np.asarray(a, dtype=np.float64).round(9).tobytes().hex())
-    return "grasp-object:" + ":".join(parts)
+    pose = ["-" if a is None else np.asarray(a, dtype=np.float64).round(9).tobytes().hex()
+            for a in (rotation, translation)]
+    return mesh_key("grasp-object", mesh, extra=":".join(pose))
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -323,8 +315,7 @@ def hand_spec(bundle, provenance: str = "standin") -> HandSpec:
                         j0={"right": joints[0], "left": rl.joints[0, 0].double().numpy()},
                         skinned=SkinnedHand(right.model))
 
-    spec, _ = bundle.derived.get_or_build(f"hand-spec:{provenance}", build)
-    return spec
+    return bundle.derived.get(f"hand-spec:{provenance}", build)
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -498,9 +489,8 @@ def prepare_object(bundle, object_mesh: trimesh.Trimesh, object_pose: tuple[np.n
                    ) -> tuple[GraspObject, bool]:
     """The cached :class:`GraspObject` of a world-frame mesh (and its pose, if the mesh came posed); → (obj, hit)."""
     r, t = (None, None) if object_pose is None else object_pose
-    key = object_key(object_mesh, r, t)
-    return bundle.derived.get_or_build(key, lambda: GraspObject(object_mesh, bundle_basis(bundle), rotation=r,
-                                                                translation=t))
+    return bundle.derived.get_or_build(object_key(object_mesh, r, t), lambda: GraspObject(
+        object_mesh, bundle_basis(bundle), rotation=r, translation=t))
 
 
 def bundle_basis(bundle) -> np.ndarray:
@@ -515,8 +505,7 @@ def bundle_basis(bundle) -> np.ndarray:
                 return bps_mod.load_basis(p)
         return bps_mod.load_basis()
 
-    basis, _ = bundle.derived.get_or_build("bps-basis", build)
-    return basis
+    return bundle.derived.get("bps-basis", build)
 
 
 def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: np.ndarray, hand: str = "right", *,
@@ -565,7 +554,7 @@ def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: n
     gen = torch.Generator().manual_seed(int(seed))  # (latents drawn on the CPU: the same on any device)
     dev = net.dec_bn1.weight.device
     # the decoder's products with this object's BPS (most of its weights), computed once per object
-    terms = obj.cached(f"decoder-terms:{provenance}:{network}:{hand}",
+    terms = once_per(obj, f"decoder-terms:{provenance}:{network}:{hand}",
                        lambda: net.object_terms(torch.as_tensor(obj.bps[hand], dtype=dtype, device=dev)))
     out = net.sample(bps_t.to(dev), cond.to(dev), generator=gen, terms=terms)
     go, hp, tr = out["global_orient"].cpu(), out["hand_pose"].cpu(), out["transl"].cpu()

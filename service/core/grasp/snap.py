@@ -30,7 +30,6 @@ blend shapes where the asset has them (:mod:`service.core.bodies.hand_kernels`).
 
 from __future__ import annotations
 
-import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -41,6 +40,7 @@ import torch
 from service.core.bodies.hand_kernels import compiled_hand, pose_joints, posed_vertices, skin_vertex
 from service.core.bodies.kinematics import depth_levels, subtrees
 from service.core.bodies.lean_mano import SkinnedHand
+from service.core.cache import once_per
 from service.core.geometry.distance_field import ForbiddenGrid, trilinear
 from service.core.geometry.plane_grid import PlaneGrid, plane_signed
 
@@ -104,12 +104,10 @@ class SnapLevels:
     depth: np.ndarray
 
 
-_LEVELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-
-
 def snap_levels(hand: SkinnedHand) -> SnapLevels:
     """The :class:`SnapLevels` of ``hand``, built once per hand."""
-    if hand not in _LEVELS:
+
+    def build() -> SnapLevels:
         levels, subtree = joint_levels(hand.parents)
         finger_of = np.full((len(levels), len(hand.vertex_link)), -1, dtype=np.int64)
         for li, lvl in enumerate(levels):
@@ -117,9 +115,10 @@ def snap_levels(hand: SkinnedHand) -> SnapLevels:
                 finger_of[li, np.isin(hand.vertex_link, subtree[j])] = f
             if li and bool(((finger_of[li] >= 0) & (finger_of[li - 1] < 0)).any()):
                 raise ValueError("a finger level moves vertices that the level above it does not")
-        _LEVELS[hand] = SnapLevels(np.asarray([[j - 1 for j in lvl] for lvl in levels], dtype=np.int64), finger_of,
-                                   (finger_of >= 0).sum(0).astype(np.int64))
-    return _LEVELS[hand]
+        return SnapLevels(np.asarray([[j - 1 for j in lvl] for lvl in levels], dtype=np.int64), finger_of,
+                          (finger_of >= 0).sum(0).astype(np.int64))
+
+    return once_per(hand, "snap-levels", build)
 
 
 def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int], surface: PlaneGrid, go: torch.Tensor,

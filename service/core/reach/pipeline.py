@@ -17,9 +17,7 @@ about the vertical through the object's origin); one composed motion is exact an
 from __future__ import annotations
 
 import math
-import threading
 import time
-import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +26,7 @@ import torch
 from service.core import rotations
 from service.core.bodies.joints import ARM_CHAIN, ELBOW, WRIST
 from service.core.bodies.kinematics import SubsetSkinner
+from service.core.cache import once_per
 from service.core.errors import CoreError
 from service.core.nets import creach
 
@@ -133,18 +132,6 @@ def measure_reach(body, params: dict[str, np.ndarray], targets: np.ndarray, hand
 
 SPINE_JOINTS = (3, 6, 9)
 GENDERS = ("neutral", "female", "male")
-
-
-def reach_vertex_subset(annotations: dict | None, num_vertices: int) -> np.ndarray:
-    """Vertices that stand for the body in floor checks and training losses: the simplified body, both hands and
-    the soles, thinned (~1k); every 10th vertex when the asset has no annotations (official files)."""
-    if not annotations or "smplx" not in annotations:
-        return np.arange(0, num_vertices, 10)
-    ann = annotations["smplx"]
-    return np.unique(np.concatenate([np.asarray(ann["simplified_vertices"]),
-                                     np.asarray(ann["right_hand_vertices"])[::10],
-                                     np.asarray(ann["left_hand_vertices"])[::10],
-                                     np.asarray(ann["feet_vertices"])[::20]]))
 
 
 @dataclass
@@ -278,33 +265,16 @@ class ReachResult:
         return np.degrees(np.arccos(cos))
 
 
-class _Skinners:
-    """One SubsetSkinner per SMPL-X body model, built on first use (a derived cache of the body, not state)."""
+def body_skinner(body) -> tuple[SubsetSkinner, bool]:
+    """The skinner of all of ``body``'s vertices (built once per body), and whether skinning without pose
+    correctives is exact for it (the stand-in's correctives are all zero)."""
 
-    def __init__(self) -> None:
-        self._by_body: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-        self._lock = threading.Lock()
+    def build() -> tuple[SubsetSkinner, bool]:
+        nv = body.model.v_template.shape[0]
+        posedirs = getattr(body.model, "posedirs", None)
+        return SubsetSkinner([body.model], np.arange(nv)), posedirs is None or not bool(posedirs.abs().max() > 0)
 
-    def get(self, body, annotations: dict | None, *, full: bool = False) -> SubsetSkinner:
-        """The reach vertex subset's skinner of ``body``, or with ``full`` one of all its vertices."""
-        return self._entry(body, annotations)[1 if full else 0]
-
-    def exact(self, body) -> bool:
-        """Whether skinning without pose correctives is exact for ``body`` (the stand-in's are all zero)."""
-        return self._entry(body, None)[2]
-
-    def _entry(self, body, annotations: dict | None) -> tuple[SubsetSkinner, SubsetSkinner, bool]:
-        with self._lock:
-            if body not in self._by_body:
-                nv = body.model.v_template.shape[0]
-                posedirs = getattr(body.model, "posedirs", None)
-                self._by_body[body] = (SubsetSkinner([body.model], reach_vertex_subset(annotations, nv)),
-                                       SubsetSkinner([body.model], np.arange(nv)),
-                                       posedirs is None or not bool(posedirs.abs().max() > 0))
-            return self._by_body[body]
-
-
-SKINNERS = _Skinners()
+    return once_per(body, "body-skinner", build)
 
 
 def body_model_id(bodies, gender: str) -> str:
@@ -353,8 +323,7 @@ def reaching_bodies(bundle, targets, approach, hand: str, *, gender: str = "neut
     asset_id = body_model_id(bundle.bodies, gender)
     body = bundle.bodies.get(asset_id)
     net = bundle.network("creach")
-    annotations = bundle.bodies.annotations(asset_id) if asset_id.startswith("standin") else None
-    full = SKINNERS.get(body, annotations, full=True)
+    full, exact = body_skinner(body)
     t1 = time.perf_counter()
 
     cond = canonical_conditions(targets, unit)
@@ -384,7 +353,7 @@ def reaching_bodies(bundle, targets, approach, hand: str, *, gender: str = "neut
         params["transl"] = transl_t.numpy().astype(np.float64)
         params["betas"] = np.array(b, dtype=np.float64)
         params["expression"] = np.zeros((n, 10))
-        if SKINNERS.exact(body):  # joints from the kinematic chain, heights of every vertex: exact, and cheaper
+        if exact:  # joints from the kinematic chain, heights of every vertex: exact, and cheaper
             _, pos, _ = full.fk(rot32, betas_t, g0)
             joints = (pos + transl_t[:, None]).double().numpy()
             verts_z = _lowest_z(full, rot32, betas_t, g0, transl_t).double().numpy()

@@ -25,9 +25,9 @@ import trimesh
 
 from service.core import metrics as metrics_mod
 from service.core.bodies.hands import body_to_hand, correspondence
+from service.core.cache import mesh_key
 from service.core.errors import CoreError
 from service.core.geometry.distance_field import ReceptacleDistanceField
-from service.core.geometry.mesh import content_hash
 from service.core.geometry.scene import ObstacleScene
 from service.core.geometry.sdf import MeshSDF
 from service.core.reaching_field import compute_reaching_field
@@ -91,25 +91,19 @@ class WholeBodyResult:
 def obstacle_scene(bundle, receptacle: trimesh.Trimesh, obstacles: Sequence[trimesh.Trimesh] = ()) -> ObstacleScene:
     """The receptacle and obstacles as one cached :class:`ObstacleScene` (rays, grid SDF), keyed by content."""
     meshes = [receptacle, *obstacles]
-    key = "wholebody:" + ":".join(content_hash(np.asarray(m.vertices), np.asarray(m.faces)) for m in meshes)
-    scene, _ = bundle.scene_cache.get_or_build(key, lambda: ObstacleScene.from_meshes(meshes, key=key))
-    return scene
-
-
-def _derived(bundle, key: str, build):
-    return bundle.derived.get_or_build(key, build)[0]
+    key = mesh_key("wholebody", *meshes)
+    return bundle.scene_cache.get(key, lambda: ObstacleScene.from_meshes(meshes, key=key))
 
 
 def exact_scene_sdf(bundle, scene: ObstacleScene) -> MeshSDF:
     """Exact signed distance to the obstacle scene, for the reported body–receptacle penetration."""
-    return _derived(bundle, f"exact-sdf:{scene.key}", lambda: MeshSDF(scene.mesh.vertices, scene.mesh.faces))
+    return bundle.derived.get(f"exact-sdf:{scene.key}", lambda: MeshSDF(scene.mesh.vertices, scene.mesh.faces))
 
 
 def object_grid(bundle, obj_mesh: trimesh.Trimesh) -> ReceptacleDistanceField:
     """A fine signed-distance grid of the object for the hand-contact stage (differentiable)."""
-    key = "object-grid:" + content_hash(np.asarray(obj_mesh.vertices), np.asarray(obj_mesh.faces))
-    return _derived(bundle, key, lambda: ReceptacleDistanceField(obj_mesh, resolution=OBJECT_GRID_RESOLUTION_M,
-                                                                 band=0.04))
+    return bundle.derived.get(mesh_key("object-grid", obj_mesh), lambda: ReceptacleDistanceField(
+        obj_mesh, resolution=OBJECT_GRID_RESOLUTION_M, band=0.04))
 
 
 def object_surface(bundle, object_mesh: trimesh.Trimesh) -> opt_mod.ObjectSurface:
@@ -119,8 +113,7 @@ def object_surface(bundle, object_mesh: trimesh.Trimesh) -> opt_mod.ObjectSurfac
     from service.core.grasp.pipeline import prepare_object
 
     gobj, _ = prepare_object(bundle, object_mesh)
-    key = "object-surface:" + content_hash(np.asarray(object_mesh.vertices), np.asarray(object_mesh.faces))
-    return _derived(bundle, key, lambda: opt_mod.ObjectSurface(
+    return bundle.derived.get(mesh_key("object-surface", object_mesh), lambda: opt_mod.ObjectSurface(
         gobj.mesh.vertices, gobj.mesh.faces, object_grid(bundle, object_mesh),
         reference=lambda x: gobj.signed_distance(x, max_distance=0.02),
         metric=snap_metric(gobj, object_grid(bundle, object_mesh))))
@@ -166,7 +159,7 @@ def index_sets(bundle, body_model: str, side: str) -> opt_mod.BodyIndexSets:
         sets.palm_pair = spec.palm_pair
         return sets
 
-    return _derived(bundle, f"wholebody-sets:{body_model}:{side}", build)
+    return bundle.derived.get(f"wholebody-sets:{body_model}:{side}", build)
 
 
 def hand_model_id(body_model: str, side: str) -> str:

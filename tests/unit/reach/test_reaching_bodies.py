@@ -12,7 +12,7 @@ from service.core.bodies.joints import smplx_mirror_permutation
 from service.core.bodies.layout import SMPLX_PARAMS, SMPLX_POSE_KEYS
 from service.core.bundle import ModelBundle
 from service.core.errors import CoreError
-from service.core.reach.pipeline import SKINNERS, correct_reach, measure_reach, reaching_bodies
+from service.core.reach.pipeline import body_skinner, correct_reach, measure_reach, reaching_bodies
 from service.training.synth.reaches import elevation_band
 
 M = torch.tensor([-1.0, 1.0, 1.0])
@@ -78,7 +78,7 @@ def test_correction_of_a_mirrored_body_is_the_mirrored_correction(bundle):
     targets, approach = requests(6, 3)
     right = reaching_bodies(bundle, targets, approach, "right", seed=0, correct=False)
     body = bundle.bodies.get(right.body_model)
-    skin = SKINNERS.get(body, bundle.bodies.annotations(right.body_model))
+    skin, _ = body_skinner(body)
     fp = np.concatenate([right.params[k] for k in SMPLX_POSE_KEYS], axis=1).reshape(-1, 55, 3)
     rot = rotations.axis_angle_to_matrix(torch.as_tensor(fp, dtype=torch.float32))
     transl = torch.as_tensor(right.params["transl"], dtype=torch.float32)
