@@ -66,9 +66,9 @@ def test_receptacle_cache_hit_skips_the_build():
 
 
 def test_object_repair_is_cached_by_content_and_failures_are_not():
+    from service.core.cache import LRUCache
     from service.core.errors import MeshError
     from service.core.geometry.mesh import MeshLimits
-    from service.core.cache import LRUCache
     from service.schemas.common import ObjectIn
     from service.usecases.scene_input import prepare_object
 

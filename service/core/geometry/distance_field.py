@@ -29,7 +29,7 @@ import torch
 import trimesh
 from scipy import ndimage
 
-from service.core.geometry.sdf import distance_to_triangles
+from service.core.geometry.triangles import distance_to_triangles
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,10 @@
 """Signed distance of query points to a triangle mesh that stays sensible when the mesh is not watertight.
 
-Magnitude: exact Euclidean distance to the nearest point of the surface (point–triangle distance, vectorised in
-torch). Sign: the **generalised winding number** w(p) = Σ Ω_t(p) / 4π over triangles t (solid angles, Van
-Oosterom–Strackee); p is inside where w > 0.5. For a closed, outward-oriented mesh w is exactly 1 inside and 0
-outside; for meshes with holes, cracks or duplicated sheets it degrades gracefully (a small hole moves w only near
-the hole), which ray-parity tests do not. Negative inside (DESIGN §7).
+Magnitude: exact Euclidean distance to the nearest point of the surface (:mod:`service.core.geometry.triangles`). Sign:
+the **generalised winding number** w(p) = Σ Ω_t(p) / 4π over triangles t (solid angles, Van Oosterom–Strackee); p is
+inside where w > 0.5. For a closed, outward-oriented mesh w is exactly 1 inside and 0 outside; for meshes with holes,
+cracks or duplicated sheets it degrades gracefully (a small hole moves w only near the hole), which ray-parity tests do
+not. Negative inside (DESIGN §7).
 
 Speed: triangles are grouped into compact clusters of ``cluster_size`` (kd-tree median splits of the centroids,
 after sorting them into size classes), and runs of ``group_size`` clusters into groups: a two-level hierarchy.
@@ -28,7 +28,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-_EPS = 1e-20
+from service.core.geometry.triangles import Vec, dot, point_triangle_distance, sub
 
 
 @dataclass(frozen=True)
@@ -48,81 +48,16 @@ class SDFReport:
         return d
 
 
-def _dot(u: tuple[torch.Tensor, ...], v: tuple[torch.Tensor, ...]) -> torch.Tensor:
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-
-
-def _sub(u: tuple[torch.Tensor, ...], v: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
-    return u[0] - v[0], u[1] - v[1], u[2] - v[2]
-
-
-Vec = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
-
-
-def _point_triangle_distance(p_: Vec, tri: tuple[torch.Tensor, ...]) -> torch.Tensor:
-    """Exact distance from points p to triangles, (x, y, z) component tensors broadcastable against the triangle
-    data ``tri`` = (a.xyz, ab.xyz, ac.xyz, |ab|², ab·ac, |ac|²) (Ericson's region tests).
-
-    Only two dot products depend on p: with ap = p − a, d1 = ab·ap and d2 = ac·ap, the other four of the
-    reference algorithm follow from the per-triangle constants. The closest point is a + s·ab + t·ac with (s, t)
-    picked region by region.
-    """
-    a_, ab, ac = tri[0:3], tri[3:6], tri[6:9]
-    abab, abac, acac = tri[9], tri[10], tri[11]
-    ap = _sub(p_, a_)
-    d1, d2 = _dot(ab, ap), _dot(ac, ap)
-    d3, d4 = d1 - abab, d2 - abac
-    d5, d6 = d1 - abac, d2 - acac
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-
-    def safe(x: torch.Tensor) -> torch.Tensor:
-        return torch.where(x.abs() < _EPS, torch.full_like(x, _EPS), x)
-
-    denom = safe(va + vb + vc)
-    s, t = vb / denom, vc / denom  # inside the face
-    zero, one = torch.zeros_like(s), torch.ones_like(s)
-    # Later assignments have priority: the reverse of the reference algorithm's if-chain.
-    w = (d4 - d3) / safe((d4 - d3) + (d5 - d6))
-    m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)  # edge BC
-    s, t = torch.where(m, 1 - w, s), torch.where(m, w, t)
-    w = d2 / safe(d2 - d6)
-    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)  # edge AC
-    s, t = torch.where(m, zero, s), torch.where(m, w, t)
-    m = (d6 >= 0) & (d5 <= d6)  # vertex C
-    s, t = torch.where(m, zero, s), torch.where(m, one, t)
-    w = d1 / safe(d1 - d3)
-    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)  # edge AB
-    s, t = torch.where(m, w, s), torch.where(m, zero, t)
-    m = (d3 >= 0) & (d4 <= d3)  # vertex B
-    s, t = torch.where(m, one, s), torch.where(m, zero, t)
-    m = (d1 <= 0) & (d2 <= 0)  # vertex A
-    s, t = torch.where(m, zero, s), torch.where(m, zero, t)
-    dx = ap[0] - s * ab[0] - t * ac[0]
-    dy = ap[1] - s * ab[1] - t * ac[1]
-    dz = ap[2] - s * ab[2] - t * ac[2]
-    return torch.sqrt(dx * dx + dy * dy + dz * dz)
-
-
-def distance_to_triangles(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Exact distance from each point [N, 3] to its own triangle [N, 3, 3] (row by row) → [N]."""
-    p = torch.as_tensor(np.asarray(points, dtype=np.float64))
-    t = torch.as_tensor(np.asarray(triangles, dtype=np.float64))
-    a, ab, ac = t[:, 0], t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
-    tri = (a[:, 0], a[:, 1], a[:, 2], ab[:, 0], ab[:, 1], ab[:, 2], ac[:, 0], ac[:, 1], ac[:, 2],
-           (ab * ab).sum(1), (ab * ac).sum(1), (ac * ac).sum(1))
-    return _point_triangle_distance((p[:, 0], p[:, 1], p[:, 2]), tri).numpy()
-
-
 def _solid_angle(p_: Vec, tri: tuple[torch.Tensor, ...]) -> torch.Tensor:
     """Signed solid angle of triangles seen from p (Van Oosterom–Strackee); same inputs as the distance."""
     a_, ab, ac = tri[0:3], tri[3:6], tri[6:9]
-    x = _sub(a_, p_)
+    x = sub(a_, p_)
     y = (x[0] + ab[0], x[1] + ab[1], x[2] + ab[2])
     z = (x[0] + ac[0], x[1] + ac[1], x[2] + ac[2])
-    lx, ly, lz = torch.sqrt(_dot(x, x)), torch.sqrt(_dot(y, y)), torch.sqrt(_dot(z, z))
+    lx, ly, lz = torch.sqrt(dot(x, x)), torch.sqrt(dot(y, y)), torch.sqrt(dot(z, z))
     cross = (y[1] * z[2] - y[2] * z[1], y[2] * z[0] - y[0] * z[2], y[0] * z[1] - y[1] * z[0])
-    num = _dot(x, cross)
-    den = lx * ly * lz + _dot(x, y) * lz + _dot(x, z) * ly + _dot(y, z) * lx
+    num = dot(x, cross)
+    den = lx * ly * lz + dot(x, y) * lz + dot(x, z) * ly + dot(y, z) * lx
     return 2.0 * torch.atan2(num, den)
 
 
@@ -258,7 +193,7 @@ class MeshSDF:
         step = self._pair_step()
         for s in range(0, len(k), step):
             q = p[s:s + step]
-            d = _point_triangle_distance((q[:, 0:1], q[:, 1:2], q[:, 2:3]), self._gather(k[s:s + step]))
+            d = point_triangle_distance((q[:, 0:1], q[:, 1:2], q[:, 2:3]), self._gather(k[s:s + step]))
             out[s:s + step] = torch.where(self._mask[k[s:s + step]], d, torch.full_like(d, math.inf)).amin(1)
         return out
 

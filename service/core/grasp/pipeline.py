@@ -57,7 +57,8 @@ from service.core.bodies.palm import OFFICIAL_PALM_PAIR, palm_direction, palmar_
 from service.core.cache import mesh_key, once_per
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
 from service.core.geometry.plane_grid import PlaneGrid
-from service.core.geometry.sdf import MeshSDF, distance_to_triangles
+from service.core.geometry.sdf import MeshSDF
+from service.core.geometry.triangles import distance_to_triangles
 from service.core.grasp.polish import adam_polish
 from service.core.grasp.snap import SnapConfig, snap_grasps
 from service.core.nets import bps as bps_mod

@@ -55,6 +55,7 @@ from service.core.bodies.kinematics import subtrees
 from service.core.bodies.layout import SMPLX_PARAMS, full_pose
 from service.core.bodies.models import SmplxBody
 from service.core.bodies.subset import SubsetSmplx
+from service.core.geometry.triangles import closest_offsets, region_constants
 from service.core.grasp.snap import vertex_scores
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -452,35 +453,6 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
                               translated_back=back, iterations=iters, timings_s=timings)
 
 
-def closest_points_on_triangles(p: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
-    """The point of each triangle nearest to each point (Ericson, *Real-Time Collision Detection* §5.1.5):
-    p [..., 3], tri [..., 3, 3] (broadcast) → [..., 3]. Not differentiated (see :class:`ObjectSurface`)."""
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
-    ab, ac, ap, bp, cp = b - a, c - a, p - a, p - b, p - c
-
-    def dot(u, v):
-        return (u * v).sum(-1)
-
-    d1, d2, d3, d4, d5, d6 = dot(ab, ap), dot(ac, ap), dot(ab, bp), dot(ac, bp), dot(ab, cp), dot(ac, cp)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    tiny = 1e-30
-
-    def safe(x):
-        return torch.where(x.abs() < tiny, torch.full_like(x, tiny), x)
-
-    denom = safe(va + vb + vc)
-    out = a + ab * (vb / denom)[..., None] + ac * (vc / denom)[..., None]  # inside the face
-    e_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
-    out = torch.where(e_bc[..., None], b + (c - b) * ((d4 - d3) / safe((d4 - d3) + (d5 - d6)))[..., None], out)
-    e_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-    out = torch.where(e_ac[..., None], a + ac * (d2 / safe(d2 - d6))[..., None], out)
-    out = torch.where(((d6 >= 0) & (d5 <= d6))[..., None], c, out)
-    e_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-    out = torch.where(e_ab[..., None], a + ab * (d1 / safe(d1 - d3))[..., None], out)
-    out = torch.where(((d3 >= 0) & (d4 <= d3))[..., None], b, out)
-    return torch.where(((d1 <= 0) & (d2 <= 0))[..., None], a, out)
-
-
 class ObjectSurface:
     """Exact signed distance to the object near its surface, differentiable, for the contact stage.
 
@@ -506,7 +478,7 @@ class ObjectSurface:
         self._tree = cKDTree(tris.mean(1))
         # a centroid is at most the longest centroid-to-corner distance from any point of its triangle
         self._reach = float(np.linalg.norm(tris - tris.mean(1, keepdims=True), axis=-1).max())
-        self._tris = torch.as_tensor(tris, dtype=torch.float32)
+        self._tri_constants = region_constants(torch.as_tensor(tris, dtype=torch.float32))  # [12, T]
         self._normals = torch.as_tensor(np.array(mesh.face_normals), dtype=torch.float32)
         self.grid, self.k, self.near_m, self.requery_m = grid, min(int(k), len(tris)), float(near_m), float(requery_m)
         self.keep = min(int(keep), self.k)
@@ -541,8 +513,7 @@ class ObjectSurface:
             idx[sel] = torch.as_tensor(np.asarray(ik, dtype=np.int64).reshape(len(sel), self.k))
         if self.keep < self.k and len(sel):  # of the near points' candidates, keep the ones truly nearest now
             with torch.no_grad():
-                c = closest_points_on_triangles(pts[sel, None], self._tris[idx[sel]])
-                order = ((pts[sel, None] - c) ** 2).sum(-1).argsort(1)[:, :self.keep]
+                order = (self._offsets_to(pts[sel], idx[sel]) ** 2).sum(-1).argsort(1)[:, :self.keep]
             idx[sel, :self.keep] = torch.gather(idx[sel], 1, order)
         idx = idx[:, :self.keep].contiguous()
         # a far point need not be looked up until it may have come within reach
@@ -586,8 +557,7 @@ class ObjectSurface:
             return self._offsets(out).reshape(shape)
         qn, cand = q[rows], self._cand[rows]
         with torch.no_grad():
-            c = closest_points_on_triangles(qn[:, None], self._tris[cand])  # [M, k, 3]
-            diff_k = qn[:, None] - c
+            diff_k = self._offsets_to(qn, cand)  # [M, k, 3]: p − c, c the nearest point of each candidate
             dist_k = diff_k.norm(dim=-1)
             dot_k = (diff_k * self._normals[cand]).sum(-1)
             # the nearest triangle; where several share the nearest point (an edge or a vertex), the one that
@@ -595,7 +565,7 @@ class ObjectSurface:
             tie = dist_k <= dist_k.min(1, keepdim=True).values + 1e-7
             j = torch.where(tie, dot_k.abs(), torch.full_like(dot_k, -1.0)).argmax(1)
             r = torch.arange(len(qn))
-            c, n, dist = c[r, j], self._normals[cand[r, j]], dist_k[r, j]
+            c, n, dist = qn - diff_k[r, j], self._normals[cand[r, j]], dist_k[r, j]
             sign = torch.where(dot_k[r, j] < 0, -1.0, 1.0)
             # unit direction of growing signed distance: from c to p (outside) or p to c (inside); n on the face
             u = torch.where((dist > 1e-7)[:, None], sign[:, None] * (qn - c) / dist.clamp_min(1e-12)[:, None], n)
@@ -603,6 +573,12 @@ class ObjectSurface:
         d = ((flat[rows] - c.to(points.dtype)) * u.to(points.dtype)).sum(-1)  # = s·|p − c|, gradient u
         keep = rows[inside_reach]
         return self._offsets(out.index_put((keep,), d[inside_reach])).reshape(shape)
+
+    def _offsets_to(self, points: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+        """p − c [M, k, 3] for points [M, 3] and their candidate faces [M, k], c the nearest point on each."""
+        p = points[:, None]
+        dx, dy, dz, _ = closest_offsets((p[..., 0], p[..., 1], p[..., 2]), self._tri_constants[:, faces].unbind(0))
+        return torch.stack([dx, dy, dz], -1)
 
     def _offsets(self, d: torch.Tensor) -> torch.Tensor:
         if self._offset is None or self._offset.shape != d.shape:

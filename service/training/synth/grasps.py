@@ -56,6 +56,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 from service.core.bodies.palm import palm_direction, palmar_vertices
 from service.core.checksums import sha256_file
 from service.core.geometry.sdf import MeshSDF
+from service.core.geometry.triangles import closest_points
 
 FINGERS = ("index", "middle", "pinky", "ring", "thumb")  # MANO order
 FINGER_JOINTS = {"index": (1, 2, 3), "middle": (4, 5, 6), "pinky": (7, 8, 9), "ring": (10, 11, 12),
@@ -346,45 +347,12 @@ class MeshNormals:
         _, fi = self.tree.query(p, k=self.k, workers=1)
         fi = fi.reshape(len(p), -1)
         t = self.tris[fi]  # [N,k,3,3]
-        q, bary = _closest_on_triangles(p[:, None], t)
+        q, bary = (x.numpy() for x in closest_points(torch.as_tensor(p[:, None]), torch.as_tensor(t)))
         d = np.linalg.norm(q - p[:, None], axis=-1)
         j = d.argmin(1)
         rows = np.arange(len(p))
         n = (bary[rows, j][..., None] * self.vn[fi[rows, j]]).sum(1)
         return q[rows, j], _unit(n)
-
-
-def _closest_on_triangles(p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closest points on triangles t [...,3,3] to points p [...,3] and their barycentric coordinates [...,3]:
-    the plane projection when it falls inside, else the best of the three edge segments."""
-    a, b, c = t[..., 0, :], t[..., 1, :], t[..., 2, :]
-    ab, ac = b - a, c - a
-    n = np.cross(ab, ac)
-    nn = np.maximum((n * n).sum(-1), 1e-30)
-    ap = p - a
-    # barycentrics of the plane projection
-    v = (np.cross(ap, ac) * n).sum(-1) / nn
-    w = (np.cross(ab, ap) * n).sum(-1) / nn
-    u = 1 - v - w
-    bary = np.stack([u, v, w], -1)
-    inside = (bary >= 0).all(-1)
-    best_q = a + v[..., None] * ab + w[..., None] * ac
-    best_d = np.where(inside, np.linalg.norm(best_q - p, axis=-1), np.inf)
-    best_b = bary
-    for i0, i1 in ((0, 1), (1, 2), (2, 0)):
-        s0, s1 = t[..., i0, :], t[..., i1, :]
-        e = s1 - s0
-        s = np.clip(((p - s0) * e).sum(-1) / np.maximum((e * e).sum(-1), 1e-30), 0, 1)
-        q = s0 + s[..., None] * e
-        d = np.linalg.norm(q - p, axis=-1)
-        better = d < best_d
-        bb = np.zeros_like(bary)
-        bb[..., i0] = 1 - s
-        bb[..., i1] = s
-        best_q = np.where(better[..., None], q, best_q)
-        best_b = np.where(better[..., None], bb, best_b)
-        best_d = np.where(better, d, best_d)
-    return best_q, best_b
 
 
 # ------------------------------------------------------------------------------------------------------------------

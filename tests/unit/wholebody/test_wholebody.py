@@ -14,7 +14,7 @@ from service.core.bodies.subset import SubsetSmplx
 from service.core.bundle import ModelBundle
 from service.core.errors import ModelUnavailable
 from service.core.geometry.distance_field import ReceptacleDistanceField
-from service.core.geometry.sdf import MeshSDF, distance_to_triangles
+from service.core.geometry.sdf import MeshSDF
 from service.core.wholebody import optimisation as wo
 from service.core.wholebody.pipeline import index_sets, rank_candidates, scene_meshes, synthesize_wholebody
 from service.procedural import scenes
@@ -181,14 +181,6 @@ def test_candidate_ranking():
     err = np.array([1.0, 1.0, 9.0, 3.0, 0.5])
     # touching first, then fewest receptacle vertices, then penetration by whole percent, then direction error
     assert rank_candidates(touching, inside, pen, err).tolist() == [3, 2, 4, 1, 0]
-
-
-def test_closest_points_on_triangles_are_nearest():
-    g = np.random.default_rng(0)
-    tri = g.normal(size=(500, 3, 3))
-    p = g.normal(size=(500, 3)) * 2.0
-    c = wo.closest_points_on_triangles(torch.as_tensor(p), torch.as_tensor(tri)).numpy()
-    assert np.allclose(np.linalg.norm(p - c, axis=1), distance_to_triangles(p, tri), atol=1e-9)
 
 
 def thin_wall(thickness: float = 0.002) -> trimesh.Trimesh:
