@@ -13,7 +13,7 @@ from service.api.limits import BodySizeLimit
 from service.api.metrics import Metrics, MetricsMiddleware
 from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, wholebody
 from service.core.bundle import ModelBundle
-from service.core.grasp import pipeline as grasping
+from service.core.grasp.pipeline import warm_up
 from service.heap import freeze_startup_heap, thaw
 from service.jobs.backend import JobBackend
 from service.jobs.embedded import EmbeddedBackend
@@ -52,7 +52,7 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
             app.state.bundle = ModelBundle.load(device=settings.device, model_dir=settings.model_dir,
                                                 cache_size=settings.mesh_cache_size,
                                                 torch_threads=settings.torch_threads)
-        grasping.warm_up(app.state.bundle)
+        warm_up(app.state.bundle)
         if app.state.jobs is None:
             app.state.jobs = embedded_backend(settings)
         app.state.jobs.start()

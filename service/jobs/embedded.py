@@ -28,12 +28,12 @@ def bundle_loader(device: str, model_dir: str | None, cache_size: int, torch_thr
     """A worker's bundle factory: the models, and the grasp kernels compiled (or loaded from cache) before the
     first job."""
     from service.core.bundle import ModelBundle
-    from service.core.grasp import pipeline as grasping
+    from service.core.grasp.pipeline import warm_up
 
     def load() -> ModelBundle:
         bundle = ModelBundle.load(device=device, model_dir=Path(model_dir) if model_dir else None,
                                   cache_size=cache_size, torch_threads=torch_threads)
-        grasping.warm_up(bundle)
+        warm_up(bundle)
         return bundle
 
     return load

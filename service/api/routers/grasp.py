@@ -13,7 +13,7 @@ from service.core.bundle import ModelBundle
 from service.core.errors import CoreError
 from service.core.geometry import mesh as meshes
 from service.core.geometry.mesh import MeshLimits
-from service.core.grasp import pipeline as grasping
+from service.core.grasp.pipeline import generate_grasps
 from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
 from service.schemas.bodies import ManoOut
 from service.schemas.common import ERROR_RESPONSES, ErrorResponse
@@ -64,7 +64,7 @@ def grasp(req: GraspRequest, bundle: ModelBundle = Depends(get_bundle), limits: 
         directions, source = uniform_directions(req.num_samples, seed), "uniform"
     t2 = time.perf_counter()
     receptacle_sdf = scene.distance_field if (scene is not None and req.polish) else None
-    gs = grasping.generate_grasps(bundle, obj.mesh, directions, req.hand, seed=seed, refine=req.refine,
+    gs = generate_grasps(bundle, obj.mesh, directions, req.hand, seed=seed, refine=req.refine,
                                   polish=req.polish, network=req.network, receptacle_sdf=receptacle_sdf,
                                   object_pose=pose, depth_along_approach=req.metrics_depth)
     t3 = time.perf_counter()

@@ -1,132 +1,120 @@
-"""The polish's gradient steps, compiled: Adam on each grasp's MANO parameters against contact and penetration terms.
+"""The test-time polish of generated grasps: a few compiled Adam steps (:mod:`~service.core.grasp.adam_steps`),
+the palm turned exactly onto the requested direction, then the discrete snap (:mod:`~service.core.grasp.snap`).
 
-The loss of one grasp (distances in metres, sums over hand vertices; :class:`~service.core.grasp.pipeline.PolishConfig`
-holds the weights):
-
-* penetration: w_pen·Σ (p + q·p²), p = relu(−sd − margin), sd the object's signed distance (:mod:`plane_grid`);
-* attraction: w_attract·Σ_attracted relu(sd − target), the attracted vertices being the palmar ones within a radius
-  of the surface at the first step;
-* direction: w_dir·(1 − d·t), d the palm direction (unit vector between two annotated vertices), t the target;
-* prior: Σ_c prior_c·(x_c − x0_c)² over the 51 parameters (root, fingers, translation);
-* receptacle (optional): w_receptacle·Σ relu(−R(world(v))), R the receptacle's signed-distance grid.
-
-Its gradient is written out: per vertex from the terms above (the plane distance's gradient is the plane's normal, the
-grid's the trilinear derivative), then back through skinning and the kinematic tree
-(:func:`~service.core.bodies.hand_kernels.params_backward`). Adam as ``torch.optim.Adam`` with per-column learning
-rates decayed linearly over the steps. One grasp at a time in float64: at the service's batch sizes the compiled
-loops cost a fraction of the batched torch operations' dispatch.
+The Adam steps work against penetration (vertices more than 0.8 mm inside, plus a quadratic term that holds back the
+deepest), attraction (palmar vertices within 4 cm pulled to 0.4 mm inside), the palm direction, a prior to the
+network's output and, optionally, the receptacle. They are few and large; translation steps stay small (3 mm), since
+larger ones push fingers through thin walls. The snap then does what a balance of forces cannot: two coarse rounds
+bring fingers and palm in from up to 10 mm, three more settle them on the metric's ±1 mm band. The object's
+distance here is point-to-plane against dense surface samples (:class:`~service.core.geometry.plane_grid.PlaneGrid`):
+differentiable, exact on planes, fast. How the schedule was chosen: ``docs/decisions/grasp-polish.md``.
 """
 
 from __future__ import annotations
 
-import numba
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
-from service.core.bodies.hand_kernels import compiled_hand, params_backward, posed_vertices
-from service.core.bodies.lean_mano import SkinnedHand
-from service.core.geometry.distance_field import ForbiddenGrid, trilinear_gradient
-from service.core.geometry.plane_grid import PlaneGrid, plane_signed
+from service.core import rotations
+from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
+from service.core.grasp.adam_steps import adam_polish
+from service.core.grasp.hand import HandSpec
+from service.core.grasp.object import GraspObject
+from service.core.grasp.snap import SnapConfig, snap_grasps
+
+# the snap's rounds: two wide ones that reward vertices up to 10 and 4 mm out (bringing fingers and the
+# palm onto the surface), then three that settle them on the metrics' ±1 mm band
+COARSE_SNAP = (SnapConfig(rounds=1, reward_out_m=0.01, scales=(0.7, 0.85, 1.0, 1.15, 1.3, 1.5),
+                          shifts_mm=(-4.0, 0.0, 4.0, 8.0, 12.0)),
+               SnapConfig(rounds=1, reward_out_m=0.004, scales=(0.8, 0.9, 1.0, 1.1, 1.25),
+                          shifts_mm=(-2.0, 0.0, 2.0, 4.0), reach_m=0.012))
 
 
-def adam_polish(hand: SkinnedHand, palm_pair: tuple[int, int], inner: np.ndarray, surface: PlaneGrid,
-                go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, target: torch.Tensor, *, steps: int,
-                lr: np.ndarray, prior: np.ndarray, final_lr_fraction: float, pen_margin: float, pen_quadratic: float,
-                attract_radius: float, attract_target: float, w_pen: float, w_attract: float, w_dir: float,
-                w_receptacle: float, forbidden: ForbiddenGrid | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``steps`` Adam steps on B grasps (right-hand MANO go [B,3], hp [B,45], tr [B,3]; target palm directions
-    [B,3]) → (go, hp, tr). ``lr`` and ``prior`` [51] are per parameter column (go, hp, tr); ``inner`` [V] marks
-    the vertices that may be attracted; ``forbidden`` is the receptacle (weighted by ``w_receptacle``)."""
-    x = torch.cat([go, hp, tr], 1).detach().double().numpy().copy()
-    t = target.detach().double().numpy()
-    t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-12)
-    f = forbidden or ForbiddenGrid.none()
-    _adam(x, np.ascontiguousarray(t), *compiled_hand(hand).arrays(), int(palm_pair[0]), int(palm_pair[1]),
-          np.asarray(inner, dtype=np.bool_), *surface.arrays(), int(steps), np.asarray(lr, np.float64),
-          np.asarray(prior, np.float64), float(final_lr_fraction), float(pen_margin), float(pen_quadratic),
-          float(attract_radius), float(attract_target), float(w_pen), float(w_attract), float(w_dir),
-          float(w_receptacle), *f.arrays())
-    out = torch.from_numpy(x).to(go.dtype)
-    return out[:, :3].contiguous(), out[:, 3:48].contiguous(), out[:, 48:].contiguous()
+FINE_SNAP = SnapConfig(rounds=3, reach_m=0.012, scales=(0.85, 0.91, 0.96, 1.0, 1.04, 1.09, 1.16), w_deep=0.8,
+                       shifts_mm=(-0.5, 0.0, 0.5), normal_mm=(0.5, 1.0))
 
 
-@numba.njit(cache=True)
-def vertex_gradient(v, target, palm_a, palm_b, inner, attract, first, grid, planes, shift, hi, strides, inv_res,
-                    pen_margin, pen_quadratic, attract_radius, attract_target, w_pen, w_attract, w_dir, w_receptacle,
-                    volume, vol_lo, vol_inv_res, mirror_x, origin, grad) -> float:
-    """The loss of one posed hand v [V,3] (module docstring; without the prior) and its gradient in the vertices
-    into grad [V,3]. With ``first``, the attracted vertices are chosen into ``attract`` [V] first."""
-    loss = 0.0
-    forbid = volume.shape[0] > 0
-    for i in range(len(v)):
-        x, y, z = v[i, 0], v[i, 1], v[i, 2]
-        sd, f = plane_signed(x, y, z, grid, planes, shift, hi, strides, inv_res)
-        if first:
-            attract[i] = inner[i] and abs(sd) < attract_radius
-        g_sd = 0.0
-        pen = -sd - pen_margin
-        if pen > 0.0:
-            loss += w_pen * (pen + pen_quadratic * pen * pen)
-            g_sd -= w_pen * (1.0 + 2.0 * pen_quadratic * pen)
-        if attract[i] and sd - attract_target > 0.0:
-            loss += w_attract * (sd - attract_target)
-            g_sd += w_attract
-        grad[i, 0], grad[i, 1], grad[i, 2] = g_sd * planes[f, 0], g_sd * planes[f, 1], g_sd * planes[f, 2]
-        if forbid:
-            wx = -x if mirror_x else x
-            r, gx, gy, gz = trilinear_gradient(wx + origin[0], y + origin[1], z + origin[2], volume, vol_lo,
-                                               vol_inv_res)
-            if r < 0.0:
-                loss -= w_receptacle * r
-                grad[i, 0] -= w_receptacle * (-gx if mirror_x else gx)
-                grad[i, 1] -= w_receptacle * gy
-                grad[i, 2] -= w_receptacle * gz
-    u = v[palm_b] - v[palm_a]
-    norm = max(np.sqrt((u * u).sum()), 1e-12)
-    d = u / norm
-    loss += w_dir * (1.0 - (d * target).sum())
-    g_d = -w_dir * target
-    g_u = (g_d - d * (d * g_d).sum()) / norm
-    grad[palm_b] += g_u
-    grad[palm_a] -= g_u
-    return loss
+@dataclass(frozen=True)
+class PolishConfig:
+    """Weights and schedule of the test-time polish (see the module docstring). Distances in metres; every
+    penalty is a sum over hand vertices, so a weight is a force per vertex."""
+
+    steps: int = 4
+    lr_orient: float = 0.045  # Adam, rad (axis-angle), decayed linearly to final_lr_fraction
+    lr_transl: float = 0.003  # (larger steps push fingers through thin walls, beyond what the snap recovers)
+    lr_pose: float = 0.12
+    final_lr_fraction: float = 0.05
+    pen_margin_m: float = 0.0008  # penetration counts from here (the metric's threshold is 1 mm)
+    pen_quadratic: float = 250.0  # extra quadratic penetration term (per metre): holds back the deepest vertices
+    attract_radius_m: float = 0.04  # inner vertices this close to the surface at the start are attracted
+    attract_target_m: float = -0.0004  # ... onto this signed distance (just inside the contact band)
+    w_pen: float = 5.0
+    w_attract: float = 2.0
+    w_dir: float = 100.0
+    w_pose_prior: float = 0.5
+    w_transl_prior: float = 100.0
+    w_receptacle: float = 5.0
+    align_direction: bool = True  # turn each hand so that its palm direction is the requested one, then snap
+    coarse: tuple[SnapConfig, ...] = COARSE_SNAP  # wide snap rounds before ``snap``: far fingers and the palm in
+    snap: SnapConfig | None = FINE_SNAP  # the discrete settle afterwards (None: off, and no ``coarse`` either)
+
+    def adam_arguments(self) -> dict:
+        """The schedule and loss of the Adam steps as :func:`~service.core.grasp.adam_steps.adam_polish` takes them
+        (learning rates and prior weights per parameter column: root 3, fingers 45, translation 3)."""
+        def per_column(values: tuple[float, float, float]) -> np.ndarray:
+            return np.concatenate([np.full(n, v) for n, v in zip((3, 45, 3), values, strict=True)])
+
+        return dict(steps=self.steps, lr=per_column((self.lr_orient, self.lr_pose, self.lr_transl)),
+                    prior=per_column((self.w_pose_prior, self.w_pose_prior, self.w_transl_prior)),
+                    final_lr_fraction=self.final_lr_fraction, pen_margin=self.pen_margin_m,
+                    pen_quadratic=self.pen_quadratic, attract_radius=self.attract_radius_m,
+                    attract_target=self.attract_target_m, w_pen=self.w_pen, w_attract=self.w_attract,
+                    w_dir=self.w_dir, w_receptacle=self.w_receptacle)
 
 
-@numba.njit(cache=True)
-def _adam(x, target, rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs, palm_a, palm_b, inner,
-          grid, planes, shift, hi, strides, inv_res, steps, lr, prior, final_lr_fraction, pen_margin, pen_quadratic,
-          attract_radius, attract_target, w_pen, w_attract, w_dir, w_receptacle, volume, vol_lo, vol_inv_res,
-          mirror_x, origin) -> None:
-    """The polish's Adam steps on every grasp's parameters x [B, 51] (updated in place)."""
-    n_j, n_v = len(parents), len(rest_vertices)
-    beta1, beta2, eps = 0.9, 0.999, 1e-8  # torch.optim.Adam's defaults
-    decay = (1.0 - final_lr_fraction) / max(steps - 1, 1)
-    rot, glob, pos = np.empty((n_j, 3, 3)), np.empty((n_j, 3, 3)), np.empty((n_j, 3))
-    d_glob, d_rot, d_pos = np.empty((n_j, 3, 3)), np.empty((n_j, 3, 3)), np.empty((n_j, 3))
-    v, grad_v = np.empty((n_v, 3)), np.empty((n_v, 3))
-    attract = np.zeros(n_v, np.bool_)
-    g = np.empty(x.shape[1])
-    go, hp, tr = np.empty(3), np.empty((n_j - 1, 3)), np.empty(3)
-    for b in range(x.shape[0]):
-        x0 = x[b].copy()
-        m1, m2 = np.zeros(x.shape[1]), np.zeros(x.shape[1])
-        for k in range(steps):
-            go[:] = x[b, :3]
-            for j in range(n_j - 1):
-                hp[j] = x[b, 3 + 3 * j:6 + 3 * j]
-            tr[:] = x[b, 3 * n_j:]
-            posed_vertices(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs, rot,
-                           glob, pos, v)
-            vertex_gradient(v, target[b], palm_a, palm_b, inner, attract, k == 0, grid, planes, shift, hi, strides,
-                            inv_res, pen_margin, pen_quadratic, attract_radius, attract_target, w_pen, w_attract,
-                            w_dir, w_receptacle, volume, vol_lo, vol_inv_res, mirror_x, origin, grad_v)
-            params_backward(go, hp, rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs, rot, glob,
-                            grad_v, d_glob, d_pos, d_rot, g)
-            step = (1.0 - decay * k) / (1.0 - beta1 ** (k + 1))
-            unbias = np.sqrt(1.0 - beta2 ** (k + 1))
-            for c in range(x.shape[1]):
-                gc = g[c] + 2.0 * prior[c] * (x[b, c] - x0[c])
-                m1[c] = beta1 * m1[c] + (1.0 - beta1) * gc
-                m2[c] = beta2 * m2[c] + (1.0 - beta2) * gc * gc
-                x[b, c] -= lr[c] * step * m1[c] / (np.sqrt(m2[c]) / unbias + eps)
+def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
+           target_dir: torch.Tensor, *, config: PolishConfig = PolishConfig(),
+           receptacle_sdf: ReceptacleDistanceField | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Test-time contact/penetration polish in the network frame (see the module docstring) → (go, hp, tr)."""
+    c = config
+    signed = obj.plane_distance(side)
+
+    forbidden = ForbiddenGrid.of(receptacle_sdf, mirror_x=side == "left", origin=obj.origin)
+    go, hp, tr = adam_polish(hand.skinned, hand.palm_pair, hand.inner, signed, go, hp, tr, target_dir,
+                             **c.adam_arguments(), forbidden=forbidden)
+    target = target_dir / target_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    if c.align_direction:
+        go, tr = align_palm_direction(hand, go, hp, tr, target, signed)
+    if c.snap is not None:
+        for snap in (*c.coarse, c.snap):
+            go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap, forbidden=forbidden)
+    return go, hp, tr
+
+
+def align_palm_direction(hand: HandSpec, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, target: torch.Tensor,
+                         signed: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Turn each hand (right-hand network-frame go [B,3], tr [B,3]) by the smallest rotation that makes its palm
+    direction the target [B,3] exactly → (go, tr). The pivot is the centroid of the vertices nearest the surface, so
+    the contacts move least."""
+    with torch.no_grad():
+        v = hand.skinned(go, hp, tr)
+        d = hand.palm_direction(v)
+        t = target / target.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        axis = torch.linalg.cross(d, t)
+        angle = torch.atan2(axis.norm(dim=-1), (d * t).sum(-1))
+        rot = rotations.axis_angle_to_matrix(axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+                                             * angle[:, None])
+        sd, _ = signed(v)
+        k = max(sd.shape[1] // 20, 1)  # the closest 5 % of the vertices
+        near = sd.abs() <= sd.abs().kthvalue(k, dim=1, keepdim=True).values
+        pivot = (v * near[..., None]).sum(1) / near.sum(1, keepdim=True).clamp_min(1)
+        go2 = rotations.matrix_to_axis_angle(rot @ rotations.axis_angle_to_matrix(go))
+        j0 = torch.as_tensor(hand.j0["right"], dtype=go.dtype)
+        # MANO poses the root about its rest joint j0: v = R·(x − j0) + j0 + tr, so turning v about the pivot p
+        # by Q gives tr' = Q·(j0 + tr − p) + p − j0
+        tr2 = ((j0 + tr - pivot)[:, None] @ rot.transpose(1, 2))[:, 0] + pivot - j0
+    return go2, tr2

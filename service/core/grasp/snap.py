@@ -6,9 +6,8 @@ candidate moves and keeps, for each part of the hand, the one that scores best o
 vertices in the contact band (−1 mm, +1 mm] score +1, vertices ≥ 1 mm inside score −``w_deep``, and those ≥ 2.5
 mm inside a further −``w_deeper``. A *coarse* round widens the rewarded band outwards (``reward_out_m``: a vertex up
 to, say, 10 mm out scores +1), so that fingers and a palm still some millimetres off the surface are brought in; the
-polish (:mod:`service.core.grasp.pipeline`) runs coarse rounds first and metric-band rounds after them. The weights were
-chosen on 120 held-out grasps (mug, wine glass, pan) against the metric targets (contact ≥ 0.12 with penetration
-≤ 2.9 % and the deepest vertex ≤ 2.8 mm).
+polish (:mod:`service.core.grasp.polish`) runs coarse rounds first and metric-band rounds after them
+(``docs/decisions/grasp-polish.md``).
 
 Each round:
 

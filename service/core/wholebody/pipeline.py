@@ -110,7 +110,7 @@ def object_surface(bundle, object_mesh: trimesh.Trimesh) -> opt_mod.ObjectSurfac
     """The object's exact, differentiable near-surface signed distance for the hand-contact stage (built once per
     mesh; each run queries a :meth:`~service.core.wholebody.optimisation.ObjectSurface.fresh` copy), calibrated to the
     distances the metrics use."""
-    from service.core.grasp.pipeline import prepare_object
+    from service.core.grasp.object import prepare_object
 
     gobj, _ = prepare_object(bundle, object_mesh)
     return bundle.derived.get(mesh_key("object-surface", object_mesh), lambda: opt_mod.ObjectSurface(
@@ -147,7 +147,7 @@ def index_sets(bundle, body_model: str, side: str) -> opt_mod.BodyIndexSets:
     """The optimiser's vertex sets for a body asset and grasping side (from its annotations)."""
 
     def build():
-        from service.core.grasp.pipeline import hand_spec
+        from service.core.grasp.hand import hand_spec
 
         body = bundle.bodies.get(body_model)
         hand = bundle.bodies.get(hand_model_id(body_model, side))
@@ -245,7 +245,8 @@ def _check(hand: str, num_samples: int) -> None:
 
 
 def _grasps(bundle, object_mesh, dirs: np.ndarray, hand: str, seed: int, network: str, refine: bool, field_):
-    from service.core.grasp.pipeline import generate_grasps, prepare_object
+    from service.core.grasp.object import prepare_object
+    from service.core.grasp.pipeline import generate_grasps
 
     try:
         grasps = generate_grasps(bundle, object_mesh, dirs, hand, seed=seed, refine=refine, polish=True,
@@ -427,7 +428,7 @@ def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np
 def _measure(bundle, body, body_model: str, sets, params: dict, scene: ObstacleScene, object_mesh,
              guide_v: np.ndarray, centre: np.ndarray, hand: str, report: Progress) -> tuple[list[dict], np.ndarray]:
     """DESIGN §7 figures of each final body, from exact signed distances; also returns the body vertices."""
-    from service.core.grasp.pipeline import prepare_object
+    from service.core.grasp.object import prepare_object
 
     with torch.no_grad():
         verts = body(**_tensor_params(params)).vertices.double().numpy()

@@ -35,7 +35,9 @@ from tqdm import tqdm
 
 from service.core import metrics
 from service.core import render as render_mod
-from service.core.grasp import pipeline as grasping
+from service.core.grasp.hand import HandSpec, hand_spec
+from service.core.grasp.object import GraspObject, prepare_object
+from service.core.grasp.pipeline import generate_grasps, grasp_metrics
 from service.procedural.objects import DEFAULT_TEST_FAMILIES, generate, list_objects
 
 CONFIGS = (("cgrasp", False), ("cgrasp", True), ("cgrasp_baseline", False), ("cgrasp_baseline", True))
@@ -124,7 +126,7 @@ class ConfigResult:
         }
 
 
-def _wrist_and_rotation(spec: grasping.HandSpec, mano: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+def _wrist_and_rotation(spec: HandSpec, mano: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     """Posed root joint [N,3] and root rotation [N,3,3] of world-frame right/left MANO parameters."""
     from service.core.rotations import axis_angle_to_matrix
 
@@ -134,7 +136,7 @@ def _wrist_and_rotation(spec: grasping.HandSpec, mano: list[dict]) -> tuple[np.n
     return spec.j0[side] + tr, axis_angle_to_matrix(go)
 
 
-def articulation_ceiling_cm(spec: grasping.HandSpec) -> float:
+def articulation_ceiling_cm(spec: HandSpec) -> float:
     """Pose diversity (cm) of the flat right hand and the closed fist with the root rotation undone: the widest the
     fingers alone can take two grasps apart, so a ceiling on any set's mean under that alignment."""
     from service.core.bodies.hand_poses import fist_pose
@@ -155,7 +157,7 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
     t_start = time.perf_counter()
     dirs = -palm_direction_centres(grasp_dir, centres, seed)  # approach = −palm direction
     objects = test_objects(per_family)
-    spec = grasping.hand_spec(bundle)
+    spec = hand_spec(bundle)
     results = {config_name(n, p): ConfigResult(config_name(n, p)) for n, p in configs}
     contact_freq = np.zeros(spec.n_vertices)
     contact_count = 0
@@ -165,7 +167,7 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
     for oi, obj in enumerate(objects):
         mesh = obj.mesh
         fam = obj.spec.family
-        prepared, _ = grasping.prepare_object(bundle, mesh)
+        prepared, _ = prepare_object(bundle, mesh)
         for network, polish in configs:
             res = results[config_name(network, polish)]
             verts_all, mano_all, req_all, palm_all = [], [], [], []
@@ -174,11 +176,11 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
                     a = dirs[start:start + batch]
                     gseed = seed + 100_000 * oi + 1000 * s + start
                     t0 = time.perf_counter()
-                    gs = grasping.generate_grasps(bundle, mesh, a, "right", seed=gseed, polish=polish,
+                    gs = generate_grasps(bundle, mesh, a, "right", seed=gseed, polish=polish,
                                                   network=network, with_metrics=False)
                     res.seconds += time.perf_counter() - t0
                     res.n += len(a)
-                    met = grasping.grasp_metrics(prepared, gs.vertices, a, with_depth=False)
+                    met = grasp_metrics(prepared, gs.vertices, a, with_depth=False)
                     res.direction_error += gs.direction_error_deg.tolist()
                     res.contact += [m["contact_ratio"] for m in met]
                     res.penetration_pct += [m["penetration_pct"] for m in met]
@@ -252,7 +254,7 @@ def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 
     return report
 
 
-def penetration_volume_cm3(obj: grasping.GraspObject, vertices: np.ndarray, hand_faces: np.ndarray,
+def penetration_volume_cm3(obj: GraspObject, vertices: np.ndarray, hand_faces: np.ndarray,
                            pitch: float = metrics.VOXEL_PITCH_M, margin: float = 0.003) -> float:
     """DESIGN §7 penetration volume (1 mm voxels on the world grid, a voxel counts when its centre is inside both),
     evaluated where the two can overlap: the box around the hand vertices within 2 mm of the object, plus a
@@ -295,7 +297,7 @@ def _colormap(x: np.ndarray) -> np.ndarray:
 
 def write_contact_heatmap(bundle, frequency: np.ndarray, path: str | Path, bins: int = 12) -> None:
     """Per-vertex contact frequency painted on the flat right hand (palm and back views); red = most often."""
-    spec = grasping.hand_spec(bundle)
+    spec = hand_spec(bundle)
     with torch.no_grad():
         rest = spec.right(betas=torch.zeros(1, 10)).vertices[0].double().numpy()
     faces = spec.faces["right"]

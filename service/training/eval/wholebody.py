@@ -98,7 +98,7 @@ def body_diversity_cm(bundle, samples, before_contact: bool = False) -> float:
     from service.core import metrics
     from service.core.bodies.hands import correspondence
     from service.core.bodies.joints import LEFT_WRIST, RIGHT_WRIST
-    from service.core.grasp.pipeline import hand_spec
+    from service.core.grasp.hand import hand_spec
 
     if len(samples) < 2:
         return float("nan")
@@ -118,7 +118,7 @@ def body_diversity_cm(bundle, samples, before_contact: bool = False) -> float:
 def warm_caches(bundle, spot: Spot) -> float:
     """Build what the service caches by mesh content (the receptacle's ray scene and grid, its exact SDF, the
     prepared object and its grid) before the timed runs, as for meshes a running service has seen; returns ms."""
-    from service.core.grasp.pipeline import prepare_object
+    from service.core.grasp.object import prepare_object
     from service.core.wholebody.pipeline import exact_scene_sdf, object_grid, object_surface, obstacle_scene
 
     t = time.perf_counter()
@@ -283,7 +283,8 @@ def contact_ceiling(n_configs: int = 6, samples: int = 2, seed: int = 0, bundle=
 
     from service.core.bodies.hands import correspondence
     from service.core.bundle import ModelBundle
-    from service.core.grasp.pipeline import hand_spec, prepare_object
+    from service.core.grasp.hand import hand_spec
+    from service.core.grasp.object import prepare_object
     from service.core.wholebody.pipeline import synthesize_wholebody
 
     torch.set_num_threads(1)

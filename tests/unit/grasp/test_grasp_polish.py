@@ -10,8 +10,8 @@ from service.core.bodies import hand_kernels as K
 from service.core.bundle import ModelBundle
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
 from service.core.geometry.plane_grid import PlaneGrid
-from service.core.grasp import pipeline as grasping
-from service.core.grasp.polish import adam_polish, vertex_gradient
+from service.core.grasp.adam_steps import adam_polish, vertex_gradient
+from service.core.grasp.hand import hand_spec
 from tests.helpers.hands import lean_hand
 
 W = dict(pen_margin=0.0008, pen_quadratic=250.0, attract_radius=0.04, attract_target=-0.0004, w_pen=5.0,
@@ -20,7 +20,7 @@ W = dict(pen_margin=0.0008, pen_quadratic=250.0, attract_radius=0.04, attract_ta
 
 @pytest.fixture(scope="module")
 def spec():
-    return grasping.hand_spec(ModelBundle.load(torch_threads=1))
+    return hand_spec(ModelBundle.load(torch_threads=1))
 
 
 def _sphere(spec, radius: float = 0.04, gap: float = 0.002) -> PlaneGrid:
@@ -43,7 +43,7 @@ def _params(seed: int, curl: float = 0.3):
 
 
 def _torch_loss(lean, spec, surface, field, mirror, origin, go, hp, tr, target, attract):
-    """The polish loss in torch operations (the module docstring of service.core.grasp.polish), without the prior."""
+    """The polish loss in torch operations (the docstring of service.core.grasp.adam_steps), without the prior."""
     v = lean(go, hp, tr)
     sd, _ = surface(v)
     pen = torch.relu(-sd - W["pen_margin"])
@@ -124,7 +124,7 @@ def test_polish_steps_bring_a_hovering_hand_onto_a_sphere_and_keep_its_palm_dire
 
 
 def test_warm_up_compiles_the_kernels_that_requests_use():
-    """In a fresh process, after :func:`grasping.warm_up` a polished grasp (either hand, with a receptacle too)
+    """In a fresh process, after :func:`warm_up` a polished grasp (either hand, with a receptacle too)
     compiles nothing more: the warm-up met the same specialisations as requests do."""
     import subprocess
     import sys
@@ -132,21 +132,21 @@ def test_warm_up_compiles_the_kernels_that_requests_use():
 
     script = textwrap.dedent("""
         import numpy as np, trimesh
-        from service.core.grasp import polish as grasp_polish
-        from service.core.grasp import snap as grasp_snap
-        from service.core.grasp import pipeline as grasping
+        from service.core.grasp import adam_steps, snap
+        from service.core.grasp.hand import hand_spec
+        from service.core.grasp.pipeline import generate_grasps, warm_up
         from service.core.bundle import ModelBundle
         from service.core.geometry.distance_field import ReceptacleDistanceField
         b = ModelBundle.load(torch_threads=1)
-        assert grasping.warm_up(b) is not None
-        kernels = (grasp_snap._snap, grasp_polish._adam)
+        assert warm_up(b) is not None
+        kernels = (snap._snap, adam_steps._adam)
         before = [len(k.signatures) for k in kernels]
         mug = trimesh.creation.cylinder(radius=0.04, height=0.1)
         mug.apply_translation([0.0, 0.0, 0.85])
         shelf = trimesh.creation.box(extents=(0.5, 0.4, 0.02))
         shelf.apply_translation([0.0, 0.0, 0.79])
         for hand in ("right", "left"):
-            grasping.generate_grasps(b, mug, np.array([[0.0, -1.0, 0.0]]), hand, with_metrics=False,
+            generate_grasps(b, mug, np.array([[0.0, -1.0, 0.0]]), hand, with_metrics=False,
                                      receptacle_sdf=ReceptacleDistanceField(shelf))
         print(before, [len(k.signatures) for k in kernels])
         assert before == [1, 1] and [len(k.signatures) for k in kernels] == before

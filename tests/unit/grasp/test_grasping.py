@@ -12,7 +12,10 @@ from service.core import rotations
 from service.core.bundle import CHECKPOINT_DIR, ModelBundle
 from service.core.errors import ModelUnavailable
 from service.core.geometry.sdf import MeshSDF
-from service.core.grasp import pipeline as grasping
+from service.core.grasp.hand import hand_spec
+from service.core.grasp.object import SAMPLE_SPACING_M, GraspObject, bundle_basis, prepare_object
+from service.core.grasp.pipeline import _mano, generate_grasps, grasp_metrics, to_world_mano
+from service.core.grasp.polish import align_palm_direction, polish_grasps
 from service.procedural.objects import generate, list_objects
 from service.training.synth import grasps as gs
 from tests.helpers.checkpoints import random_checkpoints
@@ -46,12 +49,12 @@ def test_left_grasp_is_the_mirror_of_the_right_grasp_of_the_mirrored_object(bund
         cylinder.centroid + np.array([0.04, 0.01, 0.02]))])
     mirrored = trimesh.Trimesh(obj.vertices * [-1.0, 1.0, 1.0], obj.faces[:, [0, 2, 1]], process=False)
     a = _dirs(3)
-    left = grasping.generate_grasps(bundle, obj, a, "left", seed=4, polish=False)
-    right = grasping.generate_grasps(bundle, mirrored, a * [-1.0, 1.0, 1.0], "right", seed=4, polish=False)
+    left = generate_grasps(bundle, obj, a, "left", seed=4, polish=False)
+    right = generate_grasps(bundle, mirrored, a * [-1.0, 1.0, 1.0], "right", seed=4, polish=False)
     np.testing.assert_allclose(left.vertices, right.vertices * [-1.0, 1.0, 1.0], atol=1e-5)
     np.testing.assert_allclose(left.direction_error_deg, right.direction_error_deg, atol=1e-3)
     # (the polish samples each mesh's surface on its own, so polished results are not bit-for-bit mirrors)
-    left_p = grasping.generate_grasps(bundle, obj, a, "left", seed=4)
+    left_p = generate_grasps(bundle, obj, a, "left", seed=4)
     # real MANO_LEFT parameters: posing the left model with them gives the returned (mirrored) mesh
     hand = bundle.bodies.get("standin-mano-left")
     assert all(m["side"] == "left" and m["body_model"] == "standin-mano-left" for m in left.mano)
@@ -66,7 +69,7 @@ def test_left_grasp_is_the_mirror_of_the_right_grasp_of_the_mirrored_object(bund
 
 
 def test_world_parameters_pose_the_right_model_onto_the_returned_vertices(bundle, cylinder):
-    g = grasping.generate_grasps(bundle, cylinder, _dirs(2), "right", seed=1, polish=False)
+    g = generate_grasps(bundle, cylinder, _dirs(2), "right", seed=1, polish=False)
     hand = bundle.bodies.get("standin-mano-right")
     p = {k: torch.tensor([m[k] for m in g.mano], dtype=torch.float32)
          for k in ("global_orient", "hand_pose", "transl", "betas")}
@@ -77,18 +80,18 @@ def test_world_parameters_pose_the_right_model_onto_the_returned_vertices(bundle
 def test_object_pose_moves_the_grasps_with_the_object(bundle, cylinder):
     local = cylinder.copy().apply_translation(-cylinder.bounds.mean(0))
     a = _dirs(2, seed=3)
-    base = grasping.generate_grasps(bundle, local, a, seed=2, polish=False, refine=False)
+    base = generate_grasps(bundle, local, a, seed=2, polish=False, refine=False)
     t = np.array([0.3, 0.1, 0.9])
-    moved = grasping.generate_grasps(bundle, local.copy().apply_translation(t), a, seed=2, polish=False,
+    moved = generate_grasps(bundle, local.copy().apply_translation(t), a, seed=2, polish=False,
                                      refine=False, object_pose=(np.eye(3), t))
     np.testing.assert_allclose(moved.vertices, base.vertices + t, atol=1e-5)
 
 
 def test_seed_reproduces_and_different_seeds_differ(bundle, cylinder):
     a = _dirs(3, seed=1)
-    g1 = grasping.generate_grasps(bundle, cylinder, a, seed=7)
-    g2 = grasping.generate_grasps(bundle, cylinder, a, seed=7)
-    g3 = grasping.generate_grasps(bundle, cylinder, a, seed=8)
+    g1 = generate_grasps(bundle, cylinder, a, seed=7)
+    g2 = generate_grasps(bundle, cylinder, a, seed=7)
+    g3 = generate_grasps(bundle, cylinder, a, seed=8)
     np.testing.assert_array_equal(g1.vertices, g2.vertices)
     assert g1.metrics == g2.metrics
     assert np.abs(g1.vertices - g3.vertices).max() > 1e-3
@@ -99,21 +102,21 @@ def test_open_mesh_uses_winding_numbers_and_gives_finite_metrics(bundle, cylinde
     top = cylinder.face_normals[:, 2] > 0.9
     open_mesh = trimesh.Trimesh(cylinder.vertices, cylinder.faces[~top], process=False)
     assert not open_mesh.is_watertight
-    g = grasping.generate_grasps(bundle, open_mesh, _dirs(2), seed=0, depth_along_approach=True)
+    g = generate_grasps(bundle, open_mesh, _dirs(2), seed=0, depth_along_approach=True)
     assert g.sdf["watertight"] is False
     assert "winding" in g.sdf["method"]
     for m in g.metrics:
         assert all(np.isfinite(v) for v in m.values())
-    closed = grasping.generate_grasps(bundle, cylinder, _dirs(2), seed=0)
+    closed = generate_grasps(bundle, cylinder, _dirs(2), seed=0)
     assert closed.sdf["method"] == "ray_parity" and closed.sdf["watertight"] is True
     assert all(m["penetration_depth_mm"] is None for m in closed.metrics)  # the slow depth is opt-in
 
 
 def test_depth_along_approach_clears_the_penetration_it_reports(bundle, cylinder):
     a = _dirs(3, seed=2)
-    g = grasping.generate_grasps(bundle, cylinder, a, seed=0, polish=False, depth_along_approach=True)
+    g = generate_grasps(bundle, cylinder, a, seed=0, polish=False, depth_along_approach=True)
     assert all(isinstance(m["penetration_depth_mm"], float) for m in g.metrics)
-    obj, _ = grasping.prepare_object(bundle, cylinder)
+    obj, _ = prepare_object(bundle, cylinder)
     pushed = []
     for i in range(len(a)):  # push each hand towards the object centre until it is a few mm inside
         v = g.vertices[i]
@@ -124,7 +127,7 @@ def test_depth_along_approach_clears_the_penetration_it_reports(bundle, cylinder
                 break
             v = v - 0.002 * a[i]
         pushed.append(v)
-    for m, v, d_i in zip(grasping.grasp_metrics(obj, np.stack(pushed), a, with_depth=True), pushed, a, strict=True):
+    for m, v, d_i in zip(grasp_metrics(obj, np.stack(pushed), a, with_depth=True), pushed, a, strict=True):
         d = m["penetration_depth_mm"]
         assert d >= m["max_depth_mm"] - 1e-6 > 0.0  # moving a vertex out takes at least its depth
         assert obj.signed_distance(v + (d + 0.2) / 1000.0 * d_i).min() >= -1e-6
@@ -132,7 +135,7 @@ def test_depth_along_approach_clears_the_penetration_it_reports(bundle, cylinder
 
 
 def test_signed_distance_matches_the_exact_mesh_sdf_near_the_surface(bundle, cylinder):
-    obj, _ = grasping.prepare_object(bundle, cylinder)
+    obj, _ = prepare_object(bundle, cylinder)
     rng = np.random.default_rng(0)
     pts, _ = trimesh.sample.sample_surface(cylinder, 2000, seed=1)
     pts = pts + rng.normal(scale=0.006, size=pts.shape)
@@ -145,15 +148,15 @@ def test_signed_distance_matches_the_exact_mesh_sdf_near_the_surface(bundle, cyl
     assert band.sum() > 500
     assert np.median(err) < 1e-9  # exact nearly everywhere; near edges between large faces the nearest
     assert np.mean(err < 5e-5) > 0.98  # samples can miss the nearest face, and the error stays well within
-    assert err.max() < grasping.SAMPLE_SPACING_M  # the sample spacing
+    assert err.max() < SAMPLE_SPACING_M  # the sample spacing
     far = near & ~band  # farther: the distance to the nearest sample, never less than the true distance
     assert np.all(np.abs(fast[far]) >= np.abs(exact[far]) - 1e-9)
-    assert np.abs(fast[far] - exact[far]).max() < grasping.SAMPLE_SPACING_M
+    assert np.abs(fast[far] - exact[far]).max() < SAMPLE_SPACING_M
     assert np.array_equal(fast < 0, exact < 0)
 
 
 def test_capped_signed_distances_are_the_capped_full_ones(bundle, cylinder):
-    obj, _ = grasping.prepare_object(bundle, cylinder)
+    obj, _ = prepare_object(bundle, cylinder)
     rng = np.random.default_rng(2)
     pts, _ = trimesh.sample.sample_surface(cylinder, 3000, seed=3)
     pts = pts + rng.normal(scale=0.02, size=pts.shape)  # inside and outside, near and far
@@ -168,7 +171,7 @@ def test_capped_signed_distances_are_the_capped_full_ones(bundle, cylinder):
     # so the metrics, whose outside figures stop at the 1 mm contact threshold, are those of the full distances
     verts = pts[None, :1629]
     sd = full[None, :1629]
-    m = grasping.grasp_metrics(obj, verts, np.array([[0.0, 0.0, 1.0]]))[0]
+    m = grasp_metrics(obj, verts, np.array([[0.0, 0.0, 1.0]]))[0]
     assert m["contact_ratio"] == metrics_mod.contact_ratio(sd[0])
     assert m["penetration_pct"] == metrics_mod.penetration_percentage(sd[0])
     assert m["max_depth_mm"] == metrics_mod.max_penetration_depth_mm(sd[0])
@@ -177,7 +180,7 @@ def test_capped_signed_distances_are_the_capped_full_ones(bundle, cylinder):
 def test_plane_distance_is_to_the_plane_of_the_grid_nodes_nearest_sample(bundle, cylinder):
     """On the grid: the signed distance to the tangent plane of the sample nearest the point's grid node, and that
     sample's normal; off it (band exceeded on any axis): 1 m and a zero normal."""
-    obj, _ = grasping.prepare_object(bundle, cylinder)
+    obj, _ = prepare_object(bundle, cylinder)
     samples, normals, tree = obj.samples_net("right")
     signed = obj.plane_distance("right", resolution=0.0025, band=0.04)
     lo = samples.min(0) - 0.04
@@ -209,22 +212,22 @@ def test_missing_checkpoint_is_model_unavailable(tmp_path, cylinder):
     b = ModelBundle.load()
     b.checkpoint_dir = tmp_path
     with pytest.raises(ModelUnavailable):
-        grasping.generate_grasps(b, cylinder, _dirs(1))
+        generate_grasps(b, cylinder, _dirs(1))
 
 
 def test_bad_arguments_are_refused(bundle, cylinder):
     with pytest.raises(ValueError):
-        grasping.generate_grasps(bundle, cylinder, np.zeros((1, 3)))
+        generate_grasps(bundle, cylinder, np.zeros((1, 3)))
     with pytest.raises(ValueError):
-        grasping.generate_grasps(bundle, cylinder, _dirs(1), "both")
+        generate_grasps(bundle, cylinder, _dirs(1), "both")
     with pytest.raises(ValueError):
-        grasping.generate_grasps(bundle, cylinder, _dirs(1), network="grabnet")
+        generate_grasps(bundle, cylinder, _dirs(1), network="grabnet")
 
 
 def test_align_turns_the_palm_onto_the_target_about_the_contacts(bundle):
     """The rotation before the snap: afterwards the palm direction is the target's (it was 20° off), and the
     centroid of the vertices nearest the surface (the pivot) stays where it was while the rest of the hand turns."""
-    spec = grasping.hand_spec(bundle)
+    spec = hand_spec(bundle)
     go, hp, tr = torch.tensor([[0.3, -1.2, 0.4]]), 0.2 * torch.ones(1, 45), torch.tensor([[0.0, 0.05, 0.0]])
     v0 = spec.skinned(go, hp, tr)
     d0 = spec.palm_direction(v0)
@@ -234,7 +237,7 @@ def test_align_turns_the_palm_onto_the_target_about_the_contacts(bundle):
     def signed(v):  # a ball about the origin
         return v.norm(dim=-1) - 0.05, v / v.norm(dim=-1, keepdim=True)
 
-    go2, tr2 = grasping.align_palm_direction(spec, go, hp, tr, target, signed)
+    go2, tr2 = align_palm_direction(spec, go, hp, tr, target, signed)
     v1 = spec.skinned(go2, hp, tr2)
     err = torch.rad2deg(torch.arccos((spec.palm_direction(v1) * target).sum(-1).clamp(-1, 1)))
     assert float(err) < 0.05
@@ -258,7 +261,7 @@ def test_polish_settles_jittered_synthesised_grasps_on_the_object(bundle):
     polish must bring the hand onto the surface — several times the contact — while the penetration stays far below
     the 2.9 % target and the deepest vertex does not go deeper."""
     g, manifest = gs.load_grasps(SAMPLE, "val")
-    spec = grasping.hand_spec(bundle)
+    spec = hand_spec(bundle)
     rng = np.random.default_rng(0)
     before, after = [], []
     for oi in np.unique(g["object_index"])[:4]:
@@ -266,18 +269,18 @@ def test_polish_settles_jittered_synthesised_grasps_on_the_object(bundle):
         r, t = g["object_rotation"][sel[0]], g["object_translation"][sel[0]]
         local = _sample_object(manifest, int(oi))
         world = trimesh.Trimesh(local.vertices @ r.T + t, local.faces, process=False)
-        obj = grasping.GraspObject(world, grasping.bundle_basis(bundle), rotation=r, translation=t)
+        obj = GraspObject(world, bundle_basis(bundle), rotation=r, translation=t)
         a = g["approach_direction"][sel]
         go = torch.tensor(g["global_orient"][sel] + rng.normal(scale=0.03, size=(len(sel), 3)), dtype=torch.float32)
         hp = torch.tensor(g["hand_pose"][sel] + rng.normal(scale=0.05, size=(len(sel), 45)), dtype=torch.float32)
         tr = torch.tensor(g["transl"][sel] - obj.origin + 0.004 * a, dtype=torch.float32)
         for out, (o, h, x) in ((before, (go, hp, tr)),
-                               (after, grasping.polish_grasps(spec, obj, "right", go, hp, tr,
+                               (after, polish_grasps(spec, obj, "right", go, hp, tr,
                                                               torch.tensor(-a, dtype=torch.float32)))):
-            gw, hw, tw = grasping.to_world_mano(spec, obj, "right", o.double().numpy(), h.double().numpy(),
+            gw, hw, tw = to_world_mano(spec, obj, "right", o.double().numpy(), h.double().numpy(),
                                                 x.double().numpy())
-            v = grasping._mano(spec.right, *(torch.tensor(z, dtype=torch.float32) for z in (gw, hw, tw)))
-            out.extend(grasping.grasp_metrics(obj, v.double().numpy(), a))
+            v = _mano(spec.right, *(torch.tensor(z, dtype=torch.float32) for z in (gw, hw, tw)))
+            out.extend(grasp_metrics(obj, v.double().numpy(), a))
     mean = {k: (np.mean([m[k] for m in before]), np.mean([m[k] for m in after]))
             for k in ("contact_ratio", "penetration_pct", "max_depth_mm")}
     assert mean["penetration_pct"][0] > 0.2 and mean["max_depth_mm"][0] > 2.0  # the jitter did poke in
@@ -305,8 +308,8 @@ def test_polish_raises_contact_and_direction_accuracy_of_trained_grasps(trained_
     for fam in ("mug", "wine_glass", "pan"):
         obj = generate(next(s for s in specs if s.family == fam)).mesh
         a = _dirs(8, seed=5)
-        raw.append(grasping.generate_grasps(trained_bundle, obj, a, seed=0, polish=False))
-        pol.append(grasping.generate_grasps(trained_bundle, obj, a, seed=0))
+        raw.append(generate_grasps(trained_bundle, obj, a, seed=0, polish=False))
+        pol.append(generate_grasps(trained_bundle, obj, a, seed=0))
 
     def mean(sets, k):
         return float(np.mean([m[k] for gs in sets for m in gs.metrics]))
@@ -325,5 +328,5 @@ def test_trained_cgrasp_follows_the_requested_direction(trained_bundle):
     b = trained_bundle
     mug = generate(next(s for s in list_objects(2, seed=0) if s.family == "mug")).mesh
     a = _dirs(8, seed=5)
-    g = grasping.generate_grasps(b, mug, a, seed=0)
+    g = generate_grasps(b, mug, a, seed=0)
     assert np.median(g.direction_error_deg) < 15.0

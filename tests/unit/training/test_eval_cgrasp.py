@@ -33,9 +33,9 @@ def test_articulation_ceiling_bounds_finger_only_diversity():
     more than any random curls reach, and below the paper's 6.7 cm (the reason the headline leaves the roll free)."""
     from service.core import metrics
     from service.core.bodies.hand_poses import FINGER_JOINTS, curl_pose
-    from service.core.grasp import pipeline as grasping
+    from service.core.grasp.hand import hand_spec
 
-    spec = grasping.hand_spec(ModelBundle.load(torch_threads=1))
+    spec = hand_spec(ModelBundle.load(torch_threads=1))
     ceiling = ev.articulation_ceiling_cm(spec)
     assert 3.0 < ceiling < 6.7
     rest_joints = spec.right(betas=torch.zeros(1, 10)).joints[0, :16].detach().double().numpy()

@@ -412,7 +412,7 @@ def test_snap_moves_a_hand_out_along_the_object_normal(bundle):
 def test_snap_metric_is_the_metrics_distance_near_the_surface(bundle):
     """The snap's distances equal the metrics' own within 4 mm of the object (every score threshold), and beyond
     that keep the sign, capped at 5 mm."""
-    from service.core.grasp.pipeline import prepare_object
+    from service.core.grasp.object import prepare_object
     from service.core.wholebody.pipeline import object_grid, snap_metric
 
     mug = scenes.sample_scene().object  # thin walls, a handle: where an inside test on a grid would go wrong
