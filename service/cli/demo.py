@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
-import numpy as np
+import click
+
+from service.cli.compute import set_torch_threads
+from service.cli.output import path_option, write_json
+from service.core.paths import REPO_ROOT
 
 METRIC_LABELS = (
     ("body_receptacle_penetration_pct", "body–receptacle penetration", "%"),
@@ -23,14 +26,14 @@ def run_demo(out_dir: Path, *, hand: str = "right", num_samples: int = 1, seed: 
              gender: str = "neutral", log=print) -> dict:
     """Synthesise whole-body grasps of the sample scene; write result.json, scene.glb and preview.png (sample 0)
     into ``out_dir``; returns the result dict."""
-    import torch
+    import numpy as np
 
     from service.core.bundle import ModelBundle
     from service.core.export import scene_glb, scene_png
     from service.core.wholebody.pipeline import scene_meshes, synthesize_wholebody
     from service.procedural.scenes import sample_scene
 
-    torch.set_num_threads(1)
+    set_torch_threads(1)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -45,7 +48,7 @@ def run_demo(out_dir: Path, *, hand: str = "right", num_samples: int = 1, seed: 
     t2 = time.perf_counter()
     doc = {"scene": scene.name, **result.as_dict(), "timing_ms": {"load": 1000 * (t1 - t0),
                                                                  "synthesis": 1000 * (t2 - t1)}}
-    (out_dir / "result.json").write_text(json.dumps(doc, indent=1) + "\n")
+    write_json(out_dir / "result.json", doc, indent=1, announce=False)
     parts = scene_meshes(bundle, result.samples[0].as_dict(), scene.object, scene.receptacle)
     (out_dir / "scene.glb").write_bytes(scene_glb(parts))
     (out_dir / "preview.png").write_bytes(scene_png(parts, size=360,
@@ -62,3 +65,15 @@ def run_demo(out_dir: Path, *, hand: str = "right", num_samples: int = 1, seed: 
     log(f"wrote {out_dir / 'result.json'}, {out_dir / 'scene.glb'} (glTF y-up: a root rotation from the z-up "
         f"world), {out_dir / 'preview.png'}")
     return doc
+
+
+@click.command()
+@path_option("--out", "out_dir", default=REPO_ROOT / "demo-out", file_okay=False,
+             help="Folder for result.json, scene.glb and preview.png.")
+@click.option("--hand", type=click.Choice(["right", "left"]), default="right", show_default=True)
+@click.option("--samples", default=1, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--profile", type=click.Choice(["fast", "paper"]), default="fast", show_default=True)
+def demo(out_dir: Path, hand: str, samples: int, seed: int, profile: str) -> None:
+    """Run the bundled sample scene (a mug on a shelf unit) end to end without a server."""
+    run_demo(out_dir, hand=hand, num_samples=samples, seed=seed, profile=profile, log=click.echo)

@@ -1,0 +1,90 @@
+"""``bench``: timings of the service's endpoints and stages, and a bounded load test against a running service."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from service.cli.output import path_option, write_json
+
+
+@click.group()
+def bench() -> None:
+    """Benchmarks that print figures and side-by-side ratios."""
+
+
+@bench.command("grasp")
+@click.option("--repeats", default=9, show_default=True)
+@path_option("--json-out", dir_okay=False)
+def bench_grasp(repeats: int, json_out: Path | None) -> None:
+    """POST /v1/grasp: median server time for 1 and 16 grasps, with and without the polish."""
+    from service.benchmarks.grasp import format_report, run_bench
+
+    report = run_bench(repeats=repeats)
+    click.echo(format_report(report))
+    if json_out is not None:
+        write_json(json_out, report, indent=2)
+
+
+@bench.command("bodies")
+@click.option("--repeats", default=100, show_default=True, help="Timed iterations per configuration.")
+@click.option("--batch", "batches", multiple=True, type=int, default=(1, 16), show_default=True)
+def bench_bodies(repeats: int, batches: tuple[int, ...]) -> None:
+    """SMPL-X / MANO forward and forward+backward time per iteration (stand-in assets)."""
+    from service.benchmarks.bodies import format_table, run
+
+    click.echo(format_table(run(batches=batches, repeats=repeats)))
+
+
+@bench.command("reaching-field")
+@click.option("--repeats", default=30, show_default=True, help="Timed fields per configuration.")
+@path_option("--json-out", dir_okay=False, help="Also write the results as JSON.")
+@path_option("--preview", file_okay=False,
+             help="Also render PNG previews of fields on the benchmark scenes into this folder.")
+def bench_reaching_field(repeats: int, json_out: Path | None, preview: Path | None) -> None:
+    """ReachingField time per field: cached scene vs the reference's rebuild-per-cast, rays vs volumetric."""
+    from service.benchmarks.reaching_field import format_table, render_previews, run
+
+    if preview is not None:
+        for path in render_previews(preview):
+            click.echo(f"wrote {path}")
+    results = run(repeats=repeats)
+    click.echo(format_table(results))
+    if json_out is not None:
+        write_json(json_out, results, indent=2, announce=False)
+
+
+@bench.command("reaching-body")
+@click.option("--repeats", default=30, show_default=True, help="Timed requests per configuration.")
+@path_option("--json-out", dir_okay=False, help="Also write the results as JSON.")
+def bench_reaching_body(repeats: int, json_out: Path | None) -> None:
+    """POST /v1/reaching-body server time per request: 1 and 16 bodies, with and without the correction."""
+    from service.benchmarks.reaching_body import format_table, run
+
+    results = run(repeats=repeats)
+    click.echo(format_table(results))
+    if json_out is not None:
+        write_json(json_out, results, indent=2, announce=False)
+
+
+@bench.command("load")
+@click.option("--url", default="http://127.0.0.1:8000", show_default=True, help="Base URL of a running service.")
+@click.option("--clients", default=8, show_default=True, help="Concurrent clients.")
+@click.option("--duration", default=60.0, show_default=True, help="Seconds of load.")
+@click.option("--max-jobs", default=8, show_default=True, help="Small whole-body jobs, spread over the run.")
+@path_option("--json-out", dir_okay=False)
+@click.option("--fail-on-error/--no-fail-on-error", default=True, show_default=True,
+              help="Exit 1 on any 5xx, transport error, unexpected status or job that did not succeed.")
+def bench_load(url: str, clients: int, duration: float, max_jobs: int, json_out: Path | None,
+               fail_on_error: bool) -> None:
+    """Bounded load test: concurrent clients mixing the service's endpoints and whole-body jobs; latency
+    percentiles per kind."""
+    from service.benchmarks.load import format_report, run_load
+
+    result = run_load(url, clients=clients, duration_s=duration, max_jobs=max_jobs)
+    click.echo(format_report(result))
+    if json_out is not None:
+        write_json(json_out, result.as_dict(), indent=2, announce=False)
+    if fail_on_error and not result.ok:
+        raise SystemExit(1)

@@ -1,0 +1,70 @@
+"""``synth``: the training data the project makes itself (reaching bodies for CReach, grasps for CGrasp)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from service.cli.compute import set_torch_threads
+from service.cli.output import command_line, path_option
+
+
+@click.group()
+def synth() -> None:
+    """Training-data synthesis (reaching bodies, grasps)."""
+
+
+@synth.command("reaches")
+@click.option("--count", default=50_000, show_default=True, help="Bodies to make (right reaches and their mirrors).")
+@path_option("--out", file_okay=False, required=True, help="Output folder (shards per split and manifest.json).")
+@click.option("--seed", default=0, show_default=True, help="Seed; the same seed and count give the same files.")
+@click.option("--time-limit", default=None, type=float, help="Stop starting new batches after this many minutes.")
+@click.option("--shard-size", default=8000, show_default=True, help="Records per shard file.")
+@click.option("--preview/--no-preview", default=True, show_default=True,
+              help="Also render preview.png (random samples by height band).")
+def synth_reaches(count: int, out: Path, seed: int, time_limit: float | None, shard_size: int, preview: bool) -> None:
+    """Reaching bodies for CReach: batched IK on the stand-in SMPL-X, verified with smplx, mirrored to the left."""
+    from service.training.synth.reaches import generate, load_split, render_preview
+
+    manifest = generate(count, out, seed=seed, shard_size=shard_size,
+                        time_limit_s=None if time_limit is None else time_limit * 60.0, command=command_line())
+    acc = manifest["acceptance"]
+    click.echo(f"wrote {manifest['count']} bodies to {out} ({manifest['stopped']}); candidate acceptance "
+               f"{acc['candidate_acceptance']:.2f}, targets reached {acc['target_acceptance']:.2f}, "
+               f"{manifest['timing']['bodies_per_s']:.2f} bodies/s")
+    if preview and manifest["count"]:
+        click.echo(f"wrote {render_preview(load_split(out, 'train'), out / 'preview.png', seed=seed)}")
+
+
+@synth.command("grasps")
+@click.option("--objects", "n_objects", default=100, show_default=True,
+              help="Objects of the split (round-robin over the families).")
+@click.option("--per-object", default=10, show_default=True, help="Accepted grasps wanted per object (at most).")
+@path_option("--out", file_okay=False, required=True,
+             help="Output folder: grasps_<split>_<k>.npz shards and manifest_<split>.json.")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="train", show_default=True)
+@click.option("--seed", default=0, show_default=True, help="Seed; the same seed and arguments give the same files.")
+@click.option("--object-seed", default=0, show_default=True, help="Seed of the procedural object list.")
+@click.option("--shard-size", default=4000, show_default=True, help="Grasps per shard file.")
+@click.option("--time-limit", default=None, type=float, help="Stop starting new objects after this many minutes.")
+def synth_grasps(n_objects: int, per_object: int, out: Path, split: str, seed: int, object_seed: int,
+                 shard_size: int, time_limit: float | None) -> None:
+    """MANO grasps on procedural objects for CGrasp: pre-shape, approach, close, optimise, check (force closure)."""
+    from tqdm import tqdm
+
+    from service.training.synth.grasps import synthesize_dataset
+
+    set_torch_threads(1)
+    with tqdm(total=n_objects * per_object, unit="grasp", desc=f"grasps {split}") as bar:
+        def on_object(object_id, res) -> None:
+            bar.set_postfix_str(f"{object_id}: {len(res.grasps)}/{res.candidates}")
+            bar.update(per_object - len(res.grasps))  # the object's share of the total is done
+
+        manifest = synthesize_dataset(out, n_objects, per_object, split=split, seed=seed, object_seed=object_seed,
+                                      shard_size=shard_size, command=command_line(),
+                                      progress=lambda n: bar.update(n), on_object=on_object,
+                                      time_budget_s=None if time_limit is None else time_limit * 60.0)
+    click.echo(f"wrote {manifest['count']} grasps ({split}) from {manifest['n_objects']} objects to {out}; "
+               f"acceptance {manifest['acceptance_rate']:.3f}, {manifest['timings']['accepted_per_minute']:.1f} "
+               f"grasps/min")
