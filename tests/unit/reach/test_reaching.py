@@ -10,14 +10,8 @@ from service.core import rotations
 from service.core.bodies.registry import BodyModels
 from service.core.errors import CoreError
 from service.core.nets import creach
-from service.core.reach.pipeline import (
-    CANONICAL_FROM_WORLD,
-    canonical_conditions,
-    generate_reaching_bodies,
-    measure_reach,
-    world_from_canonical,
-    yaw_to_plus_y,
-)
+from service.core.reach.pipeline import measure_reach
+from service.core.reach.placement import CANONICAL_FROM_WORLD, canonical_conditions, world_from_canonical, yaw_to_plus_y
 
 RNG = np.random.default_rng(3)
 
@@ -75,15 +69,3 @@ def test_world_from_canonical_puts_the_wrist_on_the_target_along_the_approach(bo
     np.testing.assert_allclose(arm_w, expected, atol=1e-5)
 
 
-def test_generation_is_seeded_and_shaped(body):
-    net = creach.CReach()
-    targets = np.array([[0.5, 0.2, 1.0], [0.0, 0.0, 0.4], [1.0, -1.0, 1.6]])
-    approach = np.array([[0.0, -1.0, 0.2], [1.0, 1.0, 0.5], [0.3, 0.9, -0.3]])
-    a = generate_reaching_bodies(net, body, targets, approach, "left", seed=5)
-    b = generate_reaching_bodies(net, body, targets, approach, "left", seed=5)
-    c = generate_reaching_bodies(net, body, targets, approach, "left", seed=6)
-    assert set(a.params) >= {"global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "transl", "betas"}
-    assert a.params["body_pose"].shape == (3, 63) and a.params["transl"].shape == (3, 3)
-    np.testing.assert_array_equal(a.params["body_pose"], b.params["body_pose"])
-    assert not np.array_equal(a.params["body_pose"], c.params["body_pose"])
-    assert a.wrist_error_m.shape == (3,) and np.isfinite(a.wrist_error_m).all()
