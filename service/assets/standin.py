@@ -28,19 +28,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import nnls
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
-from scipy.spatial import cKDTree
 
+from service.assets.annotations import MANO_JOINT_SLOTS, build_annotations, face_landmarks, hand_cut
 from service.assets.formats import write_npz, write_pkl
+from service.assets.shape_space import NUM_BETAS, fit_joint_regressor, joint_candidates, shape_space
+from service.assets.symmetry import MIRROR, mirror_map, symmetrise_joints, symmetrise_vertices
+from service.assets.topology import components
 from service.core.bodies.joints import (
-    EXTRA_JOINT_KEYS,
     MANO_PARENTS,
     NUM_SMPLX_JOINTS,
-    RIGHT_HAND_JOINTS,
     RIGHT_WRIST,
-    SMPLX_JOINTS,
     SMPLX_PARENTS,
     smplx_mirror_permutation,
 )
@@ -48,14 +45,10 @@ from service.core.checksums import sha256_file
 from service.core.paths import STANDIN_DIR
 
 GENDERS = ("neutral", "female", "male")
-NUM_BETAS = 10
 NUM_EXPRESSION = 10
 # Where the mean body's pelvis joint is put (SMPL-X frame). The licensed SMPL-X templates have their pelvis near
 # here (about 0.35 m below the origin), so translations transfer roughly between the two.
 PELVIS_REST = np.array([0.0, -0.35, 0.0])
-HAND_CUT_M = 0.012  # the hand is cut off the forearm this far above the wrist joint
-MIRROR = np.array([-1.0, 1.0, 1.0])
-MANO_JOINT_SLOTS = (RIGHT_WRIST, *RIGHT_HAND_JOINTS)  # SMPL-X joints of the right MANO hand, in MANO order
 
 
 @dataclass
@@ -78,365 +71,6 @@ class BodySet:
     heights: dict
 
 
-# --------------------------------------------------------------------------------------------------------------
-# mesh helpers
-
-def _edges(faces: np.ndarray) -> np.ndarray:
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return np.unique(np.sort(e, 1), axis=0)
-
-
-def _components(n: int, faces: np.ndarray) -> np.ndarray:
-    e = _edges(faces)
-    graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    return connected_components(graph, directed=False)[1]
-
-
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    vn = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(vn, f[:, k], fn)
-    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-12)
-
-
-def _fps(points: np.ndarray, k: int, start: int = 0) -> np.ndarray:
-    """Farthest-point sampling (deterministic): indices into ``points``."""
-    chosen = [start]
-    d = np.linalg.norm(points - points[start], axis=1)
-    for _ in range(k - 1):
-        i = int(np.argmax(d))
-        chosen.append(i)
-        d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
-    return np.array(chosen)
-
-
-def mirror_map(v: np.ndarray, tol: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """For each vertex the vertex at its mirror image (x -> -x), and a mask of vertices whose map is mutual."""
-    dist, idx = cKDTree(v).query(v * MIRROR)
-    ok = (dist < tol) & (idx[idx] == np.arange(len(v)))
-    idx = np.where(ok, idx, np.arange(len(v)))
-    return idx, ok
-
-
-def symmetrise_vertices(v: np.ndarray, mirror: np.ndarray, ok: np.ndarray) -> np.ndarray:
-    """Average [..., V, 3] with its mirror image where the mirror map holds."""
-    out = v.copy()
-    out[..., ok, :] = 0.5 * (v[..., ok, :] + v[..., mirror[ok], :] * MIRROR)
-    return out
-
-
-def symmetrise_joints(j: np.ndarray) -> np.ndarray:
-    return 0.5 * (j + j[..., smplx_mirror_permutation(), :] * MIRROR)
-
-
-# --------------------------------------------------------------------------------------------------------------
-# fitting
-
-def fit_joint_regressor(verts: np.ndarray, joints: np.ndarray, candidates: list[np.ndarray], mirror: np.ndarray,
-                        mean_v: np.ndarray, dirs: np.ndarray, weight_sum: float = 10.0) -> tuple[np.ndarray, float]:
-    """J_regressor [55,V] over ``candidates[j]`` with rows summing to one.
-
-    Two steps per joint: non-negative least squares against the joints of all samples (a convex, local start),
-    then the smallest correction that makes the regressor exact on the shape space: it regresses the mean joint
-    from the mean shape and, for every beta direction, the joints' best linear motion along it (fitted over the
-    samples). So J(β) = J_regressor·(v_template + shapedirs·β) follows Anny's rig as well as any linear model can.
-    Left rows are the mirror of the right rows and midline rows are made symmetric. Returns the regressor and the
-    RMS joint error over the samples (metres)."""
-    n_samples, n_vert = verts.shape[:2]
-    x = verts.reshape(n_samples, -1) - mean_v.reshape(-1)
-    d = dirs.transpose(2, 0, 1).reshape(dirs.shape[2], -1)  # [10, 3V], scaled directions
-    coeffs = x @ d.T / np.sum(d * d, axis=1)  # beta of each sample
-    design = np.hstack([np.ones((n_samples, 1)), coeffs])
-    lin = np.linalg.lstsq(design, joints.reshape(n_samples, -1), rcond=None)[0]  # [11, 55*3]
-    j_mean = lin[0].reshape(NUM_SMPLX_JOINTS, 3)
-    j_dirs = lin[1:].reshape(-1, NUM_SMPLX_JOINTS, 3)  # [10, 55, 3]
-    reg = np.zeros((NUM_SMPLX_JOINTS, n_vert))
-    perm = smplx_mirror_permutation()
-    for j, name in enumerate(SMPLX_JOINTS):
-        if name.startswith("left_"):
-            continue
-        c = candidates[j]
-        a = verts[:, c, :].transpose(0, 2, 1).reshape(3 * n_samples, len(c))  # rows: sample x coordinate
-        b = joints[:, j, :].reshape(3 * n_samples)
-        w, _ = nnls(np.vstack([a, np.full((1, len(c)), weight_sum)]), np.concatenate([b, [weight_sum]]),
-                    maxiter=50 * len(c))
-        # exact constraints: sum 1, mean joint, joint motion along each direction (per coordinate)
-        rows = [np.ones(len(c))] + [mean_v[c, k] for k in range(3)]
-        rhs = [1.0] + [j_mean[j, k] for k in range(3)]
-        for q in range(dirs.shape[2]):
-            rows += [dirs[c, k, q] for k in range(3)]
-            rhs += [j_dirs[q, j, k] for k in range(3)]
-        cons, rhs = np.array(rows), np.array(rhs)
-        w = w + np.linalg.lstsq(cons, rhs - cons @ w, rcond=None)[0]
-        row = np.zeros(n_vert)
-        row[c] = w
-        mrow = np.zeros(n_vert)
-        np.add.at(mrow, mirror, row)
-        if perm[j] == j:  # midline: symmetric row
-            reg[j] = 0.5 * (row + mrow)
-        else:
-            reg[j] = row
-            reg[perm[j]] = mrow
-    pred = (reg @ verts.transpose(1, 0, 2).reshape(n_vert, -1)).reshape(NUM_SMPLX_JOINTS, n_samples, 3)
-    pred = pred.transpose(1, 0, 2)
-    rms = float(np.sqrt(np.mean(np.sum((pred - joints) ** 2, -1))))
-    return reg, rms
-
-
-def joint_candidates(v: np.ndarray, joints: np.ndarray, comp: np.ndarray, eye_comp: dict[int, int],
-                     hand_right: np.ndarray, hand_left: np.ndarray, mirror_ok: np.ndarray) -> list[np.ndarray]:
-    """Vertices each joint may be regressed from: its nearest vertices of the right part of the mesh."""
-    main = comp == np.bincount(comp).argmax()
-    right_hand = np.zeros(len(v), bool)
-    right_hand[hand_right] = True
-    left_hand = np.zeros(len(v), bool)
-    left_hand[hand_left] = True
-    out = []
-    for j, name in enumerate(SMPLX_JOINTS):
-        if name in ("right_eye_smplhf", "left_eye_smplhf"):
-            allowed = comp == eye_comp[j]
-            k = 64
-        elif j in MANO_JOINT_SLOTS:
-            allowed = right_hand & mirror_ok
-            k = 64 if j != RIGHT_WRIST else 128
-        elif name.startswith("left_"):
-            out.append(np.zeros(0, np.int64))  # left rows are the mirror of the right rows, not fitted
-            continue
-        else:
-            allowed = main & mirror_ok & ~right_hand & ~left_hand
-            k = 192
-        ids = np.nonzero(allowed)[0]
-        rel = v[ids] - joints[j]
-        d = np.linalg.norm(rel, axis=1)
-        # the nearest vertices in each octant around the joint, so the joint lies inside their convex hull
-        octant = (rel[:, 0] > 0) * 4 + (rel[:, 1] > 0) * 2 + (rel[:, 2] > 0)
-        picked = []
-        for o in range(8):
-            sel = np.nonzero(octant == o)[0]
-            picked.extend(sel[np.argsort(d[sel], kind="stable")[:max(1, k // 8)]])
-        out.append(np.sort(ids[np.array(picked, dtype=np.int64)]))
-    return out
-
-
-def shape_space(verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """PCA: mean [V,3], directions [V,3,10] scaled to one standard deviation, std [10], explained fraction [10]."""
-    n = len(verts)
-    x = verts.reshape(n, -1)
-    mean = x.mean(0)
-    xc = x - mean
-    # the SVD through the small sample Gram matrix (N x N): much faster than an SVD of the N x 3V matrix
-    evals, evecs = np.linalg.eigh(xc @ xc.T)
-    order = np.argsort(evals)[::-1]
-    s = np.sqrt(np.clip(evals[order], 0.0, None))
-    vt = (evecs[:, order[:NUM_BETAS]].T @ xc) / s[:NUM_BETAS, None]
-    std = s[:NUM_BETAS] / np.sqrt(n - 1)
-    dirs = vt[:NUM_BETAS] * std[:, None]
-    # deterministic signs: +beta1 makes the body taller, the others have their largest entry positive
-    for k in range(NUM_BETAS):
-        d = dirs[k].reshape(-1, 3)
-        if k == 0:
-            top, bottom = np.argmax(mean.reshape(-1, 3)[:, 1]), np.argmin(mean.reshape(-1, 3)[:, 1])
-            sign = np.sign(d[top, 1] - d[bottom, 1]) or 1.0
-        else:
-            sign = np.sign(dirs[k][np.argmax(np.abs(dirs[k]))]) or 1.0
-        dirs[k] *= sign
-    explained = s[:NUM_BETAS] ** 2 / np.sum(s ** 2)
-    return mean.reshape(-1, 3), dirs.reshape(NUM_BETAS, -1, 3).transpose(1, 2, 0), std, explained
-
-
-# --------------------------------------------------------------------------------------------------------------
-# annotations
-
-def hand_cut(v: np.ndarray, faces: np.ndarray, joints: np.ndarray, allowed: np.ndarray) -> np.ndarray:
-    """Right-hand vertex ids (sorted): the part of the arm beyond a plane across the forearm ``HAND_CUT_M`` above
-    the wrist joint, keeping only vertices of faces wholly inside (a clean wrist opening, one boundary loop)."""
-    wrist, elbow = joints[RIGHT_WRIST], joints[19]
-    axis = (elbow - wrist) / np.linalg.norm(elbow - wrist)
-    near_arm = np.linalg.norm(np.cross(v - wrist, axis), axis=1) < 0.2
-    inside = allowed & near_arm & ((v - wrist) @ axis < HAND_CUT_M)
-    kept = faces[inside[faces].all(1)]
-    ids = np.unique(kept)
-    # the largest connected piece only (no stray triangles)
-    local = np.full(len(v), -1)
-    local[ids] = np.arange(len(ids))
-    comp = _components(len(ids), local[kept])
-    return np.sort(ids[comp == np.bincount(comp).argmax()])
-
-
-def _boundary_vertices(faces: np.ndarray) -> np.ndarray:
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    e = np.sort(e, 1)
-    uniq, counts = np.unique(e, axis=0, return_counts=True)
-    return np.unique(uniq[counts == 1])
-
-
-def wrist_cap(faces: np.ndarray) -> np.ndarray:
-    """Triangles that close the hand's single wrist opening, wound like the rest of the surface (a fan from one
-    ring vertex, no new vertices), so hand + cap is watertight and its normals point outwards."""
-    directed = {(int(a), int(b)) for f in faces for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))}
-    nxt = {}
-    for a, b in directed:
-        if (b, a) not in directed:
-            nxt[a] = b
-    if not nxt:
-        return np.zeros((0, 3), np.int64)
-    start = min(nxt)
-    loop = [start]
-    while nxt[loop[-1]] != start:
-        loop.append(nxt[loop[-1]])
-        if len(loop) > len(nxt):
-            raise RuntimeError("the hand's boundary is not one loop")
-    if len(loop) != len(nxt):
-        raise RuntimeError("the hand has more than one opening")
-    # boundary half-edges run l_i -> l_i+1 in the hand's faces; cap faces must contain l_i+1 -> l_i
-    cap = [(loop[0], loop[i + 1], loop[i]) for i in range(1, len(loop) - 1)]
-    return np.array(cap, dtype=np.int64)
-
-
-def simplified_body(v: np.ndarray, faces: np.ndarray, allowed: np.ndarray, k: int = 600):
-    """~k well-spread vertices and the adjacency of their geodesic Voronoi cells on the mesh."""
-    ids = np.nonzero(allowed)[0]
-    picks = ids[_fps(v[ids], k, start=int(np.argmax(v[ids, 1])))]
-    e = _edges(faces)
-    length = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
-    n = len(v)
-    graph = coo_matrix((np.concatenate([length, length]), (np.concatenate([e[:, 0], e[:, 1]]),
-                                                           np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n)).tocsr()
-    _, _, sources = dijkstra(graph, directed=True, indices=picks, return_predecessors=True, min_only=True)
-    slot = np.full(n, -1)
-    slot[picks] = np.arange(len(picks))
-    cell = np.where(sources >= 0, slot[np.maximum(sources, 0)], -1)
-    a, b = cell[e[:, 0]], cell[e[:, 1]]
-    keep = (a >= 0) & (b >= 0) & (a != b)
-    adj = np.unique(np.sort(np.stack([a[keep], b[keep]], 1), 1), axis=0)
-    return picks, adj
-
-
-def build_annotations(v: np.ndarray, faces: np.ndarray, weights: np.ndarray, joints: np.ndarray, comp: np.ndarray,
-                      eye_comp: dict[int, int], hand_right: np.ndarray, hand_left: np.ndarray,
-                      mano_faces: np.ndarray, anny_toe_weights: dict[str, np.ndarray]) -> dict:
-    """annotations.json content, computed on the NEUTRAL template (SMPL-X frame, T-pose, palms down)."""
-    vn = _vertex_normals(v, faces)
-    main = comp == np.bincount(comp).argmax()
-    hv = v[hand_right]
-    hn = vn[hand_right]
-    hw = weights[hand_right][:, list(MANO_JOINT_SLOTS)]
-    # palm direction: from a back-of-hand vertex through the middle of the palm (palms face -y at rest)
-    palm_centre = 0.5 * (joints[RIGHT_WRIST] + joints[SMPLX_JOINTS.index("right_middle1")])
-    core = (hw[:, 0] > 0.9) & (np.abs(hv[:, 0] - palm_centre[0]) < 0.02) & (np.abs(hv[:, 2] - palm_centre[2]) < 0.015)
-    back = np.nonzero(core & (hn[:, 1] > 0.8))[0]
-    a = back[np.argmin(np.linalg.norm(hv[back][:, [0, 2]] - palm_centre[[0, 2]], axis=1))]
-    front = np.nonzero(core & (hn[:, 1] < -0.8))[0]
-    through = hv[front] - hv[a]
-    b = front[np.argmax((through @ np.array([0.0, -1.0, 0.0])) / np.linalg.norm(through, axis=1))]
-    d = hv[b] - hv[a]
-    d /= np.linalg.norm(d)
-    # interaction vertices: spread over the palm side (normals towards the palm direction)
-    palm_side = np.nonzero(hn @ d > 0.3)[0]
-    inter = np.sort(palm_side[_fps(hv[palm_side], 99, start=int(np.where(palm_side == b)[0][0]))])
-    tips = {}
-    for finger in ("thumb", "index", "middle", "ring", "pinky"):
-        j3 = SMPLX_JOINTS.index(f"right_{finger}3")
-        distal = np.nonzero(weights[hand_right, j3] > 0.5)[0]
-        axis = joints[j3] - joints[j3 - 1]
-        axis /= np.linalg.norm(axis)
-        tips[finger] = int(distal[np.argmax((hv[distal] - joints[j3]) @ axis)])
-    ring = _boundary_vertices(mano_faces)
-    cap = wrist_cap(mano_faces)
-
-    # head: gaze from the back of the head to between the eyes, at eye height on the midline
-    eyes_y = 0.5 * (joints[23, 1] + joints[24, 1])
-    mid = main & (np.abs(v[:, 0]) < 0.004) & (np.abs(v[:, 1] - eyes_y) < 0.006)
-    mid_ids = np.nonzero(mid)[0]
-    head_w = weights[:, SMPLX_JOINTS.index("head")] > 0.5
-    mid_ids = mid_ids[head_w[mid_ids]]
-    between_eyes = int(mid_ids[np.argmax(v[mid_ids, 2])])
-    back_of_head = int(mid_ids[np.argmin(v[mid_ids, 2])])
-    # extra joints (the vertex joints smplx appends)
-    face_mid = np.nonzero(main & head_w & (np.abs(v[:, 0]) < 0.004) & (v[:, 1] < eyes_y) &
-                          (v[:, 1] > eyes_y - 0.06))[0]
-    nose = int(face_mid[np.argmax(v[face_mid, 2])])
-    extra = {"nose": nose}
-    for side, j in (("right", 24), ("left", 23)):
-        eye = np.nonzero(comp == eye_comp[j])[0]
-        extra[f"{side}_eye"] = int(eye[np.argmax(v[eye, 2])])
-    for side, sgn in (("right", -1.0), ("left", 1.0)):
-        ear_band = np.nonzero(main & head_w & (np.abs(v[:, 1] - (eyes_y - 0.015)) < 0.01))[0]
-        extra[f"{side}_ear"] = int(ear_band[np.argmax(sgn * v[ear_band, 0])])
-    for side, s in (("left", "L"), ("right", "R")):
-        big = np.nonzero(anny_toe_weights[f"toe1-2.{s}"] > 0.5)[0]
-        small = np.nonzero(anny_toe_weights[f"toe5-3.{s}"] > 0.5)[0]
-        extra[f"{side}_big_toe"] = int(big[np.argmax(v[big, 2])])
-        extra[f"{side}_small_toe"] = int(small[np.argmax(v[small, 2])])
-        foot = weights[:, SMPLX_JOINTS.index(f"{side}_ankle")] + weights[:, SMPLX_JOINTS.index(f"{side}_foot")]
-        sole = np.nonzero((foot > 0.5) & (v[:, 1] < v[:, 1].min() + 0.03))[0]
-        extra[f"{side}_heel"] = int(sole[np.argmin(v[sole, 2])])
-    for finger, i in tips.items():
-        extra[f"right_{finger}_tip"] = int(hand_right[i])
-        extra[f"left_{finger}_tip"] = int(hand_left[i])
-    extra = {k: extra[k] for k, _ in EXTRA_JOINT_KEYS}
-    feet = []
-    for side in ("left", "right"):
-        foot = weights[:, SMPLX_JOINTS.index(f"{side}_ankle")] + weights[:, SMPLX_JOINTS.index(f"{side}_foot")]
-        feet.extend(np.nonzero((foot > 0.5) & main & (v[:, 1] < joints[SMPLX_JOINTS.index(f"{side}_ankle"), 1]))[0])
-    simp, adj = simplified_body(v, faces, main, 600)
-    return {
-        "mano": {
-            "palm_direction_vertices": [int(a), int(b)],
-            "interaction_vertices": [int(i) for i in inter],
-            "wrist_ring": [int(i) for i in ring],
-            "wrist_cap_faces": cap.tolist(),
-            "fingertips": {k: int(i) for k, i in tips.items()},
-            "num_vertices": len(hand_right),
-        },
-        "smplx": {
-            "right_hand_vertices": [int(i) for i in hand_right],
-            "left_hand_vertices": [int(i) for i in hand_left],
-            "gaze_vertices": [back_of_head, between_eyes],
-            "feet_vertices": [int(i) for i in sorted(feet)],
-            "simplified_vertices": [int(i) for i in simp],
-            "simplified_adjacency": adj.tolist(),
-            "extra_joint_vertices": extra,
-            "num_vertices": len(v),
-        },
-        "notes": {
-            "palm_direction": "d = unit(v[b] - v[a]): a on the back of the hand, b in the middle of the palm; "
-                              "d points out of the palm towards a grasped object ((0, -1, 0) at rest)",
-            "left_hand": "left_hand_vertices[i] matches vertex i of MANO_LEFT, the x-mirror of MANO_RIGHT vertex i; "
-                         "the mano ids are the same for both hands",
-            "gaze": "unit(v[between_eyes] - v[back_of_head]) points forward (+z) at rest",
-            "wrist_cap_faces": "triangles closing the wrist opening of MANO_RIGHT (watertight with its faces); "
-                               "for MANO_LEFT swap the last two columns, as for its faces",
-            "simplified": "farthest-point samples of the body surface; adjacency = neighbouring geodesic cells",
-        },
-    }
-
-
-def face_landmarks(v: np.ndarray, faces: np.ndarray, weights: np.ndarray, joints: np.ndarray, main: np.ndarray):
-    """Placeholder landmark arrays the smplx loader requires: 51 well-spread front-of-face triangles (barycentric
-    centre), and a 79 x 17 contour table that repeats one set of 17 jaw-line triangles. They are not the 68-point
-    landmark convention of the licensed model."""
-    c = v[faces].mean(1)
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    head = joints[SMPLX_JOINTS.index("head")]
-    in_head = main[faces].all(1) & (weights[faces, SMPLX_JOINTS.index("head")].min(1) > 0.5)
-    front = np.nonzero(in_head & (fn[:, 2] > 0.6) & (c[:, 2] > head[2] + 0.05) & (c[:, 1] > head[1] - 0.03))[0]
-    lmk = np.sort(front[_fps(c[front], 51)])
-    side = np.nonzero(in_head & (np.abs(fn[:, 0]) > 0.5) & (c[:, 1] < head[1] + 0.02) & (c[:, 2] > head[2]))[0]
-    contour = np.sort(side[_fps(c[side], 17)])
-    return {
-        "lmk_faces_idx": lmk.astype(np.int64),
-        "lmk_bary_coords": np.full((51, 3), 1.0 / 3.0, np.float32),
-        "dynamic_lmk_faces_idx": np.tile(contour.astype(np.int64), (79, 1)),
-        "dynamic_lmk_bary_coords": np.full((79, 17, 3), 1.0 / 3.0, np.float32),
-    }
-
-
-# --------------------------------------------------------------------------------------------------------------
-# the build
-
 def _kintree(parents) -> np.ndarray:
     p = np.array(parents, dtype=np.int64)
     p[0] = -1
@@ -458,7 +92,7 @@ def build(cfg: BuildConfig, log=print) -> dict:
     n_vert = int(model.template_vertices.shape[0])
     template_anny = model.template_vertices.detach().numpy()
     mirror, mirror_ok = mirror_map(template_anny * np.array([1.0, 1.0, 1.0]))
-    comp = _components(n_vert, faces)
+    comp = components(n_vert, faces)
     main = comp == np.bincount(comp).argmax()
     weights_raw = A.smplx_weights(model)
     perm = smplx_mirror_permutation()
@@ -592,7 +226,7 @@ def build(cfg: BuildConfig, log=print) -> dict:
         },
         "source": {"package": "anny", "version": A.anny_version(),
                    "topology": "default (as quads, split by service.assets.anny_source.split_quads)", "rig": "default"},
-        "command": "grasp-service build-assets" + ("" if out == default_out_dir() else f" --out {out}")
+        "command": "grasp-service build-assets" + ("" if out == STANDIN_DIR else f" --out {out}")
                    + ("" if cfg.seed == BuildConfig.seed else f" --seed {cfg.seed}")
                    + ("" if cfg.samples == BuildConfig.samples else f" --samples {cfg.samples}"),
         "seed": cfg.seed,
@@ -625,7 +259,3 @@ def build(cfg: BuildConfig, log=print) -> dict:
     (out / "model_card.json").write_text(json.dumps(card, indent=1) + "\n")
     log(f"wrote {len(written)} files and model_card.json to {out} in {time.time() - t0:.0f} s")
     return card
-
-
-def default_out_dir() -> Path:
-    return STANDIN_DIR
