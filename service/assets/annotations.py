@@ -59,7 +59,8 @@ def wrist_cap(faces: np.ndarray) -> np.ndarray:
     return np.array(cap, dtype=np.int64)
 
 
-def simplified_body(v: np.ndarray, faces: np.ndarray, allowed: np.ndarray, k: int = 600):
+def simplified_body(v: np.ndarray, faces: np.ndarray, allowed: np.ndarray, k: int = 600
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """~k well-spread vertices and the adjacency of their geodesic Voronoi cells on the mesh."""
     ids = np.nonzero(allowed)[0]
     picks = ids[farthest_points(v[ids], k, start=int(np.argmax(v[ids, 1])))]
@@ -178,7 +179,8 @@ def build_annotations(v: np.ndarray, faces: np.ndarray, weights: np.ndarray, joi
     }
 
 
-def face_landmarks(v: np.ndarray, faces: np.ndarray, weights: np.ndarray, joints: np.ndarray, main: np.ndarray):
+def face_landmarks(v: np.ndarray, faces: np.ndarray, weights: np.ndarray, joints: np.ndarray, main: np.ndarray
+                   ) -> dict[str, np.ndarray]:
     """Placeholder landmark arrays the smplx loader requires: 51 well-spread front-of-face triangles (barycentric
     centre), and a 79 x 17 contour table that repeats one set of 17 jaw-line triangles. They are not the 68-point
     landmark convention of the licensed model."""

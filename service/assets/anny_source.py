@@ -14,10 +14,14 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from service.core.bodies.joints import NUM_SMPLX_JOINTS, SMPLX_JOINTS
+
+if TYPE_CHECKING:
+    from anny import Anny
 
 # SMPL-X joint -> Anny bones whose skinning weights it takes. The joint sits at the head of the first bone listed
 # (except the feet, see FOOT_JOINT_AT). Metacarpals fold into the wrist, toes into the foot, eyes into the eyes,
@@ -67,7 +71,7 @@ def joint_groups() -> dict[str, list[str]]:
     return groups
 
 
-def load_anny():
+def load_anny() -> Anny:
     """Anny's default full-body model in float64, its faces kept as quads (the first construction builds a cache,
     about a minute)."""
     import torch
@@ -85,7 +89,7 @@ def anny_version() -> str:
     return anny.__version__
 
 
-def sample_adult_phenotypes(model, gender: str, n: int, seed: int) -> dict:
+def sample_adult_phenotypes(model: Anny, gender: str, n: int, seed: int) -> dict:
     """``n`` adult phenotypes (morphological age 18–80, Anny's WHO-calibrated height/weight/muscle/proportion
     distributions). ``gender``: "female" (Anny gender 1), "male" (0) or "neutral" (uniform in [0, 1])."""
     import torch
@@ -106,7 +110,7 @@ def sample_adult_phenotypes(model, gender: str, n: int, seed: int) -> dict:
     return {k: v.detach().clone() for k, v in pheno.items()}
 
 
-def mean_phenotype(model, gender: str) -> dict:
+def mean_phenotype(model: Anny, gender: str) -> dict:
     import torch
 
     g = {"female": 1.0, "male": 0.0, "neutral": 0.5}[gender]
@@ -194,7 +198,7 @@ def tpose_world_rotations(labels: list[str], heads: np.ndarray, rest_rot: np.nda
     return G
 
 
-def posed_batch(model, phenotypes: dict, batch: int = 64) -> dict[str, np.ndarray]:
+def posed_batch(model: Anny, phenotypes: dict, batch: int = 64) -> dict[str, np.ndarray]:
     """T-posed meshes and SMPL-X joints for a batch of phenotypes, in SMPL-X's frame (y-up, facing +z).
 
     Returns ``vertices`` [N,V,3], ``joints`` [N,55,3] (before any re-centring)."""
@@ -241,7 +245,7 @@ def posed_batch(model, phenotypes: dict, batch: int = 64) -> dict[str, np.ndarra
     return {"vertices": v, "joints": j}
 
 
-def smplx_weights(model) -> np.ndarray:
+def smplx_weights(model: Anny) -> np.ndarray:
     """Anny's skinning weights summed into SMPL-X joints: [V, 55], rows summing to 1."""
     labels = list(model.bone_labels)
     bone_to_joint = np.full(len(labels), -1)
@@ -258,7 +262,7 @@ def smplx_weights(model) -> np.ndarray:
     return out / out.sum(1, keepdims=True)
 
 
-def faces(model) -> np.ndarray:
+def faces(model: Anny) -> np.ndarray:
     """The model's triangles: its quads split by :func:`split_quads` on the rest mesh."""
     return split_quads(model.template_vertices.detach().numpy(), model.faces.detach().numpy())
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -81,7 +82,7 @@ def _stature(v: np.ndarray) -> float:
     return float(v[:, 1].max() - v[:, 1].min())
 
 
-def build(cfg: BuildConfig, log=print) -> dict:
+def build(cfg: BuildConfig, log: Callable[..., None] = print) -> dict:
     """Build every stand-in file under ``cfg.out_dir``; returns the model card (also written)."""
     from service.assets import anny_source as A
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 
 import torch
 
@@ -19,7 +20,7 @@ def _time(fn, repeats: int, warmup: int = 10) -> float:
     return sorted(times)[len(times) // 2] * 1000.0
 
 
-def run(asset_id: str = "standin-smplx-neutral", hand_id: str = "standin-mano-right", batches=(1, 16),
+def run(asset_id: str = "standin-smplx-neutral", hand_id: str = "standin-mano-right", batches: Sequence[int] = (1, 16),
         repeats: int = 100) -> list[dict]:
     from service.core.bodies import assets
     from service.core.bodies.models import ManoHand, SmplxBody

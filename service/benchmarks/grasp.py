@@ -13,15 +13,21 @@ from __future__ import annotations
 import statistics
 import tempfile
 import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
+import trimesh
 
 from service.procedural.objects import generate, list_objects
+
+if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
 
 TARGETS_MS = {1: 50.0, 16: 250.0}  # issue #4, on a 2-core CPU machine
 
 
-def bench_object():
+def bench_object() -> trimesh.Trimesh:
     """The benchmark object: the first held-out mug, standing on a table at 0.8 m."""
     spec = next(s for s in list_objects(4, seed=0) if s.split == "test" and s.family == "mug")
     mesh = generate(spec).mesh
@@ -29,7 +35,7 @@ def bench_object():
     return mesh
 
 
-def run_bench(repeats: int = 9, counts=(1, 16), bundle=None) -> dict:
+def run_bench(repeats: int = 9, counts: Sequence[int] = (1, 16), bundle: ModelBundle | None = None) -> dict:
     """Median server and round-trip times per (count, polish); returns the JSON-ready report."""
     from fastapi.testclient import TestClient
 

@@ -13,6 +13,8 @@ import json
 import statistics
 import time
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -21,6 +23,9 @@ from service.core.geometry.raycast import RayCaster
 from service.core.geometry.scene import ObstacleScene
 from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
 from service.procedural import scenes
+
+if TYPE_CHECKING:
+    from service.core.reaching_field import ReachingField
 
 
 class RebuildingCaster:
@@ -51,7 +56,7 @@ def _median_ms(fn, repeats: int) -> float:
     return 1000.0 * statistics.median(times)
 
 
-def time_field(obj: np.ndarray, scene, config: ReachingFieldConfig, repeats: int) -> float:
+def time_field(obj: np.ndarray, scene: ObstacleScene, config: ReachingFieldConfig, repeats: int) -> float:
     """Median wall time of one field, in milliseconds."""
     return _median_ms(lambda: compute_reaching_field(obj, scene, "right", config), repeats)
 
@@ -168,7 +173,8 @@ def _stick(start: np.ndarray, end: np.ndarray, radius: float) -> trimesh.Trimesh
     return trimesh.creation.cylinder(radius=radius, segment=np.stack([start, end]), sections=6)
 
 
-def field_preview_meshes(field, obj: trimesh.Trimesh, receptacle: trimesh.Trimesh, length: float = 0.45) -> list:
+def field_preview_meshes(field: ReachingField, obj: trimesh.Trimesh, receptacle: trimesh.Trimesh,
+                         length: float = 0.45) -> list:
     """Meshes that show a field: object, receptacle, one stick per direction (red = likely, yellow = unlikely)
     and green discs at the standing places of the directions' floor projections."""
     from service.core.render import PALETTE, MeshItem
@@ -187,9 +193,8 @@ def field_preview_meshes(field, obj: trimesh.Trimesh, receptacle: trimesh.Trimes
     return items
 
 
-def render_previews(out_dir) -> list:
+def render_previews(out_dir: str | Path) -> list[Path]:
     """PNG previews of fields on the shelf (mid, top), an open table and an open drawer."""
-    from pathlib import Path
 
     from service.core.render import render_png
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -17,6 +18,9 @@ from service.core.device import resolve_device
 from service.core.errors import ModelUnavailable
 from service.core.geometry.raycast import RayCaster
 from service.core.paths import CHECKPOINT_DIR, REPO_ROOT
+
+if TYPE_CHECKING:
+    import torch
 
 
 def ray_engine_works() -> bool:
@@ -115,7 +119,7 @@ class ModelBundle:
                                                public_path(path, model_dir), {path.name: sha256_file(path)}))
         return bundle
 
-    def network(self, name: str):
+    def network(self, name: str) -> torch.nn.Module:
         """The network ``name`` (see ``NETWORKS``), loaded strictly on first use and kept; eval mode, on the
         bundle's device. Raises :class:`ModelUnavailable` when no checkpoint is there."""
         with self._lock:

@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from service.core.geometry.sdf import MeshSDF
 
@@ -28,7 +29,7 @@ PENETRATION_THRESHOLD_M = 0.001
 VOXEL_PITCH_M = 0.001
 
 
-def _np(x) -> np.ndarray:
+def _np(x: ArrayLike) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
     return np.asarray(x, dtype=np.float64)
@@ -45,19 +46,19 @@ def _unit(v: np.ndarray) -> np.ndarray:
 # From signed distances
 # ------------------------------------------------------------------------------------------------------------------
 
-def contact_ratio(signed_distances, threshold: float = CONTACT_THRESHOLD_M) -> float:
+def contact_ratio(signed_distances: ArrayLike, threshold: float = CONTACT_THRESHOLD_M) -> float:
     """Fraction of vertices whose signed distance to the object is ≤ ``threshold`` (1 mm); in [0, 1]."""
     sd = _np(signed_distances)
     return float(np.mean(sd <= threshold)) if sd.size else 0.0
 
 
-def penetration_percentage(signed_distances, threshold: float = PENETRATION_THRESHOLD_M) -> float:
+def penetration_percentage(signed_distances: ArrayLike, threshold: float = PENETRATION_THRESHOLD_M) -> float:
     """Percentage of vertices whose signed distance is ≤ −``threshold`` (−1 mm); in [0, 100]."""
     sd = _np(signed_distances)
     return float(100.0 * np.mean(sd <= -threshold)) if sd.size else 0.0
 
 
-def max_penetration_depth_mm(signed_distances) -> float:
+def max_penetration_depth_mm(signed_distances: ArrayLike) -> float:
     """Deepest vertex penetration, −min(signed distance), in mm; 0 when nothing is inside."""
     sd = _np(signed_distances)
     return float(max(0.0, -sd.min()) * 1000.0) if sd.size else 0.0
@@ -76,8 +77,9 @@ class DepthResult:
     converged: bool
 
 
-def penetration_depth_along(hand_vertices, approach_direction, object_sdf: MeshSDF, *, tolerance: float = 1e-5,
-                            max_distance: float = 0.3, max_iterations: int = 500) -> DepthResult:
+def penetration_depth_along(hand_vertices: ArrayLike, approach_direction: ArrayLike, object_sdf: MeshSDF, *,
+                            tolerance: float = 1e-5, max_distance: float = 0.3,
+                            max_iterations: int = 500) -> DepthResult:
     """Smallest t ≥ 0 such that no hand vertex + t·direction is inside the object, in mm (DESIGN §7).
 
     Conservative sphere tracing: while some vertices are inside, every one of them must still travel at least its
@@ -109,13 +111,14 @@ def penetration_depth_along(hand_vertices, approach_direction, object_sdf: MeshS
     return DepthResult(depth_mm=t * 1000.0, iterations=max_iterations, converged=False)
 
 
-def penetration_depth_mm(hand_vertices, approach_direction, object_sdf: MeshSDF, **kwargs) -> float:
+def penetration_depth_mm(hand_vertices: ArrayLike, approach_direction: ArrayLike, object_sdf: MeshSDF,
+                         **kwargs: float) -> float:
     """The paper's penetration depth in mm (see :func:`penetration_depth_along`)."""
     return penetration_depth_along(hand_vertices, approach_direction, object_sdf, **kwargs).depth_mm
 
 
-def penetration_exit_depth_mm(hand_vertices, approach_direction, object_sdf: MeshSDF, *, tolerance: float = 1e-5,
-                              max_iterations: int = 500) -> float:
+def penetration_exit_depth_mm(hand_vertices: ArrayLike, approach_direction: ArrayLike, object_sdf: MeshSDF, *,
+                              tolerance: float = 1e-5, max_iterations: int = 500) -> float:
     """The most any vertex inside the object must travel along ``approach_direction`` to leave it, in mm: the lenient
     reading of the paper's depth, which resolves the penetrations the hand has and ignores what it would sweep into
     on the way (:func:`penetration_depth_along` counts those). Each inside vertex is sphere-traced on its own."""
@@ -158,7 +161,8 @@ def _occupancy(sdf: MeshSDF, lo: np.ndarray, shape: tuple[int, int, int], pitch:
     return occ[: shape[0], : shape[1], : shape[2]]
 
 
-def penetration_volume_cm3(hand_vertices, hand_faces, object_vertices, object_faces, *,
+def penetration_volume_cm3(hand_vertices: ArrayLike, hand_faces: ArrayLike, object_vertices: ArrayLike,
+                           object_faces: ArrayLike, *,
                            pitch: float = VOXEL_PITCH_M, hand_sdf: MeshSDF | None = None,
                            object_sdf: MeshSDF | None = None, block: int = 4) -> float:
     """Volume shared by the voxelised hand and object (1 mm voxels on the world grid), in cm³.
@@ -187,7 +191,7 @@ def penetration_volume_cm3(hand_vertices, hand_faces, object_vertices, object_fa
 # Diversity, directions, wrists
 # ------------------------------------------------------------------------------------------------------------------
 
-def pose_diversity_cm(vertices, wrist_positions, palm_rotations) -> float:
+def pose_diversity_cm(vertices: ArrayLike, wrist_positions: ArrayLike, palm_rotations: ArrayLike) -> float:
     """Mean pairwise per-vertex distance (cm) after mapping each result to its own wrist/palm frame.
 
     vertices [N, V, 3]; wrist_positions [N, 3]; palm_rotations [N, 3, 3] (e.g. MANO global orientation, mapping the
@@ -208,7 +212,7 @@ def pose_diversity_cm(vertices, wrist_positions, palm_rotations) -> float:
     return total / count * 100.0
 
 
-def palm_direction_frames(palm_directions) -> np.ndarray:
+def palm_direction_frames(palm_directions: ArrayLike) -> np.ndarray:
     """Rotations [N, 3, 3] taking +z to each unit palm direction [N, 3] by the shortest arc: a palm frame that fixes
     the palm direction only, leaving the roll about it free (for :func:`pose_diversity_cm`'s palm-direction variant)."""
     d = _unit(_np(palm_directions).reshape(-1, 3))
@@ -223,7 +227,7 @@ def palm_direction_frames(palm_directions) -> np.ndarray:
     return out
 
 
-def direction_error_deg(requested, achieved) -> np.ndarray | float:
+def direction_error_deg(requested: ArrayLike, achieved: ArrayLike) -> np.ndarray | float:
     """Angle in degrees between requested and achieved directions ([3] → float, [N, 3] → [N]); unnormalised OK."""
     a, b = _unit(_np(requested)), _unit(_np(achieved))
     cross = np.linalg.norm(np.cross(a, b), axis=-1)
@@ -232,13 +236,13 @@ def direction_error_deg(requested, achieved) -> np.ndarray | float:
     return float(ang) if np.ndim(ang) == 0 else ang
 
 
-def wrist_error_cm(target, achieved_wrist) -> np.ndarray | float:
+def wrist_error_cm(target: ArrayLike, achieved_wrist: ArrayLike) -> np.ndarray | float:
     """Distance between the requested target and the achieved wrist joint in cm ([3] → float, [N, 3] → [N])."""
     d = np.linalg.norm(_np(target) - _np(achieved_wrist), axis=-1) * 100.0
     return float(d) if np.ndim(d) == 0 else d
 
 
-def summarize(values) -> dict[str, float]:
+def summarize(values: ArrayLike) -> dict[str, float]:
     """Mean, median, 90th percentile and count of a list of per-sample figures, for eval tables."""
     x = _np(values).ravel()
     if x.size == 0:
@@ -267,7 +271,8 @@ class HandObjectMetrics:
         return asdict(self)
 
 
-def hand_object_metrics(hand_vertices, approach_direction, object_sdf: MeshSDF, *, hand_faces=None,
+def hand_object_metrics(hand_vertices: ArrayLike, approach_direction: ArrayLike, object_sdf: MeshSDF, *,
+                        hand_faces: ArrayLike | None = None,
                         with_volume: bool = False) -> HandObjectMetrics:
     """Contact ratio, penetration %, max depth and depth along the approach direction (and optionally volume)."""
     v = _np(hand_vertices).reshape(-1, 3)

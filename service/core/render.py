@@ -17,8 +17,10 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import trimesh
 
 # Camera directions (from the scene towards the camera) in a y-up frame; z-up frames are mapped to these.
 _VIEW_DIRS_YUP = {
@@ -51,7 +53,11 @@ class MeshItem:
     color: tuple[float, float, float] = PALETTE["body"]
 
 
-def _as_items(meshes: Sequence) -> list[MeshItem]:
+# a mesh as the renderer takes it: a MeshItem, anything with vertices and faces (a trimesh), or (v, f[, colour])
+MeshLike = MeshItem | trimesh.Trimesh | tuple
+
+
+def _as_items(meshes: Sequence[MeshLike]) -> list[MeshItem]:
     items = []
     for m in meshes:
         if isinstance(m, MeshItem):
@@ -206,7 +212,8 @@ def render_views(
     return np.concatenate(tiles, axis=1)
 
 
-def scene_items(*, body=None, hands=(), object=None, receptacle=None, others=()) -> list[MeshItem]:
+def scene_items(*, body: MeshLike | None = None, hands: Sequence[MeshLike] = (), object: MeshLike | None = None,
+                receptacle: MeshLike | None = None, others: Sequence[MeshLike] = ()) -> list[MeshItem]:
     """MeshItems in the standard colours for a grasp scene; each argument is (vertices, faces) or a trimesh."""
     items = []
     for mesh, colour in ((receptacle, "receptacle"), (object, "object"), (body, "body")):
@@ -255,7 +262,7 @@ def decode_png(data: bytes) -> np.ndarray:
     return raw[:, 1:].reshape(h, w, 3).copy()
 
 
-def render_png(meshes: Sequence, path: str | Path | None = None, **kwargs) -> bytes:
+def render_png(meshes: Sequence, path: str | Path | None = None, **kwargs: Any) -> bytes:
     """Render (see :func:`render_views`) and return PNG bytes; also write them to ``path`` when given."""
     data = encode_png(render_views(meshes, **kwargs))
     if path is not None:

@@ -21,6 +21,7 @@ import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import manifold3d as mf
 import numpy as np
@@ -427,7 +428,7 @@ def generate(spec: ObjectSpec) -> ProceduralObject:
     return make_object(spec.family, spec.seed, spec)
 
 
-def generate_split(split: str, n_per_family: int = 50, **kwargs) -> list[ProceduralObject]:
+def generate_split(split: str, n_per_family: int = 50, **kwargs: Any) -> list[ProceduralObject]:
     """Build every instance of one split (``train``/``val``/``test``) of :func:`list_objects`."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}")

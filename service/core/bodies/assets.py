@@ -152,7 +152,7 @@ _ALLOWED = {
 class _MANOUnpickler(pickle.Unpickler):
     """Allows numpy arrays, scipy sparse matrices and (stubbed) chumpy objects; refuses everything else."""
 
-    def find_class(self, module, name):
+    def find_class(self, module: str, name: str) -> type:
         if module.split(".")[0] == "chumpy":
             return _ChumpyArray
         if module.startswith("scipy.sparse"):

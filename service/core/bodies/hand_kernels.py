@@ -79,7 +79,8 @@ def rodrigues(ax: float, ay: float, az: float, r: np.ndarray) -> None:
 
 
 @numba.njit(cache=True)
-def pose_joints(go, hp, tr, rest_joints, parents, rot, glob, pos) -> None:
+def pose_joints(go: np.ndarray, hp: np.ndarray, tr: np.ndarray, rest_joints: np.ndarray, parents: np.ndarray,
+                rot: np.ndarray, glob: np.ndarray, pos: np.ndarray) -> None:
     """Local rotations rot [J,3,3], global rotations glob [J,3,3] and joint positions pos [J,3] of one pose."""
     rodrigues(go[0], go[1], go[2], rot[0])
     for k in range(1, len(parents)):
@@ -99,7 +100,8 @@ def pose_joints(go, hp, tr, rest_joints, parents, rot, glob, pos) -> None:
 
 
 @numba.njit(cache=True, inline="always")
-def blended_rest(i, rest_vertices, pose_dirs, rot) -> tuple[float, float, float]:
+def blended_rest(i: int, rest_vertices: np.ndarray, pose_dirs: np.ndarray,
+                 rot: np.ndarray) -> tuple[float, float, float]:
     """Rest vertex i plus its pose blend shapes (Σ_j (R_j − I)·P_ij; none when the hand has none)."""
     vx, vy, vz = rest_vertices[i, 0], rest_vertices[i, 1], rest_vertices[i, 2]
     if pose_dirs.shape[0]:
@@ -115,8 +117,9 @@ def blended_rest(i, rest_vertices, pose_dirs, rot) -> tuple[float, float, float]
 
 
 @numba.njit(cache=True, inline="always")
-def skin_vertex(i, rest_vertices, rest_joints, weight_joints, weights, pose_dirs, rot, glob, pos
-            ) -> tuple[float, float, float]:
+def skin_vertex(i: int, rest_vertices: np.ndarray, rest_joints: np.ndarray, weight_joints: np.ndarray,
+                weights: np.ndarray, pose_dirs: np.ndarray, rot: np.ndarray, glob: np.ndarray,
+                pos: np.ndarray) -> tuple[float, float, float]:
     """Vertex i of the posed hand: LBS, with pose blend shapes where the hand has them."""
     vx, vy, vz = blended_rest(i, rest_vertices, pose_dirs, rot)
     ox, oy, oz = 0.0, 0.0, 0.0
@@ -133,8 +136,9 @@ def skin_vertex(i, rest_vertices, rest_joints, weight_joints, weights, pose_dirs
 
 
 @numba.njit(cache=True)
-def posed_vertices(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs, rot, glob, pos,
-                   out) -> None:
+def posed_vertices(go: np.ndarray, hp: np.ndarray, tr: np.ndarray, rest_vertices: np.ndarray, rest_joints: np.ndarray,
+                   parents: np.ndarray, weight_joints: np.ndarray, weights: np.ndarray, pose_dirs: np.ndarray,
+                   rot: np.ndarray, glob: np.ndarray, pos: np.ndarray, out: np.ndarray) -> None:
     """All vertices of one pose (go [3], hp [15, 3], tr [3]) into out [V, 3]; rot, glob, pos take its joints."""
     pose_joints(go, hp, tr, rest_joints, parents, rot, glob, pos)
     for i in range(len(rest_vertices)):
@@ -172,8 +176,10 @@ def rodrigues_backward(ax: float, ay: float, az: float, g: np.ndarray, out: np.n
 
 
 @numba.njit(cache=True)
-def params_backward(go, hp, rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs, rot, glob,
-                    grad_v, d_glob, d_pos, d_rot, out) -> None:
+def params_backward(go: np.ndarray, hp: np.ndarray, rest_vertices: np.ndarray, rest_joints: np.ndarray,
+                    parents: np.ndarray, weight_joints: np.ndarray, weights: np.ndarray, pose_dirs: np.ndarray,
+                    rot: np.ndarray, glob: np.ndarray, grad_v: np.ndarray, d_glob: np.ndarray, d_pos: np.ndarray,
+                    d_rot: np.ndarray, out: np.ndarray) -> None:
     """Back-propagate vertex gradients grad_v [V,3] of one pose (its joints rot, glob [J,3,3] from
     :func:`pose_joints`) to the parameters: out [3 + 3(J−1) + 3] = (go, hp flat, tr). d_glob, d_rot [J,3,3] and
     d_pos [J,3] are scratch."""

@@ -12,6 +12,8 @@ x-mirrored right MANO vertex ``i`` (DESIGN §3, research notes §3.6).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 
@@ -36,7 +38,7 @@ def _kabsch(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.T
     return r, ms, md
 
 
-def global_rotations(full_pose: torch.Tensor, parents=SMPLX_PARENTS) -> torch.Tensor:
+def global_rotations(full_pose: torch.Tensor, parents: Sequence[int] = SMPLX_PARENTS) -> torch.Tensor:
     """World rotation of every joint [B,J,3,3] from a full axis-angle pose [B, 3J]."""
     return KinematicTree(parents).rotations(axis_angle_to_matrix(full_pose.reshape(full_pose.shape[0], -1, 3)))
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from service.core.bodies.assets import BodyAsset, load_annotations, read_mano_pkl
 from service.core.bodies.joints import EXTRA_JOINT_KEYS, MANO_PARENTS, SMPLX_PARENTS
@@ -97,7 +98,7 @@ class SmplxBody(_SmplxLibraryModel):
         self.faces = np.asarray(self.model.faces, dtype=np.int64)
         self.parents = SMPLX_PARENTS
 
-    def forward(self, **params) -> BodyOutput:
+    def forward(self, **params: ArrayLike | None) -> BodyOutput:
         """Pose the body; every parameter optional, [B, n] or [n] (see ``SMPLX_PARAMS``)."""
         p, batch = _fill(params, SMPLX_PARAMS, self.dtype, self.device)
         with self._lock:
@@ -106,7 +107,7 @@ class SmplxBody(_SmplxLibraryModel):
             out = self.model(return_full_pose=True, **p)
         return BodyOutput(out.vertices, out.joints, out.full_pose)
 
-    def rest_joints(self, betas=None) -> torch.Tensor:
+    def rest_joints(self, betas: ArrayLike | None = None) -> torch.Tensor:
         """The 55 regressed joints of the shaped, unposed body [B,55,3]."""
         p, _ = _fill({"betas": betas}, {"betas": 10}, self.dtype, self.device)
         from smplx.lbs import blend_shapes, vertices2joints
@@ -149,7 +150,7 @@ class ManoHand(_SmplxLibraryModel):
         self.parents = MANO_PARENTS
         self.side = asset.variant
 
-    def forward(self, **params) -> BodyOutput:
+    def forward(self, **params: ArrayLike | None) -> BodyOutput:
         """Pose the hand; every parameter optional, [B, n] or [n] (see ``MANO_PARAMS``)."""
         p, _ = _fill(params, MANO_PARAMS, self.dtype, self.device)
         out = self.model(return_full_pose=True, **p)

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from service.core.bodies import assets as body_assets
 from service.core.bodies.assets import BodyAsset
 from service.core.checksums import cached_sha256_file
+
+if TYPE_CHECKING:
+    from service.core.bodies.models import ManoHand, SmplxBody
 
 
 def describe(asset: BodyAsset) -> dict:
@@ -42,7 +46,7 @@ class BodyModels:
             raise body_assets.UnknownAsset(f"unknown body asset {asset_id!r}; available: {self.ids()}")
         return self.assets[asset_id]
 
-    def get(self, asset_id: str):
+    def get(self, asset_id: str) -> SmplxBody | ManoHand:
         from service.core.bodies.models import ManoHand, SmplxBody
 
         asset = self.asset(asset_id)

@@ -52,7 +52,7 @@ class SubsetSmplx(torch.nn.Module):
         self.batch = batch
         self.faces = body.faces
 
-    def forward(self, **pose) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, **pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Vertices [B, S, 3] and joints [B, 55, 3] for the SMPL-X pose parameters plus ``transl``."""
         b = self.batch
         dtype = self.shaped.dtype

@@ -214,14 +214,15 @@ class ForbiddenGrid:
 
 
 @numba.njit(cache=True)
-def trilinear(x: float, y: float, z: float, volume, lo, inv_res) -> float:
+def trilinear(x: float, y: float, z: float, volume: np.ndarray, lo: np.ndarray, inv_res: float) -> float:
     """The grid's value at (x, y, z): trilinear between nodes, coordinates clamped to the grid (as ``grid_sample``
     with border padding and aligned corners)."""
     return trilinear_gradient(x, y, z, volume, lo, inv_res)[0]
 
 
 @numba.njit(cache=True)
-def trilinear_gradient(x: float, y: float, z: float, volume, lo, inv_res) -> tuple[float, float, float, float]:
+def trilinear_gradient(x: float, y: float, z: float, volume: np.ndarray, lo: np.ndarray, inv_res: float
+                       ) -> tuple[float, float, float, float]:
     """:func:`trilinear`'s value and its gradient in (x, y, z) → (value, ∂x, ∂y, ∂z); the gradient is zero along
     an axis where the point is past the grid's border (as ``grid_sample``'s with border padding)."""
     nz, ny, nx = volume.shape

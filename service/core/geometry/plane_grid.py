@@ -13,10 +13,14 @@ steps) and as a scalar numba function (:func:`plane_signed`, for the compiled sn
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from pykdtree.kdtree import KDTree
 
 
 @dataclass(eq=False)
@@ -34,7 +38,7 @@ class PlaneGrid:
 
     @classmethod
     def from_samples(cls, samples: np.ndarray, normals: np.ndarray, resolution: float = 0.0025,
-                     band: float = 0.04, tree=None) -> PlaneGrid:
+                     band: float = 0.04, tree: KDTree | None = None) -> PlaneGrid:
         """The grid of surface ``samples`` [S, 3] with outward ``normals`` [S, 3], ``band`` around them;
         ``tree`` (a kd-tree of the samples with ``query(points, k=1)``) is built if not given."""
         s = np.asarray(samples, dtype=np.float64)
@@ -101,7 +105,8 @@ class PlaneGrid:
 
 
 @numba.njit(cache=True, inline="always")
-def plane_signed(x: float, y: float, z: float, grid, planes, shift, hi, strides, inv_res) -> tuple[float, int]:
+def plane_signed(x: float, y: float, z: float, grid: np.ndarray, planes: np.ndarray, shift: np.ndarray, hi: np.ndarray,
+                 strides: np.ndarray, inv_res: float) -> tuple[float, int]:
     """:meth:`PlaneGrid.__call__` for one point → (signed distance, plane index); ``planes`` [P, 4] holds each
     plane's normal and offset."""
     i = int(min(max(np.rint(shift[0] + x * inv_res), 0.0), hi[0]))

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -297,7 +298,7 @@ class MeshSDF:
 
 
 def signed_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
-                    **kwargs) -> tuple[np.ndarray, SDFReport]:
+                    **kwargs: Any) -> tuple[np.ndarray, SDFReport]:
     """One-shot signed distance of ``points`` to the mesh (negative inside) and the report of how it was computed."""
     sdf = MeshSDF(vertices, faces, **kwargs)
     return sdf.signed_distance(points), sdf.report

@@ -52,9 +52,12 @@ def adam_polish(hand: SkinnedHand, palm_pair: tuple[int, int], inner: np.ndarray
 
 
 @numba.njit(cache=True)
-def vertex_gradient(v, target, palm_a, palm_b, inner, attract, first, grid, planes, shift, hi, strides, inv_res,
-                    pen_margin, pen_quadratic, attract_radius, attract_target, w_pen, w_attract, w_dir, w_receptacle,
-                    volume, vol_lo, vol_inv_res, mirror_x, origin, grad) -> float:
+def vertex_gradient(v: np.ndarray, target: np.ndarray, palm_a: int, palm_b: int, inner: np.ndarray, attract: np.ndarray,
+                    first: bool, grid: np.ndarray, planes: np.ndarray, shift: np.ndarray, hi: np.ndarray,
+                    strides: np.ndarray, inv_res: float, pen_margin: float, pen_quadratic: float, attract_radius: float,
+                    attract_target: float, w_pen: float, w_attract: float, w_dir: float, w_receptacle: float,
+                    volume: np.ndarray, vol_lo: np.ndarray, vol_inv_res: float, mirror_x: bool, origin: np.ndarray,
+                    grad: np.ndarray) -> float:
     """The loss of one posed hand v [V,3] (module docstring; without the prior) and its gradient in the vertices
     into grad [V,3]. With ``first``, the attracted vertices are chosen into ``attract`` [V] first."""
     loss = 0.0

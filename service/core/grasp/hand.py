@@ -4,12 +4,16 @@ rest wrist joints and the lean forward the refinement and the polish pose it wit
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from service.core.bodies.lean_mano import SkinnedHand
 from service.core.bodies.palm import OFFICIAL_PALM_PAIR, palm_direction, palmar_vertices
+
+if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
 
 
 @dataclass
@@ -35,7 +39,7 @@ class HandSpec:
         return palm_direction(vertices, self.palm_pair)
 
 
-def hand_spec(bundle, provenance: str = "standin") -> HandSpec:
+def hand_spec(bundle: ModelBundle, provenance: str = "standin") -> HandSpec:
     """The :class:`HandSpec` of the ``provenance`` MANO assets (``standin`` or ``official``), built once per bundle."""
 
     def build() -> HandSpec:

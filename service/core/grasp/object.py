@@ -9,6 +9,8 @@ watertight meshes, winding numbers otherwise) and the exact distance to the tria
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import trimesh
 from pykdtree.kdtree import KDTree
@@ -19,6 +21,9 @@ from service.core.geometry.plane_grid import PlaneGrid
 from service.core.geometry.sdf import MeshSDF
 from service.core.geometry.triangles import distance_to_triangles
 from service.core.nets import bps as bps_mod
+
+if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
 
 MIRROR = np.array([-1.0, 1.0, 1.0])  # x-mirror: a left hand is solved as the mirrored right-hand problem
 SAMPLE_SPACING_M = 0.0015  # dense surface samples for distances
@@ -155,18 +160,18 @@ def object_key(mesh: trimesh.Trimesh, rotation: np.ndarray | None, translation: 
     return mesh_key("grasp-object", mesh, extra=":".join(pose))
 
 
-def prepare_object(bundle, object_mesh: trimesh.Trimesh, object_pose: tuple[np.ndarray, np.ndarray] | None = None
-                   ) -> tuple[GraspObject, bool]:
+def prepare_object(bundle: ModelBundle, object_mesh: trimesh.Trimesh,
+                   object_pose: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[GraspObject, bool]:
     """The cached :class:`GraspObject` of a world-frame mesh (and its pose, if the mesh came posed); → (obj, hit)."""
     r, t = (None, None) if object_pose is None else object_pose
     return bundle.derived.get_or_build(object_key(object_mesh, r, t), lambda: GraspObject(
         object_mesh, bundle_basis(bundle), rotation=r, translation=t))
 
 
-def bundle_basis(bundle) -> np.ndarray:
+def bundle_basis(bundle: ModelBundle) -> np.ndarray:
     """The BPS basis the networks were trained with: ours, or the official ``bps.npz`` beside official networks."""
 
-    def build():
+    def build() -> np.ndarray:
         if bundle.model_dir is not None:
             from pathlib import Path
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field, replace
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 import torch
@@ -30,6 +30,9 @@ from service.core.grasp.polish import PolishConfig, polish_grasps
 from service.core.grasp.refine import refine_grasps
 from service.core.grasp.snap import snap_grasps
 from service.core.nets.cgrasp import direction_condition
+
+if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
 
 log = logging.getLogger("service.core")
 T = TypeVar("T")
@@ -108,7 +111,7 @@ def grasp_metrics(obj: GraspObject, vertices: np.ndarray, approach: np.ndarray, 
 # The entry point
 # ------------------------------------------------------------------------------------------------------------------
 
-def warm_up(bundle) -> float | None:
+def warm_up(bundle: ModelBundle) -> float | None:
     """Compile the polish's kernels, or load them from numba's cache (``service/core/__pycache__``), so that the
     first request does not wait for them: about 20 s on a fresh checkout, 0.4 s after. Returns the seconds, or None
     (logged) when it failed: then only the first grasp pays for it (missing hand assets are reported there)."""
@@ -119,7 +122,7 @@ def warm_up(bundle) -> float | None:
         return None
 
 
-def _warm_up(bundle) -> float:
+def _warm_up(bundle: ModelBundle) -> float:
     t0 = time.perf_counter()
     spec = hand_spec(bundle)
     go, hp, tr = torch.zeros(1, 3), torch.zeros(1, 45), torch.zeros(1, 3)
@@ -133,7 +136,8 @@ def _warm_up(bundle) -> float:
     return seconds
 
 
-def generate_grasps(bundle, object_mesh: trimesh.Trimesh, approach_directions: np.ndarray, hand: str = "right", *,
+def generate_grasps(bundle: ModelBundle, object_mesh: trimesh.Trimesh, approach_directions: np.ndarray,
+                    hand: str = "right", *,
                     seed: int = 0, refine: bool = True, polish: bool = True, network: str = "cgrasp",
                     receptacle_sdf: ReceptacleDistanceField | None = None,
                     object_pose: tuple[np.ndarray, np.ndarray] | None = None, with_metrics: bool = True,

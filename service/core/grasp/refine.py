@@ -3,6 +3,8 @@ iterations 2 and 3, from a kd-tree over the 2048 object points instead of a dens
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 
 from service.core import rotations
@@ -10,9 +12,12 @@ from service.core.grasp.hand import HandSpec
 from service.core.grasp.object import GraspObject
 from service.core.nets.cgrasp import decode_hand_6d
 
+if TYPE_CHECKING:
+    from service.core.nets.refinenet import RefineNet
 
-def refine_grasps(refinenet, hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor,
-           tr: torch.Tensor, n_iters: int = 3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+
+def refine_grasps(refinenet: RefineNet, hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor,
+                  tr: torch.Tensor, n_iters: int = 3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """RefineNet's forward (research notes §1.5) with kd-tree h2o distances: returns refined (go, hp, tr)."""
     n_in = refinenet.bn1.num_features
     if n_in != hand.n_vertices:

@@ -21,6 +21,7 @@ import json
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -158,8 +159,8 @@ def encode(points: np.ndarray, basis: np.ndarray) -> np.ndarray:
     return out[0] if single else out
 
 
-def encode_mesh(vertices: np.ndarray, faces: np.ndarray, basis: np.ndarray, **kwargs) -> tuple[np.ndarray,
-                                                                                                PreparedObject]:
+def encode_mesh(vertices: np.ndarray, faces: np.ndarray, basis: np.ndarray,
+                **kwargs: Any) -> tuple[np.ndarray, PreparedObject]:
     """Prepare a mesh as CGrasp does and BPS-encode it → ([4096] float64 distances, the prepared points)."""
     prepared = prepare_object_points(vertices, faces, **kwargs)
     return encode(prepared.points, basis), prepared

@@ -16,8 +16,9 @@ negation of the API's approach direction (DESIGN §3). Pass unit vectors: the ne
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -192,7 +193,8 @@ class CGrasp(nn.Module):
             self.train(was_training)
 
 
-def load_cgrasp(source, *, module: CGrasp | None = None) -> tuple[CGrasp, LoadReport]:
+def load_cgrasp(source: str | Path | Mapping[str, torch.Tensor], *,
+                module: CGrasp | None = None) -> tuple[CGrasp, LoadReport]:
     """Build a CGrasp and load ``source`` (a path to ours or the official ``cgrasp.pt``, or a state_dict) strictly."""
     net = module if module is not None else CGrasp()
     report = load_strict(net, source)

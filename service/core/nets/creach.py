@@ -12,6 +12,9 @@ grasp-type flag (0 right, 1 left) — z sits between betas and the flag.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from pathlib import Path
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -127,7 +130,8 @@ class CReach(nn.Module):
         return out
 
 
-def load_creach(source, *, module: CReach | None = None) -> tuple[CReach, LoadReport]:
+def load_creach(source: str | Path | Mapping[str, torch.Tensor], *,
+                module: CReach | None = None) -> tuple[CReach, LoadReport]:
     """Build a CReach and load ours or the official ``creach.pt`` strictly."""
     net = module if module is not None else CReach()
     report = load_strict(net, source)

@@ -13,7 +13,8 @@ trainer may also carry ``rhm_train.*`` tensors; :func:`load_refinenet` drops tho
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -91,7 +92,8 @@ class RefineNet(nn.Module):
                 "rotmats": hand.rotmats, "pose6d": pose6d}
 
 
-def load_refinenet(source, *, module: RefineNet | None = None) -> tuple[RefineNet, LoadReport]:
+def load_refinenet(source: str | Path | Mapping[str, torch.Tensor], *,
+                   module: RefineNet | None = None) -> tuple[RefineNet, LoadReport]:
     """Build a RefineNet and load ours or the official ``refinenet.pt`` strictly (``rhm_train.*`` dropped, listed).
 
     Without ``module`` the network is sized from the file's ``bn1`` (one input per hand vertex: 778 for the

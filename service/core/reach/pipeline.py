@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from service.core.bodies.joints import ELBOW, WRIST
 from service.core.bodies.kinematics import SubsetSkinner
@@ -18,8 +20,13 @@ from service.core.nets import creach
 from service.core.reach.correction import CorrectionConfig, correct_reach, lowest_z
 from service.core.reach.placement import canonical_conditions, world_from_canonical
 
+if TYPE_CHECKING:
+    from service.core.bodies.models import SmplxBody
+    from service.core.bodies.registry import BodyModels
+    from service.core.bundle import ModelBundle
 
-def measure_reach(body, params: dict[str, np.ndarray], targets: np.ndarray, hand: str) -> tuple[np.ndarray,
+
+def measure_reach(body: SmplxBody, params: dict[str, np.ndarray], targets: np.ndarray, hand: str) -> tuple[np.ndarray,
                                                                                                 np.ndarray]:
     """Pose world parameters and return (arm directions [N, 3], wrist errors [N] in metres)."""
     with torch.no_grad():
@@ -55,7 +62,7 @@ class ReachResult:
         return np.degrees(np.arccos(cos))
 
 
-def body_skinner(body) -> tuple[SubsetSkinner, bool]:
+def body_skinner(body: SmplxBody) -> tuple[SubsetSkinner, bool]:
     """The skinner of all of ``body``'s vertices (built once per body), and whether skinning without pose
     correctives is exact for it (the stand-in's correctives are all zero)."""
 
@@ -67,7 +74,7 @@ def body_skinner(body) -> tuple[SubsetSkinner, bool]:
     return once_per(body, "body-skinner", build)
 
 
-def body_model_id(bodies, gender: str) -> str:
+def body_model_id(bodies: BodyModels, gender: str) -> str:
     """The SMPL-X asset of ``gender``: the official one when the deployment has it, else the stand-in."""
     if gender not in GENDERS:
         raise CoreError(f"gender must be one of {', '.join(GENDERS)}", field="gender", code="invalid_gender")
@@ -78,7 +85,8 @@ def body_model_id(bodies, gender: str) -> str:
                     code="invalid_gender")
 
 
-def reaching_bodies(bundle, targets, approach, hand: str, *, gender: str = "neutral", betas=None,
+def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike, hand: str, *, gender: str = "neutral",
+                    betas: ArrayLike | None = None,
                     num_samples: int = 1, seed: int = 0, correct: bool = True,
                     correction: CorrectionConfig | None = None) -> ReachResult:
     """SMPL-X bodies whose ``hand`` ('right'|'left') wrist reaches each world target [N,3] with the arm along the
