@@ -41,7 +41,7 @@ def mesh_arrays(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[np.ndarra
                                   field=field, limits=limits)
 
 
-def prepare_object(obj: ObjectIn, *, limits: MeshLimits, field: str = "object",
+def object_from_request(obj: ObjectIn, *, limits: MeshLimits, field: str = "object",
                    cache: SceneCache | None = None) -> PreparedObject:
     """The validated, repaired and posed object mesh; with ``cache``, the repair of a mesh sent before is reused
     (validation always runs; a failed repair is never cached). Callers must not modify the returned mesh."""
@@ -62,7 +62,7 @@ def prepare_object(obj: ObjectIn, *, limits: MeshLimits, field: str = "object",
     return PreparedObject(mesh=mesh, repairs=report)
 
 
-def prepare_scene_mesh(m: MeshIn, *, field: str, limits: MeshLimits,
+def scene_mesh_from_request(m: MeshIn, *, field: str, limits: MeshLimits,
                        arrays: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[trimesh.Trimesh, RepairReport]:
     """A receptacle or obstacle mesh, validated, repaired and checked for a plausible scale."""
     v, f = arrays if arrays is not None else mesh_arrays(m, field=field, limits=limits)
@@ -80,7 +80,7 @@ def _mesh_key(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[str, tuple[
     return f"arrays:{meshes.content_hash(*arrays)}", arrays
 
 
-def prepare_obstacles(cache: SceneCache, receptacle: ReceptacleIn | None, obstacles: Sequence[MeshIn], *,
+def obstacles_from_request(cache: SceneCache, receptacle: ReceptacleIn | None, obstacles: Sequence[MeshIn], *,
                       limits: MeshLimits) -> tuple[ObstacleScene, bool]:
     """The obstacle scene of receptacle + obstacles, from the cache when the same meshes were sent before."""
     named: list[tuple[str, MeshIn]] = []
@@ -91,7 +91,8 @@ def prepare_obstacles(cache: SceneCache, receptacle: ReceptacleIn | None, obstac
     key = hashlib.blake2b("|".join(f"{name}={k}" for name, _, k, _ in keyed).encode(), digest_size=16).hexdigest()
 
     def build() -> ObstacleScene:
-        prepared = [prepare_scene_mesh(m, field=name, limits=limits, arrays=arrays) for name, m, _, arrays in keyed]
+        prepared = [scene_mesh_from_request(m, field=name, limits=limits, arrays=arrays)
+                    for name, m, _, arrays in keyed]
         return ObstacleScene.from_meshes([p[0] for p in prepared], [p[1] for p in prepared], key=key)
 
     return cache.get_or_build(key, build)

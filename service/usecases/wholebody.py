@@ -13,7 +13,7 @@ import trimesh
 
 from service.core.geometry.mesh import MeshLimits
 from service.schemas.wholebody import WholeBodyRequest
-from service.usecases.scene_input import prepare_object, prepare_scene_mesh
+from service.usecases.scene_input import object_from_request, scene_mesh_from_request
 
 # Requests were validated against the service's limits when they were submitted.
 STORED = MeshLimits(max_vertices=2**62, max_faces=2**62, max_bytes=2**62)
@@ -33,9 +33,10 @@ class WholeBodyScene:
 def wholebody_scene(request: dict, limits: MeshLimits = STORED) -> WholeBodyScene:
     """Rebuild the meshes of a stored whole-body request (in the worker, and for its scene files)."""
     req = WholeBodyRequest.model_validate(request)
-    obj = prepare_object(req.object, limits=limits)
-    receptacle, _ = prepare_scene_mesh(req.receptacle.mesh, field="receptacle.mesh", limits=limits)
-    obstacles = [prepare_scene_mesh(m, field=f"obstacles[{i}]", limits=limits)[0] for i, m in enumerate(req.obstacles)]
+    obj = object_from_request(req.object, limits=limits)
+    receptacle, _ = scene_mesh_from_request(req.receptacle.mesh, field="receptacle.mesh", limits=limits)
+    obstacles = [scene_mesh_from_request(m, field=f"obstacles[{i}]", limits=limits)[0]
+                 for i, m in enumerate(req.obstacles)]
     return WholeBodyScene(req, obj.mesh, receptacle, obstacles)
 
 

@@ -70,21 +70,21 @@ def test_object_repair_is_cached_by_content_and_failures_are_not():
     from service.core.geometry.mesh import MeshLimits
     from service.core.geometry.scene import SceneCache
     from service.schemas.common import ObjectIn
-    from service.usecases.scene_input import prepare_object
+    from service.usecases.scene_input import object_from_request
 
     soup = scenes.cup()
     soup.unmerge_vertices()
     cache = SceneCache(4)
-    first, second = (prepare_object(ObjectIn(mesh=mesh_json(soup)), limits=MeshLimits(), cache=cache)
+    first, second = (object_from_request(ObjectIn(mesh=mesh_json(soup)), limits=MeshLimits(), cache=cache)
                      for _ in range(2))
     assert second.mesh is first.mesh and cache.hits == 1
-    plain = prepare_object(ObjectIn(mesh=mesh_json(soup)), limits=MeshLimits())
+    plain = object_from_request(ObjectIn(mesh=mesh_json(soup)), limits=MeshLimits())
     assert first.repairs == plain.repairs and first.repairs.merged_vertices > 0
     assert np.array_equal(first.mesh.vertices, plain.mesh.vertices)
     flat = ObjectIn(mesh={"vertices": [[0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]], "faces": [[0, 1, 2]]})
     for _ in range(2):
         with pytest.raises(MeshError, match="degenerate"):
-            prepare_object(flat, limits=MeshLimits(), cache=cache)
+            object_from_request(flat, limits=MeshLimits(), cache=cache)
 
 
 def test_repairs_are_reported(client):

@@ -19,7 +19,7 @@ from service.schemas.bodies import ManoOut
 from service.schemas.common import ERROR_RESPONSES, ErrorResponse
 from service.schemas.grasp import GraspMetricsOut, GraspOut, GraspRequest, GraspResponse
 from service.settings import Settings
-from service.usecases.scene_input import prepare_object, prepare_obstacles
+from service.usecases.scene_input import object_from_request, obstacles_from_request
 
 router = APIRouter(tags=["grasp"])
 
@@ -41,14 +41,14 @@ def grasp(req: GraspRequest, bundle: ModelBundle = Depends(get_bundle), limits: 
         raise CoreError(f"num_samples is {req.num_samples}; the limit is {settings.max_samples}",
                         field="num_samples", code="too_many_samples")
     seed = req.seed if req.seed is not None else secrets.randbelow(2**31)
-    obj = prepare_object(req.object, limits=limits, cache=bundle.derived)
+    obj = object_from_request(req.object, limits=limits, cache=bundle.derived)
     pose = None
     if req.object.pose is not None:
         pose = (meshes.validate_rotation(req.object.pose.rotation, field="object.pose.rotation"),
                 np.asarray(req.object.pose.translation, dtype=np.float64))
     scene = None
     if req.receptacle is not None:
-        scene, _ = prepare_obstacles(bundle.scene_cache, req.receptacle, [], limits=limits)
+        scene, _ = obstacles_from_request(bundle.scene_cache, req.receptacle, [], limits=limits)
     t1 = time.perf_counter()
     if req.approach_direction is not None:
         a = np.asarray(req.approach_direction, dtype=np.float64)

@@ -19,7 +19,7 @@ from service.schemas.reaching_field import (
     ReachingFieldResponse,
 )
 from service.settings import Settings
-from service.usecases.scene_input import prepare_object, prepare_obstacles, repair_stats
+from service.usecases.scene_input import object_from_request, obstacles_from_request, repair_stats
 
 router = APIRouter(tags=["reaching field"])
 
@@ -33,9 +33,9 @@ def reaching_field(req: ReachingFieldRequest, bundle: ModelBundle = Depends(get_
     if req.num_samples > settings.max_samples:
         raise CoreError(f"num_samples is {req.num_samples}; the limit is {settings.max_samples}",
                         field="num_samples", code="too_many_samples")
-    obj = prepare_object(req.object, limits=limits, cache=bundle.derived)
+    obj = object_from_request(req.object, limits=limits, cache=bundle.derived)
     t1 = time.perf_counter()
-    scene, cache_hit = prepare_obstacles(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
+    scene, cache_hit = obstacles_from_request(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
     t2 = time.perf_counter()
     config = ReachingFieldConfig(grid=req.grid, grid_size=req.grid_size, checks=req.checks)
     field = compute_reaching_field(obj.mesh.vertices, scene, req.hand, config)

@@ -21,7 +21,7 @@ from service.schemas.common import ERROR_RESPONSES, ErrorResponse
 from service.schemas.jobs import JobAccepted
 from service.schemas.wholebody import WholeBodyJobOut, WholeBodyRequest
 from service.settings import Settings
-from service.usecases.scene_input import prepare_object, prepare_obstacles
+from service.usecases.scene_input import object_from_request, obstacles_from_request
 from service.usecases.wholebody import NETWORKS_USED, wholebody_scene
 
 router = APIRouter(tags=["whole body"])
@@ -46,8 +46,8 @@ def check_submission(req: WholeBodyRequest, bundle: ModelBundle, limits: MeshLim
     if req.num_samples > settings.max_wholebody_samples:
         raise CoreError(f"num_samples is {req.num_samples}; whole-body jobs take at most "
                         f"{settings.max_wholebody_samples}", field="num_samples", code="too_many_samples")
-    obj = prepare_object(req.object, limits=limits, cache=bundle.derived)
-    scene, _ = prepare_obstacles(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
+    obj = object_from_request(req.object, limits=limits, cache=bundle.derived)
+    scene, _ = obstacles_from_request(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
     compute_reaching_field(obj.mesh.vertices, scene, req.hand)  # raises Unreachable (422) with the filter
     for name in NETWORKS_USED:
         path, _ = network_path(name, bundle.model_dir, bundle.checkpoint_dir)
