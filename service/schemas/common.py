@@ -8,6 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3, examples=[[0.0, 0.0, 1.0]])]
 Hand = Literal["right", "left"]
+SEED_MAX = 2**63 - 1  # seeds are 0..SEED_MAX: the request's, or one the service draws (service.usecases.common)
 
 
 class MeshIn(BaseModel):

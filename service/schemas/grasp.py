@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.schemas.bodies import ManoOut
-from service.schemas.common import Hand, ObjectIn, ReceptacleIn, TimingMs, Vec3
+from service.schemas.common import SEED_MAX, Hand, ObjectIn, ReceptacleIn, TimingMs, Vec3
 
 
 class GraspRequest(BaseModel):
@@ -22,7 +22,7 @@ class GraspRequest(BaseModel):
         None, description="Unit vector from the object centre towards where the hand comes from (world frame). "
                           "Without it: ReachingField samples when a receptacle is given, else uniform directions.")
     num_samples: int = Field(1, ge=1, description="Grasps to generate.")
-    seed: int | None = Field(None, ge=0, le=2**63 - 1, description="Makes the grasps reproducible.")
+    seed: int | None = Field(None, ge=0, le=SEED_MAX, description="Makes the grasps reproducible.")
     refine: bool = Field(True, description="Run RefineNet (3 iterations) after CGrasp.")
     polish: bool = Field(True, description="Run the short test-time contact/penetration polish.")
     network: Literal["cgrasp", "cgrasp_baseline"] = Field(

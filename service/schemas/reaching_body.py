@@ -7,7 +7,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.schemas.bodies import Gender, SmplxOut
-from service.schemas.common import Hand, TimingMs, Vec3
+from service.schemas.common import SEED_MAX, Hand, TimingMs, Vec3
 
 
 class ReachingBodyRequest(BaseModel):
@@ -23,7 +23,7 @@ class ReachingBodyRequest(BaseModel):
     gender: Gender = "neutral"
     betas: list[float] | None = Field(None, min_length=10, max_length=10, description="SMPL-X shape (default 0).")
     num_samples: int = Field(1, ge=1, description="Bodies to sample (at most the server's max_samples).")
-    seed: int | None = Field(None, ge=0, le=2**63 - 1, description="Makes the bodies reproducible.")
+    seed: int | None = Field(None, ge=0, le=SEED_MAX, description="Makes the bodies reproducible.")
     correct: bool = Field(True, description="Refine the network's body: lowest vertex on the floor, then spine and "
                                             "arm steps that put the wrist on the target along the direction.")
 

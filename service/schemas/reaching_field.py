@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.schemas.common import Hand, MeshIn, ObjectIn, ReceptacleIn, TimingMs, Vec3
+from service.schemas.common import SEED_MAX, Hand, MeshIn, ObjectIn, ReceptacleIn, TimingMs, Vec3
 
 
 class ReachingFieldRequest(BaseModel):
@@ -18,7 +18,7 @@ class ReachingFieldRequest(BaseModel):
                                     description="Extra meshes that block rays like the receptacle.")
     hand: Hand = "right"
     num_samples: int = Field(1, ge=1, description="Directions to sample (with replacement).")
-    seed: int | None = Field(None, ge=0, le=2**63 - 1, description="Makes the samples reproducible.")
+    seed: int | None = Field(None, ge=0, le=SEED_MAX, description="Makes the samples reproducible.")
     return_field: bool = Field(False, description="Also return every surviving direction and its probability.")
     checks: Literal["rays", "volumetric"] = Field(
         "rays", description="`rays`: the paper's thin rays. `volumetric`: body cylinder and arm capsule (fcl).")

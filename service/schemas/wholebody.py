@@ -7,7 +7,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service.schemas.bodies import Gender, ManoOut, SmplxOut
-from service.schemas.common import Hand, MeshIn, ObjectIn, ReceptacleIn, Vec3
+from service.schemas.common import SEED_MAX, Hand, MeshIn, ObjectIn, ReceptacleIn, Vec3
 from service.schemas.jobs import JobOut
 
 BETAS = 10
@@ -36,7 +36,7 @@ class WholeBodyRequest(BaseModel):
                                     description="Extra meshes the arm and body must avoid, like the receptacle.")
     hand: Hand = "right"
     num_samples: int = Field(1, ge=1, description="Avatars to synthesise, each from its own reaching direction.")
-    seed: int | None = Field(None, ge=0, le=2**63 - 1,
+    seed: int | None = Field(None, ge=0, le=SEED_MAX,
                              description="Makes the job reproducible; without it the job id picks one (reported).")
     gender: Gender = "neutral"
     betas: list[float] | None = Field(None, description=f"{BETAS} SMPL-X shape coefficients (default: zeros).")

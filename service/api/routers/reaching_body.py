@@ -2,70 +2,23 @@
 
 from __future__ import annotations
 
-import secrets
-import time
-
-import numpy as np
 from fastapi import APIRouter, Depends
 
 from service.api.deps import get_bundle, get_settings
 from service.core.bundle import ModelBundle
-from service.core.errors import CoreError
-from service.core.reach.pipeline import reaching_bodies
 from service.schemas.common import ERROR_RESPONSES
-from service.schemas.reaching_body import ReachingBodyOut, ReachingBodyRequest, ReachingBodyResponse
+from service.schemas.reaching_body import ReachingBodyRequest, ReachingBodyResponse
 from service.settings import Settings
+from service.usecases import reaching_body as use_case
 
 router = APIRouter(tags=["reaching body"])
 
-REACH_HEIGHT_M = (0.05, 2.0)
-UNIT_TOLERANCE = 1e-3
-
 RESPONSES = {**ERROR_RESPONSES, 503: {"model": ERROR_RESPONSES[422]["model"],
                                       "description": "No CReach checkpoint in this deployment"}}
-
-
-def validate(req: ReachingBodyRequest, settings: Settings) -> tuple[np.ndarray, np.ndarray]:
-    """The request's target and approach as arrays, after the checks the schema cannot express."""
-    if req.num_samples > settings.max_samples:
-        raise CoreError(f"num_samples is {req.num_samples}; the limit is {settings.max_samples}",
-                        field="num_samples", code="too_many_samples")
-    target = np.asarray(req.target, dtype=np.float64)
-    approach = np.asarray(req.approach_direction, dtype=np.float64)
-    if not np.isfinite(target).all():
-        raise CoreError("target must be finite", field="target")
-    lo, hi = REACH_HEIGHT_M
-    if not lo <= target[2] <= hi:
-        raise CoreError(f"target height {target[2]:.3f} m is outside the reachable {lo}–{hi} m", field="target",
-                        code="out_of_reach")
-    norm = float(np.linalg.norm(approach)) if np.isfinite(approach).all() else float("nan")
-    if not abs(norm - 1.0) <= UNIT_TOLERANCE:
-        raise CoreError(f"approach_direction must be a unit vector (norm {norm:.4g})", field="approach_direction")
-    if req.betas is not None and not np.isfinite(req.betas).all():
-        raise CoreError("betas must be finite", field="betas")
-    return target, approach
 
 
 @router.post("/reaching-body", response_model=ReachingBodyResponse, responses=RESPONSES,
              summary="Sample SMPL-X bodies reaching a point with a given arm direction")
 def reaching_body(req: ReachingBodyRequest, bundle: ModelBundle = Depends(get_bundle),
                   settings: Settings = Depends(get_settings)) -> ReachingBodyResponse:
-    t0 = time.perf_counter()
-    target, approach = validate(req, settings)
-    seed = req.seed if req.seed is not None else secrets.randbelow(2**63)
-    res = reaching_bodies(bundle, target[None], approach[None], req.hand, gender=req.gender, betas=req.betas,
-                          num_samples=req.num_samples, seed=seed, correct=req.correct)
-    errors = res.direction_error_deg
-    bodies = []
-    for i in range(len(res.wrist_error_m)):
-        smplx = {k: v[i].tolist() for k, v in res.params.items()}
-        bodies.append(ReachingBodyOut(smplx={**smplx, "gender": res.gender, "body_model": res.body_model},
-                                      arm_direction=res.arm_direction[i].tolist(),
-                                      direction_error_deg=float(errors[i]),
-                                      wrist_error_m=float(res.wrist_error_m[i]),
-                                      lowest_vertex_z_m=float(res.lowest_z_m[i])))
-    models = [{"id": a["id"], "kind": a["kind"], "provenance": a["provenance"], "sha256": a["sha256"]}
-              for a in bundle.describe() if a["id"] == res.body_model
-              or (a["kind"] == "network" and a["id"].endswith("-creach"))]
-    return ReachingBodyResponse(bodies=bodies, seed=seed, models=models,
-                                timing_ms={**res.timing_ms, "total": (time.perf_counter() - t0) * 1000.0})
+    return use_case.reaching_body(req, bundle, max_samples=settings.max_samples)

@@ -2,24 +2,15 @@
 
 from __future__ import annotations
 
-import time
-
 from fastapi import APIRouter, Depends
 
-from service.api.deps import get_bundle, get_mesh_limits, get_settings
+from service.api.deps import get_bundle, get_settings
 from service.core.bundle import ModelBundle
-from service.core.errors import CoreError
-from service.core.geometry.mesh import MeshLimits
-from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
 from service.schemas.common import ERROR_RESPONSES
-from service.schemas.reaching_field import (
-    DirectionSample,
-    FieldOut,
-    ReachingFieldRequest,
-    ReachingFieldResponse,
-)
+from service.schemas.reaching_field import ReachingFieldRequest, ReachingFieldResponse
 from service.settings import Settings
-from service.usecases.scene_input import object_from_request, obstacles_from_request, repair_stats
+from service.usecases import reaching_field as use_case
+from service.usecases.common import mesh_limits
 
 router = APIRouter(tags=["reaching field"])
 
@@ -27,32 +18,5 @@ router = APIRouter(tags=["reaching field"])
 @router.post("/reaching-field", response_model=ReachingFieldResponse, responses=ERROR_RESPONSES,
              summary="Sample reaching directions for an object on a receptacle")
 def reaching_field(req: ReachingFieldRequest, bundle: ModelBundle = Depends(get_bundle),
-                   limits: MeshLimits = Depends(get_mesh_limits),
                    settings: Settings = Depends(get_settings)) -> ReachingFieldResponse:
-    t0 = time.perf_counter()
-    if req.num_samples > settings.max_samples:
-        raise CoreError(f"num_samples is {req.num_samples}; the limit is {settings.max_samples}",
-                        field="num_samples", code="too_many_samples")
-    obj = object_from_request(req.object, limits=limits, cache=bundle.derived)
-    t1 = time.perf_counter()
-    scene, cache_hit = obstacles_from_request(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
-    t2 = time.perf_counter()
-    config = ReachingFieldConfig(grid=req.grid, grid_size=req.grid_size, checks=req.checks)
-    field = compute_reaching_field(obj.mesh.vertices, scene, req.hand, config)
-    t3 = time.perf_counter()
-    idx, seed = field.sample(req.num_samples, req.seed)
-    samples = [DirectionSample(direction=field.directions[i].tolist(),
-                               horizontal_direction=field.horizontal_directions[i].tolist(),
-                               probability=float(field.probabilities[i])) for i in idx]
-    out_field = None
-    if req.return_field:
-        out_field = FieldOut(directions=field.directions.tolist(), probabilities=field.probabilities.tolist())
-    stats = {**field.stats, "seed": seed, "scene_cache": "hit" if cache_hit else "miss",
-             "obstacle_faces": scene.face_count, "meshes": repair_stats(obj, scene, req.receptacle is not None)}
-    t4 = time.perf_counter()
-    ms = 1000.0
-    return ReachingFieldResponse(
-        samples=samples, field=out_field, stats=stats,
-        timing_ms={"total": (t4 - t0) * ms, "object": (t1 - t0) * ms, "scene": (t2 - t1) * ms,
-                   "field": (t3 - t2) * ms, "sampling": (t4 - t3) * ms},
-    )
+    return use_case.reaching_field(req, bundle, limits=mesh_limits(settings), max_samples=settings.max_samples)
