@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from functools import lru_cache
 from pathlib import Path
 
 from pydantic import Field
@@ -49,8 +48,3 @@ class Settings(BaseSettings):
         32, ge=0, description="Receptacle/obstacle meshes kept with their ray and collision structures (LRU)."
     )
 
-
-@lru_cache(maxsize=1)
-def get_settings() -> Settings:
-    """Settings read once per process from the environment."""
-    return Settings()

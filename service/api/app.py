@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, FastAPI
@@ -12,13 +13,12 @@ from service.api.errors import install_error_handlers
 from service.api.limits import BodySizeLimit
 from service.api.metrics import Metrics, MetricsMiddleware
 from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, wholebody
-from service.core.bundle import ModelBundle
-from service.core.grasp import pipeline as grasping
 from service.heap import freeze_startup_heap, thaw
 from service.jobs.backend import JobBackend
 from service.jobs.embedded import EmbeddedBackend
-from service.jobs.kinds import JOB_KINDS
+from service.runtime import ModelBundle, bundle_loader, load_bundle, warm_up
 from service.settings import Settings
+from service.usecases.jobs import JOB_KINDS
 
 V1_ROUTERS: list[APIRouter] = [health.models_router, reaching_field.router, grasp.router, reaching_body.router,
                                jobs.router, wholebody.router]
@@ -27,11 +27,11 @@ V1_ROUTERS: list[APIRouter] = [health.models_router, reaching_field.router, gras
 def embedded_backend(settings: Settings, handler_specs: dict[str, str] | None = None) -> EmbeddedBackend:
     """The embedded job backend configured from settings (job kinds default to the service's own)."""
     return EmbeddedBackend(
-        settings.data_dir, JOB_KINDS if handler_specs is None else handler_specs, workers=settings.workers,
-        queue_limit=settings.queue_limit, max_attempts=settings.job_max_attempts,
+        settings.data_dir, JOB_KINDS if handler_specs is None else handler_specs,
+        bundle_factory=bundle_loader(settings.device, str(settings.model_dir) if settings.model_dir else None,
+                                     settings.mesh_cache_size, settings.torch_threads),
+        workers=settings.workers, queue_limit=settings.queue_limit, max_attempts=settings.job_max_attempts,
         result_ttl_s=settings.result_ttl_s, heartbeat_timeout_s=settings.job_heartbeat_timeout_s,
-        bundle_args=(settings.device, str(settings.model_dir) if settings.model_dir else None,
-                     settings.mesh_cache_size, settings.torch_threads),
     )
 
 DESCRIPTION = """On-demand 3D whole-body grasp synthesis (CWGrasp, 3DV 2025).
@@ -47,12 +47,10 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
     settings = settings or Settings()
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if app.state.bundle is None:
-            app.state.bundle = ModelBundle.load(device=settings.device, model_dir=settings.model_dir,
-                                                cache_size=settings.mesh_cache_size,
-                                                torch_threads=settings.torch_threads)
-        grasping.warm_up(app.state.bundle)
+            app.state.bundle = load_bundle(settings)
+        warm_up(app.state.bundle)
         if app.state.jobs is None:
             app.state.jobs = embedded_backend(settings)
         app.state.jobs.start()

@@ -35,9 +35,9 @@ def worker() -> None:
     """Run one job worker in the foreground against GRASP_DATA_DIR (next to, or instead of, embedded workers)."""
     import logging
 
-    from service.jobs.embedded import bundle_loader
-    from service.jobs.kinds import JOB_KINDS
     from service.jobs.worker import run_worker
+    from service.runtime import bundle_loader
+    from service.usecases.jobs import JOB_KINDS
 
     settings = Settings()
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")

@@ -15,7 +15,9 @@ import os
 import socket
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from service.jobs.backend import JobRecord, QueueFull
 from service.jobs.states import JobStatus
@@ -24,27 +26,12 @@ from service.jobs.store import JobStore
 log = logging.getLogger("service.jobs")
 
 
-def bundle_loader(device: str, model_dir: str | None, cache_size: int, torch_threads: int = 0):
-    """A worker's bundle factory: the models, and the grasp kernels compiled (or loaded from cache) before the
-    first job."""
-    from service.core.bundle import ModelBundle
-    from service.core.grasp import pipeline as grasping
-
-    def load() -> ModelBundle:
-        bundle = ModelBundle.load(device=device, model_dir=Path(model_dir) if model_dir else None,
-                                  cache_size=cache_size, torch_threads=torch_threads)
-        grasping.warm_up(bundle)
-        return bundle
-
-    return load
-
-
-def _worker_process(db_path: str, handler_specs: dict[str, str], bundle_args: tuple, stop, parent_pid: int) -> None:
+def _worker_process(db_path: str, handler_specs: dict[str, str], bundle_factory: Callable[[], Any], stop,
+                    parent_pid: int) -> None:
     from service.jobs.worker import run_worker
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    run_worker(db_path, handler_specs, bundle_factory=bundle_loader(*bundle_args), stop=stop,
-               parent_pid=parent_pid)
+    run_worker(db_path, handler_specs, bundle_factory=bundle_factory, stop=stop, parent_pid=parent_pid)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -58,12 +45,14 @@ def _pid_alive(pid: int) -> bool:
 
 
 class EmbeddedBackend:
-    """Job queue in one SQLite file, served by worker processes of this service (and any `grasp-service worker`)."""
+    """Job queue in one SQLite file, served by worker processes of this service (and any `grasp-service worker`).
 
-    def __init__(self, data_dir: str | Path, handler_specs: dict[str, str], *, workers: int = 1,
-                 queue_limit: int = 64, max_attempts: int = 3, result_ttl_s: float = 86400.0,
-                 heartbeat_timeout_s: float = 30.0, bundle_args: tuple = ("cpu", None, 32),
-                 supervise_every_s: float = 0.5) -> None:
+    ``handler_specs`` maps job kinds to ``"module:function"`` handlers; each worker process calls the picklable
+    ``bundle_factory`` once at its start, and its handlers get the result as ``ctx.bundle``."""
+
+    def __init__(self, data_dir: str | Path, handler_specs: dict[str, str], *, bundle_factory: Callable[[], Any],
+                 workers: int = 1, queue_limit: int = 64, max_attempts: int = 3, result_ttl_s: float = 86400.0,
+                 heartbeat_timeout_s: float = 30.0, supervise_every_s: float = 0.5) -> None:
         self.db_path = Path(data_dir) / "jobs.sqlite3"
         self.store = JobStore(self.db_path)
         self.handler_specs = dict(handler_specs)
@@ -72,7 +61,7 @@ class EmbeddedBackend:
         self.max_attempts = max_attempts
         self.result_ttl_s = result_ttl_s
         self.heartbeat_timeout_s = heartbeat_timeout_s
-        self.bundle_args = bundle_args
+        self.bundle_factory = bundle_factory
         self.supervise_every_s = supervise_every_s
         self._ctx = mp.get_context("spawn")
         self._stop = self._ctx.Event()
@@ -112,7 +101,8 @@ class EmbeddedBackend:
 
     def _spawn(self) -> mp.process.BaseProcess:
         p = self._ctx.Process(target=_worker_process, name="grasp-worker", daemon=True,
-                              args=(str(self.db_path), self.handler_specs, self.bundle_args, self._stop, os.getpid()))
+                              args=(str(self.db_path), self.handler_specs, self.bundle_factory, self._stop,
+                                    os.getpid()))
         p.start()
         return p
 

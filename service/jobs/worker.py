@@ -1,7 +1,8 @@
 """The worker loop: claim a queued job, run its handler with progress and cancellation, store the outcome.
 
 Handlers are named ``"module:function"`` so that worker processes (spawned, or `grasp-service worker`) import them
-themselves; each is called as ``handler(request, ctx)`` and returns a JSON-able result.
+themselves; each is called as ``handler(request, ctx)`` and returns a JSON-able result, or raises :class:`JobFailed`
+for a failure with a code (any other exception fails the job as ``internal_error``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from service.core.errors import CoreError
 from service.heap import freeze_startup_heap
 from service.jobs.backend import Progress
 from service.jobs.states import JobStatus
@@ -32,6 +32,14 @@ Handler = Callable[[dict, "JobContext"], Any]
 
 class JobCancelled(Exception):
     """Raised inside a handler (by :meth:`JobContext.progress`) when the job was cancelled."""
+
+
+class JobFailed(Exception):
+    """Raised by a handler for an expected failure: the job fails with this code, message and details."""
+
+    def __init__(self, code: str, message: str, details: Any = None) -> None:
+        super().__init__(message)
+        self.code, self.message, self.details = code, message, details
 
 
 def worker_name() -> str:
@@ -99,9 +107,9 @@ def run_one(store: JobStore, handlers: dict[str, Handler], bundle: Any, worker: 
         store.finish(job.job_id, worker, JobStatus.SUCCEEDED, result=as_json(result))
     except JobCancelled:
         store.finish(job.job_id, worker, JobStatus.CANCELLED)
-    except CoreError as exc:
+    except JobFailed as exc:
         store.finish(job.job_id, worker, JobStatus.FAILED,
-                     error={"code": exc.code, "message": exc.message, "details": exc.details or None})
+                     error={"code": exc.code, "message": exc.message, "details": exc.details})
     except Exception as exc:
         log.exception("job %s (%s) failed", job.job_id, job.kind)
         store.finish(job.job_id, worker, JobStatus.FAILED,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends
 
 from service.api.deps import get_bundle, get_settings
-from service.core.bundle import ModelBundle
+from service.runtime import ModelBundle
 from service.schemas.common import ERROR_RESPONSES, ErrorResponse
 from service.schemas.grasp import GraspRequest, GraspResponse
 from service.settings import Settings

@@ -7,7 +7,7 @@ from fastapi.responses import JSONResponse
 
 from service import __version__
 from service.api.deps import get_bundle
-from service.core.bundle import ModelBundle
+from service.runtime import ModelBundle
 
 router = APIRouter(tags=["health"])
 models_router = APIRouter(tags=["models"])

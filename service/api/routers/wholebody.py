@@ -7,25 +7,21 @@ import asyncio
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import Response
 
-from service.api.deps import get_bundle, get_mesh_limits, get_settings
+from service.api.deps import get_bundle, get_settings
 from service.api.errors import error_response
 from service.api.routers.jobs import get_jobs, submit_job
-from service.core.bundle import ModelBundle, network_path
-from service.core.errors import CoreError, ModelUnavailable
-from service.core.export import scene_glb, scene_png
-from service.core.geometry.mesh import MeshLimits
-from service.core.reaching_field import compute_reaching_field
 from service.jobs.backend import JobBackend, JobRecord
 from service.jobs.states import JobStatus
+from service.runtime import ModelBundle
 from service.schemas.common import ERROR_RESPONSES, ErrorResponse
 from service.schemas.jobs import JobAccepted
 from service.schemas.wholebody import WholeBodyJobOut, WholeBodyRequest
 from service.settings import Settings
-from service.usecases.scene_input import object_from_request, obstacles_from_request
-from service.usecases.wholebody import NETWORKS_USED, wholebody_scene
+from service.usecases import wholebody as use_case
+from service.usecases.common import mesh_limits
 
 router = APIRouter(tags=["whole body"])
-KIND = "wholebody"
+KIND = use_case.KIND
 
 SUBMIT_RESPONSES = {
     **ERROR_RESPONSES,
@@ -41,36 +37,21 @@ SCENE_ERRORS = {
 }
 
 
-def check_submission(req: WholeBodyRequest, bundle: ModelBundle, limits: MeshLimits, settings: Settings) -> None:
-    """Everything that can be known wrong before the job runs: sizes, meshes, reachability, checkpoints."""
-    if req.num_samples > settings.max_wholebody_samples:
-        raise CoreError(f"num_samples is {req.num_samples}; whole-body jobs take at most "
-                        f"{settings.max_wholebody_samples}", field="num_samples", code="too_many_samples")
-    obj = object_from_request(req.object, limits=limits, cache=bundle.derived)
-    scene, _ = obstacles_from_request(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
-    compute_reaching_field(obj.mesh.vertices, scene, req.hand)  # raises Unreachable (422) with the filter
-    for name in NETWORKS_USED:
-        path, _ = network_path(name, bundle.model_dir, bundle.checkpoint_dir)
-        if not path.is_file():
-            raise ModelUnavailable(f"no checkpoint for the {name} network (looked for {path.name})",
-                                   details={"network": name})
-
-
 @router.post("/wholebody", status_code=202, response_model=JobAccepted, responses=SUBMIT_RESPONSES,
              summary="Submit a whole-body grasp job (an avatar grasping the object on its receptacle)")
 async def submit_wholebody(req: WholeBodyRequest, request: Request,
                            idempotency_key: str | None = Header(
                                None, max_length=200, description="Same key and request: the same job."),
-                           bundle: ModelBundle = Depends(get_bundle), limits: MeshLimits = Depends(get_mesh_limits),
-                           settings: Settings = Depends(get_settings), jobs: JobBackend = Depends(get_jobs)):
-    await asyncio.to_thread(check_submission, req, bundle, limits, settings)
+                           bundle: ModelBundle = Depends(get_bundle), settings: Settings = Depends(get_settings),
+                           jobs: JobBackend = Depends(get_jobs)) -> Response:
+    await asyncio.to_thread(use_case.check_submission, req, bundle, limits=mesh_limits(settings),
+                            max_samples=settings.max_wholebody_samples)
     return await submit_job(request, jobs, KIND, req.job_request(), idempotency_key=idempotency_key,
                             wait_s=req.wait_s)
 
 
-def _scene_parts(job_id: str, sample: int, jobs: JobBackend, bundle: ModelBundle, *, with_sample: bool = False):
-    """The named world-frame meshes of one sample of a succeeded whole-body job (and the sample), or an error
-    response."""
+def _finished_sample(job_id: str, sample: int, jobs: JobBackend) -> tuple[dict, dict] | Response:
+    """The stored request and the chosen sample of a succeeded whole-body job, or an error response."""
     job: JobRecord = jobs.get(job_id)
     if job.kind != KIND:
         return error_response(409, "not_a_scene_job", f"job {job_id} is a {job.kind!r} job; it has no scene")
@@ -81,11 +62,7 @@ def _scene_parts(job_id: str, sample: int, jobs: JobBackend, bundle: ModelBundle
     if sample >= len(samples):
         return error_response(404, "sample_not_found", f"job {job_id} has {len(samples)} samples; there is no "
                               f"sample {sample}", {"samples": len(samples), "sample": sample})
-    from service.core.wholebody.pipeline import scene_meshes  # the pipeline module, imported on first use
-
-    scene = wholebody_scene(job.request)
-    parts = scene_meshes(bundle, samples[sample], scene.object, scene.receptacle)
-    return (parts, samples[sample]) if with_sample else parts
+    return job.request, samples[sample]
 
 
 @router.get("/jobs/{job_id}/scene.glb", response_class=Response, tags=["jobs"],
@@ -94,10 +71,10 @@ def _scene_parts(job_id: str, sample: int, jobs: JobBackend, bundle: ModelBundle
             summary="One sample of a whole-body job as a binary glTF scene")
 async def job_scene_glb(job_id: str, sample: int = Query(0, ge=0, description="Index into `result.samples`."),
                         jobs: JobBackend = Depends(get_jobs), bundle: ModelBundle = Depends(get_bundle)) -> Response:
-    parts = await asyncio.to_thread(_scene_parts, job_id, sample, jobs, bundle)
-    if isinstance(parts, Response):
-        return parts
-    data = await asyncio.to_thread(scene_glb, parts)
+    found = await asyncio.to_thread(_finished_sample, job_id, sample, jobs)
+    if isinstance(found, Response):
+        return found
+    data = await asyncio.to_thread(use_case.sample_glb, bundle, *found)
     return Response(data, media_type="model/gltf-binary",
                     headers={"Content-Disposition": f'inline; filename="{job_id}_{sample}.glb"'})
 
@@ -110,10 +87,9 @@ async def job_preview_png(job_id: str, sample: int = Query(0, ge=0, description=
                           size: int = Query(320, ge=64, le=1024, description="Pixels per view (square)."),
                           jobs: JobBackend = Depends(get_jobs),
                           bundle: ModelBundle = Depends(get_bundle)) -> Response:
-    found = await asyncio.to_thread(_scene_parts, job_id, sample, jobs, bundle, with_sample=True)
+    found = await asyncio.to_thread(_finished_sample, job_id, sample, jobs)
     if isinstance(found, Response):
         return found
-    parts, chosen = found
-    data = await asyncio.to_thread(scene_png, parts, size=size, approach_direction=chosen["approach_direction"])
+    data = await asyncio.to_thread(use_case.sample_png, bundle, *found, size=size)
     return Response(data, media_type="image/png")
 

@@ -11,7 +11,10 @@ from service.jobs.backend import IdempotencyConflict, JobFinished, JobNotFound, 
 from service.jobs.embedded import EmbeddedBackend
 from service.jobs.states import JobStatus, can_move
 from service.jobs.store import JobStore
+from service.runtime import bundle_loader
 from tests.helpers.job_kinds import TEST_KINDS
+
+MODELS = bundle_loader("cpu", None, 32)  # what a worker's handlers get as ctx.bundle
 
 
 def wait_for(backend, job_id, statuses, timeout=60.0):
@@ -29,7 +32,8 @@ FINAL = {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED}
 
 @pytest.fixture(scope="module")
 def backend(tmp_path_factory):
-    b = EmbeddedBackend(tmp_path_factory.mktemp("jobs"), TEST_KINDS, workers=1, heartbeat_timeout_s=30)
+    b = EmbeddedBackend(tmp_path_factory.mktemp("jobs"), TEST_KINDS, bundle_factory=MODELS, workers=1,
+                        heartbeat_timeout_s=30)
     b.start()
     yield b
     b.stop()
@@ -96,7 +100,7 @@ def test_worker_death_is_retried_and_then_fails_with_a_reason(backend):
 
 
 def test_queued_jobs_cancel_at_once_and_limits_and_idempotency(tmp_path):
-    b = EmbeddedBackend(tmp_path, TEST_KINDS, workers=0, queue_limit=2)  # nobody runs jobs
+    b = EmbeddedBackend(tmp_path, TEST_KINDS, bundle_factory=MODELS, workers=0, queue_limit=2)  # nobody runs jobs
     b.start()
     try:
         a, created = b.submit("count", {"n": 1}, idempotency_key="k1")
@@ -130,7 +134,7 @@ def test_restart_recovers_jobs_left_running_by_a_dead_service(tmp_path):
 
     store.claim(f"{socket.gethostname()}:999999:abc", ["count"])  # a local pid that is not alive
     assert store.get(job.job_id).status == JobStatus.RUNNING
-    b = EmbeddedBackend(tmp_path, TEST_KINDS, workers=1)
+    b = EmbeddedBackend(tmp_path, TEST_KINDS, bundle_factory=MODELS, workers=1)
     b.start()
     try:
         for j in (job, dead_local):
