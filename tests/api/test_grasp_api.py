@@ -2,32 +2,18 @@
 
 from __future__ import annotations
 
-import tempfile
-
 import numpy as np
 import pytest
 import torch
 import trimesh
-from fastapi.testclient import TestClient
 
-from service.api.app import create_app
-from service.core.bundle import ModelBundle
-from service.settings import Settings
-from tests.helpers.checkpoints import random_checkpoints
-from tests.helpers.clients import mesh_json
+from tests.helpers.clients import make_client, mesh_json
 from tests.helpers.paths import ROOT
 
 
-def _client(checkpoint_dir) -> TestClient:
-    bundle = ModelBundle.load(torch_threads=1)
-    bundle.checkpoint_dir = checkpoint_dir
-    settings = Settings(data_dir=tempfile.mkdtemp(prefix="grasp-test-"), workers=0)
-    return TestClient(create_app(settings, bundle=bundle))
-
-
 @pytest.fixture(scope="module")
-def client(tmp_path_factory):
-    with _client(random_checkpoints(tmp_path_factory.mktemp("checkpoints"))) as c:
+def client(random_bundle):
+    with make_client(bundle=random_bundle) as c:
         yield c
 
 
@@ -139,7 +125,7 @@ def test_degenerate_mesh_is_422(client):
 
 
 def test_missing_checkpoint_is_503(tmp_path, bottle):
-    with _client(tmp_path) as c:
+    with make_client(checkpoint_dir=tmp_path) as c:
         r = c.post("/v1/grasp", json=_body(bottle, approach_direction=[1, 0, 0]))
     assert r.status_code == 503, r.text
     assert r.json()["error"]["code"] == "model_unavailable"

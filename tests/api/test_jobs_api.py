@@ -3,12 +3,8 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import sys
 import time
-from pathlib import Path
 
 import httpx
 import pytest
@@ -16,8 +12,7 @@ from fastapi.testclient import TestClient
 
 from service.settings import Settings
 from tests.helpers.jobs_app import make_app
-from tests.helpers.paths import ROOT
-from tests.helpers.processes import free_port
+from tests.helpers.processes import ServiceProcess
 
 
 @pytest.fixture(scope="module")
@@ -119,25 +114,10 @@ def test_readyz_reports_the_queue(client):
     assert r.status_code == 200 and r.json()["checks"]["queue"] is True
 
 
-def _start(port: int, data_dir: Path) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "tests.helpers.jobs_app", str(port), str(data_dir)], cwd=ROOT,
-                            env={**os.environ, "PYTHONPATH": str(ROOT)})
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
-                return proc
-        except httpx.HTTPError:
-            time.sleep(0.2)
-    proc.kill()
-    raise AssertionError("server did not start")
-
-
 @pytest.mark.e2e
 def test_sigkill_during_a_job_then_restart_every_job_ends(tmp_path):
-    port = free_port()
-    base = f"http://127.0.0.1:{port}"
-    proc = _start(port, tmp_path)
+    service = ServiceProcess(tmp_path, command=[sys.executable, "-m", "tests.helpers.jobs_app"])
+    base = service.start().base_url
     try:
         ids = [httpx.post(f"{base}/v1/test-jobs/count", json={"n": 60, "sleep": 0.05}).json()["job_id"]
                for _ in range(3)]
@@ -146,9 +126,8 @@ def test_sigkill_during_a_job_then_restart_every_job_ends(tmp_path):
             assert time.monotonic() < deadline
             time.sleep(0.05)
     finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-    proc = _start(port, tmp_path)
+        service.kill()
+    service.start()
     try:
         deadline = time.monotonic() + 90
         final = {}
@@ -163,5 +142,4 @@ def test_sigkill_during_a_job_then_restart_every_job_ends(tmp_path):
             assert job["status"] == "succeeded" or (job["status"] == "failed" and job["error"]["message"])
         assert final[ids[0]]["attempts"] == 2  # the interrupted job was re-queued, not lost
     finally:
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=20)
+        service.stop()

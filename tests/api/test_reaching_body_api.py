@@ -6,11 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from fastapi.testclient import TestClient
 
-from service.api.app import create_app
-from service.core.bundle import ModelBundle
-from service.settings import Settings
 from tests.helpers.clients import error, make_client
 from tests.helpers.paths import ROOT
 
@@ -19,8 +15,8 @@ REQUEST = {"target": [0.4, 0.1, 1.0], "approach_direction": [0.0, -0.9397, 0.342
 
 
 @pytest.fixture(scope="module")
-def client():
-    with make_client(max_samples=16) as c:
+def client(bundle):
+    with make_client(bundle=bundle, max_samples=16) as c:
         yield c
 
 
@@ -81,9 +77,7 @@ def test_bad_input_names_its_field(client, change, status, code, field):
 
 
 def test_without_a_checkpoint_it_is_503(tmp_path):
-    bundle = ModelBundle.load()
-    bundle.checkpoint_dir = tmp_path  # no creach.pt here
-    with TestClient(create_app(Settings(data_dir=tmp_path, workers=0), bundle=bundle)) as c:
+    with make_client(checkpoint_dir=tmp_path, data_dir=tmp_path) as c:  # no creach.pt here
         error(c.post("/v1/reaching-body", json=REQUEST), 503, "model_unavailable")
 
 

@@ -7,21 +7,13 @@ No worker runs here (``workers=0``), so every accepted job stays queued; running
 from __future__ import annotations
 
 import json
-import tempfile
 from pathlib import Path
 
 import pytest
-from fastapi.testclient import TestClient
 
-from service.api.app import create_app
-from service.core.bundle import ModelBundle
-from service.core.nets.cgrasp import CGrasp
-from service.core.nets.checkpoints import save_checkpoint
-from service.core.nets.creach import CReach
-from service.core.nets.refinenet import RefineNet
 from service.procedural import scenes
-from service.settings import Settings
-from tests.helpers.clients import error, mesh_json, set_field
+from tests.helpers.checkpoints import random_checkpoints
+from tests.helpers.clients import error, make_client, mesh_json, set_field
 from tests.helpers.paths import ROOT
 
 SHELF = json.loads((ROOT / "openapi/examples/reaching_field_shelf.json").read_text())
@@ -32,24 +24,12 @@ REQUEST = {"object": SHELF["object"], "receptacle": SHELF["receptacle"], "hand":
 @pytest.fixture(scope="module")
 def checkpoint_dir(tmp_path_factory) -> Path:
     """Randomly initialised networks in the shipped layouts: real checkpoint files (submission only checks them)."""
-    d = tmp_path_factory.mktemp("checkpoints")
-    for name, net in (("cgrasp", CGrasp()), ("refinenet", RefineNet()), ("creach", CReach())):
-        save_checkpoint(net, d / f"{name}.pt")
-    return d
-
-
-def client_with(checkpoints: Path, **settings) -> TestClient:
-    settings.setdefault("data_dir", tempfile.mkdtemp(prefix="grasp-wholebody-"))
-    settings.setdefault("workers", 0)
-    s = Settings(**settings)
-    bundle = ModelBundle.load(device="cpu", cache_size=8)
-    bundle.checkpoint_dir = checkpoints
-    return TestClient(create_app(s, bundle=bundle))
+    return random_checkpoints(tmp_path_factory.mktemp("checkpoints"))
 
 
 @pytest.fixture(scope="module")
 def client(checkpoint_dir):
-    with client_with(checkpoint_dir, queue_limit=64) as c:
+    with make_client(checkpoint_dir=checkpoint_dir, queue_limit=64) as c:
         yield c
 
 
@@ -127,7 +107,7 @@ def test_malformed_json_is_400(client):
 
 
 def test_a_missing_checkpoint_is_503_before_anything_is_queued(tmp_path):
-    with client_with(tmp_path) as c:
+    with make_client(checkpoint_dir=tmp_path) as c:
         err = error(c.post("/v1/wholebody", json=REQUEST), 503, "model_unavailable")
         assert err["details"]["network"] in ("cgrasp", "refinenet", "creach")
         assert c.get("/v1/jobs").json()["jobs"] == []
@@ -173,7 +153,7 @@ def test_scene_routes_of_an_unknown_job_are_404(client):
 
 
 def test_a_full_queue_is_429_with_retry_after(checkpoint_dir):
-    with client_with(checkpoint_dir, queue_limit=3) as c:
+    with make_client(checkpoint_dir=checkpoint_dir, queue_limit=3) as c:
         codes = [c.post("/v1/wholebody", json={**REQUEST, "seed": s}) for s in range(4)]
         assert [r.status_code for r in codes] == [202, 202, 202, 429]
         err = error(codes[-1], 429, "queue_full")

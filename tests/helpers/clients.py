@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import tempfile
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
 from fastapi.testclient import TestClient
 
 from service.api.app import create_app
+from service.core.bundle import ModelBundle
 from service.settings import Settings
 
 
@@ -25,12 +28,24 @@ def field_request(obj: trimesh.Trimesh, receptacle: trimesh.Trimesh | None = Non
     return body
 
 
-def make_client(**settings) -> TestClient:
-    """An in-process client of a fresh app; job records go to a temporary folder unless ``data_dir`` is given, and
-    no worker process runs unless ``workers`` is given."""
+def make_client(*, bundle: ModelBundle | None = None, checkpoint_dir: Path | None = None,
+                **settings: Any) -> TestClient:
+    """An in-process client of a fresh app (the one way the tests build one). Job records go to a temporary folder
+    unless ``data_dir`` is given, and no worker process runs unless ``workers`` is given. ``bundle`` is injected
+    (else the app loads its own at startup); ``checkpoint_dir`` gives the app a fresh bundle whose networks come from
+    there (e.g. :func:`~tests.helpers.checkpoints.random_checkpoints`)."""
     settings.setdefault("data_dir", tempfile.mkdtemp(prefix="grasp-test-"))
     settings.setdefault("workers", 0)  # jobs stay queued: no worker process per test module unless asked for
-    return TestClient(create_app(Settings(**settings)))
+    if checkpoint_dir is not None:
+        bundle = bundle_with_checkpoints(checkpoint_dir)
+    return TestClient(create_app(Settings(**settings), bundle=bundle))
+
+
+def bundle_with_checkpoints(checkpoint_dir: Path, **load: Any) -> ModelBundle:
+    """A fresh ModelBundle (one torch thread) whose networks load from ``checkpoint_dir``."""
+    bundle = ModelBundle.load(**{"torch_threads": 1, **load})
+    bundle.checkpoint_dir = Path(checkpoint_dir)
+    return bundle
 
 
 def error(r, status: int, code: str, field: str | None = None) -> dict:

@@ -1,11 +1,10 @@
 """An app with the queue's test job kinds and a route that submits them through the real ``submit_job``.
 
-Run as a server for the fault tests: ``python -m tests.helpers.jobs_app PORT DATA_DIR``.
+Run as a server for the fault tests (port and data directory from ``GRASP_PORT`` and ``GRASP_DATA_DIR``, as
+:class:`~tests.helpers.processes.ServiceProcess` sets them): ``python -m tests.helpers.jobs_app``.
 """
 
 from __future__ import annotations
-
-import sys
 
 from fastapi import APIRouter, Body, Depends, Header, Query, Request
 
@@ -37,6 +36,5 @@ def make_app(settings: Settings):
 if __name__ == "__main__":
     import uvicorn
 
-    port, data_dir = int(sys.argv[1]), sys.argv[2]
-    s = Settings(data_dir=data_dir, workers=1, job_heartbeat_timeout_s=5)
-    uvicorn.run(make_app(s), host="127.0.0.1", port=port, log_level="warning")
+    s = Settings(workers=1, job_heartbeat_timeout_s=5)
+    uvicorn.run(make_app(s), host="127.0.0.1", port=s.port, log_level="warning")

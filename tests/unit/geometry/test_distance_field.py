@@ -4,6 +4,7 @@ gradients, and caching with the obstacle scene."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 import trimesh
 
@@ -49,6 +50,7 @@ def test_thin_board_and_open_sheet():
                                atol=1e-4)
 
 
+@pytest.mark.slow
 def test_overlapping_parts_and_t_junction_cracks_give_the_same_field():
     shelf = scenes.shelf_unit()
     assert closed_faces(shelf).all()

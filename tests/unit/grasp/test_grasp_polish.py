@@ -7,7 +7,6 @@ import torch
 import trimesh
 
 from service.core.bodies import hand_kernels as K
-from service.core.bundle import ModelBundle
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
 from service.core.geometry.plane_grid import PlaneGrid
 from service.core.grasp.adam_steps import adam_polish, vertex_gradient
@@ -19,8 +18,8 @@ W = dict(pen_margin=0.0008, pen_quadratic=250.0, attract_radius=0.04, attract_ta
 
 
 @pytest.fixture(scope="module")
-def spec():
-    return hand_spec(ModelBundle.load(torch_threads=1))
+def spec(bundle):
+    return hand_spec(bundle)
 
 
 def _sphere(spec, radius: float = 0.04, gap: float = 0.002) -> PlaneGrid:
@@ -123,6 +122,7 @@ def test_polish_steps_bring_a_hovering_hand_onto_a_sphere_and_keep_its_palm_dire
     assert float((spec.palm_direction(v1) * target).sum()) > np.cos(np.radians(5.0))
 
 
+@pytest.mark.slow
 def test_warm_up_compiles_the_kernels_that_requests_use():
     """In a fresh process, after :func:`warm_up` a polished grasp (either hand, with a receptacle too)
     compiles nothing more: the warm-up met the same specialisations as requests do."""

@@ -7,7 +7,6 @@ import torch
 import trimesh
 
 from service.core.bodies import hand_kernels as K
-from service.core.bundle import ModelBundle
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField, trilinear
 from service.core.geometry.plane_grid import PlaneGrid
 from service.core.grasp import snap as S
@@ -18,8 +17,8 @@ from tests.helpers.hands import lean_hand
 
 
 @pytest.fixture(scope="module")
-def spec():
-    return hand_spec(ModelBundle.load(torch_threads=1))
+def spec(bundle):
+    return hand_spec(bundle)
 
 
 def _setup(spec):

@@ -18,17 +18,11 @@ from service.core.grasp.pipeline import _mano, generate_grasps, grasp_metrics, t
 from service.core.grasp.polish import align_palm_direction, polish_grasps
 from service.procedural.objects import generate, list_objects
 from service.training.synth import grasps as gs
-from tests.helpers.checkpoints import random_checkpoints
 from tests.helpers.paths import DATA
 
 SAMPLE = DATA / "grasps_sample"
 
 
-@pytest.fixture(scope="module")
-def bundle(tmp_path_factory) -> ModelBundle:
-    b = ModelBundle.load(torch_threads=1)
-    b.checkpoint_dir = random_checkpoints(tmp_path_factory.mktemp("checkpoints"))
-    return b
 
 
 @pytest.fixture(scope="module")
@@ -43,20 +37,20 @@ def _dirs(n: int, seed: int = 0) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def test_left_grasp_is_the_mirror_of_the_right_grasp_of_the_mirrored_object(bundle, cylinder):
+def test_left_grasp_is_the_mirror_of_the_right_grasp_of_the_mirrored_object(random_bundle, cylinder):
     # an asymmetric object, so mirroring matters
     obj = trimesh.util.concatenate([cylinder, trimesh.creation.box([0.02, 0.05, 0.02]).apply_translation(
         cylinder.centroid + np.array([0.04, 0.01, 0.02]))])
     mirrored = trimesh.Trimesh(obj.vertices * [-1.0, 1.0, 1.0], obj.faces[:, [0, 2, 1]], process=False)
     a = _dirs(3)
-    left = generate_grasps(bundle, obj, a, "left", seed=4, polish=False)
-    right = generate_grasps(bundle, mirrored, a * [-1.0, 1.0, 1.0], "right", seed=4, polish=False)
+    left = generate_grasps(random_bundle, obj, a, "left", seed=4, polish=False)
+    right = generate_grasps(random_bundle, mirrored, a * [-1.0, 1.0, 1.0], "right", seed=4, polish=False)
     np.testing.assert_allclose(left.vertices, right.vertices * [-1.0, 1.0, 1.0], atol=1e-5)
     np.testing.assert_allclose(left.direction_error_deg, right.direction_error_deg, atol=1e-3)
     # (the polish samples each mesh's surface on its own, so polished results are not bit-for-bit mirrors)
-    left_p = generate_grasps(bundle, obj, a, "left", seed=4)
+    left_p = generate_grasps(random_bundle, obj, a, "left", seed=4)
     # real MANO_LEFT parameters: posing the left model with them gives the returned (mirrored) mesh
-    hand = bundle.bodies.get("standin-mano-left")
+    hand = random_bundle.bodies.get("standin-mano-left")
     assert all(m["side"] == "left" and m["body_model"] == "standin-mano-left" for m in left.mano)
     p = {k: torch.tensor([m[k] for m in left.mano], dtype=torch.float32)
          for k in ("global_orient", "hand_pose", "transl", "betas")}
@@ -68,55 +62,55 @@ def test_left_grasp_is_the_mirror_of_the_right_grasp_of_the_mirrored_object(bund
     assert trimesh.Trimesh(left.vertices[0], left.faces, process=False).volume > 0
 
 
-def test_world_parameters_pose_the_right_model_onto_the_returned_vertices(bundle, cylinder):
-    g = generate_grasps(bundle, cylinder, _dirs(2), "right", seed=1, polish=False)
-    hand = bundle.bodies.get("standin-mano-right")
+def test_world_parameters_pose_the_right_model_onto_the_returned_vertices(random_bundle, cylinder):
+    g = generate_grasps(random_bundle, cylinder, _dirs(2), "right", seed=1, polish=False)
+    hand = random_bundle.bodies.get("standin-mano-right")
     p = {k: torch.tensor([m[k] for m in g.mano], dtype=torch.float32)
          for k in ("global_orient", "hand_pose", "transl", "betas")}
     np.testing.assert_allclose(hand(**p).vertices.numpy(), g.vertices, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(g.palm_direction, axis=1), 1.0, atol=1e-6)
 
 
-def test_object_pose_moves_the_grasps_with_the_object(bundle, cylinder):
+def test_object_pose_moves_the_grasps_with_the_object(random_bundle, cylinder):
     local = cylinder.copy().apply_translation(-cylinder.bounds.mean(0))
     a = _dirs(2, seed=3)
-    base = generate_grasps(bundle, local, a, seed=2, polish=False, refine=False)
+    base = generate_grasps(random_bundle, local, a, seed=2, polish=False, refine=False)
     t = np.array([0.3, 0.1, 0.9])
-    moved = generate_grasps(bundle, local.copy().apply_translation(t), a, seed=2, polish=False,
+    moved = generate_grasps(random_bundle, local.copy().apply_translation(t), a, seed=2, polish=False,
                                      refine=False, object_pose=(np.eye(3), t))
     np.testing.assert_allclose(moved.vertices, base.vertices + t, atol=1e-5)
 
 
-def test_seed_reproduces_and_different_seeds_differ(bundle, cylinder):
+def test_seed_reproduces_and_different_seeds_differ(random_bundle, cylinder):
     a = _dirs(3, seed=1)
-    g1 = generate_grasps(bundle, cylinder, a, seed=7)
-    g2 = generate_grasps(bundle, cylinder, a, seed=7)
-    g3 = generate_grasps(bundle, cylinder, a, seed=8)
+    g1 = generate_grasps(random_bundle, cylinder, a, seed=7)
+    g2 = generate_grasps(random_bundle, cylinder, a, seed=7)
+    g3 = generate_grasps(random_bundle, cylinder, a, seed=8)
     np.testing.assert_array_equal(g1.vertices, g2.vertices)
     assert g1.metrics == g2.metrics
     assert np.abs(g1.vertices - g3.vertices).max() > 1e-3
 
 
-def test_open_mesh_uses_winding_numbers_and_gives_finite_metrics(bundle, cylinder):
+def test_open_mesh_uses_winding_numbers_and_gives_finite_metrics(random_bundle, cylinder):
     # drop the top cap: the cylinder is no longer watertight
     top = cylinder.face_normals[:, 2] > 0.9
     open_mesh = trimesh.Trimesh(cylinder.vertices, cylinder.faces[~top], process=False)
     assert not open_mesh.is_watertight
-    g = generate_grasps(bundle, open_mesh, _dirs(2), seed=0, depth_along_approach=True)
+    g = generate_grasps(random_bundle, open_mesh, _dirs(2), seed=0, depth_along_approach=True)
     assert g.sdf["watertight"] is False
     assert "winding" in g.sdf["method"]
     for m in g.metrics:
         assert all(np.isfinite(v) for v in m.values())
-    closed = generate_grasps(bundle, cylinder, _dirs(2), seed=0)
+    closed = generate_grasps(random_bundle, cylinder, _dirs(2), seed=0)
     assert closed.sdf["method"] == "ray_parity" and closed.sdf["watertight"] is True
     assert all(m["penetration_depth_mm"] is None for m in closed.metrics)  # the slow depth is opt-in
 
 
-def test_depth_along_approach_clears_the_penetration_it_reports(bundle, cylinder):
+def test_depth_along_approach_clears_the_penetration_it_reports(random_bundle, cylinder):
     a = _dirs(3, seed=2)
-    g = generate_grasps(bundle, cylinder, a, seed=0, polish=False, depth_along_approach=True)
+    g = generate_grasps(random_bundle, cylinder, a, seed=0, polish=False, depth_along_approach=True)
     assert all(isinstance(m["penetration_depth_mm"], float) for m in g.metrics)
-    obj, _ = prepare_object(bundle, cylinder)
+    obj, _ = prepare_object(random_bundle, cylinder)
     pushed = []
     for i in range(len(a)):  # push each hand towards the object centre until it is a few mm inside
         v = g.vertices[i]
@@ -134,8 +128,8 @@ def test_depth_along_approach_clears_the_penetration_it_reports(bundle, cylinder
         assert obj.signed_distance(v + 0.5 * d / 1000.0 * d_i).min() < 0.0
 
 
-def test_signed_distance_matches_the_exact_mesh_sdf_near_the_surface(bundle, cylinder):
-    obj, _ = prepare_object(bundle, cylinder)
+def test_signed_distance_matches_the_exact_mesh_sdf_near_the_surface(random_bundle, cylinder):
+    obj, _ = prepare_object(random_bundle, cylinder)
     rng = np.random.default_rng(0)
     pts, _ = trimesh.sample.sample_surface(cylinder, 2000, seed=1)
     pts = pts + rng.normal(scale=0.006, size=pts.shape)
@@ -155,8 +149,8 @@ def test_signed_distance_matches_the_exact_mesh_sdf_near_the_surface(bundle, cyl
     assert np.array_equal(fast < 0, exact < 0)
 
 
-def test_capped_signed_distances_are_the_capped_full_ones(bundle, cylinder):
-    obj, _ = prepare_object(bundle, cylinder)
+def test_capped_signed_distances_are_the_capped_full_ones(random_bundle, cylinder):
+    obj, _ = prepare_object(random_bundle, cylinder)
     rng = np.random.default_rng(2)
     pts, _ = trimesh.sample.sample_surface(cylinder, 3000, seed=3)
     pts = pts + rng.normal(scale=0.02, size=pts.shape)  # inside and outside, near and far
@@ -177,10 +171,10 @@ def test_capped_signed_distances_are_the_capped_full_ones(bundle, cylinder):
     assert m["max_depth_mm"] == metrics_mod.max_penetration_depth_mm(sd[0])
 
 
-def test_plane_distance_is_to_the_plane_of_the_grid_nodes_nearest_sample(bundle, cylinder):
+def test_plane_distance_is_to_the_plane_of_the_grid_nodes_nearest_sample(random_bundle, cylinder):
     """On the grid: the signed distance to the tangent plane of the sample nearest the point's grid node, and that
     sample's normal; off it (band exceeded on any axis): 1 m and a zero normal."""
-    obj, _ = prepare_object(bundle, cylinder)
+    obj, _ = prepare_object(random_bundle, cylinder)
     samples, normals, tree = obj.samples_net("right")
     signed = obj.plane_distance("right", resolution=0.0025, band=0.04)
     lo = samples.min(0) - 0.04
@@ -215,19 +209,19 @@ def test_missing_checkpoint_is_model_unavailable(tmp_path, cylinder):
         generate_grasps(b, cylinder, _dirs(1))
 
 
-def test_bad_arguments_are_refused(bundle, cylinder):
+def test_bad_arguments_are_refused(random_bundle, cylinder):
     with pytest.raises(ValueError):
-        generate_grasps(bundle, cylinder, np.zeros((1, 3)))
+        generate_grasps(random_bundle, cylinder, np.zeros((1, 3)))
     with pytest.raises(ValueError):
-        generate_grasps(bundle, cylinder, _dirs(1), "both")
+        generate_grasps(random_bundle, cylinder, _dirs(1), "both")
     with pytest.raises(ValueError):
-        generate_grasps(bundle, cylinder, _dirs(1), network="grabnet")
+        generate_grasps(random_bundle, cylinder, _dirs(1), network="grabnet")
 
 
-def test_align_turns_the_palm_onto_the_target_about_the_contacts(bundle):
+def test_align_turns_the_palm_onto_the_target_about_the_contacts(random_bundle):
     """The rotation before the snap: afterwards the palm direction is the target's (it was 20° off), and the
     centroid of the vertices nearest the surface (the pivot) stays where it was while the rest of the hand turns."""
-    spec = hand_spec(bundle)
+    spec = hand_spec(random_bundle)
     go, hp, tr = torch.tensor([[0.3, -1.2, 0.4]]), 0.2 * torch.ones(1, 45), torch.tensor([[0.0, 0.05, 0.0]])
     v0 = spec.skinned(go, hp, tr)
     d0 = spec.palm_direction(v0)
@@ -256,12 +250,12 @@ def _sample_object(manifest: dict, index: int) -> trimesh.Trimesh:
     return generate(spec).mesh
 
 
-def test_polish_settles_jittered_synthesised_grasps_on_the_object(bundle):
+def test_polish_settles_jittered_synthesised_grasps_on_the_object(random_bundle):
     """Synthesised grasps jittered in pose (fingers poke into the object and lift off it, as network outputs do): the
     polish must bring the hand onto the surface — several times the contact — while the penetration stays far below
     the 2.9 % target and the deepest vertex does not go deeper."""
     g, manifest = gs.load_grasps(SAMPLE, "val")
-    spec = hand_spec(bundle)
+    spec = hand_spec(random_bundle)
     rng = np.random.default_rng(0)
     before, after = [], []
     for oi in np.unique(g["object_index"])[:4]:
@@ -269,7 +263,7 @@ def test_polish_settles_jittered_synthesised_grasps_on_the_object(bundle):
         r, t = g["object_rotation"][sel[0]], g["object_translation"][sel[0]]
         local = _sample_object(manifest, int(oi))
         world = trimesh.Trimesh(local.vertices @ r.T + t, local.faces, process=False)
-        obj = GraspObject(world, bundle_basis(bundle), rotation=r, translation=t)
+        obj = GraspObject(world, bundle_basis(random_bundle), rotation=r, translation=t)
         a = g["approach_direction"][sel]
         go = torch.tensor(g["global_orient"][sel] + rng.normal(scale=0.03, size=(len(sel), 3)), dtype=torch.float32)
         hp = torch.tensor(g["hand_pose"][sel] + rng.normal(scale=0.05, size=(len(sel), 45)), dtype=torch.float32)
@@ -293,13 +287,8 @@ trained = pytest.mark.skipif(not all((CHECKPOINT_DIR / f"{n}.pt").is_file() for 
                              reason="trained checkpoints not present")
 
 
-@pytest.fixture(scope="module")
-def trained_bundle() -> ModelBundle:
-    return ModelBundle.load(torch_threads=1)
-
-
 @trained
-def test_polish_raises_contact_and_direction_accuracy_of_trained_grasps(trained_bundle):
+def test_polish_raises_contact_and_direction_accuracy_of_trained_grasps(bundle):
     """What the polish is on by default for (benchmarks/cgrasp_eval.json has the full figures): on held-out objects
     (a mug, a wine glass, a pan) it raises contact and brings the palm onto the requested direction while the mean
     penetration stays within the paper's 2.9 % and the deepest vertex does not go deeper."""
@@ -308,8 +297,8 @@ def test_polish_raises_contact_and_direction_accuracy_of_trained_grasps(trained_
     for fam in ("mug", "wine_glass", "pan"):
         obj = generate(next(s for s in specs if s.family == fam)).mesh
         a = _dirs(8, seed=5)
-        raw.append(generate_grasps(trained_bundle, obj, a, seed=0, polish=False))
-        pol.append(generate_grasps(trained_bundle, obj, a, seed=0))
+        raw.append(generate_grasps(bundle, obj, a, seed=0, polish=False))
+        pol.append(generate_grasps(bundle, obj, a, seed=0))
 
     def mean(sets, k):
         return float(np.mean([m[k] for gs in sets for m in gs.metrics]))
@@ -324,8 +313,8 @@ def test_polish_raises_contact_and_direction_accuracy_of_trained_grasps(trained_
 
 
 @trained
-def test_trained_cgrasp_follows_the_requested_direction(trained_bundle):
-    b = trained_bundle
+def test_trained_cgrasp_follows_the_requested_direction(bundle):
+    b = bundle
     mug = generate(next(s for s in list_objects(2, seed=0) if s.family == "mug")).mesh
     a = _dirs(8, seed=5)
     g = generate_grasps(b, mug, a, seed=0)

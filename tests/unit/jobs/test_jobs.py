@@ -87,6 +87,7 @@ def test_unknown_job(backend):
         backend.cancel("no-such-job")
 
 
+@pytest.mark.slow
 def test_worker_death_is_retried_and_then_fails_with_a_reason(backend):
     job, _ = backend.submit("crash_once", {})
     done = wait_for(backend, job.job_id, FINAL)
@@ -123,6 +124,7 @@ def test_queued_jobs_cancel_at_once_and_limits_and_idempotency(tmp_path):
         b.stop()
 
 
+@pytest.mark.slow
 def test_restart_recovers_jobs_left_running_by_a_dead_service(tmp_path):
     store = JobStore(tmp_path / "jobs.sqlite3")
     job, _ = store.submit("count", {"n": 3})

@@ -10,18 +10,12 @@ import torch
 from service.core import rotations
 from service.core.bodies.joints import smplx_mirror_permutation
 from service.core.bodies.layout import SMPLX_PARAMS, SMPLX_POSE_KEYS
-from service.core.bundle import ModelBundle
 from service.core.errors import CoreError
 from service.core.reach.correction import correct_reach
 from service.core.reach.pipeline import body_skinner, measure_reach, reaching_bodies
 from service.training.synth.reaches import elevation_band
 
 M = torch.tensor([-1.0, 1.0, 1.0])
-
-
-@pytest.fixture(scope="module")
-def bundle():
-    return ModelBundle.load()
 
 
 def requests(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
