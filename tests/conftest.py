@@ -28,6 +28,13 @@ def one_torch_thread():
     torch.set_num_threads(before)
 
 
+@pytest.fixture(autouse=True)
+def isolated_torch_rng():
+    """A test that seeds or draws from torch's global generator does not change what the next one draws."""
+    with torch.random.fork_rng(devices=[]):
+        yield
+
+
 @pytest.fixture(scope="session")
 def bundle() -> ModelBundle:
     """The shipped assets and checkpoints, loaded once. Tests must not change it (use their own bundle to)."""

@@ -7,7 +7,7 @@ import pytest
 import torch
 import trimesh
 
-from tests.helpers.clients import make_client, mesh_json
+from tests.helpers.clients import error, make_client, mesh_json
 from tests.helpers.paths import ROOT
 
 
@@ -121,7 +121,7 @@ def test_bad_input_is_422_naming_the_field(client, bottle, extra, field):
 def test_degenerate_mesh_is_422(client):
     r = client.post("/v1/grasp", json={"object": {"mesh": {"vertices": [[0, 0, 0], [1, 0, 0], [2, 0, 0]],
                                                              "faces": [[0, 1, 2]]}}})
-    assert r.status_code == 422
+    assert "zero area" in error(r, 422, "degenerate_mesh", "object.mesh")["message"]
 
 
 def test_missing_checkpoint_is_503(tmp_path, bottle):
