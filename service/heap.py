@@ -1,12 +1,8 @@
 """Garbage-collector settings for a long-running process that has loaded its models (the API, a job worker).
 
-* The startup heap (imports, networks, body models: some 250k objects) lives as long as the process: frozen, the
-  collector's full passes no longer walk it (150–220 ms each here, which parsing a large mesh request triggered about
-  once per request).
-* A request's mesh arrives as nested lists, some 25k containers for a 15k-face object: with the default young
-  threshold (700) that is about 60 young and 5 middle collections per request, 12–18 ms of collector time per
-  ``/v1/grasp`` call measured here; with 20,000, two young collections and 3–5 ms. The lists are freed with the
-  request, so little waits for the collector longer.
+The startup heap lives as long as the process, so it is frozen (full passes no longer walk it), and the young
+threshold is raised so that the nested lists of a large mesh request do not set off dozens of collections.
+Figures: ``docs/decisions/gc-freeze.md``.
 """
 
 from __future__ import annotations

@@ -15,29 +15,9 @@ reference implementation, see ``shared/research/reachingfield.md``):
 Weights are p ∝ exp(−1/(s·a)), a = angle to the nearer vertical half-axis, s = −1 for upward rays when the centre
 is below 0.7 m and for non-upward rays when it is at or above 0.7 m, else s = +1.
 
-Decisions where we depart from the reference, each deliberate:
-
-- **Empty sets are errors, not crashes.** When a filter leaves nothing we raise :class:`Unreachable` naming the
-  filter (the API answers 422 ``unreachable``); the reference crashes in Open3D or divides by zero.
-- **No NaN from degenerate projections.** The reference drops a ray only when its projection is exactly zero and
-  builds its projection plane from two fixed points, which gives NaN when the centre lies on the line y = x + 1.
-  We project by zeroing z, and drop rays whose horizontal part is shorter than 1e-6 (only near-vertical rays).
-- **Drawer fallback fixed.** When filter 2 falls back, the reference *inverts* the horizontal wiggle checks, so a
-  rotated ray that escapes through a gap prunes its parent — the opposite of its own comment ("keep all of them").
-  We skip the horizontal wiggle checks in the fallback, as the paper says ("this step is disregarded").
-- **Bounded weights on any grid.** The angle a is clamped to at least 9° (the reference grid's smallest, π/20), so
-  near-vertical directions of the Fibonacci grid cannot take all the mass; weights are normalised in log space.
-- **Exactly horizontal rays** (the 90° ring) count as non-upward, as in the reference; we snap |z| < 1e-9 to 0 so
-  this does not depend on rounding.
-- **One Embree scene per receptacle** (cached by the caller) and the filters' rays batched into two casts; rays
-  shared by parents with the same horizontal projection (a whole azimuth column of the sphere grid) are cast once.
-  ``fuse_casts=False`` restores the reference's 13 separate casts, for benchmarks.
-- **Pose once per call.** The reference silently ignores the pose of a second call on the same instance; here
-  every call takes the posed object vertices explicitly.
-
-Beyond the paper, ``checks="volumetric"`` replaces the thin arm ray by a capsule of radius 6 cm swept from 0.1 m to
-0.7 m along the ray, and the downward standing rays by an upright cylinder (radius 0.25 m, height 1.7 m, on the
-floor) at each standing place, tested with python-fcl; the horizontal line-of-sight rays of filters 2 and 4 stay.
+Where this departs from the reference (errors instead of crashes, no NaN, the drawer fallback, bounded weights, one
+Embree scene per receptacle with batched casts), and the volumetric checks beyond the paper
+(``checks="volumetric"``: an arm capsule and body cylinders with python-fcl): ``docs/decisions/reaching-field.md``.
 """
 
 from __future__ import annotations

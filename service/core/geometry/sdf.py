@@ -1,21 +1,12 @@
 """Signed distance of query points to a triangle mesh that stays sensible when the mesh is not watertight.
 
-Magnitude: exact Euclidean distance to the nearest point of the surface (:mod:`service.core.geometry.triangles`). Sign:
-the **generalised winding number** w(p) = Σ Ω_t(p) / 4π over triangles t (solid angles, Van Oosterom–Strackee); p is
-inside where w > 0.5. For a closed, outward-oriented mesh w is exactly 1 inside and 0 outside; for meshes with holes,
-cracks or duplicated sheets it degrades gracefully (a small hole moves w only near the hole), which ray-parity tests do
-not. Negative inside (DESIGN §7).
-
-Speed: triangles are grouped into compact clusters of ``cluster_size`` (kd-tree median splits of the centroids,
-after sorting them into size classes), and runs of ``group_size`` clusters into groups: a two-level hierarchy.
-A group or cluster far from p (distance > ``beta`` × its radius) contributes its dipole term — area-weighted normal
-sum over distance² — to w (the first-order term of Barill et al.'s fast winding numbers); only near clusters are
-summed exactly. For distances, a cluster is only visited when its bounding sphere can hold a point closer than the
-best distance known (nearest vertex, then the nearest cluster's exact distance). For watertight meshes the inside
-test defaults to Embree ray parity (exact there, far cheaper).
-
-Orientation is repaired when cheap (inconsistent winding fixed, inverted meshes flipped) and every repair, plus
-whether the mesh was watertight, is reported in :class:`SDFReport` so API responses can say what was used.
+Magnitude: the exact distance to the nearest point of the surface (:mod:`service.core.geometry.triangles`). Sign: the
+**generalised winding number** w(p) = Σ Ω_t(p) / 4π (solid angles, Van Oosterom–Strackee), inside where w > 0.5; it
+degrades gracefully on holes, cracks and duplicated sheets, where ray parity does not. Negative inside (DESIGN §7).
+Triangles are grouped in a two-level hierarchy of compact clusters: far clusters contribute their dipole term (Barill
+et al.'s fast winding numbers) and are skipped by the distance search. Watertight meshes default to Embree ray
+parity (exact there, far cheaper). Orientation is repaired when cheap (inconsistent winding fixed, inverted meshes
+flipped); repairs and watertightness are reported in :class:`SDFReport`. Why: ``docs/decisions/sdf-sign.md``.
 """
 
 from __future__ import annotations
@@ -106,9 +97,11 @@ def _cluster_triangles(tris: np.ndarray, size: int) -> tuple[np.ndarray, np.ndar
 class MeshSDF:
     """Signed distances, winding numbers and inside tests against one mesh; build once, query many times.
 
-    ``inside``: "auto" (default) uses Embree ray parity when the mesh is watertight and consistently wound — exact
-    there, and about 50x faster — and the fast winding number otherwise; "winding" always uses winding numbers;
+    ``inside``: "auto" (default) uses Embree ray parity when the mesh is watertight and consistently wound (exact
+    there, far cheaper) and the fast winding number otherwise; "winding" always uses winding numbers;
     "ray" forces ray parity. ``exact=True`` sums every triangle exactly (slow; for tests and references).
+    Clusters hold ``cluster_size`` triangles, groups ``group_size`` clusters; one farther than ``beta`` × its radius
+    contributes its dipole term.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, *, cluster_size: int = 8, group_size: int = 8,

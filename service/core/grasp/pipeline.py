@@ -110,8 +110,8 @@ def grasp_metrics(obj: GraspObject, vertices: np.ndarray, approach: np.ndarray, 
 
 def warm_up(bundle) -> float | None:
     """Compile the polish's kernels, or load them from numba's cache (``service/core/__pycache__``), so that the
-    first request does not wait for them: about 20 s on a fresh checkout, 0.4 s after. Returns the seconds, or None
-    (logged) when it failed: then only the first grasp pays for it (missing hand assets are reported there)."""
+    first request does not wait for them (``docs/decisions/compiled-grasp-kernels.md``). Returns the seconds, or
+    None (logged) when it failed: then only the first grasp pays for it (missing hand assets are reported there)."""
     try:
         return _warm_up(bundle)
     except Exception:

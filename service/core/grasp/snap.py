@@ -1,30 +1,16 @@
 """Snap: a discrete search that settles a grasp's fingers and palm on the object's surface, scored like the metrics.
 
-A gradient polish moves the hand by forces: every attracted vertex pulls, every penetrating vertex pushes, and it
-comes to rest where the two balance, which leaves a share of vertices pressed in. The snap instead tries a few
-candidate moves and keeps, for each part of the hand, the one that scores best on what the metrics count (DESIGN §7):
-vertices in the contact band (−1 mm, +1 mm] score +1, vertices ≥ 1 mm inside score −``w_deep``, and those ≥ 2.5
-mm inside a further −``w_deeper``. A *coarse* round widens the rewarded band outwards (``reward_out_m``: a vertex up
-to, say, 10 mm out scores +1), so that fingers and a palm still some millimetres off the surface are brought in; the
-polish (:mod:`service.core.grasp.polish`) runs coarse rounds first and metric-band rounds after them
-(``docs/decisions/grasp-polish.md``).
+Each round tries candidate moves and keeps, for each part of the hand, the one that scores best on what the
+metrics count (DESIGN §7): vertices in the contact band (−1 mm, +1 mm] score +1, vertices ≥ 1 mm inside
+−``w_deep``, ≥ 2.5 mm inside a further −``w_deeper``; a *coarse* round widens the rewarded band outwards
+(``reward_out_m``) to bring in fingers still some millimetres off. First the **palm**: the whole hand shifted along
+its palm direction or out along the normal at its deepest vertex; then the **fingers**, one depth level of the
+kinematic tree at a time, each joint's axis-angle scaled by each of ``scales`` (the fingers' subtrees are disjoint,
+so the choices are independent). Only vertices within ``reach_m`` of the surface are scored.
 
-Each round:
-
-1. **Palm**: the whole hand shifted along its palm direction (``shifts_mm``) or out along the object's normal at its
-   deepest vertex (``normal_mm``); the best shift for the whole hand is kept.
-2. **Fingers**, one depth level of the kinematic tree at a time (proximal, middle, distal joints): every finger's
-   joint at that level scaled by each of ``scales`` (its axis-angle times s: < 1 opens the finger, > 1 curls it),
-   all candidates posed together; each joint keeps the scale that scores best on the vertices it
-   moves. The fingers' subtrees are disjoint, so the choices are independent.
-
-Only vertices within ``reach_m`` of the surface at the round's start are scored (no candidate brings a vertex from
-farther into the band); a finger level's candidates score only those of them that the level's joints move.
-
-The search is compiled (numba): a round poses and scores some 25–30k candidate vertices, each a few dozen flops and two
-table lookups (:func:`~service.core.geometry.plane_grid.plane_signed`), which as batched torch operations cost more in
-dispatch than in arithmetic at the batch sizes the service sees. Posing is MANO's own linear-blend skinning, with pose
-blend shapes where the asset has them (:mod:`service.core.bodies.hand_kernels`).
+Compiled with numba, posing with MANO's own skinning (:mod:`service.core.bodies.hand_kernels`): at the service's
+batch sizes torch operations cost more in dispatch than in arithmetic. Why a snap after the gradient steps, and the
+schedule: ``docs/decisions/grasp-polish.md``; the kernels' figures: ``docs/decisions/compiled-grasp-kernels.md``.
 """
 
 from __future__ import annotations
@@ -207,7 +193,7 @@ def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weight
             for m in range(len(normal_steps)):
                 moves[len(shifts) + m] = planes[plane, :3] * normal_steps[m]
             # the palm: the best move of the whole hand (the score-and-forbid lines here and in the finger loop are
-            # written out: as one inlined helper the snap measured 1.8x slower)
+            # written out, not an inlined helper: docs/decisions/compiled-grasp-kernels.md)
             totals[:], capped[:] = 0.0, False
             for q in range(n_near):
                 i = near[q]
