@@ -245,10 +245,10 @@ def test_size_limits_answer_413():
         error(c.post("/v1/reaching-field", json=body), 413, "mesh_too_large", "receptacle.mesh.data")
 
 
-def test_readme_documents_every_setting():
-    readme = (ROOT / "README.md").read_text()
+def test_operations_doc_documents_every_setting():
+    table = (ROOT / "docs" / "operations.md").read_text()
     for name in Settings.model_fields:
-        assert f"`GRASP_{name.upper()}`" in readme, f"README's configuration table lacks GRASP_{name.upper()}"
+        assert f"| `GRASP_{name.upper()}` |" in table, f"docs/operations.md: no table row for GRASP_{name.upper()}"
 
 
 def test_prometheus_metrics_count_requests_by_route():
