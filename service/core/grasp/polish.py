@@ -1,13 +1,11 @@
 """The test-time polish of generated grasps: a few compiled Adam steps (:mod:`~service.core.grasp.adam_steps`),
 the palm turned exactly onto the requested direction, then the discrete snap (:mod:`~service.core.grasp.snap`).
 
-The Adam steps work against penetration (vertices more than 0.8 mm inside, plus a quadratic term that holds back the
-deepest), attraction (palmar vertices within 4 cm pulled to 0.4 mm inside), the palm direction, a prior to the
-network's output and, optionally, the receptacle. They are few and large; translation steps stay small (3 mm), since
-larger ones push fingers through thin walls. The snap then does what a balance of forces cannot: two coarse rounds
-bring fingers and palm in from up to 10 mm, three more settle them on the metric's ±1 mm band. The object's
-distance here is point-to-plane against dense surface samples (:class:`~service.core.geometry.plane_grid.PlaneGrid`):
-differentiable, exact on planes, fast. How the schedule was chosen: ``docs/decisions/grasp-polish.md``.
+The Adam steps push penetrating vertices out, pull palmar vertices within reach onto the surface, hold the palm
+direction and stay near the network's output (optionally out of the receptacle); the snap then settles fingers and
+palm on the metric's ±1 mm band, which a balance of forces cannot. Distances are point-to-plane against dense
+surface samples (:class:`~service.core.geometry.plane_grid.PlaneGrid`). Why this schedule:
+``docs/decisions/grasp-polish.md``.
 """
 
 from __future__ import annotations
