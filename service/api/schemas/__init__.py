@@ -1,1 +1,0 @@
-"""Typed request and response schemas of the HTTP API."""
