@@ -97,11 +97,6 @@ RECORD_FIELDS: dict[str, tuple[int, ...]] = {
     "target_id": (),           # records of one target (kept starts and mirrors) share it
     "reach_id": (),            # a right reach and its mirror share it
 }
-_FLOAT_FIELDS = {"condition", "fullpose", "transl", "transl_rel", "wrist", "height", "direction", "betas",
-                 "target_height", "target_direction", "wrist_error", "direction_error_deg", "com_margin",
-                 "gaze_error_deg"}
-
-MIRROR_X = np.diag([-1.0, 1.0, 1.0])
 
 
 def height_band(h: np.ndarray | float) -> np.ndarray:
@@ -1009,38 +1004,6 @@ def make_condition(height, direction, betas, grasp_type) -> np.ndarray:
     """CReach's 15 decoder conditions in the notes' order (§1.3): height, direction, betas, grasp type."""
     return np.concatenate([np.asarray(height)[:, None], direction, betas, np.asarray(grasp_type)[:, None]],
                           1).astype(np.float32)
-
-
-def check_records(rec: dict[str, np.ndarray], contact_m: float = 0.015) -> dict[str, np.ndarray]:
-    """Re-pose records with smplx and measure: wrist error (m) against (0, target height, 0) after nothing but the
-    stored parameters, arm-direction error (deg) against the target direction, lowest vertex y, support margin."""
-    n = len(rec["height"])
-    res = {k: np.zeros(n) for k in ("wrist_error", "direction_error_deg", "lowest", "com_margin", "wrist_xz",
-                                    "stored_direction_error_deg")}
-    for g, gname in enumerate(GENDERS):
-        idx = np.nonzero(rec["gender"] == g)[0]
-        if not len(idx):
-            continue
-        kit = body_kit(gname)
-        verts, joints = pose_smplx(gname, rec["fullpose"][idx], rec["transl"][idx], rec["betas"][idx])
-        side = rec["grasp_type"][idx]
-        wid = np.where(side == 0, R_WRIST, L_WRIST)
-        eid = np.where(side == 0, R_ELBOW, L_ELBOW)
-        ar = np.arange(len(idx))
-        w, e = joints[ar, wid], joints[ar, eid]
-        tgt = np.zeros_like(w)
-        tgt[:, 1] = rec["target_height"][idx]
-        res["wrist_error"][idx] = np.linalg.norm(w - tgt, axis=1)
-        res["wrist_xz"][idx] = np.linalg.norm(w[:, [0, 2]], axis=1)
-        d = (e - w) / np.linalg.norm(e - w, axis=1, keepdims=True)
-        cosang = np.clip((d * rec["target_direction"][idx]).sum(1), -1, 1)
-        res["direction_error_deg"][idx] = np.degrees(np.arccos(cosang))
-        cos2 = np.clip((d * rec["direction"][idx]).sum(1), -1, 1)
-        res["stored_direction_error_deg"][idx] = np.degrees(np.arccos(cos2))
-        res["lowest"][idx] = verts[..., 1].min(1)
-        com = volume_centroid(verts, kit.faces)
-        res["com_margin"][idx] = support_margin(verts, com, contact_m)
-    return res
 
 
 def _limit_excess(bp: np.ndarray) -> np.ndarray:

@@ -205,14 +205,6 @@ class CGraspTrainer:
         return {"val_z_spread_fingers_cm": spread(fingers), "val_z_spread_posed_cm": spread(posed)}
 
 
-def load_training_data(cfg, hand_layer: HandLayer, annotations: dict, progress=None
-                       ) -> tuple[GraspTensors, GraspTensors]:
-    """Train and validation tensors of ``cfg.data_dir`` (cached)."""
-    kw = dict(n_rotations=cfg.n_rotations, rotation_mode=cfg.rotation_mode, seed=cfg.seed, progress=progress)
-    return (build_grasp_tensors(cfg.data_dir, "train", hand_layer, annotations, **kw),
-            build_grasp_tensors(cfg.data_dir, "val", hand_layer, annotations, **kw))
-
-
 def hand_and_annotations():
     from service.core.bodies.registry import BodyModels
 
@@ -353,15 +345,6 @@ HISTORY_KEYS = ("epoch", "lr", "train_total", "val_total", "val_mesh_rec", "val_
 
 def file_sha(path: str | Path) -> str:
     return sha256_file(Path(path))
-
-
-def decoded_direction_error(net: CGrasp, bps: torch.Tensor, directions: torch.Tensor, hand: HandLayer,
-                            pair: tuple[int, int], seed: int = 0) -> np.ndarray:
-    """Angle (degrees) between requested CGrasp directions [B,3] and the palm direction of the decoded hands."""
-    out = net.sample(bps, directions, generator=torch.Generator().manual_seed(seed))
-    with torch.no_grad():
-        verts = hand(out["rotmats"], out["transl"])
-        return _angle_deg(palm_direction(verts, pair), directions).numpy()
 
 
 def render_cgrasp_preview(cgrasp_path: str | Path, out_png: str | Path, *, refinenet_path: str | Path | None = None,
