@@ -22,7 +22,7 @@ import copy
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,19 +30,18 @@ import torch
 from torch.nn import functional as F
 
 from service.core.bodies.palm import palm_direction
-from service.core.checksums import sha256_file
 from service.core.nets.cgrasp import N_BPS, CGrasp, load_cgrasp
 from service.core.nets.checkpoints import save_checkpoint
-from service.training.train.grasp_tensors import (
-    HAND_ASSET,
-    GraspTensors,
-    HandLayer,
-    build_grasp_tensors,
-    contact_weights,
-    hand_object_distances,
+from service.training.train.common import (
+    GraspNetTrainResult,
+    grasp_losses,
+    grasp_training_data,
+    hand_and_annotations,
+    round_floats,
+    ship_best,
+    training_card,
 )
-
-LICENCE = "Apache-2.0 (weights trained by this project on its own synthetic grasps; no GRAB data)"
+from service.training.train.grasp_tensors import GraspTensors, HandLayer, contact_weights
 
 
 @dataclass
@@ -76,29 +75,6 @@ def _kl_per_dim(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
     """KL(N(mean, std) ‖ N(0, 1)) per latent dimension, batch-averaged → [latent]."""
     var = std.pow(2).clamp_min(1e-12)
     return (0.5 * (var + mean.pow(2) - 1.0 - var.log())).mean(0)
-
-
-def grasp_losses(pred_verts: torch.Tensor, batch: dict[str, torch.Tensor], hand: HandLayer,
-                 w_v: torch.Tensor, *, contact_boost: float, pen_weight: float, lam: float) -> dict[str, torch.Tensor]:
-    """The reconstruction terms shared by CGrasp and RefineNet: vertices, edges, h2o, signed o2h, penetration."""
-    gt = batch["verts"]
-    e = hand.edges
-    edge_pred = pred_verts[:, e[:, 0]] - pred_verts[:, e[:, 1]]
-    edge_gt = gt[:, e[:, 0]] - gt[:, e[:, 1]]
-    dist = hand_object_distances(pred_verts, batch["points"], batch["point_normals"], hand.vertex_normals(pred_verts))
-    w_h = w_v.pow(0.4) + contact_boost * (batch["h2o"] < 0.005).float()
-    o2h_gt = batch["o2h"]
-    w_o = torch.ones_like(o2h_gt)
-    w_o = torch.where((o2h_gt < -0.005) | (o2h_gt > 0.01), torch.full_like(w_o, 0.1), w_o)
-    w_o = torch.where(dist.o2h < 0, torch.full_like(w_o, 1.5), w_o)
-    near = (dist.h2o < 0.02).float()
-    return {
-        "mesh_rec": 35 * lam * ((gt - pred_verts).abs() * w_v[None, :, None]).mean(),
-        "edge": 30 * lam * F.l1_loss(edge_pred, edge_gt),
-        "dist_h": 35 * lam * ((dist.h2o - batch["h2o"]).abs() * w_h).mean(),
-        "dist_o": 30 * lam * ((dist.o2h - o2h_gt).abs() * w_o).mean(),
-        "pen": pen_weight * lam * (F.relu(-dist.h2o_signed) * near).mean(),
-    }
 
 
 def _angle_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -205,39 +181,14 @@ class CGraspTrainer:
         return {"val_z_spread_fingers_cm": spread(fingers), "val_z_spread_posed_cm": spread(posed)}
 
 
-def hand_and_annotations():
-    from service.core.bodies.registry import BodyModels
-
-    bm = BodyModels()
-    return bm.get(HAND_ASSET), bm.annotations(HAND_ASSET)
-
-
-@dataclass
-class TrainResult:
-    """What a run did: its history, the best epoch's validation figures, where the files went."""
-
-    checkpoint: str
-    card: str
-    best_epoch: int
-    epochs_run: int
-    wall_s: float
-    best_val: dict
-    history: list = field(default_factory=list)
-
-
 def train_cgrasp(cfg: CGraspTrainConfig, out_path: str | Path, *, command: str = "",
                  train_split: str = "train", val_split: str = "val", show_progress: bool = True,
-                 on_epoch=None) -> TrainResult:
+                 on_epoch=None) -> GraspNetTrainResult:
     """Train, early-stop on the validation loss, save the best weights (float16) and a model card beside them."""
     from tqdm import tqdm
 
     t0 = time.perf_counter()
-    hand, annotations = hand_and_annotations()
-    layer = HandLayer(hand)
-    kw = dict(n_rotations=cfg.n_rotations, rotation_mode=cfg.rotation_mode, seed=cfg.seed)
-    with tqdm(desc="BPS under rotations", unit="object", disable=not show_progress) as bar:
-        train = build_grasp_tensors(cfg.data_dir, train_split, layer, annotations, progress=bar.update, **kw)
-        val = build_grasp_tensors(cfg.data_dir, val_split, layer, annotations, progress=bar.update, **kw)
+    layer, annotations, train, val = grasp_training_data(cfg, train_split, val_split, show_progress)
     trainer = CGraspTrainer(cfg, train, val, layer, annotations)
     n = len(train)
     steps = max(1, n // cfg.batch_size)
@@ -271,8 +222,8 @@ def train_cgrasp(cfg: CGraspTrainConfig, out_path: str | Path, *, command: str =
                         dir=f"{val_res['val_dir_err_prior_mean_deg']:.1f}", kl=f"{agg['kl_nats']:.1f}",
                         zs=f"{val_res['val_z_spread_fingers_cm']:.2f}")
         if show_progress:
-            tqdm.write(json.dumps(_round({k: v for k, v in rec.items() if k in HISTORY_KEYS or k.startswith("train_")},
-                                         4)))
+            shown = {k: v for k, v in rec.items() if k in HISTORY_KEYS or k.startswith("train_")}
+            tqdm.write(json.dumps(round_floats(shown, 4)))
         if on_epoch is not None:
             on_epoch(rec, trainer)
         if bad >= cfg.patience:
@@ -285,45 +236,7 @@ def train_cgrasp(cfg: CGraspTrainConfig, out_path: str | Path, *, command: str =
     card = cgrasp_card(cfg, out, sha, train, val, command, best_epoch, epoch + 1, wall, final_val, history)
     card_path = out.with_suffix(".json")
     card_path.write_text(json.dumps(card, indent=2) + "\n")
-    return TrainResult(str(out), str(card_path), best_epoch, epoch + 1, wall, final_val, history)
-
-
-def _round(d: dict, nd: int = 5) -> dict:
-    return {k: (round(v, nd) if isinstance(v, float) else v) for k, v in d.items()}
-
-
-def ship_best(trainer, best_state: dict, out_path: str | Path, loader) -> tuple[Path, str, dict]:
-    """Save the best epoch's weights (float16) and validate the file as shipped, reloaded into float32 by
-    ``loader``; returns (path, sha256, validation figures)."""
-    trainer.net.load_state_dict(best_state)
-    out = Path(out_path)
-    sha = save_checkpoint(trainer.net, out)
-    trainer.net, _ = loader(out)
-    return out, sha, trainer.validate()
-
-
-def training_card(cfg, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str, best_epoch: int,
-                  epochs_run: int, wall_s: float, final_val: dict, history: list, history_keys: tuple[str, ...],
-                  **head) -> dict:
-    """The fields every grasp-network model card shares (DESIGN §4): data, command, seed, config, epochs, wall time,
-    validation figures of the reloaded file, history, licence; ``head`` (name, what, storage, ...) goes first."""
-    return {
-        "name": path.stem, **head, "file": path.name, "sha256": sha, "bytes": path.stat().st_size,
-        "hand_asset": HAND_ASSET,
-        "data": {"dir": cfg.data_dir, "train": {"grasps": len(train), "objects": len(train.object_ids),
-                                                "manifest_sha256": train.manifest_sha256},
-                 "val": {"grasps": len(val), "objects": len(val.object_ids), "manifest_sha256": val.manifest_sha256}},
-        "command": command, "seed": cfg.seed, "config": asdict(cfg),
-        "initialised_from": None if not cfg.init_from else {"path": cfg.init_from, "sha256": file_sha(cfg.init_from)},
-        "epochs_run": epochs_run, "best_epoch": best_epoch, "wall_time_s": round(wall_s, 1),
-        "threads": torch.get_num_threads(),
-        "validation_at_best_epoch_reloaded": _round(final_val),
-        "history_every_10_epochs": [_round({k: v for k, v in h.items() if k in history_keys})
-                                    for h in history if h["epoch"] % 10 == 0 or h["epoch"] == best_epoch],
-        "licence": LICENCE,
-        "eval": None,
-        "eval_note": "filled in from `grasp-service eval cgrasp` (held-out families) when measured",
-    }
+    return GraspNetTrainResult(str(out), str(card_path), best_epoch, epoch + 1, wall, final_val, history)
 
 
 def cgrasp_card(cfg: CGraspTrainConfig, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str,
@@ -341,10 +254,6 @@ def cgrasp_card(cfg: CGraspTrainConfig, path: Path, sha: str, train: GraspTensor
 
 HISTORY_KEYS = ("epoch", "lr", "train_total", "val_total", "val_mesh_rec", "val_dist_h", "val_kl_nats",
                 "val_dir_err_prior_mean_deg", "val_z_spread_fingers_cm", "val_z_spread_posed_cm", "elapsed_s")
-
-
-def file_sha(path: str | Path) -> str:
-    return sha256_file(Path(path))
 
 
 def render_cgrasp_preview(cgrasp_path: str | Path, out_png: str | Path, *, refinenet_path: str | Path | None = None,

@@ -246,7 +246,9 @@ def recon_loss(net: creach.CReach, skin: SubsetSkinner, sub: dict[str, np.ndarra
 
 
 @dataclass
-class TrainResult:
+class CReachTrainResult:
+    """What a CReach run did: the best epoch, its validation figures, the history, why it stopped."""
+
     best_epoch: int
     epochs: int
     best_val: dict[str, float]
@@ -257,7 +259,7 @@ class TrainResult:
 
 def train(data_root: Path, out: Path, cfg: TrainConfig | None = None, *, bodies: BodyModels | None = None,
           progress: Callable[[int, int], object] | None = None, log: Callable[[str], None] = print,
-          epoch_bar: Callable | None = None) -> TrainResult:
+          epoch_bar: Callable | None = None) -> CReachTrainResult:
     """Train CReach on ``data_root`` (train + val splits); the best epoch goes to ``out`` (float16), its card to
     ``out.with_suffix('.json')`` is left to :func:`write_card`. ``epoch_bar(total)`` may return a tqdm-like bar."""
     cfg = cfg or TrainConfig()
@@ -323,11 +325,11 @@ def train(data_root: Path, out: Path, cfg: TrainConfig | None = None, *, bodies:
         if cfg.time_limit_min is not None and elapsed + per_epoch > cfg.time_limit_min * 60:
             stopped = f"time limit ({cfg.time_limit_min} min)"
             break
-    return TrainResult(best_epoch=best_epoch, epochs=len(history), best_val=best_val, history=history,
+    return CReachTrainResult(best_epoch=best_epoch, epochs=len(history), best_val=best_val, history=history,
                        stopped=stopped, wall_s=time.monotonic() - t0)
 
 
-def write_card(out: Path, result: TrainResult, cfg: TrainConfig, data_root: Path, command: str,
+def write_card(out: Path, result: CReachTrainResult, cfg: TrainConfig, data_root: Path, command: str,
                bodies: BodyModels | None = None) -> dict:
     """The model card beside the checkpoint, with validation figures measured on the reloaded float16 file."""
     bodies = bodies or BodyModels()

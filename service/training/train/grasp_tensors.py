@@ -28,6 +28,7 @@ from smplx.lbs import lbs
 from torch import nn
 
 from service.core import rotations
+from service.core.bodies.palm import palm_direction
 from service.core.nets import bps as bps_mod
 from service.core.nets.cgrasp import interaction_field
 
@@ -256,9 +257,7 @@ def build_grasp_tensors(directory: str | Path, split: str, hand_layer: HandLayer
         dist = hand_object_distances(verts, p, normals[obj_row], hand_layer.vertex_normals(verts))
         ann = annotations["mano"]
         field = interaction_field(verts, p, ann["interaction_vertices"])
-        i, j = ann["palm_direction_vertices"]
-        palm = verts[:, j] - verts[:, i]
-        palm = palm / palm.norm(dim=-1, keepdim=True)
+        palm = palm_direction(verts, tuple(ann["palm_direction_vertices"]))
     data = {
         "points": points, "point_normals": normals, "rotations": torch.as_tensor(np.stack(rots), dtype=torch.float32),
         "bps": torch.as_tensor(np.stack(codes), dtype=torch.float32), "obj": obj_row, "verts": verts,

@@ -7,7 +7,7 @@ composed onto it) and on the translation (N(0, σ_t) per axis), each sample's no
 UNVERIFIED); this one covers the errors a CGrasp sample shows. RefineNet then runs its 3 iterations exactly as at
 inference (h2o recomputed from the re-posed hand against the object points before iterations 2 and 3, unsigned), and the
 losses are the notes' (GrabNet's RefineNet): h2o 35λ·w^0.4, vertices 20λ·w^0.4, edges 10λ, plus the signed o2h and
-penetration terms of :func:`service.training.train.cgrasp.grasp_losses`, which reward contact and penalise penetration.
+penetration terms of :func:`service.training.train.common.grasp_losses`, which reward contact and penalise penetration.
 Adam lr 1e-3, ReduceLROnPlateau and early stopping on a fixed, seeded validation set.
 """
 
@@ -26,11 +26,11 @@ from torch.nn import functional as F
 from service.core import rotations
 from service.core.nets.checkpoints import save_checkpoint
 from service.core.nets.refinenet import RefineNet, load_refinenet
-from service.training.train.cgrasp import (
-    TrainResult,
-    _round,
+from service.training.train.common import (
+    GraspNetTrainResult,
     grasp_losses,
-    hand_and_annotations,
+    grasp_training_data,
+    round_floats,
     ship_best,
     training_card,
 )
@@ -38,7 +38,6 @@ from service.training.train.grasp_tensors import (
     HAND_ASSET,
     GraspTensors,
     HandLayer,
-    build_grasp_tensors,
     contact_weights,
     gather_points,
     nearest_indices,
@@ -189,17 +188,13 @@ HISTORY_KEYS = ("epoch", "lr", "train_total", "val_total", "val_mesh_rec", "val_
 
 
 def train_refinenet(cfg: RefineNetTrainConfig, out_path: str | Path, *, command: str = "",
-                    train_split: str = "train", val_split: str = "val", show_progress: bool = True) -> TrainResult:
+                    train_split: str = "train", val_split: str = "val",
+                    show_progress: bool = True) -> GraspNetTrainResult:
     """Train, early-stop on the validation loss, save the best weights (float16) and a model card beside them."""
     from tqdm import tqdm
 
     t0 = time.perf_counter()
-    hand, annotations = hand_and_annotations()
-    layer = HandLayer(hand)
-    kw = dict(n_rotations=cfg.n_rotations, rotation_mode=cfg.rotation_mode, seed=cfg.seed)
-    with tqdm(desc="BPS under rotations", unit="object", disable=not show_progress) as bar:
-        train = build_grasp_tensors(cfg.data_dir, train_split, layer, annotations, progress=bar.update, **kw)
-        val = build_grasp_tensors(cfg.data_dir, val_split, layer, annotations, progress=bar.update, **kw)
+    layer, _, train, val = grasp_training_data(cfg, train_split, val_split, show_progress)
     trainer = RefineNetTrainer(cfg, train, val, layer)
     n = len(train)
     steps = max(1, n // cfg.batch_size)
@@ -229,7 +224,7 @@ def train_refinenet(cfg: RefineNetTrainConfig, out_path: str | Path, *, command:
         bar.set_postfix(loss=f"{agg['total']:.4f}", val=f"{score:.4f}",
                         err=f"{val_res['val_verr_before_mm']:.1f}->{val_res['val_verr_after_mm']:.1f}mm")
         if show_progress:
-            tqdm.write(json.dumps(_round({k: v for k, v in rec.items() if k in HISTORY_KEYS}, 4)))
+            tqdm.write(json.dumps(round_floats({k: v for k, v in rec.items() if k in HISTORY_KEYS}, 4)))
         if bad >= cfg.patience:
             break
         if cfg.time_limit_min is not None and time.perf_counter() - t0 > cfg.time_limit_min * 60:
@@ -245,4 +240,4 @@ def train_refinenet(cfg: RefineNetTrainConfig, out_path: str | Path, *, command:
         storage="float16 state_dict (loads into float32 through service.core.nets.refinenet.load_refinenet)")
     card_path = out.with_suffix(".json")
     card_path.write_text(json.dumps(card, indent=2) + "\n")
-    return TrainResult(str(out), str(card_path), best_epoch, epoch + 1, wall, final_val, history)
+    return GraspNetTrainResult(str(out), str(card_path), best_epoch, epoch + 1, wall, final_val, history)
