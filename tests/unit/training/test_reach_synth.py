@@ -199,7 +199,7 @@ def test_mirrored_left_reaches_are_exact_mirrors(sample):
 
 
 def test_same_seed_same_output(tmp_path):
-    cfg = rs.SynthConfig(targets_per_batch=2, starts_per_target=2, keep_per_target=1, iterations=25)
+    cfg = rs.ReachSynthConfig(targets_per_batch=2, starts_per_target=2, keep_per_target=1, iterations=25)
     a = rs.generate(4, tmp_path / "a", seed=7, cfg=cfg, progress=False, max_batches=1)
     b = rs.generate(4, tmp_path / "b", seed=7, cfg=cfg, progress=False, max_batches=1)
     c = rs.generate(4, tmp_path / "c", seed=8, cfg=cfg, progress=False, max_batches=1)
