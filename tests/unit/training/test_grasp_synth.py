@@ -1,4 +1,4 @@
-"""Grasp synthesiser (service/training/grasp_synth.py): force closure, independent re-checks of accepted grasps
+"""Grasp synthesiser (service/training/synth/grasps/): force closure, independent re-checks of accepted grasps
 with the exact signed distance, left-hand mirroring, determinism, and the committed sample set."""
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import torch
 from click.testing import CliRunner
 
 from service.core.geometry.sdf import MeshSDF
+from service.core.rotations import axis_angle_to_matrix
 from service.procedural.objects import generate, list_objects
 from service.training.synth import grasps as gs
 from tests.helpers.paths import DATA, ROOT
@@ -181,7 +182,7 @@ def test_sample_grasps_pass_an_independent_recheck(sample, hands):
 def test_checker_rejects_a_hand_pushed_into_the_object_or_pulled_away(sample, hands):
     g, manifest = sample
     right, _, _ = hands
-    synth = gs.GraspSynthesizer(config=gs.SynthConfig())
+    synth = gs.GraspSynthesizer(config=gs.GraspSynthConfig())
     i = int(np.argmax(g["fc_epsilon"]))  # the clearest force closure: robust to resampled normals
     mesh = _object_mesh(manifest, int(g["object_index"][i]))
     r = g["object_rotation"][i]
@@ -221,7 +222,7 @@ def test_transform_mano_moves_the_hand_rigidly(hands):
     right, _, _ = hands
     rng = np.random.default_rng(0)
     go, tr, hp = rng.normal(size=3) * 0.5, rng.normal(size=3) * 0.1, rng.normal(size=45) * 0.2
-    rot = gs._aa_to_matrix(rng.normal(size=3))
+    rot = axis_angle_to_matrix(rng.normal(size=3))
     t = rng.normal(size=3) * 0.1
     j0 = right(betas=torch.zeros(1, 10)).joints[0, 0].double().numpy()
     go2, tr2 = gs.transform_mano(go, tr, rot, t, j0)
@@ -233,7 +234,7 @@ def test_transform_mano_moves_the_hand_rigidly(hands):
 
 # -- live synthesis: determinism, the writer, the CLI ------------------------------------------------------------
 
-TINY = gs.SynthConfig(candidates=6, max_rounds=1, iterations=25, close_steps=12, grid_cells=36)
+TINY = gs.GraspSynthConfig(candidates=6, max_rounds=1, iterations=25, close_steps=12, grid_cells=36)
 
 
 def test_same_seed_same_output(tmp_path):

@@ -1,0 +1,168 @@
+"""A grasp dataset on disk: the objects of a split, ``grasps_<split>_<k>.npz`` shards and ``manifest_<split>.json``;
+:func:`synthesize_dataset` writes one, :func:`load_grasps` reads a split back (checked against its manifest)."""
+
+from __future__ import annotations
+
+import json
+import time
+import zlib
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from service.core.checksums import sha256_file
+from service.training.synth.grasps.config import GraspSynthConfig
+from service.training.synth.grasps.fingers import FINGERS
+from service.training.synth.grasps.force_closure import FC_MIN_EPSILON
+from service.training.synth.grasps.hand_kit import HAND_ASSET
+from service.training.synth.grasps.records import GraspRecord, ObjectResult, stack_records
+from service.training.synth.grasps.shapes import SHAPE_NAMES
+from service.training.synth.grasps.synthesizer import GraspSynthesizer
+
+
+def select_objects(n: int, split: str, object_seed: int = 0, families: Sequence[str] | None = None) -> list:
+    """The first ``n`` object specs of a split, round-robin over the families (all, or ``families``;
+    deterministic)."""
+    from service.procedural.objects import FAMILIES, list_objects
+
+    per_family: dict[str, list] = {f: [] for f in (FAMILIES if families is None else families)}
+    n_per = 8
+    while True:
+        specs = [s for s in list_objects(n_per, seed=object_seed) if s.split == split]
+        for f in per_family:
+            per_family[f] = [s for s in specs if s.family == f]
+        avail = sum(len(v) for v in per_family.values())
+        if avail >= n or n_per > 100_000:
+            break
+        n_per *= 2
+    out, i = [], 0
+    while len(out) < n and any(i < len(v) for v in per_family.values()):
+        for f in per_family:
+            if i < len(per_family[f]) and len(out) < n:
+                out.append(per_family[f][i])
+        i += 1
+    return out
+
+
+def _object_seed(seed: int, object_id: str) -> int:
+    """The synthesis seed of one object: from the run's seed and the object's id, so objects are independent."""
+    ss = np.random.SeedSequence([seed, zlib.crc32(object_id.encode())])
+    return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+def synthesize_dataset(out_dir: str | Path, n_objects: int, per_object: int, split: str = "train", seed: int = 0,
+                       object_seed: int = 0, shard_size: int = 4000, config: GraspSynthConfig | None = None,
+                       command: str = "", progress: Callable[[int], None] | None = None,
+                       on_object: Callable[[str, ObjectResult], None] | None = None,
+                       time_budget_s: float | None = None, families: Sequence[str] | None = None) -> dict:
+    """Synthesise grasps for ``n_objects`` objects of ``split`` and write ``grasps_<split>_<k>.npz`` shards plus
+    ``manifest_<split>.json``; returns the manifest dict. With ``time_budget_s``, stops after the object during
+    which the budget ran out (the manifest says so: ``complete`` false, ``n_objects`` the objects done)."""
+    from service.procedural.objects import generate
+
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = config or GraspSynthConfig()
+    synth = GraspSynthesizer(config=cfg)
+    specs = select_objects(n_objects, split, object_seed, families)
+    records: list[GraspRecord] = []
+    obj_index: list[int] = []
+    objects = []
+    shards = []
+    n_cand = 0
+    rejected: dict[str, int] = {}
+    t_objects = 0.0
+    per_family: dict[str, int] = {}
+
+    def flush() -> None:
+        if not records:
+            return
+        arrays = stack_records(records)
+        arrays["object_index"] = np.asarray(obj_index, dtype=np.int32)
+        path = out / f"grasps_{split}_{len(shards):03d}.npz"
+        np.savez_compressed(path, **arrays)
+        shards.append({"path": path.name, "count": len(records), "sha256": sha256_file(path)})
+        records.clear()
+        obj_index.clear()
+
+    stopped_early = False
+    for oi, spec in enumerate(specs):
+        if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
+            stopped_early = True
+            break
+        obj = generate(spec)
+        t1 = time.perf_counter()
+        res = synth.synthesize(obj.mesh, per_object, _object_seed(seed, spec.object_id), progress)
+        t_objects += time.perf_counter() - t1
+        n_cand += res.candidates
+        for key, val in res.rejected.items():
+            rejected[key] = rejected.get(key, 0) + val
+        objects.append({"object_id": spec.object_id, "family": spec.family, "index": spec.index, "seed": spec.seed,
+                        "split": spec.split, "held_out_family": spec.held_out_family, "accepted": len(res.grasps),
+                        "candidates": res.candidates, "seconds": round(res.seconds, 3),
+                        "content_sha256": obj.content_hash()})
+        per_family[spec.family] = per_family.get(spec.family, 0) + len(res.grasps)
+        records.extend(res.grasps)
+        obj_index.extend([oi] * len(res.grasps))
+        if on_object is not None:
+            on_object(spec.object_id, res)
+        if len(records) >= shard_size:
+            flush()
+    flush()
+    total = sum(s["count"] for s in shards)
+    k = synth.kit
+    elapsed = time.perf_counter() - t0
+    manifest = {
+        "format": "grasp-synth-v1",
+        "split": split,
+        "command": command,
+        "seed": seed,
+        "object_seed": object_seed,
+        "n_objects": len(objects),
+        "n_objects_requested": n_objects,
+        "complete": not stopped_early,
+        "per_object": per_object,
+        "count": total,
+        "candidates": n_cand,
+        "acceptance_rate": total / max(n_cand, 1),
+        "rejected": rejected,
+        "per_family": per_family,
+        "timings": {"total_s": round(elapsed, 2), "synthesis_s": round(t_objects, 2),
+                    "accepted_per_minute": round(60 * total / max(elapsed, 1e-9), 2)},
+        "shards": shards,
+        "objects": objects,
+        "hand": {"asset": HAND_ASSET, "side": "right", "betas": "zeros", "flat_hand_mean": True, "use_pca": False,
+                 "palm_direction_vertices": list(k.palm_pair), "interaction_vertices": k.interaction_ids.tolist()},
+        "criteria": {"max_penetration_m": cfg.max_penetration, "contact_m": cfg.contact, "friction": cfg.friction,
+                     "fc_min_epsilon": FC_MIN_EPSILON, "fingers": "thumb + at least 2 others"},
+        "shapes": list(SHAPE_NAMES),
+        "fingers": list(FINGERS),
+        "frame": ("object = objects.generate(spec).mesh (bbox-centred, z-up) posed by world = R·v + t with "
+                  "object_rotation R (a random yaw), object_translation t; MANO parameters, palm/approach "
+                  "directions and the interaction field are in that world frame"),
+        "config": {key: (list(val) if isinstance(val, tuple) else val) for key, val in cfg.__dict__.items()},
+    }
+    (out / f"manifest_{split}.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    return manifest
+
+
+def load_grasps(directory: str | Path, split: str) -> tuple[dict[str, np.ndarray], dict]:
+    """All shards of one split concatenated (arrays keyed as in :data:`SHARD_ARRAYS` plus ``object_index``) and the
+    manifest. Checks each shard's sha256 and count against the manifest."""
+    d = Path(directory)
+    manifest = json.loads((d / f"manifest_{split}.json").read_text())
+    parts = []
+    for shard in manifest["shards"]:
+        path = d / shard["path"]
+        if sha256_file(path) != shard["sha256"]:
+            raise ValueError(f"{path}: sha256 does not match the manifest")
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {key: z[key] for key in z.files}
+        if len(arrays["global_orient"]) != shard["count"]:
+            raise ValueError(f"{path}: {len(arrays['global_orient'])} grasps, manifest says {shard['count']}")
+        parts.append(arrays)
+    if not parts:
+        return {}, manifest
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}, manifest
