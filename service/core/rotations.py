@@ -194,6 +194,17 @@ def geodesic_angle(r1: torch.Tensor, r2: torch.Tensor) -> torch.Tensor:
     return torch.arccos(cos)
 
 
+@_numpy_in_numpy_out
+def shortest_arc(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The smallest rotations taking unit directions a [..., 3] to unit directions b [..., 3] → [..., 3, 3]: about
+    a × b by the angle between them (an exactly opposite pair, whose axis is not defined, gives the identity)."""
+    if isinstance(b, np.ndarray):
+        b = torch.from_numpy(np.asarray(b, dtype=np.float64)).to(a.dtype)
+    axis = torch.linalg.cross(a, b, dim=-1)
+    angle = torch.atan2(axis.norm(dim=-1), (a * b).sum(-1))
+    return axis_angle_to_matrix(axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12) * angle[..., None])
+
+
 def random_rotation_matrices(n: int, generator: torch.Generator | None = None,
                              dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """n rotation matrices uniform on SO(3) (normalised Gaussian quaternions), for tests and data synthesis."""

@@ -404,10 +404,7 @@ def align_palm_direction(hand: HandSpec, go: torch.Tensor, hp: torch.Tensor, tr:
         v = hand.skinned(go, hp, tr)
         d = hand.palm_direction(v)
         t = target / target.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        axis = torch.linalg.cross(d, t)
-        angle = torch.atan2(axis.norm(dim=-1), (d * t).sum(-1))
-        rot = rotations.axis_angle_to_matrix(axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-                                             * angle[:, None])
+        rot = rotations.shortest_arc(d, t)
         sd, _ = signed(v)
         k = max(sd.shape[1] // 20, 1)  # the closest 5 % of the vertices
         near = sd.abs() <= sd.abs().kthvalue(k, dim=1, keepdim=True).values

@@ -134,3 +134,22 @@ def test_geodesic_angle(mats):
     rz = rot.axis_angle_to_matrix(torch.tensor([0.0, 0.0, 0.7], dtype=torch.float64))
     assert torch.allclose(rot.geodesic_angle(mats, mats @ rz), torch.full((len(mats),), 0.7, dtype=mats.dtype),
                           atol=1e-7)
+
+
+def test_shortest_arc_takes_a_to_b_about_their_normal():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(200, 3))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = rng.normal(size=(200, 3))
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    r = rot.shortest_arc(a, b)
+    assert isinstance(r, np.ndarray) and r.shape == (200, 3, 3)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", r, a), b, atol=1e-12)
+    np.testing.assert_allclose(r @ r.transpose(0, 2, 1), np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
+    normal = np.cross(a, b)
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", r, normal), normal, atol=1e-12)  # the axis stays
+    # the angle turned is the angle between a and b, no more
+    angle = rot.geodesic_angle(np.broadcast_to(np.eye(3), r.shape).copy(), r)
+    np.testing.assert_allclose(angle, np.arccos(np.clip((a * b).sum(1), -1, 1)), atol=1e-7)
+    ta, tb = torch.as_tensor(a, dtype=torch.float32), torch.as_tensor(b, dtype=torch.float32)
+    assert torch.allclose(rot.shortest_arc(ta, tb) @ ta[..., None], tb[..., None], atol=1e-5)

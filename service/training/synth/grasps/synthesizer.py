@@ -13,7 +13,7 @@ import trimesh
 
 from service.core.geometry.sdf import MeshSDF
 from service.core.geometry.vectors import unit
-from service.core.rotations import matrix_to_axis_angle
+from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle, shortest_arc
 from service.training.synth.grasps.config import CONTACT_M, GraspSynthConfig
 from service.training.synth.grasps.fingers import (
     FINGER_JOINTS,
@@ -30,30 +30,6 @@ from service.training.synth.grasps.hand_kit import HandKit
 from service.training.synth.grasps.object_fields import MeshNormals, SDFGrid, SurfaceSamples
 from service.training.synth.grasps.records import GraspRecord, ObjectResult
 from service.training.synth.grasps.shapes import APERTURE, SHAPES
-
-
-def _rotation_aligning(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Rotation matrices [B,3,3] taking unit vectors a [3] to b [B,3]."""
-    v = np.cross(a[None], b)
-    c = b @ a
-    out = np.empty((len(b), 3, 3))
-    for i in range(len(b)):
-        if c[i] < -1 + 1e-9:
-            axis = unit(np.cross(a, [1.0, 0, 0]) if abs(a[0]) < 0.9 else np.cross(a, [0, 1.0, 0]))
-            out[i] = 2 * np.outer(axis, axis) - np.eye(3)
-            continue
-        k = np.array([[0, -v[i, 2], v[i, 1]], [v[i, 2], 0, -v[i, 0]], [-v[i, 1], v[i, 0], 0]])
-        out[i] = np.eye(3) + k + k @ k / (1 + c[i])
-    return out
-
-
-def _axis_rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotations [B,3,3] about unit axes [B,3] by angles [B]."""
-    k = np.zeros((len(axis), 3, 3))
-    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    k = k - k.transpose(0, 2, 1)
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3)[None] + s * k + (1 - c) * k @ k
 
 
 class GraspSynthesizer:
@@ -100,8 +76,8 @@ class GraspSynthesizer:
         self._depth_c = np.minimum(0.02, thick / 2)
         c = target - self._depth_c[:, None] * u
         angles = np.arange(n_rolls) * 2 * np.pi / n_rolls
-        axes = np.einsum("nrij,nj->nri", _axis_rotation(np.repeat(u, n_rolls, 0), np.tile(angles, n)).reshape(
-            n, n_rolls, 3, 3), w)  # [n,R,3]
+        turns = axis_angle_to_matrix(np.repeat(u, n_rolls, 0) * np.tile(angles, n)[:, None])
+        axes = np.einsum("nrij,nj->nri", turns.reshape(n, n_rolls, 3, 3), w)  # [n,R,3]
         cc = np.repeat(c[:, None], n_rolls, 1)
         spans = []
         for sign in (1.0, -1.0):
@@ -144,7 +120,7 @@ class GraspSynthesizer:
         aim = np.where(is_pinch[:, None], pinch_pt, palm_pt)
         # rotation: palm direction → −u, then a roll about u that puts the object's narrow side between the thumb
         # and the fingers (random among the rolls that fit the shape's aperture)
-        r_align = np.stack([_rotation_aligning(d0[i], -u[i:i + 1])[0] for i in range(n)])
+        r_align = shortest_arc(d0, -u)
         # opposition axis: thumb tip → index tip (pinch, tripod); the fingers' direction (power, lateral: the object
         # lies across the palm and the fingers wrap around it)
         along = np.broadcast_to(k.rest_joints[4] - k.rest_joints[0], v0[:, 0].shape)
@@ -152,7 +128,7 @@ class GraspSynthesizer:
         w = unit(w - (w * d0).sum(1, keepdims=True) * d0)  # opposition axis in the hand frame, ⊥ palm direction
         w_world = np.einsum("nij,nj->ni", r_align, w)
         roll_angle = self._choose_roll(mesh, target, u, w_world, shape_ids, rng)
-        roll = _axis_rotation(u, roll_angle)
+        roll = axis_angle_to_matrix(u * roll_angle[:, None])
         rot = roll @ r_align
         keep = np.nonzero(self._fits)[0][:n_want]  # candidates whose target part fits the hand
         n = len(keep)
