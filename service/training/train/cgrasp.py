@@ -4,16 +4,15 @@ Losses and weights are the research notes' (§5.1), over the stand-in hand's ver
 KL (κ; with free bits and a linear warm-up, so the latent stays in use), edges 30λ, vertices 35λ (per-vertex
 contact weights, :func:`grasp_tensors.contact_weights`, in place of GRAB's ``rhand_weight``), h2o 35λ (weights
 w^0.4, raised on the GT contact vertices), signed o2h 30λ (weights 0.1 outside (−5, 10) mm of the GT, 1.5 where
-the prediction penetrates), direction 10λ (MSE of unit vectors; the notes' λ was too weak here; off for the
-baseline), interaction field λ (L1), plus a penetration term on the predicted hand (vertices behind the nearest
-object point's normal).
+the prediction penetrates), direction 10λ (MSE of unit vectors; off for the baseline), interaction field λ (L1),
+plus a penetration term on the predicted hand (vertices behind the nearest object point's normal).
 
-Optimisation (what worked for this data, the notes' lr 5e-4 + weight decay never learnt the direction): Adam, lr 1e-3,
-no weight decay, ReduceLROnPlateau on the validation loss, early stopping with patience 20, the decoder's batch-norm
-gains on the 4096 BPS channels initialised at 0.02 (the 3 direction channels at 1) so the direction is not drowned at
-the start; the layout is unchanged. Every sample is turned by one of K cached rotations per object
-(:mod:`~service.training.train.grasp_tensors`). The baseline is the same network trained with a zero direction input and
-no direction loss, as GrabNet is trained without one.
+Optimisation: Adam, lr 1e-3, no weight decay, ReduceLROnPlateau on the validation loss, early stopping with
+patience 20, the decoder's batch-norm gains on the 4096 BPS channels initialised at 0.02 (the 3 direction channels
+at 1) so the direction is not drowned at the start; the layout is unchanged. Where and why this leaves the notes:
+docs/decisions/cgrasp-training-recipe.md. Every sample is turned by one of K cached rotations per object
+(:mod:`~service.training.train.grasp_tensors`). The baseline is the same network trained with a zero direction
+input and no direction loss, as GrabNet is trained without one.
 """
 
 from __future__ import annotations
@@ -66,7 +65,7 @@ class CGraspTrainConfig:
     rotation_mode: str = "mixed"
     contact_boost: float = 1.0  # extra h2o weight on GT contact vertices (h2o_GT < 5 mm)
     pen_weight: float = 20.0
-    dir_weight: float = 10.0  # × λ; the notes' 1 left the direction unlearnt within the time budget
+    dir_weight: float = 10.0  # × λ (the notes': 1; docs/decisions/cgrasp-training-recipe.md)
     val_rotations: int = 4
     init_from: str | None = None  # continue from these weights (a checkpoint of an earlier run); no KL warm-up then
 

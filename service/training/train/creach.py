@@ -122,13 +122,9 @@ def attach_vertices(data: ReachTensors, skin: SubsetSkinner, batch: int = 1024) 
 
 def init_near_identity(net: creach.CReach, mean_transl_rel: torch.Tensor, scale: float = 0.1) -> None:
     """Start the decoder's heads near the data: every joint rotation near the identity (6D bias (1,0,0,0,1,0),
-    pose weights scaled by ``scale``) and the translation at its training mean.
-
-    With PyTorch's default initialisation the pose head starts at random rotations of up to 180°, and the chain
-    pelvis → spine1–3 settles into twisted solutions (e.g. spine1 turned −110° about the vertical, spine2/3
-    turning it back) that the losses then leave only very slowly; starting at the identity avoids that (the local
-    spine error falls from ~100° to ~11° in the same number of steps). The layout is unchanged.
-    """
+    pose weights scaled by ``scale``) and the translation at its training mean: from PyTorch's default start (random
+    rotations) the spine chain settles into twisted solutions (docs/decisions/creach-identity-init.md). The layout is
+    unchanged."""
     with torch.no_grad():
         net.dec_pose.weight.mul_(scale)
         net.dec_pose.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]).repeat(creach.N_JOINTS))

@@ -41,7 +41,7 @@ class ReachSynthConfig:
     torso_clearance_m: float = 0.0   # arm points may not enter the shrunk torso capsules
     threads: int = 1
     com_refresh: tuple[float, ...] = (0.5, 0.8)  # fractions of the iterations at which the COM correction updates
-    # Off for the committed datasets/reaches (made without it): when on, a kneeling style is accepted only with its
-    # kneeling knee within ``kneel_contact_m`` of the floor (about 40 % of kneel_one solves end as deep lunges).
+    # When on, a kneeling style is accepted only with its kneeling knee within ``kneel_contact_m`` of the floor; off,
+    # as the committed datasets/reaches were made (docs/decisions/reach-kneel-contact.md).
     require_kneel_contact: bool = False
     kneel_contact_m: float = 0.03
