@@ -11,18 +11,15 @@ from __future__ import annotations
 import numpy as np
 
 from service.core.bodies.joints import mirror_axis_angle
+from service.core.vectors import unit
 
 # MANO joint ids (wrist = 0): index 1-3, middle 4-6, pinky 7-9, ring 10-12, thumb 13-15
 FINGER_JOINTS = {"index": (1, 2, 3), "middle": (4, 5, 6), "pinky": (7, 8, 9), "ring": (10, 11, 12),
                  "thumb": (13, 14, 15)}
 
 
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / np.linalg.norm(x, axis=-1, keepdims=True)
-
-
 def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
-    a = _unit(axis)
+    a = unit(axis)
     k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
@@ -39,7 +36,7 @@ def palm_normal(joints: np.ndarray) -> np.ndarray:
     """Unit normal out of the palm of a right hand at rest, from its joints [16,3] (wrist, index1, pinky1)."""
     a = joints[FINGER_JOINTS["index"][0]] - joints[0]
     b = joints[FINGER_JOINTS["pinky"][0]] - joints[0]
-    return _unit(np.cross(a, b))  # right hand: index x pinky points out of the palm
+    return unit(np.cross(a, b))  # right hand: index x pinky points out of the palm
 
 
 def curl_pose(joints: np.ndarray, flex: dict[str, tuple[float, float, float]], adduct: float = 0.0,
@@ -50,17 +47,17 @@ def curl_pose(joints: np.ndarray, flex: dict[str, tuple[float, float, float]], a
     (radians) swings the thumb's first joint under the palm about the hand's long axis."""
     n = palm_normal(joints)
     pose = np.zeros((16, 3))
-    middle_dir = _unit(joints[FINGER_JOINTS["middle"][1]] - joints[FINGER_JOINTS["middle"][0]])
-    hand_axis = _unit(joints[FINGER_JOINTS["middle"][0]] - joints[0])
+    middle_dir = unit(joints[FINGER_JOINTS["middle"][1]] - joints[FINGER_JOINTS["middle"][0]])
+    hand_axis = unit(joints[FINGER_JOINTS["middle"][0]] - joints[0])
     for finger, ids in FINGER_JOINTS.items():
         angles = flex.get(finger, (0.0, 0.0, 0.0))
         for k, j in enumerate(ids):
             child = joints[j + 1] if k < 2 else joints[j] + (joints[j] - joints[j - 1])
-            d = _unit(child - joints[j])
+            d = unit(child - joints[j])
             r = np.eye(3)
             if k == 0 and finger != "thumb" and adduct:
-                dp = _unit(d - (d @ n) * n)
-                mp = _unit(middle_dir - (middle_dir @ n) * n)
+                dp = unit(d - (d @ n) * n)
+                mp = unit(middle_dir - (middle_dir @ n) * n)
                 ang = np.arctan2(np.cross(dp, mp) @ n, dp @ mp)
                 r = _rot(n, adduct * ang)
                 d = r @ d

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from service.core.bodies.hand_poses import FINGER_JOINTS
-from service.core.geometry.vectors import unit
+from service.core.vectors import unit
 
 FINGERS = ("index", "middle", "pinky", "ring", "thumb")  # MANO order
 LONG_FINGERS = ("index", "middle", "ring", "pinky")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from service.core.geometry.vectors import unit
+from service.core.vectors import unit
 
 FRICTION = 0.5
 FC_MIN_EPSILON = 1e-3

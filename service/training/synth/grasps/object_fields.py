@@ -13,7 +13,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from service.core.geometry.triangles import closest_points
-from service.core.geometry.vectors import unit
+from service.core.vectors import unit
 
 
 class SDFGrid:

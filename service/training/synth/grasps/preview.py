@@ -8,7 +8,7 @@ import numpy as np
 import torch
 import trimesh
 
-from service.core.geometry.vectors import unit
+from service.core.vectors import unit
 from service.training.synth.grasps.dataset import load_grasps
 from service.training.synth.grasps.hand_kit import HAND_ASSET
 

@@ -12,8 +12,8 @@ import torch
 import trimesh
 
 from service.core.geometry.sdf import MeshSDF
-from service.core.geometry.vectors import unit
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle, shortest_arc
+from service.core.vectors import unit
 from service.training.synth.grasps.config import CONTACT_M, GraspSynthConfig
 from service.training.synth.grasps.fingers import (
     FINGER_JOINTS,
