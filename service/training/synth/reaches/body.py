@@ -7,6 +7,7 @@ import numpy as np
 import torch
 
 from service.core.bodies.joints import NUM_SMPLX_JOINTS, SMPLX_PARENTS, WRIST
+from service.core.bodies.kinematics import KinematicTree
 from service.core.rotations import axis_angle_to_matrix
 from service.training.synth.reaches.config import GENDERS, NUM_BODY
 from service.training.synth.reaches.kit import ANCHORS, body_kit
@@ -15,13 +16,9 @@ from service.training.synth.reaches.starts import Batch
 R_WRIST = WRIST["right"]
 
 
-def _mm3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a @ b for stacks of 3x3 matrices, by broadcasting (faster than bmm for tiny matrices on the CPU)."""
-    return (a[..., :, :, None] * b[..., None, :, :]).sum(-2)
-
-
 class SolverBody:
-    """Forward kinematics of the 22 body joints and skinning of a vertex subset and of the centre of mass.
+    """Forward kinematics of the 22 body joints (:class:`~service.core.bodies.kinematics.KinematicTree`) and skinning
+    of a vertex subset and of the centre of mass.
 
     Finger (and jaw/eye) rotations are fixed per candidate, so every vertex is carried by the frames of the 22 body
     joints alone: the part of a vertex moved by fingers is pre-posed into its wrist's rest frame."""
@@ -29,7 +26,7 @@ class SolverBody:
     def __init__(self, batch: Batch, dtype: torch.dtype = torch.float32) -> None:
         n = len(batch.height)
         self.n = n
-        parents = np.array(SMPLX_PARENTS)
+        full_tree = KinematicTree(SMPLX_PARENTS)
         sub_n = None
         rest_j = np.zeros((n, NUM_SMPLX_JOINTS, 3))
         pts = None  # [N, S, 3]
@@ -51,20 +48,11 @@ class SolverBody:
             rest_j[idx] = J
             ni = len(idx)
             v_need = kit.v_template[kit.need][None] + (betas @ kit.need_shapedirs.T).reshape(ni, -1, 3)
-            # fingers: per-joint map of a rest point x -> Q (x - J) + P, in the anchor's rest frame
+            # fingers: per-joint map of a rest point x -> Q (x - J) + P, the body at rest and the fingers posed
             full = np.zeros((ni, NUM_SMPLX_JOINTS, 3))
             full[:, 25:55] = batch.hand_pose[idx].reshape(-1, 30, 3)
-            rot = axis_angle_to_matrix(full)
-            Q = np.tile(np.eye(3), (ni, NUM_SMPLX_JOINTS, 1, 1))
-            P = J.copy()
-            for j in range(NUM_BODY, NUM_SMPLX_JOINTS):
-                pj = parents[j]
-                if pj < NUM_BODY:
-                    Q[:, j] = rot[:, j]
-                    P[:, j] = J[:, j]
-                else:
-                    Q[:, j] = Q[:, pj] @ rot[:, j]
-                    P[:, j] = np.einsum("bij,bj->bi", Q[:, pj], J[:, j] - J[:, pj]) + P[:, pj]
+            Q, P = (x.numpy() for x in full_tree.chain(torch.as_tensor(axis_angle_to_matrix(full)),
+                                                        torch.as_tensor(J)))
             # the finger-moved part of each vertex, in its wrist's rest frame (left wrist 0, right wrist 1)
             disp = np.zeros((ni, len(kit.need), 2, 3))
             for j, (rows, wj) in kit.finger_rows.items():
@@ -94,37 +82,25 @@ class SolverBody:
         self.mass = self.com_m.sum(1)
         # exact minus lumped centre of mass, refreshed by the solver from full smplx meshes now and then
         self.com_offset = torch.zeros(n, 3, dtype=dtype)
-        self.parents = [int(p) for p in parents[:NUM_BODY]]
-        # depth levels for batched forward kinematics
-        depth = np.zeros(NUM_BODY, dtype=int)
-        for j in range(1, NUM_BODY):
-            depth[j] = depth[self.parents[j]] + 1
-        self.levels = [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
-        self.offsets = self.J[:, 1:] - self.J[:, [self.parents[j] for j in range(1, NUM_BODY)]]
+        self.tree = KinematicTree(SMPLX_PARENTS[:NUM_BODY])
 
     def forward(self, go: torch.Tensor, bp: torch.Tensor, tr: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Joint frames (rotations [N,22,3,3], positions [N,22,3]), subset vertices [N,S,3], centre of mass [N,3]."""
         rot = axis_angle_to_matrix(torch.cat([go[:, None], bp], 1))  # [N,22,3,3]
         n = go.shape[0]
-        rg = [None] * NUM_BODY
-        pos = [None] * NUM_BODY
-        rg[0] = rot[:, 0]
-        pos[0] = self.J[:, 0] + tr
-        for j in range(1, NUM_BODY):
-            p = self.parents[j]
-            rg[j] = _mm3(rg[p], rot[:, j])
-            pos[j] = pos[p] + (rg[p] * self.offsets[:, j - 1, None, :]).sum(-1)
-        R = torch.stack(rg, 1)
-        T = torch.stack(pos, 1)
+        R, T = self.tree.chain(rot, self.J)
+        T = T + tr[:, None]
         tvec = T - (R * self.J[:, :, None, :]).sum(-1)  # x_posed = R x_rest + tvec
-        # x_posed = sum_k x_k * R^T[k] + t: blend the rows of [R^T; t] by the skinning weights
+        # Linear-blend skinning as kinematics.blend_skin computes it, in a layout (the rows of [R^T; t] blended, three
+        # products summed) that is faster for this batch (docs/decisions/reach-solver-body-kinematics.md);
+        # blend_skin keeps its own arithmetic, which the whole-body stage's figures depend on.
         G = torch.cat([R.transpose(-1, -2), tvec[:, :, None]], 2).reshape(n, NUM_BODY, 12)
         M = torch.einsum("sa,nac->nsc", self.W, G).reshape(n, -1, 4, 3)
         p = self.pts
         verts = p[..., 0:1] * M[:, :, 0] + p[..., 1:2] * M[:, :, 1] + p[..., 2:3] * M[:, :, 2] + M[:, :, 3]
         if len(self.hand_rows):
-            rw = R[:, [20, 21]]  # [N,2,3,3]
+            rw = R[:, [WRIST["left"], WRIST["right"]]]  # [N,2,3,3]
             dh = self.delta  # [N,H,2,3]
             moved = (rw[:, None] * dh[..., None, :]).sum(-1).sum(2)  # [N,H,3]
             verts = verts.index_add(1, self.hand_rows, moved)
