@@ -21,6 +21,7 @@ import copy
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -182,7 +183,7 @@ class CGraspTrainer:
 
 def train_cgrasp(cfg: CGraspTrainConfig, out_path: str | Path, *, command: str = "",
                  train_split: str = "train", val_split: str = "val", show_progress: bool = True,
-                 on_epoch=None) -> GraspNetTrainResult:
+                 on_epoch: Callable[[dict, CGraspTrainer], None] | None = None) -> GraspNetTrainResult:
     """Train, early-stop on the validation loss, save the best weights (float16) and a model card beside them."""
     from tqdm import tqdm
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch.nn import functional as F
@@ -19,6 +20,14 @@ from service.training.train.grasp_tensors import (
     build_grasp_tensors,
     hand_object_distances,
 )
+
+if TYPE_CHECKING:
+    from service.core.bodies.models import ManoHand
+    from service.training.train.cgrasp import CGraspTrainConfig, CGraspTrainer
+    from service.training.train.refinenet import RefineNetTrainConfig, RefineNetTrainer
+
+    GraspNetConfig = CGraspTrainConfig | RefineNetTrainConfig
+    GraspNetTrainer = CGraspTrainer | RefineNetTrainer
 
 LICENCE = "Apache-2.0 (weights trained by this project on its own synthetic grasps; no GRAB data)"
 
@@ -46,7 +55,8 @@ def grasp_losses(pred_verts: torch.Tensor, batch: dict[str, torch.Tensor], hand:
     }
 
 
-def hand_and_annotations() -> tuple[object, dict]:
+def hand_and_annotations() -> tuple[ManoHand, dict]:
+    """The stand-in right MANO hand and its annotations."""
     from service.core.bodies.registry import BodyModels
 
     bm = BodyModels()
@@ -71,7 +81,8 @@ def round_floats(d: dict, nd: int = 5) -> dict:
     return {k: (round(v, nd) if isinstance(v, float) else v) for k, v in d.items()}
 
 
-def ship_best(trainer, best_state: dict, out_path: str | Path, loader: Callable) -> tuple[Path, str, dict]:
+def ship_best(trainer: GraspNetTrainer, best_state: dict, out_path: str | Path, loader: Callable
+              ) -> tuple[Path, str, dict]:
     """Save the best epoch's weights (float16) and validate the file as shipped, reloaded into float32 by
     ``loader``; returns (path, sha256, validation figures)."""
     trainer.net.load_state_dict(best_state)
@@ -81,9 +92,9 @@ def ship_best(trainer, best_state: dict, out_path: str | Path, loader: Callable)
     return out, sha, trainer.validate()
 
 
-def training_card(cfg, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str, best_epoch: int,
-                  epochs_run: int, wall_s: float, final_val: dict, history: list, history_keys: tuple[str, ...],
-                  **head) -> dict:
+def training_card(cfg: GraspNetConfig, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str,
+                  best_epoch: int, epochs_run: int, wall_s: float, final_val: dict, history: list,
+                  history_keys: tuple[str, ...], **head) -> dict:
     """The fields every grasp-network model card shares (DESIGN §4): data, command, seed, config, epochs, wall time,
     validation figures of the reloaded file, history, licence; ``head`` (name, what, storage, ...) goes first."""
     return {
@@ -110,7 +121,7 @@ def file_sha(path: str | Path) -> str:
     return sha256_file(Path(path))
 
 
-def grasp_training_data(cfg, train_split: str, val_split: str, show_progress: bool
+def grasp_training_data(cfg: GraspNetConfig, train_split: str, val_split: str, show_progress: bool
                         ) -> tuple[HandLayer, dict, GraspTensors, GraspTensors]:
     """The hand layer, its annotations and the train / validation tensors of ``cfg.data_dir`` (rotation-augmented as
     ``cfg`` says; cached)."""

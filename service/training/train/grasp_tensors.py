@@ -18,8 +18,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -31,6 +33,9 @@ from service.core import rotations
 from service.core.bodies.palm import palm_direction
 from service.core.nets import bps as bps_mod
 from service.core.nets.cgrasp import interaction_field
+
+if TYPE_CHECKING:
+    from service.core.bodies.models import ManoHand
 
 HAND_ASSET = "standin-mano-right"
 CACHE_FORMAT = "grasp-tensors-v1"
@@ -47,7 +52,7 @@ class HandLayer(nn.Module):
     axis-angle round trip: rotmats [B,16,3,3] (root first) + transl [B,3] → vertices [B,V,3]. Same result as
     the ``smplx`` MANO forward with the equivalent axis-angle pose."""
 
-    def __init__(self, hand) -> None:
+    def __init__(self, hand: ManoHand) -> None:
         super().__init__()
         m = hand.model
         for name in ("v_template", "shapedirs", "posedirs", "J_regressor", "lbs_weights"):
@@ -201,7 +206,7 @@ def _manifest_sha(directory: Path, split: str) -> str:
 def build_grasp_tensors(directory: str | Path, split: str, hand_layer: HandLayer, annotations: dict, *,
                         n_rotations: int = 32, rotation_mode: str = "mixed", seed: int = 0,
                         basis: np.ndarray | None = None, use_cache: bool = True,
-                        progress=None) -> GraspTensors:
+                        progress: Callable[[int], object] | None = None) -> GraspTensors:
     """Load ``split`` of a grasp set (checked against its manifest), rebuild its objects and compute (or read from
     the cache) the canonical-frame tensors and the BPS under ``n_rotations`` seeded rotations per object."""
     from service.procedural.objects import generate, list_objects

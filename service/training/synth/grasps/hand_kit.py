@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 import trimesh
 
 from service.core.bodies.palm import palm_direction, palmar_vertices
 from service.training.synth.grasps.fingers import FINGER_JOINTS, FINGERS, FingerModel
+
+if TYPE_CHECKING:
+    from service.core.bodies.models import ManoHand
 
 HAND_ASSET = "standin-mano-right"
 
@@ -16,7 +21,7 @@ class HandKit:
     """The right MANO hand and what the synthesiser derives from it once: vertex groups per link and finger,
     inner (palmar) vertices, fingertips, the palm-direction pair, the 99 interaction vertices."""
 
-    def __init__(self, hand=None, annotations: dict | None = None) -> None:
+    def __init__(self, hand: ManoHand | None = None, annotations: dict | None = None) -> None:
         if hand is None or annotations is None:
             from service.core.bodies.registry import BodyModels
 

@@ -15,7 +15,7 @@ from service.core.bodies.layout import split_full_pose
 
 
 @functools.cache
-def _smplx_module(gender: str):
+def _smplx_module(gender: str) -> torch.nn.Module:
     import smplx
 
     with warnings.catch_warnings():
@@ -24,7 +24,7 @@ def _smplx_module(gender: str):
                             use_pca=False, flat_hand_mean=True, batch_size=1)
 
 
-def smplx_model(gender: str, batch_size: int = 1):
+def smplx_model(gender: str, batch_size: int = 1) -> torch.nn.Module:
     """The stand-in SMPL-X of a gender from the smplx library (the independent reference the records are checked on),
     built once per process and set to ``batch_size``."""
     model = _smplx_module(gender)

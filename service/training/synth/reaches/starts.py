@@ -70,10 +70,10 @@ def _start_pose(rng: np.random.Generator, style: str, arm_style: str, h: float) 
     p = np.zeros((NUM_BODY, 3))
     flags = {"flat_feet": (1.0, 1.0), "kneel": (0.0, 0.0), "prior": 1.0}
 
-    def set_r(j, v):  # right-side joint j and, given separately, its mirror
+    def set_r(j: int, v: list[float]) -> None:  # right-side joint j and, given separately, its mirror
         p[j] = v
 
-    def set_l(j, v):
+    def set_l(j: int, v: list[float]) -> None:
         p[j] = mirror_axis_angle(v)
 
     spine = [3, 6, 9]
