@@ -13,8 +13,8 @@ from torch.nn import functional as F
 
 from service.core.checksums import sha256_file
 from service.core.nets.checkpoints import save_checkpoint
+from service.training.synth.grasps.hand_kit import HAND_ASSET
 from service.training.train.grasp_tensors import (
-    HAND_ASSET,
     GraspTensors,
     HandLayer,
     build_grasp_tensors,

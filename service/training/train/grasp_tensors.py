@@ -37,7 +37,6 @@ from service.core.nets.cgrasp import interaction_field
 if TYPE_CHECKING:
     from service.core.bodies.models import ManoHand
 
-HAND_ASSET = "standin-mano-right"
 CACHE_FORMAT = "grasp-tensors-v1"
 
 

@@ -26,6 +26,7 @@ from torch.nn import functional as F
 from service.core import rotations
 from service.core.nets.checkpoints import save_checkpoint
 from service.core.nets.refinenet import RefineNet, load_refinenet
+from service.training.synth.grasps.hand_kit import HAND_ASSET
 from service.training.train.common import (
     GraspNetTrainResult,
     grasp_losses,
@@ -35,7 +36,6 @@ from service.training.train.common import (
     training_card,
 )
 from service.training.train.grasp_tensors import (
-    HAND_ASSET,
     GraspTensors,
     HandLayer,
     contact_weights,
