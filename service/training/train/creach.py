@@ -122,13 +122,9 @@ def attach_vertices(data: ReachTensors, skin: SubsetSkinner, batch: int = 1024) 
 
 def init_near_identity(net: creach.CReach, mean_transl_rel: torch.Tensor, scale: float = 0.1) -> None:
     """Start the decoder's heads near the data: every joint rotation near the identity (6D bias (1,0,0,0,1,0),
-    pose weights scaled by ``scale``) and the translation at its training mean.
-
-    With PyTorch's default initialisation the pose head starts at random rotations of up to 180°, and the chain
-    pelvis → spine1–3 settles into twisted solutions (e.g. spine1 turned −110° about the vertical, spine2/3
-    turning it back) that the losses then leave only very slowly; starting at the identity avoids that (the local
-    spine error falls from ~100° to ~11° in the same number of steps). The layout is unchanged.
-    """
+    pose weights scaled by ``scale``) and the translation at its training mean: from PyTorch's default start (random
+    rotations) the spine chain settles into twisted solutions (docs/decisions/creach-identity-init.md). The layout is
+    unchanged."""
     with torch.no_grad():
         net.dec_pose.weight.mul_(scale)
         net.dec_pose.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]).repeat(creach.N_JOINTS))
@@ -246,7 +242,9 @@ def recon_loss(net: creach.CReach, skin: SubsetSkinner, sub: dict[str, np.ndarra
 
 
 @dataclass
-class TrainResult:
+class CReachTrainResult:
+    """What a CReach run did: the best epoch, its validation figures, the history, why it stopped."""
+
     best_epoch: int
     epochs: int
     best_val: dict[str, float]
@@ -257,7 +255,7 @@ class TrainResult:
 
 def train(data_root: Path, out: Path, cfg: TrainConfig | None = None, *, bodies: BodyModels | None = None,
           progress: Callable[[int, int], object] | None = None, log: Callable[[str], None] = print,
-          epoch_bar: Callable | None = None) -> TrainResult:
+          epoch_bar: Callable | None = None) -> CReachTrainResult:
     """Train CReach on ``data_root`` (train + val splits); the best epoch goes to ``out`` (float16), its card to
     ``out.with_suffix('.json')`` is left to :func:`write_card`. ``epoch_bar(total)`` may return a tqdm-like bar."""
     cfg = cfg or TrainConfig()
@@ -323,11 +321,11 @@ def train(data_root: Path, out: Path, cfg: TrainConfig | None = None, *, bodies:
         if cfg.time_limit_min is not None and elapsed + per_epoch > cfg.time_limit_min * 60:
             stopped = f"time limit ({cfg.time_limit_min} min)"
             break
-    return TrainResult(best_epoch=best_epoch, epochs=len(history), best_val=best_val, history=history,
+    return CReachTrainResult(best_epoch=best_epoch, epochs=len(history), best_val=best_val, history=history,
                        stopped=stopped, wall_s=time.monotonic() - t0)
 
 
-def write_card(out: Path, result: TrainResult, cfg: TrainConfig, data_root: Path, command: str,
+def write_card(out: Path, result: CReachTrainResult, cfg: TrainConfig, data_root: Path, command: str,
                bodies: BodyModels | None = None) -> dict:
     """The model card beside the checkpoint, with validation figures measured on the reloaded float16 file."""
     bodies = bodies or BodyModels()
