@@ -194,6 +194,16 @@ def geodesic_angle(r1: torch.Tensor, r2: torch.Tensor) -> torch.Tensor:
     return torch.arccos(cos)
 
 
+def unwrap_axis_angle(aa: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Of the axis-angle vectors of the same rotations as ``aa`` (angle in [0, π]), the ones nearest ``ref``: the
+    angle shifted by a multiple of 2π along the same axis, so a parameter does not jump between equivalents."""
+    angle = aa.norm(dim=-1, keepdim=True)
+    axis = aa / angle.clamp_min(1e-12)
+    cands = torch.stack([aa, aa - 2 * np.pi * axis, aa + 2 * np.pi * axis], -2)  # [..., 3, 3]
+    best = ((cands - ref[..., None, :]) ** 2).sum(-1).argmin(-1)
+    return torch.gather(cands, -2, best[..., None, None].expand(*best.shape, 1, 3)).squeeze(-2)
+
+
 def random_rotation_matrices(n: int, generator: torch.Generator | None = None,
                              dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """n rotation matrices uniform on SO(3) (normalised Gaussian quaternions), for tests and data synthesis."""

@@ -25,17 +25,22 @@ import trimesh
 
 from service.core import metrics as metrics_mod
 from service.core.bodies.hands import body_to_hand, correspondence
-from service.core.cache import mesh_key
 from service.core.errors import CoreError
-from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.scene import ObstacleScene
-from service.core.geometry.sdf import MeshSDF
 from service.core.reaching_field import compute_reaching_field
-from service.core.wholebody import optimisation as opt_mod
+from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, candidate_grasps, choose_guides
+from service.core.wholebody.optimise import OptimisationInput, optimise
+from service.core.wholebody.profiles import Profile, get_profile
+from service.core.wholebody.scene_data import (
+    SceneData,
+    exact_scene_sdf,
+    hand_model_id,
+    index_sets,
+    object_surface,
+    scene_data,
+)
 
 Progress = Callable[[str, int, int], None]
-CANDIDATES_PER_SAMPLE = 8
-OBJECT_GRID_RESOLUTION_M = 0.003
 NEAR_RECEPTACLE_M = 0.03  # metrics: vertices the grid puts farther out than this are not tested exactly
 HANDS = ("right", "left")
 
@@ -88,116 +93,10 @@ class WholeBodyResult:
 # Cached per-scene and per-asset data
 # ------------------------------------------------------------------------------------------------------------------
 
-def obstacle_scene(bundle, receptacle: trimesh.Trimesh, obstacles: Sequence[trimesh.Trimesh] = ()) -> ObstacleScene:
-    """The receptacle and obstacles as one cached :class:`ObstacleScene` (rays, grid SDF), keyed by content."""
-    meshes = [receptacle, *obstacles]
-    key = mesh_key("wholebody", *meshes)
-    return bundle.scene_cache.get(key, lambda: ObstacleScene.from_meshes(meshes, key=key))
-
-
-def exact_scene_sdf(bundle, scene: ObstacleScene) -> MeshSDF:
-    """Exact signed distance to the obstacle scene, for the reported body–receptacle penetration."""
-    return bundle.derived.get(f"exact-sdf:{scene.key}", lambda: MeshSDF(scene.mesh.vertices, scene.mesh.faces))
-
-
-def object_grid(bundle, obj_mesh: trimesh.Trimesh) -> ReceptacleDistanceField:
-    """A fine signed-distance grid of the object for the hand-contact stage (differentiable)."""
-    return bundle.derived.get(mesh_key("object-grid", obj_mesh), lambda: ReceptacleDistanceField(
-        obj_mesh, resolution=OBJECT_GRID_RESOLUTION_M, band=0.04))
-
-
-def object_surface(bundle, object_mesh: trimesh.Trimesh) -> opt_mod.ObjectSurface:
-    """The object's exact, differentiable near-surface signed distance for the hand-contact stage (built once per
-    mesh; each run queries a :meth:`~service.core.wholebody.optimisation.ObjectSurface.fresh` copy), calibrated to the
-    distances the metrics use."""
-    from service.core.grasp.pipeline import prepare_object
-
-    gobj, _ = prepare_object(bundle, object_mesh)
-    return bundle.derived.get(mesh_key("object-surface", object_mesh), lambda: opt_mod.ObjectSurface(
-        gobj.mesh.vertices, gobj.mesh.faces, object_grid(bundle, object_mesh),
-        reference=lambda x: gobj.signed_distance(x, max_distance=0.02),
-        metric=snap_metric(gobj, object_grid(bundle, object_mesh))))
-
-
-SNAP_EXACT_M = 0.004  # the snap's distances: the metrics' own within this of the surface (every score threshold)
-SNAP_CAP_M = 0.005
-
-
-def snap_metric(gobj, grid, exact_m: float = SNAP_EXACT_M, cap_m: float = SNAP_CAP_M):
-    """The signed distance the contact stage's snap scores with (numpy, m, magnitudes capped at ``cap_m``): the
-    metrics' own (exact distance, ray-parity inside test) for points within ``exact_m`` of the surface, where all of
-    the snap's score thresholds lie; farther points take the sign of the object's grid ``grid``, since the exact
-    inside test is most of the cost and there only tells a capped depth from a capped distance."""
-
-    def fn(x: np.ndarray) -> np.ndarray:
-        p = np.asarray(x, dtype=np.float64).reshape(-1, 3)
-        d = gobj.unsigned_distance(p, max_distance=cap_m)
-        near = d < exact_m
-        inside = np.zeros(len(p), dtype=bool)
-        if near.any():
-            inside[near] = gobj.sdf.contains(p[near])
-        if (~near).any():
-            inside[~near] = np.asarray(grid.signed_distance(p[~near])).reshape(-1) < 0.0
-        return np.where(inside, -d, d)
-
-    return fn
-
-
-def index_sets(bundle, body_model: str, side: str) -> opt_mod.BodyIndexSets:
-    """The optimiser's vertex sets for a body asset and grasping side (from its annotations)."""
-
-    def build():
-        from service.core.grasp.pipeline import hand_spec
-
-        body = bundle.bodies.get(body_model)
-        hand = bundle.bodies.get(hand_model_id(body_model, side))
-        ann = bundle.bodies.annotations(body_model)
-        sets = opt_mod.BodyIndexSets.from_annotations(ann, side, hand.model.lbs_weights.detach().numpy(),
-                                                      body.model.v_template.detach().numpy())
-        spec = hand_spec(bundle, body_model.split("-smplx-")[0])
-        sets.contact = np.flatnonzero(spec.inner)  # palm side
-        sets.palm_pair = spec.palm_pair
-        return sets
-
-    return bundle.derived.get(f"wholebody-sets:{body_model}:{side}", build)
-
-
-def hand_model_id(body_model: str, side: str) -> str:
-    """The MANO asset that matches a SMPL-X asset (same provenance)."""
-    return f"{body_model.split('-smplx-')[0]}-mano-{side}"
-
 
 # ------------------------------------------------------------------------------------------------------------------
 # Candidate ranking
 # ------------------------------------------------------------------------------------------------------------------
-
-def rank_candidates(touching: np.ndarray, inside_receptacle: np.ndarray, penetration_pct: np.ndarray,
-                    direction_error_deg: np.ndarray) -> np.ndarray:
-    """Order of candidates, best first: touching the object, then fewest vertices in the receptacle, then the
-    least hand–object penetration (in whole percent: near-equal ones count as equal), then the smallest
-    palm-direction error."""
-    return np.lexsort((np.asarray(direction_error_deg), np.floor(np.asarray(penetration_pct)),
-                       np.asarray(inside_receptacle), ~np.asarray(touching, dtype=bool)))
-
-
-def choose_guides(grasps, receptacle_field, n: int, k: int, every: bool = False) -> tuple[np.ndarray, list[dict]]:
-    """The best of each consecutive group of ``k`` candidates of a GraspSet (n groups) → indices, ranking info.
-    With ``every``, all n·k candidates, the info's ``chosen`` marking each group's best."""
-    v = torch.as_tensor(grasps.vertices, dtype=torch.float32)
-    with torch.no_grad():
-        inside = (receptacle_field(v) < -0.001).sum(-1).numpy() if receptacle_field is not None else np.zeros(len(v))
-    contact = np.array([m.get("contact_ratio", 0.0) for m in grasps.metrics])
-    pen = np.array([m.get("penetration_pct", 0.0) for m in grasps.metrics])
-    err = np.asarray(grasps.direction_error_deg)
-    best = []
-    for i in range(n):
-        sl = slice(i * k, (i + 1) * k)
-        best.append(i * k + int(rank_candidates(contact[sl] > 0, inside[sl], pen[sl], err[sl])[0]))
-    chosen = np.arange(n * k) if every else np.asarray(best)
-    info = [{"candidate": int(j % k), "candidates": k, "direction_error_deg": float(err[j]),
-             "receptacle_vertices_inside": int(inside[j]), **({"chosen": j in best} if every else {}),
-             **grasps.metrics[j]} for j in chosen]
-    return chosen, info
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -224,19 +123,6 @@ def initial_bodies(bundle, reach_params: dict, body_model: str, side: str, guide
     return params
 
 
-@dataclass
-class _Scene:
-    scene: ObstacleScene
-    field: ReceptacleDistanceField | None
-    centre: np.ndarray  # object bounding-box centre
-
-
-def _scene(bundle, object_mesh, receptacle_mesh, obstacles) -> _Scene:
-    scene = obstacle_scene(bundle, receptacle_mesh, obstacles)
-    obj_v = np.asarray(object_mesh.vertices, dtype=np.float64)
-    return _Scene(scene, scene.distance_field, 0.5 * (obj_v.min(0) + obj_v.max(0)))
-
-
 def _check(hand: str, num_samples: int) -> None:
     if hand not in HANDS:
         raise CoreError("hand must be 'right' or 'left'", field="hand", code="invalid_hand")
@@ -244,27 +130,9 @@ def _check(hand: str, num_samples: int) -> None:
         raise CoreError("num_samples must be at least 1", field="num_samples")
 
 
-def _grasps(bundle, object_mesh, dirs: np.ndarray, hand: str, seed: int, network: str, refine: bool, field_):
-    from service.core.grasp.pipeline import generate_grasps, prepare_object
-
-    try:
-        grasps = generate_grasps(bundle, object_mesh, dirs, hand, seed=seed, refine=refine, polish=True,
-                                 network=network, receptacle_sdf=field_, with_metrics=False)
-    except ValueError as exc:
-        raise CoreError(str(exc), field="object") from exc
-    # contact and penetration of every candidate (the depth metrics of generate_grasps are not needed here)
-    gobj, _ = prepare_object(bundle, object_mesh)
-    v = np.asarray(grasps.vertices)
-    sd = gobj.signed_distance(v.reshape(-1, 3), max_distance=0.02).reshape(v.shape[:2])
-    grasps.metrics = [{"contact_ratio": metrics_mod.contact_ratio(d), "penetration_pct":
-                       metrics_mod.penetration_percentage(d), "max_depth_mm": metrics_mod.max_penetration_depth_mm(d)}
-                      for d in sd]
-    return grasps
-
-
 def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
                          num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
-                         profile: str | opt_mod.Profile = "fast", max_iterations: int | None = None,
+                         profile: str | Profile = "fast", max_iterations: int | None = None,
                          obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
                          candidates: int = CANDIDATES_PER_SAMPLE, refine: bool = True,
                          every_candidate: bool = False) -> WholeBodyResult:
@@ -277,7 +145,7 @@ def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
     ``guide["chosen"]`` saying whether it is the one the service would return.
     """
     _check(hand, num_samples)
-    prof = opt_mod.get_profile(profile).capped(max_iterations)
+    prof = get_profile(profile).capped(max_iterations)
     report = progress or (lambda stage, i, total: None)
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
@@ -285,7 +153,7 @@ def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
 
     report("reaching_field", 0, 1)
     t0 = time.perf_counter()
-    sc = _scene(bundle, object_mesh, receptacle_mesh, obstacles)
+    sc = scene_data(bundle, object_mesh, receptacle_mesh, obstacles)
     rf = compute_reaching_field(np.asarray(object_mesh.vertices, dtype=np.float64), sc.scene, hand)
     idx, _ = rf.sample(num_samples, seed)
     dirs, hor = rf.directions[idx], rf.horizontal_directions[idx]
@@ -296,7 +164,7 @@ def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
 
     report("grasp", 0, 1)
     t0 = time.perf_counter()
-    grasps = _grasps(bundle, object_mesh, np.repeat(dirs, candidates, axis=0), hand, seed, "cgrasp", refine,
+    grasps = candidate_grasps(bundle, object_mesh, np.repeat(dirs, candidates, axis=0), hand, seed, "cgrasp", refine,
                      sc.field)
     chosen, guide_info = choose_guides(grasps, sc.field, num_samples, candidates, every=every_candidate)
     if every_candidate:
@@ -317,7 +185,7 @@ def random_directions(n: int, rng: np.random.Generator, elevation_deg: tuple[flo
 
 def synthesize_flex_like(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
                          num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
-                         profile: str | opt_mod.Profile = "fast", max_iterations: int | None = None,
+                         profile: str | Profile = "fast", max_iterations: int | None = None,
                          obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
                          initialisations: int = CANDIDATES_PER_SAMPLE, refine: bool = True) -> WholeBodyResult:
     """The FLEX-like baseline for the sample-efficiency comparison: no ReachingField and no direction control.
@@ -325,17 +193,17 @@ def synthesize_flex_like(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
     ``cgrasp_baseline``; CReach bodies for the side each hand actually comes from (−palm direction); all are
     optimised and the one with the lowest final objective is kept (FLEX's best-of selection)."""
     _check(hand, num_samples)
-    prof = opt_mod.get_profile(profile).capped(max_iterations)
+    prof = get_profile(profile).capped(max_iterations)
     report = progress or (lambda stage, i, total: None)
     timings: dict[str, float] = {"reaching_field": 0.0}
     t_start = time.perf_counter()
     cpu_start = time.process_time()
-    sc = _scene(bundle, object_mesh, receptacle_mesh, obstacles)
+    sc = scene_data(bundle, object_mesh, receptacle_mesh, obstacles)
     report("grasp", 0, 1)
     t0 = time.perf_counter()
     m = num_samples * initialisations
     rng = np.random.default_rng(seed)
-    grasps = _grasps(bundle, object_mesh, random_directions(m, rng), hand, seed, "cgrasp_baseline", refine,
+    grasps = candidate_grasps(bundle, object_mesh, random_directions(m, rng), hand, seed, "cgrasp_baseline", refine,
                      sc.field)
     dirs = -np.asarray(grasps.palm_direction, dtype=np.float64)
     dirs[:, 2] = np.clip(dirs[:, 2], -0.95, 0.95)  # CReach needs a facing direction
@@ -352,7 +220,7 @@ def synthesize_flex_like(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: 
                                    select=initialisations)
 
 
-def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np.ndarray, hor: np.ndarray, grasps,
+def _reach_optimise_measure(bundle, sc: SceneData, object_mesh, hand: str, dirs: np.ndarray, hor: np.ndarray, grasps,
                             chosen: np.ndarray, guide_info: list[dict], gender: str, betas, prof, seed: int,
                             report: Progress, timings: dict, start: tuple[float, float], rf_stats: dict,
                             select: int = 1) -> WholeBodyResult:
@@ -379,11 +247,11 @@ def _reach_optimise_measure(bundle, sc: _Scene, object_mesh, hand: str, dirs: np
     t0 = time.perf_counter()
     body = bundle.bodies.get(body_model)
     sets = index_sets(bundle, body_model, hand)
-    inp = opt_mod.OptimisationInput(params=params0, prior_body_pose=params0["body_pose"], guide_vertices=guide_v,
+    inp = OptimisationInput(params=params0, prior_body_pose=params0["body_pose"], guide_vertices=guide_v,
                                     object_centre=np.tile(sc.centre, (n, 1)), horizontal_directions=hor,
                                     side=hand)
     contact = object_surface(bundle, object_mesh).fresh() if prof.contact_iterations > 0 else None
-    res = opt_mod.optimise(body, sets, inp, sc.field, prof, object_field=contact, progress=report)
+    res = optimise(body, sets, inp, sc.field, prof, object_field=contact, progress=report)
     keep = np.arange(n)
     if select > 1:
         keep = np.array([g * select + int(np.argmin(res.final_loss[g * select:(g + 1) * select]))

@@ -66,7 +66,7 @@ def _run_profile(name: str):
     ``flex`` optimises with ``fast``."""
     from dataclasses import replace
 
-    from service.core.wholebody.optimisation import get_profile
+    from service.core.wholebody.profiles import get_profile
 
     if name == "paper":
         return replace(get_profile("paper"), contact_iterations=get_profile("fast").contact_iterations)
@@ -119,7 +119,7 @@ def warm_caches(bundle, spot: Spot) -> float:
     """Build what the service caches by mesh content (the receptacle's ray scene and grid, its exact SDF, the
     prepared object and its grid) before the timed runs, as for meshes a running service has seen; returns ms."""
     from service.core.grasp.pipeline import prepare_object
-    from service.core.wholebody.pipeline import exact_scene_sdf, object_grid, object_surface, obstacle_scene
+    from service.core.wholebody.scene_data import exact_scene_sdf, object_grid, object_surface, obstacle_scene
 
     t = time.perf_counter()
     scene = obstacle_scene(bundle, spot.receptacle)

@@ -15,8 +15,20 @@ from service.core.bundle import ModelBundle
 from service.core.errors import ModelUnavailable
 from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.sdf import MeshSDF
-from service.core.wholebody import optimisation as wo
-from service.core.wholebody.pipeline import index_sets, rank_candidates, scene_meshes, synthesize_wholebody
+from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle, unwrap_axis_angle
+from service.core.wholebody.arm import arm_translation, translate_hand
+from service.core.wholebody.contact import CONTACT, contact_stage
+from service.core.wholebody.guides import rank_candidates
+from service.core.wholebody.hand_chain import HandChain
+from service.core.wholebody.hand_snap import FINAL_SNAP, PRE_SNAP, snap_hand
+from service.core.wholebody.index_sets import BodyIndexSets
+from service.core.wholebody.objective import _graph, penetration_terms
+from service.core.wholebody.optimise import OptimisationInput, optimise
+from service.core.wholebody.pipeline import scene_meshes, synthesize_wholebody
+from service.core.wholebody.poser import Poser
+from service.core.wholebody.profiles import PROFILES, get_profile
+from service.core.wholebody.scene_data import index_sets
+from service.core.wholebody.surface import ObjectSurface
 from service.procedural import scenes
 
 BODY = "standin-smplx-neutral"
@@ -39,10 +51,10 @@ def standing(bundle, n: int = 1) -> dict[str, np.ndarray]:
     return p
 
 
-def sets_for(bundle, side: str) -> wo.BodyIndexSets:
+def sets_for(bundle, side: str) -> BodyIndexSets:
     body = bundle.bodies.get(BODY)
     hand = bundle.bodies.get(f"standin-mano-{side}")
-    return wo.BodyIndexSets.from_annotations(bundle.bodies.annotations(BODY), side,
+    return BodyIndexSets.from_annotations(bundle.bodies.annotations(BODY), side,
                                              hand.model.lbs_weights.numpy(), body.model.v_template.numpy())
 
 
@@ -81,10 +93,10 @@ def test_hand_reaches_the_guide(bundle, side):
     guide = guide_from_pose(bundle, target, side)
     sets = sets_for(bundle, side)
     before = np.linalg.norm(guide_from_pose(bundle, start, side) - guide, axis=-1).mean()
-    inp = wo.OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+    inp = OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
                                object_centre=guide.mean(1), horizontal_directions=np.array([[0.0, -1.0, 0.0]]),
                                side=side)
-    res = wo.optimise(body, sets, inp, None, wo.PROFILES["fast"].capped(150))
+    res = optimise(body, sets, inp, None, PROFILES["fast"].capped(150))
     after = np.linalg.norm(guide_from_pose(bundle, res.params, side) - guide, axis=-1).mean()
     assert before > 0.05
     assert after < 0.003, f"hand still {after * 1000:.1f} mm from the guide"
@@ -106,12 +118,12 @@ def test_fast_profile_keeps_the_body_on_the_floor_under_a_high_guide(bundle):
     start = standing(bundle)
     guide = guide_from_pose(bundle, start, "right")
     guide[..., 2] += 0.6  # the rest-pose (T-pose) hand, 60 cm higher: the arm raised and the hand turned
-    inp = wo.OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+    inp = OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
                                object_centre=guide.mean(1), horizontal_directions=np.array([[0.0, -1.0, 0.0]]),
                                side="right")
-    fast = wo.PROFILES["fast"].capped(150)
-    floating = wo.optimise(body, sets_for(bundle, "right"), inp, None, replace(fast, floored=False))
-    floored = wo.optimise(body, sets_for(bundle, "right"), inp, None, fast)
+    fast = PROFILES["fast"].capped(150)
+    floating = optimise(body, sets_for(bundle, "right"), inp, None, replace(fast, floored=False))
+    floored = optimise(body, sets_for(bundle, "right"), inp, None, fast)
     assert _lowest_z(body, floating.params) > 0.03
     assert abs(_lowest_z(body, floored.params)) < 0.005
     reach = np.linalg.norm(guide_from_pose(bundle, floored.params, "right") - guide, axis=-1).mean()
@@ -130,11 +142,11 @@ def test_body_pushed_out_of_a_wall(bundle):
     exact = MeshSDF(wall.vertices, wall.faces)
     guide = guide_from_pose(bundle, start, "right")
     guide[..., 1] += 0.10  # the guide a little behind, out of the wall
-    inp = wo.OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+    inp = OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
                                object_centre=guide.mean(1), horizontal_directions=np.array([[0.0, 1.0, 0.0]]),
                                side="right")
-    res = wo.optimise(body, sets_for(bundle, "right"), inp, grid,
-                      wo.PROFILES["fast"].capped(120))
+    res = optimise(body, sets_for(bundle, "right"), inp, grid,
+                      PROFILES["fast"].capped(120))
     with torch.no_grad():
         v1 = body(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in res.params.items()}).vertices[0].numpy()
     pen0 = (exact.signed_distance(v0) < -0.001).mean()
@@ -152,10 +164,10 @@ def test_translate_back_is_decided_per_sample(bundle):
     guide = np.stack([guide_from_pose(bundle, {k: v[i:i + 1] for k, v in start.items()}, "right")[0]
                       for i in range(2)])
     hor = np.array([[0.0, -1.0, 0.0], [0.0, -1.0, 0.0]])
-    inp = wo.OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+    inp = OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
                                object_centre=np.array([[0.0, 0.0, 0.2]] * 2), horizontal_directions=hor,
                                side="right")
-    res = wo.optimise(body, sets_for(bundle, "right"), inp, grid, wo.PROFILES["fast"].capped(1))
+    res = optimise(body, sets_for(bundle, "right"), inp, grid, PROFILES["fast"].capped(1))
     assert res.translated_back.tolist() == [True, False]
     moved = res.params["transl"][:, 1] - start["transl"][:, 1]
     assert moved[0] < -0.9 and abs(moved[1]) < 0.1
@@ -164,9 +176,9 @@ def test_translate_back_is_decided_per_sample(bundle):
 def test_disconnected_parts_are_pulled_back():
     # vertex 2 penetrates and cuts {3, 4} off the larger outside part {0, 1, 5, 6}
     adjacency = np.array([[0, 1], [1, 2], [2, 3], [3, 4], [0, 5], [5, 6]])
-    edges = wo._graph(adjacency, 7)
+    edges = _graph(adjacency, 7)
     sd = torch.tensor([[0.5, 0.5, -0.01, 0.3, 0.4, 0.5, 0.5]], requires_grad=True)
-    loss = wo.penetration_terms(sd, edges)
+    loss = penetration_terms(sd, edges)
     loss.sum().backward()
     g = sd.grad[0]
     assert g[2] < 0  # the penetrating vertex is pushed out (its distance should grow)
@@ -192,7 +204,7 @@ def thin_wall(thickness: float = 0.002) -> trimesh.Trimesh:
 def test_object_surface_is_exact_across_a_thin_wall():
     wall = thin_wall()
     exact = MeshSDF(wall.vertices, wall.faces)
-    surf = wo.ObjectSurface(wall.vertices, wall.faces, ReceptacleDistanceField(wall, resolution=0.003, band=0.02))
+    surf = ObjectSurface(wall.vertices, wall.faces, ReceptacleDistanceField(wall, resolution=0.003, band=0.02))
     g = np.random.default_rng(1)
     p = np.c_[g.uniform(-0.02, 0.02, 400), g.uniform(-0.004, 0.004, 400), g.uniform(-0.02, 0.02, 400)]
     x = torch.as_tensor(p, dtype=torch.float32).requires_grad_(True)
@@ -219,9 +231,9 @@ def test_object_surface_is_exact_across_a_thin_wall():
 
 def test_axis_angle_continuation_keeps_the_branch():
     ref = torch.tensor([[0.0, 0.0, 3.5]])  # more than π: matrix_to_axis_angle returns the other branch
-    aa = wo.matrix_to_axis_angle(wo.axis_angle_to_matrix(ref + 0.01))
+    aa = matrix_to_axis_angle(axis_angle_to_matrix(ref + 0.01))
     assert aa.norm() < np.pi
-    assert torch.allclose(wo._continue(aa, ref), ref + 0.01, atol=1e-5)
+    assert torch.allclose(unwrap_axis_angle(aa, ref), ref + 0.01, atol=1e-5)
 
 
 @pytest.mark.parametrize("side", ["right", "left"])
@@ -232,7 +244,7 @@ def test_hand_chain_jacobian_matches_finite_differences(bundle, side):
     p = {k: 0.3 * torch.randn(2, n, generator=g, dtype=torch.float64) for k, n in
          (("global_orient", 3), ("body_pose", 63), (f"{side}_hand_pose", 45), ("transl", 3))}
     model = SubsetSmplx(body, sets.hand, batch=2).double()
-    chain = wo._HandChain(model, side)
+    chain = HandChain(model, side)
     state = chain.pose(p, side)
     assert torch.allclose(state["vertices"], model(**p)[0], atol=1e-12)
     u = torch.randn(2, len(sets.hand), 3, generator=g, dtype=torch.float64)
@@ -247,7 +259,7 @@ def test_hand_chain_jacobian_matches_finite_differences(bundle, side):
             aa = q[key].reshape(2, -1, 3)
             delta = torch.zeros(3, dtype=torch.float64)
             delta[axis] = eps
-            aa[:, slot] = wo.matrix_to_axis_angle(wo.axis_angle_to_matrix(aa[:, slot]) @ wo.axis_angle_to_matrix(delta))
+            aa[:, slot] = matrix_to_axis_angle(axis_angle_to_matrix(aa[:, slot]) @ axis_angle_to_matrix(delta))
             num = ((chain.pose(q, side)["vertices"] - state["vertices"])[:, rows] * u[:, rows]).sum(-1) / eps
             assert torch.allclose(num, jac[..., 3 * col + axis], atol=1e-5), (joint, axis)
 
@@ -272,10 +284,10 @@ def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
     box = trimesh.creation.box((hi[0] - lo[0], hi[1] - lo[1] + 0.01, 0.05))
     box.apply_translation([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, top - 0.025])
     box = box.subdivide().subdivide().subdivide()
-    surf = wo.ObjectSurface(box.vertices, box.faces, ReceptacleDistanceField(box, resolution=0.003, band=0.04))
+    surf = ObjectSurface(box.vertices, box.faces, ReceptacleDistanceField(box, resolution=0.003, band=0.04))
     exact = MeshSDF(box.vertices, box.faces)
     n_before = int((exact.signed_distance(hand) <= -0.001).sum())
-    poser = wo._Poser(body, sets, np.zeros((1, 10)), np.zeros((1, 10)), True)
+    poser = Poser(body, sets, np.zeros((1, 10)), np.zeros((1, 10)), True)
     params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in start.items()}
     for k, size in SMPLX_PARAMS.items():
         params.setdefault(k, torch.zeros(1, size))
@@ -283,9 +295,9 @@ def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
     params.pop("expression")
     assert n_before > 30
     # the default, and the Levenberg–Marquardt steps on the pressed hand itself (no snap before them)
-    for cfg in (wo.CONTACT, replace(wo.CONTACT, pre_snap=None)):
+    for cfg in (CONTACT, replace(CONTACT, pre_snap=None)):
         trace: list = []
-        out, iters = wo.contact_stage(poser, params, sets, surf.fresh(), "right", wo.PROFILES["fast"], trace=trace,
+        out, iters = contact_stage(poser, params, sets, surf.fresh(), "right", PROFILES["fast"], trace=trace,
                                       config=cfg)
         with torch.no_grad():
             after = poser.hand(out)[0].numpy()
@@ -293,8 +305,8 @@ def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
         assert int((sd <= -0.001).sum()) <= n_before // 4, f"{int((sd <= -0.001).sum())} vertices deeper than 1 mm"
         assert int((sd <= 0.001).sum()) >= 40  # still lying on it
         assert np.linalg.norm(after - hand, axis=1).mean() < 0.03
-        assert iters == wo.PROFILES["fast"].contact_iterations and len(trace) == iters
-    assert trace[-1 - wo.CONTACT.cleanup]["cost"][0] < 0.5 * trace[0]["cost"][0]  # before the clean-up re-weighs
+        assert iters == PROFILES["fast"].contact_iterations and len(trace) == iters
+    assert trace[-1 - CONTACT.cleanup]["cost"][0] < 0.5 * trace[0]["cost"][0]  # before the clean-up re-weighs
 
 
 def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
@@ -315,7 +327,7 @@ def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
         params.setdefault(k, torch.zeros(1, size))
     params.pop("betas")
     params.pop("expression")
-    poser = wo._Poser(body, sets, np.zeros((1, 10)), np.zeros((1, 10)), True)
+    poser = Poser(body, sets, np.zeros((1, 10)), np.zeros((1, 10)), True)
     with torch.no_grad():
         hand = poser.hand(params)[0].numpy()
     fingers = hand[np.isin(sets.finger, [0, 1, 2, 3])]
@@ -330,9 +342,9 @@ def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
     locked = [k for k in range(4) if ((sd0 <= -0.001) & (sets.finger == k)).sum() >= 3]  # fingers through it
     assert len(locked) >= 2
     deep, touching, deep_locked = {}, {}, {}
-    for name, cfg in (("kept", replace(wo.CONTACT, snap=None, pre_snap=None)), ("default", wo.CONTACT)):
-        surf = wo.ObjectSurface(plate.vertices, plate.faces, grid, metric=exact.signed_distance)
-        out, _ = wo.contact_stage(poser, params, sets, surf, "right", wo.PROFILES["fast"], config=cfg)
+    for name, cfg in (("kept", replace(CONTACT, snap=None, pre_snap=None)), ("default", CONTACT)):
+        surf = ObjectSurface(plate.vertices, plate.faces, grid, metric=exact.signed_distance)
+        out, _ = contact_stage(poser, params, sets, surf, "right", PROFILES["fast"], config=cfg)
         with torch.no_grad():
             sd = exact.signed_distance(poser.hand(out)[0].numpy())
         deep[name], touching[name] = int((sd <= -0.001).sum()), int((sd <= 0.001).sum())
@@ -361,10 +373,10 @@ def _curled_hand(bundle):
     return model, params, sets, hand
 
 
-def _surface(mesh: trimesh.Trimesh) -> tuple[wo.ObjectSurface, MeshSDF]:
+def _surface(mesh: trimesh.Trimesh) -> tuple[ObjectSurface, MeshSDF]:
     exact = MeshSDF(mesh.vertices, mesh.faces)
     grid = ReceptacleDistanceField(mesh, resolution=0.003, band=0.04)
-    return wo.ObjectSurface(mesh.vertices, mesh.faces, grid, metric=exact.signed_distance), exact
+    return ObjectSurface(mesh.vertices, mesh.faces, grid, metric=exact.signed_distance), exact
 
 
 def test_snap_keeps_a_hand_that_touches_nothing(bundle):
@@ -376,10 +388,10 @@ def test_snap_keeps_a_hand_that_touches_nothing(bundle):
     box = trimesh.creation.box((0.05, 0.05, 0.05))
     box.apply_translation(hand.mean(0) + np.array([0.0, 0.0, -0.3]))
     surf, _ = _surface(box)
-    out = wo.snap_hand(model, params, sets, "right", surf, wo.FINAL_SNAP)
+    out = snap_hand(model, params, sets, "right", surf, FINAL_SNAP)
     for key in ("right_hand_pose", "body_pose"):
         assert torch.equal(out[key], params[key]), key
-    moved = wo.snap_hand(model, params, sets, "right", surf, replace(wo.FINAL_SNAP, prefer_still=False))
+    moved = snap_hand(model, params, sets, "right", surf, replace(FINAL_SNAP, prefer_still=False))
     assert float((moved["right_hand_pose"] - params["right_hand_pose"]).abs().max()) > 0.1
 
 
@@ -399,7 +411,7 @@ def test_snap_moves_a_hand_out_along_the_object_normal(bundle):
     counts = {}
     for name, normal in (("without", ()), ("with", (1.0, 2.0, 4.0))):
         surf, exact = _surface(wall)
-        out = wo.snap_hand(model, params, sets, "right", surf, replace(wo.PRE_SNAP, normal_mm=normal))
+        out = snap_hand(model, params, sets, "right", surf, replace(PRE_SNAP, normal_mm=normal))
         with torch.no_grad():
             sd = exact.signed_distance(model(**out)[0][0].numpy())
         counts[name] = int((sd <= -0.001).sum()), int((sd <= 0.001).sum())
@@ -413,7 +425,7 @@ def test_snap_metric_is_the_metrics_distance_near_the_surface(bundle):
     """The snap's distances equal the metrics' own within 4 mm of the object (every score threshold), and beyond
     that keep the sign, capped at 5 mm."""
     from service.core.grasp.pipeline import prepare_object
-    from service.core.wholebody.pipeline import object_grid, snap_metric
+    from service.core.wholebody.scene_data import object_grid, snap_metric
 
     mug = scenes.sample_scene().object  # thin walls, a handle: where an inside test on a grid would go wrong
     gobj, _ = prepare_object(bundle, mug)
@@ -441,7 +453,7 @@ def test_hand_translation_through_the_arm(bundle):
     params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in p.items()}
     model = SubsetSmplx(body, sets.hand, batch=2)
     t = torch.tensor([[0.002, 0.0, -0.001], [0.0, -0.0015, 0.0012]])
-    moved = wo.translate_hand(params, "left", wo.arm_translation(model, params, "left"), t)
+    moved = translate_hand(params, "left", arm_translation(model, params, "left"), t)
     with torch.no_grad():
         before, after = model(**params)[0], model(**moved)[0]
     assert (after - before - t[:, None]).norm(dim=-1).max() < 5e-5
@@ -449,25 +461,25 @@ def test_hand_translation_through_the_arm(bundle):
 
 
 def test_profiles():
-    fast, paper = wo.PROFILES["fast"], wo.PROFILES["paper"]
+    fast, paper = PROFILES["fast"], PROFILES["paper"]
     assert (paper.lr, paper.stage1_iterations, paper.stage2_iterations, paper.subset) == (0.01, 800, 700, False)
     assert fast.subset and fast.early_stop and fast.stage1_iterations <= 300 and fast.stage2_iterations <= 200
     assert fast.capped(5).stage1_iterations == 5
     assert fast.floored and not paper.floored
     with pytest.raises(Exception, match="profile"):
-        wo.get_profile("slowest")
-    assert wo.get_profile(fast) is fast
+        get_profile("slowest")
+    assert get_profile(fast) is fast
 
 
 def test_eval_runs_paper_with_the_contact_stage_after_it():
     from service.training.eval.wholebody import _run_profile, summarise
 
     run = _run_profile("paper")
-    paper = wo.PROFILES["paper"]
+    paper = PROFILES["paper"]
     assert (run.name, run.lr, run.stage1_iterations, run.stage2_iterations, run.subset, run.floored) == \
         (paper.name, paper.lr, paper.stage1_iterations, paper.stage2_iterations, paper.subset, paper.floored)
-    assert run.contact_iterations == wo.PROFILES["fast"].contact_iterations > 0 == paper.contact_iterations
-    assert _run_profile("flex") is wo.PROFILES["fast"]
+    assert run.contact_iterations == PROFILES["fast"].contact_iterations > 0 == paper.contact_iterations
+    assert _run_profile("flex") is PROFILES["fast"]
 
     def record(profile: str, time_s: float, contact: float) -> dict:
         return {"profile": profile, "time_s": time_s, "cpu_s": time_s, "body_receptacle_penetration_pct": 0.1,

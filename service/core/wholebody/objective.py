@@ -1,0 +1,91 @@
+"""The terms of the stage 1 and stage 2 objectives and their weights (research notes §3.3–3.6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+PEN_THRESHOLD = 0.005  # on the signed *squared* distance, m² (≈ 7 cm), as the reference
+
+
+WEIGHTS_STAGE1 = {"penetration": 1000.0, "floor": 1.0, "pose_prior": 20.0, "hand": 20.0, "gaze": 1.0,
+                  "posture": 1.0}
+
+
+HAND_FACTOR_STAGE1 = 10.0
+
+
+WEIGHTS_STAGE2 = {"hand": 2000.0, "shoulder": 1.0, "elbow": 0.8, "wrist": 0.6}
+
+
+HAND_FACTOR_STAGE2 = 50.0
+
+
+def _graph(adjacency: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    a = np.concatenate([adjacency, adjacency[:, ::-1]])
+    return a[:, 0], a[:, 1]
+
+
+def _cut_off(bad: np.ndarray, edges: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Outside vertices not in the largest outside component once the ``bad`` (penetrating or too close)
+    vertices and their edges are removed from the graph."""
+    src, dst = edges
+    p = len(bad)
+    keep = ~(bad[src] | bad[dst])
+    g = coo_matrix((np.ones(int(keep.sum())), (src[keep], dst[keep])), shape=(p, p))
+    _, labels = connected_components(g, directed=False)
+    out_labels = labels[~bad]
+    counts = np.bincount(out_labels)
+    if (counts > 0).sum() <= 1:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(~bad)[out_labels != int(np.argmax(counts))]
+
+
+def penetration_terms(sd: torch.Tensor, edges: tuple[np.ndarray, np.ndarray],
+                      threshold: float = PEN_THRESHOLD, cache: dict | None = None) -> torch.Tensor:
+    """Receptacle penetration per sample from signed distances sd [N, P] of the simplified vertices (§3.5).
+
+    ``cache`` (a dict kept across iterations) remembers the cut-off vertices per set of bad vertices: the set
+    changes rarely from one iteration to the next, the graph search is the costly part."""
+    p = sd.shape[1]
+    sigma = torch.sign(sd) * sd * sd
+    loss = torch.relu(threshold - sigma).sum(1) / p
+    inter = (sigma < threshold).detach().cpu().numpy()
+    extra = torch.zeros_like(loss)
+    for i in np.flatnonzero(loss.detach().cpu().numpy() > 0):
+        bad = inter[i]
+        if bad.all() or not bad.any():
+            continue
+        key = (i, np.packbits(bad).tobytes())
+        cut = cache.get(key) if cache is not None else None
+        if cut is None:
+            cut = _cut_off(bad, edges)
+            if cache is not None:
+                if len(cache) > 4096:
+                    cache.clear()
+                cache[key] = cut
+        if len(cut):
+            extra[i] = sigma[i, torch.as_tensor(cut)].sum() / p
+    return loss + extra
+
+
+def hand_match(hand_v: torch.Tensor, guide: torch.Tensor, emphasis: torch.Tensor, factor: float) -> torch.Tensor:
+    """Mean squared vertex error per sample plus ``factor`` × the same over the emphasis vertices (§3.6)."""
+    d2 = (hand_v - guide) ** 2
+    return d2.mean((1, 2)) + factor * d2[:, emphasis].mean((1, 2))
+
+
+def gaze_angle(v_back: torch.Tensor, v_front: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Angle (rad) between the head's forward vector and the direction from the back of the head to ``target``."""
+    u = v_front - v_back
+    w = target - v_back
+    c = (u * w).sum(-1) / (u.norm(dim=-1) + 1e-4) / (w.norm(dim=-1) + 1e-4)
+    return torch.arccos(c.clamp(-1 + 1e-6, 1 - 1e-6))
+
+
+def posture_vector(joints: torch.Tensor) -> torch.Tensor:
+    """unit(pelvis − mean of the ankles) [N, 3]."""
+    h = joints[:, 0] - 0.5 * (joints[:, 7] + joints[:, 8])
+    return h / (h.norm(dim=-1, keepdim=True) + 1e-8)

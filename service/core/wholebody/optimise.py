@@ -1,0 +1,261 @@
+"""CWGrasp's whole-body optimisation: refine a CReach body until its hand lies on the guiding CGrasp hand, its
+feet stand on the floor, it stays out of the receptacle and it looks at the object (research notes §3.2–3.7).
+
+Stage 1 (body pose, global orientation, translation; the transplanted hand poses fixed)::
+
+    1000·penetration + 1·floor + 20·pose prior + 20·hand(factor 10) + 1·gaze + 1·posture
+
+Stage 2 (the grasping arm's shoulder, elbow and wrist, and that hand's fingers)::
+
+    2000·hand(factor 50) + 1·|Δshoulder|² + 0.8·|Δelbow|² + 0.6·|Δwrist|²
+
+Terms, per sample: *penetration* — signed squared distance σ = s·d² of the ~600 annotated simplified body vertices
+to the receptacle (the differentiable grid of :mod:`service.core.geometry.distance_field`), Σ|min(σ − 0.005, 0)|/P,
+plus the disconnected-parts term (vertices cut off from the body's largest outside component by penetrating ones
+are pulled back by Σσ/P); *floor* — |lowest vertex z|; *pose prior* — mean squared difference to CReach's body
+pose; *hand* — mean squared vertex error to the guide plus ``factor`` × the same over the wrist/palm vertices;
+*gaze* — angle between the head's forward vector and the direction to the object; *posture* — −cos between the
+initial and current pelvis-over-ankles vectors.
+
+The reference's bugs are fixed: the posture term is per sample (the reference builds an N×N matrix that couples
+samples), the shoulder prior uses all three components (the reference slices one), the stage-2 priors are the
+stage-1 result, and the "1 m" translate-back is decided for each sample from its own penetration (the reference
+tests sample 0 and moves all). Losses are summed over samples, so each sample's optimisation does not depend on
+the others in the batch.
+
+Profiles: ``paper`` — 800 + 700 Adam iterations at lr 0.01 over the full vertex set, as published; ``fast`` (the
+default) — lr 0.02, at most 300 + 200 iterations that stop when the objective stops improving, and
+:class:`~service.core.bodies.subset.SubsetSmplx` skinning only the vertices the losses read; its stage 1 holds the
+body on the floor (``floored``: every vertex set moved down by its lowest floor vertex's height, differentiably, as
+FLEX floors its bodies), where the published |lowest z| at weight 1 against the hand's 20 let a body rise to a guide
+it could not reach standing (3 of 48 samples of ``eval wholebody``, seeds 0 and 1 with 6 configurations and seed 2
+with 12, rose 7.3–12.6 cm; floored, every |lowest z| is within 0.6 cm, at the same metrics and time). ``fast`` adds
+a short third stage, *hand contact* (:func:`contact_stage`): Levenberg–Marquardt over the grasping hand's fingers,
+wrist, elbow and shoulder against the object's exact near-surface signed distance (:class:`ObjectSurface`) —
+penetration pushed out, near palm-side vertices pulled onto the surface, a prior to the stage-2 pose — and then a
+discrete *snap* (:func:`snap_hand`): palm shifts and per-joint finger scalings, each kept where it scores best on
+the metrics' own distances.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from service.core.bodies.joints import ARM_CHAIN
+from service.core.bodies.layout import SMPLX_PARAMS
+from service.core.bodies.models import SmplxBody
+from service.core.wholebody.contact import contact_stage
+from service.core.wholebody.index_sets import BodyIndexSets
+from service.core.wholebody.objective import (
+    HAND_FACTOR_STAGE1,
+    HAND_FACTOR_STAGE2,
+    WEIGHTS_STAGE1,
+    WEIGHTS_STAGE2,
+    _graph,
+    gaze_angle,
+    hand_match,
+    penetration_terms,
+    posture_vector,
+)
+from service.core.wholebody.poser import Poser
+from service.core.wholebody.profiles import Profile
+
+Progress = Callable[[str, int, int], None]
+
+HAND_DONE_M = 0.0002  # stage 2 may stop once every sample's hand is this close (RMS) to its guide
+
+
+@dataclass
+class OptimisationInput:
+    """One batch of N samples: initial world SMPL-X parameters and what each must reach."""
+
+    params: dict[str, np.ndarray]  # [N, k] world SMPL-X (axis-angle), the grasping hand's pose already the guide's
+    prior_body_pose: np.ndarray  # [N, 63] CReach's body pose
+    guide_vertices: np.ndarray  # [N, H, 3] guiding MANO hand in the world
+    object_centre: np.ndarray  # [N, 3] gaze target
+    horizontal_directions: np.ndarray  # [N, 3] unit floor directions towards the body (translate-back)
+    side: str
+
+
+@dataclass
+class OptimisationResult:
+    params: dict[str, np.ndarray]
+    objective: np.ndarray  # [N] final stage-2 objective per sample
+    terms: dict[str, np.ndarray]  # final stage-1 terms per sample (unweighted)
+    translated_back: np.ndarray  # [N] bool
+    final_loss: np.ndarray  # [N] stage-1 objective + stage-2 hand term of the final bodies
+    iterations: dict[str, int] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    params_before_contact: dict[str, np.ndarray] | None = None  # the stage-2 result when a contact stage ran
+
+
+def _stopper(profile: Profile):
+    """Returns check(iteration, per-sample loss) -> True when every sample has converged."""
+    state = {"last": None}
+
+    def check(it: int, loss: torch.Tensor) -> bool:
+        if not profile.early_stop or (it + 1) % profile.check_every:
+            return False
+        cur = loss.detach().clone()
+        last, state["last"] = state["last"], cur
+        if last is None or it + 1 < profile.min_iterations:
+            return False
+        rel = (last - cur) / last.abs().clamp_min(1e-6)
+        return bool((rel < profile.rel_tol).all())
+
+    return check
+
+
+def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, receptacle_field, profile: Profile, *,
+             object_field=None, progress: Progress | None = None) -> OptimisationResult:
+    """Run stages 1 and 2 (and the profile's contact stage when ``object_field`` is given) on a batch."""
+    timings: dict[str, float] = {}
+    iters: dict[str, int] = {}
+    dtype = body.dtype
+    n = len(inp.prior_body_pose)
+    params = {k: torch.as_tensor(np.asarray(v), dtype=dtype).reshape(n, -1).clone() for k, v in inp.params.items()}
+    for k, size in SMPLX_PARAMS.items():
+        params.setdefault(k, torch.zeros(n, size, dtype=dtype))
+    betas = params.pop("betas", torch.zeros(n, 10, dtype=dtype))
+    expression = params.pop("expression", torch.zeros(n, 10, dtype=dtype))
+    poser = Poser(body, sets, betas.numpy(), expression.numpy(), profile.subset)
+    guide = torch.as_tensor(inp.guide_vertices, dtype=dtype)
+    emphasis = torch.as_tensor(sets.emphasis)
+    target = torch.as_tensor(inp.object_centre, dtype=dtype).reshape(n, 3)
+    prior = torch.as_tensor(inp.prior_body_pose, dtype=dtype)
+    edges = _graph(sets.adjacency, len(sets.simplified))
+    side = inp.side
+    field_fn = receptacle_field if receptacle_field is not None else (lambda x: torch.full(x.shape[:-1], 1.0))
+
+    def report(stage: str, i: int, total: int) -> None:
+        if progress is not None and (i % 10 == 0 or i == total):
+            progress(stage, i, total)
+
+    # ---- translate-back (per sample): a body deep inside a low receptacle starts 1 m further out
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        out = poser(params)
+        h0 = posture_vector(out["joints"])
+        inside = (field_fn(out["simplified"]) < 0).double().mean(1).numpy()
+    back = (inside > 0.1) & (np.asarray(inp.object_centre).reshape(n, 3)[:, 2] < 0.25)
+    if back.any():
+        params["transl"] = params["transl"] + torch.as_tensor(
+            np.asarray(inp.horizontal_directions, dtype=np.float64) * back[:, None], dtype=dtype)
+
+    cut_cache: dict = {}
+
+    def floored(out: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Every vertex set moved down by the lowest floor vertex's height [N] (differentiably), and that height."""
+        lift = out["floor"][..., 2].min(1).values
+        drop = torch.zeros(n, 1, 3, dtype=lift.dtype)
+        drop[:, 0, 2] = lift
+        return {k: v - drop for k, v in out.items()}, lift
+
+    def stage1_terms(p: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        out = poser(p)
+        if profile.floored:
+            out, _ = floored(out)
+        return {
+            "penetration": penetration_terms(field_fn(out["simplified"]), edges, cache=cut_cache),
+            "floor": out["floor"][..., 2].min(1).values.abs(),
+            "pose_prior": ((p["body_pose"] - prior) ** 2).mean(1),
+            "hand": hand_match(out["hand"], guide, emphasis, HAND_FACTOR_STAGE1),
+            "gaze": gaze_angle(out["gaze"][:, 0], out["gaze"][:, 1], target),
+            "posture": -(h0 * posture_vector(out["joints"])).sum(1),
+        }
+
+    # ---- stage 1
+    free1 = ("body_pose", "global_orient", "transl")
+    for k in free1:
+        params[k].requires_grad_(True)
+    opt = torch.optim.Adam([params[k] for k in free1], lr=profile.lr)
+    stop = _stopper(profile)
+    total = profile.stage1_iterations
+    terms: dict[str, torch.Tensor] = {}
+    it = 0
+    for it in range(total):
+        terms = stage1_terms(params)
+        loss = sum(WEIGHTS_STAGE1[k] * v for k, v in terms.items())
+        opt.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        opt.step()
+        report("optimisation:stage1", it + 1, total)
+        if stop(it, loss):
+            break
+    iters["stage1"] = it + 1
+    stage1_values = {k: v.detach().numpy().astype(np.float64) for k, v in terms.items()}
+    for k in free1:
+        params[k] = params[k].detach()
+    if profile.floored:  # the lift the losses took off, now in the parameters
+        with torch.no_grad():
+            params["transl"] = params["transl"].clone()
+            params["transl"][:, 2] -= floored(poser(params))[1]
+    timings["stage1"] = time.perf_counter() - t0
+
+    # ---- stage 2: the grasping arm (and its fingers)
+    t0 = time.perf_counter()
+    _, sh, el, wr = ARM_CHAIN[side]
+    hand_key = f"{side}_hand_pose"
+    bp = params["body_pose"].reshape(n, 21, 3)
+    old = {j: bp[:, j - 1].clone() for j in (sh, el, wr)}
+    arm = {j: bp[:, j - 1].clone().requires_grad_(True) for j in (sh, el, wr)}
+    fingers = params[hand_key].clone().requires_grad_(True)
+    opt = torch.optim.Adam([*arm.values(), fingers], lr=profile.lr)
+    stop = _stopper(profile)
+    total = profile.stage2_iterations
+    loss = torch.zeros(n)
+
+    def assemble() -> dict[str, torch.Tensor]:
+        cols = [arm[j + 1] if (j + 1) in arm else bp[:, j] for j in range(21)]
+        return {**params, "body_pose": torch.stack(cols, 1).reshape(n, 63), hand_key: fingers}
+
+    it = -1
+    for it in range(total):
+        hand_v = poser.hand(assemble())
+        loss = (WEIGHTS_STAGE2["hand"] * hand_match(hand_v, guide, emphasis, HAND_FACTOR_STAGE2)
+                + WEIGHTS_STAGE2["shoulder"] * ((arm[sh] - old[sh]) ** 2).mean(1)
+                + WEIGHTS_STAGE2["elbow"] * ((arm[el] - old[el]) ** 2).mean(1)
+                + WEIGHTS_STAGE2["wrist"] * ((arm[wr] - old[wr]) ** 2).mean(1))
+        opt.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        opt.step()
+        report("optimisation:stage2", it + 1, total)
+        if profile.early_stop and it + 1 >= profile.min_iterations and (it + 1) % profile.check_every == 0:
+            with torch.no_grad():
+                rms = ((hand_v - guide) ** 2).sum(-1).mean(1).sqrt()
+            if bool((rms < HAND_DONE_M).all()):
+                break
+        if stop(it, loss):
+            break
+    iters["stage2"] = it + 1
+    with torch.no_grad():
+        params = {k: v.detach() for k, v in assemble().items()}
+        objective = (WEIGHTS_STAGE2["hand"] * hand_match(poser.hand(params), guide, emphasis,
+                                                         HAND_FACTOR_STAGE2)).numpy()
+    timings["stage2"] = time.perf_counter() - t0
+
+    before_contact = None
+    if object_field is not None and profile.contact_iterations > 0:
+        before_contact = {k: v.detach().numpy().astype(np.float64) for k, v in params.items()}
+        t0 = time.perf_counter()
+        params, iters["contact"] = contact_stage(poser, params, sets, object_field, side, profile,
+                                                 progress=report, receptacle_field=receptacle_field)
+        timings["contact"] = time.perf_counter() - t0
+
+    with torch.no_grad():  # the whole objective at the end, for best-of-K selection
+        final = stage1_terms(params)
+        final_loss = (sum(WEIGHTS_STAGE1[k] * v for k, v in final.items())
+                      + WEIGHTS_STAGE2["hand"] * hand_match(poser(params)["hand"], guide, emphasis,
+                                                            HAND_FACTOR_STAGE2)).numpy()
+    result = {k: v.detach().numpy().astype(np.float64) for k, v in params.items()}
+    result["betas"] = betas.numpy().astype(np.float64)
+    result["expression"] = expression.numpy().astype(np.float64)
+    return OptimisationResult(params=result, objective=objective.astype(np.float64), terms=stage1_values,
+                              final_loss=final_loss.astype(np.float64), params_before_contact=before_contact,
+                              translated_back=back, iterations=iters, timings_s=timings)
+

@@ -1,0 +1,53 @@
+"""Optimisation profiles: how hard the whole-body optimisation runs (``paper`` as published, ``fast`` the default)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How the optimisation is run; the objective is the same for every profile, but ``floored`` makes its floor
+    term a constraint."""
+
+    name: str
+    lr: float
+    stage1_iterations: int
+    stage2_iterations: int
+    early_stop: bool = False
+    min_iterations: int = 40
+    check_every: int = 10
+    rel_tol: float = 1e-3  # stop when every sample improved by less than this fraction over check_every steps
+    subset: bool = False
+    contact_iterations: int = 0
+    floored: bool = False  # stage 1 holds the lowest vertex on z = 0 instead of weighing |lowest z| by 1
+
+    def capped(self, max_iterations: int | None) -> Profile:
+        """The profile with each stage capped at ``max_iterations`` (None: unchanged)."""
+        if max_iterations is None:
+            return self
+        m = max(1, int(max_iterations))
+        from dataclasses import replace
+
+        return replace(self, stage1_iterations=min(self.stage1_iterations, m),
+                       stage2_iterations=min(self.stage2_iterations, m),
+                       contact_iterations=min(self.contact_iterations, m), min_iterations=min(self.min_iterations, m))
+
+
+PROFILES: dict[str, Profile] = {
+    "paper": Profile("paper", lr=0.01, stage1_iterations=800, stage2_iterations=700),
+    "fast": Profile("fast", lr=0.02, stage1_iterations=300, stage2_iterations=200, early_stop=True, subset=True,
+                    contact_iterations=24, floored=True),
+}
+
+
+def get_profile(name: str | Profile) -> Profile:
+    """The named profile (a :class:`Profile` passes through: evals run variants of the named ones)."""
+    from service.core.errors import CoreError
+
+    if isinstance(name, Profile):
+        return name
+    if name not in PROFILES:
+        raise CoreError(f"unknown optimisation profile {name!r}; known: {sorted(PROFILES)}", field="profile",
+                        code="unknown_profile")
+    return PROFILES[name]

@@ -1,0 +1,112 @@
+"""What a whole-body run reads of its scene and assets, built once per mesh or asset and cached on the bundle."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from service.core.cache import mesh_key
+from service.core.geometry.distance_field import ReceptacleDistanceField
+from service.core.geometry.scene import ObstacleScene
+from service.core.geometry.sdf import MeshSDF
+from service.core.wholebody.index_sets import BodyIndexSets
+from service.core.wholebody.surface import ObjectSurface
+
+OBJECT_GRID_RESOLUTION_M = 0.003
+
+
+def obstacle_scene(bundle, receptacle: trimesh.Trimesh, obstacles: Sequence[trimesh.Trimesh] = ()) -> ObstacleScene:
+    """The receptacle and obstacles as one cached :class:`ObstacleScene` (rays, grid SDF), keyed by content."""
+    meshes = [receptacle, *obstacles]
+    key = mesh_key("wholebody", *meshes)
+    return bundle.scene_cache.get(key, lambda: ObstacleScene.from_meshes(meshes, key=key))
+
+
+def exact_scene_sdf(bundle, scene: ObstacleScene) -> MeshSDF:
+    """Exact signed distance to the obstacle scene, for the reported body–receptacle penetration."""
+    return bundle.derived.get(f"exact-sdf:{scene.key}", lambda: MeshSDF(scene.mesh.vertices, scene.mesh.faces))
+
+
+def object_grid(bundle, obj_mesh: trimesh.Trimesh) -> ReceptacleDistanceField:
+    """A fine signed-distance grid of the object for the hand-contact stage (differentiable)."""
+    return bundle.derived.get(mesh_key("object-grid", obj_mesh), lambda: ReceptacleDistanceField(
+        obj_mesh, resolution=OBJECT_GRID_RESOLUTION_M, band=0.04))
+
+
+def object_surface(bundle, object_mesh: trimesh.Trimesh) -> ObjectSurface:
+    """The object's exact, differentiable near-surface signed distance for the hand-contact stage (built once per
+    mesh; each run queries a :meth:`~service.core.wholebody.optimisation.ObjectSurface.fresh` copy), calibrated to the
+    distances the metrics use."""
+    from service.core.grasp.pipeline import prepare_object
+
+    gobj, _ = prepare_object(bundle, object_mesh)
+    return bundle.derived.get(mesh_key("object-surface", object_mesh), lambda: ObjectSurface(
+        gobj.mesh.vertices, gobj.mesh.faces, object_grid(bundle, object_mesh),
+        reference=lambda x: gobj.signed_distance(x, max_distance=0.02),
+        metric=snap_metric(gobj, object_grid(bundle, object_mesh))))
+
+
+SNAP_EXACT_M = 0.004  # the snap's distances: the metrics' own within this of the surface (every score threshold)
+
+
+SNAP_CAP_M = 0.005
+
+
+def snap_metric(gobj, grid, exact_m: float = SNAP_EXACT_M, cap_m: float = SNAP_CAP_M):
+    """The signed distance the contact stage's snap scores with (numpy, m, magnitudes capped at ``cap_m``): the
+    metrics' own (exact distance, ray-parity inside test) for points within ``exact_m`` of the surface, where all of
+    the snap's score thresholds lie; farther points take the sign of the object's grid ``grid``, since the exact
+    inside test is most of the cost and there only tells a capped depth from a capped distance."""
+
+    def fn(x: np.ndarray) -> np.ndarray:
+        p = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        d = gobj.unsigned_distance(p, max_distance=cap_m)
+        near = d < exact_m
+        inside = np.zeros(len(p), dtype=bool)
+        if near.any():
+            inside[near] = gobj.sdf.contains(p[near])
+        if (~near).any():
+            inside[~near] = np.asarray(grid.signed_distance(p[~near])).reshape(-1) < 0.0
+        return np.where(inside, -d, d)
+
+    return fn
+
+
+def index_sets(bundle, body_model: str, side: str) -> BodyIndexSets:
+    """The optimiser's vertex sets for a body asset and grasping side (from its annotations)."""
+
+    def build():
+        from service.core.grasp.pipeline import hand_spec
+
+        body = bundle.bodies.get(body_model)
+        hand = bundle.bodies.get(hand_model_id(body_model, side))
+        ann = bundle.bodies.annotations(body_model)
+        sets = BodyIndexSets.from_annotations(ann, side, hand.model.lbs_weights.detach().numpy(),
+                                                      body.model.v_template.detach().numpy())
+        spec = hand_spec(bundle, body_model.split("-smplx-")[0])
+        sets.contact = np.flatnonzero(spec.inner)  # palm side
+        sets.palm_pair = spec.palm_pair
+        return sets
+
+    return bundle.derived.get(f"wholebody-sets:{body_model}:{side}", build)
+
+
+def hand_model_id(body_model: str, side: str) -> str:
+    """The MANO asset that matches a SMPL-X asset (same provenance)."""
+    return f"{body_model.split('-smplx-')[0]}-mano-{side}"
+
+
+@dataclass
+class SceneData:
+    scene: ObstacleScene
+    field: ReceptacleDistanceField | None
+    centre: np.ndarray  # object bounding-box centre
+
+
+def scene_data(bundle, object_mesh, receptacle_mesh, obstacles) -> SceneData:
+    scene = obstacle_scene(bundle, receptacle_mesh, obstacles)
+    obj_v = np.asarray(object_mesh.vertices, dtype=np.float64)
+    return SceneData(scene, scene.distance_field, 0.5 * (obj_v.min(0) + obj_v.max(0)))
