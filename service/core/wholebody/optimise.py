@@ -49,7 +49,7 @@ import torch
 from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.layout import SMPLX_PARAMS
 from service.core.bodies.models import SmplxBody
-from service.core.wholebody.contact import contact_stage
+from service.core.wholebody.contact import ContactStage
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.objective import (
     HAND_FACTOR_STAGE1,
@@ -243,8 +243,8 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
     if object_field is not None and profile.contact_iterations > 0:
         before_contact = {k: v.detach().numpy().astype(np.float64) for k, v in params.items()}
         t0 = time.perf_counter()
-        params, iters["contact"] = contact_stage(poser, params, sets, object_field, side, profile,
-                                                 progress=report, receptacle_field=receptacle_field)
+        stage = ContactStage(poser, sets, side, object_field, receptacle_field=receptacle_field)
+        params, iters["contact"] = stage.run(params, profile.contact_iterations, progress=report)
         timings["contact"] = time.perf_counter() - t0
 
     with torch.no_grad():  # the whole objective at the end, for best-of-K selection

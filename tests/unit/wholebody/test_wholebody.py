@@ -17,7 +17,7 @@ from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.sdf import MeshSDF
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle, unwrap_axis_angle
 from service.core.wholebody.arm import arm_translation, translate_hand
-from service.core.wholebody.contact import CONTACT, contact_stage
+from service.core.wholebody.contact import CONTACT, ContactStage
 from service.core.wholebody.guides import rank_candidates
 from service.core.wholebody.hand_chain import HandChain
 from service.core.wholebody.hand_snap import FINAL_SNAP, PRE_SNAP, snap_hand
@@ -264,11 +264,9 @@ def test_hand_chain_jacobian_matches_finite_differences(bundle, side):
             assert torch.allclose(num, jac[..., 3 * col + axis], atol=1e-5), (joint, axis)
 
 
-def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
-    """Four fingers pressed up to 5 mm into a box come mostly out and keep lying on it (the thumb, which touches
-    nothing, closes on the box meanwhile: the hand moves)."""
-    from dataclasses import replace
-
+def _pressed_palm(bundle):
+    """A standing body's right hand with four fingers pressed up to 5 mm into a box: (poser, sets, parameters,
+    hand vertices, box)."""
     body = bundle.bodies.get(BODY)
     start = standing(bundle)
     sets = index_sets(bundle, BODY, "right")
@@ -284,29 +282,78 @@ def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
     box = trimesh.creation.box((hi[0] - lo[0], hi[1] - lo[1] + 0.01, 0.05))
     box.apply_translation([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, top - 0.025])
     box = box.subdivide().subdivide().subdivide()
-    surf = ObjectSurface(box.vertices, box.faces, ReceptacleDistanceField(box, resolution=0.003, band=0.04))
-    exact = MeshSDF(box.vertices, box.faces)
-    n_before = int((exact.signed_distance(hand) <= -0.001).sum())
     poser = Poser(body, sets, np.zeros((1, 10)), np.zeros((1, 10)), True)
     params = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in start.items()}
     for k, size in SMPLX_PARAMS.items():
         params.setdefault(k, torch.zeros(1, size))
     params.pop("betas")
     params.pop("expression")
+    return poser, sets, params, hand, box
+
+
+def _pull_cost(stage: ContactStage, params: dict) -> float:
+    """The stage's own cost of ``params`` as its pulling steps see it (no clean-up weights)."""
+    c = stage.config
+    th = stage.theta(params)
+    d = stage.distances(stage.chain.pose(stage.with_theta(params, th), "right")["vertices"])
+    return float(stage.residuals(d, stage.pulled(d, False), c.pen_margin_mm, th, c.w_pen)[2][0])
+
+
+def test_contact_stage_settles_a_pressed_palm_on_the_object(bundle):
+    """Four fingers pressed up to 5 mm into a box come mostly out and keep lying on it (the thumb, which touches
+    nothing, closes on the box meanwhile: the hand moves)."""
+    from dataclasses import replace
+
+    poser, sets, params, hand, box = _pressed_palm(bundle)
+    surf = ObjectSurface(box.vertices, box.faces, ReceptacleDistanceField(box, resolution=0.003, band=0.04))
+    exact = MeshSDF(box.vertices, box.faces)
+    n_before = int((exact.signed_distance(hand) <= -0.001).sum())
     assert n_before > 30
+    iterations = PROFILES["fast"].contact_iterations
     # the default, and the Levenberg–Marquardt steps on the pressed hand itself (no snap before them)
     for cfg in (CONTACT, replace(CONTACT, pre_snap=None)):
-        trace: list = []
-        out, iters = contact_stage(poser, params, sets, surf.fresh(), "right", PROFILES["fast"], trace=trace,
-                                      config=cfg)
+        out, iters = ContactStage(poser, sets, "right", surf.fresh(), config=cfg).run(params, iterations)
         with torch.no_grad():
             after = poser.hand(out)[0].numpy()
         sd = exact.signed_distance(after)
         assert int((sd <= -0.001).sum()) <= n_before // 4, f"{int((sd <= -0.001).sum())} vertices deeper than 1 mm"
         assert int((sd <= 0.001).sum()) >= 40  # still lying on it
         assert np.linalg.norm(after - hand, axis=1).mean() < 0.03
-        assert iters == PROFILES["fast"].contact_iterations and len(trace) == iters
-    assert trace[-1 - CONTACT.cleanup]["cost"][0] < 0.5 * trace[0]["cost"][0]  # before the clean-up re-weighs
+        assert iters == iterations
+    # the pulling steps alone (no snaps, no clean-up): by the last one before the clean-up the stage's own cost is
+    # under half of what the first step leaves
+    steps = replace(CONTACT, pre_snap=None, snap=None, cleanup=0)
+    costs = []
+    for n in (1, iterations - CONTACT.cleanup):
+        stage = ContactStage(poser, sets, "right", surf.fresh(), config=steps)
+        costs.append(_pull_cost(stage, stage.run(params, n)[0]))
+    assert costs[1] < 0.5 * costs[0], costs
+
+
+def test_contact_stage_step_keeps_only_what_lowers_the_cost(bundle):
+    """ContactStage's parts: theta/with_theta round-trip, the pulled vertices lie on the palm side, and each
+    Levenberg–Marquardt step either lowers the cost of its residuals or leaves the pose as it was."""
+    poser, sets, params, _, box = _pressed_palm(bundle)
+    surf = ObjectSurface(box.vertices, box.faces, ReceptacleDistanceField(box, resolution=0.003, band=0.04))
+    stage = ContactStage(poser, sets, "right", surf)
+    theta = stage.theta(params)
+    assert theta.shape == (1, 18, 3)
+    assert all(torch.equal(v, params[k]) for k, v in stage.with_theta(params, theta).items())
+    stage.hold(theta)
+    state = stage.chain.pose(params, "right")
+    dist = stage.distances(state["vertices"])
+    pull = stage.pulled(dist, False)
+    assert pull.sum() > 0 and not pull[0, ~stage.palm_side].any()
+    c = stage.config
+    lam = torch.full((1,), c.damping)
+    cost = stage.residuals(dist, pull, c.pen_margin_mm, theta, c.w_pen)[2]
+    first = cost
+    for _ in range(5):
+        theta_new, state, dist, lam = stage.step(params, theta, state, dist, lam, pull, c.pen_margin_mm, c.w_pen)
+        new = stage.residuals(dist, pull, c.pen_margin_mm, theta_new, c.w_pen)[2]
+        assert new <= cost and (new < cost or torch.equal(theta_new, theta))
+        theta, cost = theta_new, new
+    assert cost < first
 
 
 def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
@@ -344,7 +391,7 @@ def test_contact_stage_frees_fingers_locked_in_a_thin_plate(bundle):
     deep, touching, deep_locked = {}, {}, {}
     for name, cfg in (("kept", replace(CONTACT, snap=None, pre_snap=None)), ("default", CONTACT)):
         surf = ObjectSurface(plate.vertices, plate.faces, grid, metric=exact.signed_distance)
-        out, _ = contact_stage(poser, params, sets, surf, "right", PROFILES["fast"], config=cfg)
+        out, _ = ContactStage(poser, sets, "right", surf, config=cfg).run(params, PROFILES["fast"].contact_iterations)
         with torch.no_grad():
             sd = exact.signed_distance(poser.hand(out)[0].numpy())
         deep[name], touching[name] = int((sd <= -0.001).sum()), int((sd <= 0.001).sum())
