@@ -410,7 +410,7 @@ def eval_wholebody(profiles: tuple[str, ...], configs: int, samples: int, seed: 
 def eval_contact_ceiling(configs: int, samples: int, seed: int, json_out: Path | None) -> None:
     """Whole-body contact with the guide picked in hindsight (a body from every CGrasp candidate), and the contact
     ratio at thresholds of 1–5 mm: where DESIGN's 0.3 lies."""
-    from service.training.eval.wholebody import contact_ceiling, format_ceiling
+    from service.training.eval.contact_ceiling import contact_ceiling, format_ceiling
 
     doc = contact_ceiling(n_configs=configs, samples=samples, seed=seed)
     click.echo(format_ceiling(doc))

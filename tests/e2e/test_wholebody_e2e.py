@@ -128,6 +128,7 @@ def test_job_streams_progress_and_succeeds(finished):
     result = job["result"]
     WholeBodyResult.model_validate(result)  # the documented shape
     assert len(result["samples"]) == 1 and result["seed"] == 1
+    assert "metrics_before_contact" not in result["samples"][0]  # evals measure stage 2, jobs measure once
     assert {m["kind"] for m in result["models"]} >= {"network"}
 
 

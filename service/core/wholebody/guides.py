@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -9,6 +11,46 @@ from service.core import metrics as metrics_mod
 from service.core.errors import CoreError
 
 CANDIDATES_PER_SAMPLE = 8
+
+
+@dataclass
+class Guides:
+    """The guiding hands that bodies are optimised for, one per body, and the reaching direction each came from."""
+
+    mano: list[dict]  # world MANO parameters with side and body_model
+    vertices: np.ndarray  # [N, H, 3] world
+    faces: np.ndarray
+    directions: np.ndarray  # [N, 3] approach directions, object → hand
+    horizontal: np.ndarray  # [N, 3] unit floor directions towards the body
+    info: list[dict]  # how each was chosen: candidate, its grasp metrics, direction error
+
+    @classmethod
+    def of(cls, grasps, chosen: np.ndarray, directions: np.ndarray, horizontal: np.ndarray,
+           info: list[dict]) -> Guides:
+        """The candidates ``chosen`` of a GraspSet as guides."""
+        return cls(mano=[grasps.mano[j] for j in chosen], vertices=np.asarray(grasps.vertices)[chosen],
+                   faces=np.asarray(grasps.faces), directions=directions, horizontal=horizontal, info=info)
+
+
+def candidate_grasps(bundle, object_mesh, dirs: np.ndarray, hand: str, seed: int, network: str, refine: bool,
+                     receptacle_field):
+    """CGrasp hands (``network``: ``cgrasp`` or ``cgrasp_baseline``) for the directions, refined and polished
+    against the object and the receptacle, each with its contact ratio, penetration and max depth."""
+    from service.core.grasp.pipeline import generate_grasps, prepare_object
+
+    try:
+        grasps = generate_grasps(bundle, object_mesh, dirs, hand, seed=seed, refine=refine, polish=True,
+                                 network=network, receptacle_sdf=receptacle_field, with_metrics=False)
+    except ValueError as exc:
+        raise CoreError(str(exc), field="object") from exc
+    # contact and penetration of every candidate (the depth metrics of generate_grasps are not needed here)
+    gobj, _ = prepare_object(bundle, object_mesh)
+    v = np.asarray(grasps.vertices)
+    sd = gobj.signed_distance(v.reshape(-1, 3), max_distance=0.02).reshape(v.shape[:2])
+    grasps.metrics = [{"contact_ratio": metrics_mod.contact_ratio(d), "penetration_pct":
+                       metrics_mod.penetration_percentage(d), "max_depth_mm": metrics_mod.max_penetration_depth_mm(d)}
+                      for d in sd]
+    return grasps
 
 
 def rank_candidates(touching: np.ndarray, inside_receptacle: np.ndarray, penetration_pct: np.ndarray,
@@ -20,12 +62,15 @@ def rank_candidates(touching: np.ndarray, inside_receptacle: np.ndarray, penetra
                        np.asarray(inside_receptacle), ~np.asarray(touching, dtype=bool)))
 
 
-def choose_guides(grasps, receptacle_field, n: int, k: int, every: bool = False) -> tuple[np.ndarray, list[dict]]:
-    """The best of each consecutive group of ``k`` candidates of a GraspSet (n groups) → indices, ranking info.
-    With ``every``, all n·k candidates, the info's ``chosen`` marking each group's best."""
+def vertices_in_receptacle(grasps, receptacle_field) -> np.ndarray:
+    """Hand vertices more than 1 mm inside the receptacle, per candidate."""
     v = torch.as_tensor(grasps.vertices, dtype=torch.float32)
     with torch.no_grad():
-        inside = (receptacle_field(v) < -0.001).sum(-1).numpy() if receptacle_field is not None else np.zeros(len(v))
+        return (receptacle_field(v) < -0.001).sum(-1).numpy() if receptacle_field is not None else np.zeros(len(v))
+
+
+def best_of_groups(grasps, inside: np.ndarray, n: int, k: int) -> np.ndarray:
+    """The best candidate (:func:`rank_candidates`) of each consecutive group of ``k`` (n groups)."""
     contact = np.array([m.get("contact_ratio", 0.0) for m in grasps.metrics])
     pen = np.array([m.get("penetration_pct", 0.0) for m in grasps.metrics])
     err = np.asarray(grasps.direction_error_deg)
@@ -33,26 +78,17 @@ def choose_guides(grasps, receptacle_field, n: int, k: int, every: bool = False)
     for i in range(n):
         sl = slice(i * k, (i + 1) * k)
         best.append(i * k + int(rank_candidates(contact[sl] > 0, inside[sl], pen[sl], err[sl])[0]))
-    chosen = np.arange(n * k) if every else np.asarray(best)
-    info = [{"candidate": int(j % k), "candidates": k, "direction_error_deg": float(err[j]),
-             "receptacle_vertices_inside": int(inside[j]), **({"chosen": j in best} if every else {}),
-             **grasps.metrics[j]} for j in chosen]
-    return chosen, info
+    return np.asarray(best)
 
 
-def candidate_grasps(bundle, object_mesh, dirs: np.ndarray, hand: str, seed: int, network: str, refine: bool, field_):
-    from service.core.grasp.pipeline import generate_grasps, prepare_object
+def guide_info(grasps, inside: np.ndarray, j: int, k: int) -> dict:
+    """What a result reports of its guide, candidate ``j`` of groups of ``k``."""
+    return {"candidate": int(j % k), "candidates": k, "direction_error_deg": float(grasps.direction_error_deg[j]),
+            "receptacle_vertices_inside": int(inside[j]), **grasps.metrics[j]}
 
-    try:
-        grasps = generate_grasps(bundle, object_mesh, dirs, hand, seed=seed, refine=refine, polish=True,
-                                 network=network, receptacle_sdf=field_, with_metrics=False)
-    except ValueError as exc:
-        raise CoreError(str(exc), field="object") from exc
-    # contact and penetration of every candidate (the depth metrics of generate_grasps are not needed here)
-    gobj, _ = prepare_object(bundle, object_mesh)
-    v = np.asarray(grasps.vertices)
-    sd = gobj.signed_distance(v.reshape(-1, 3), max_distance=0.02).reshape(v.shape[:2])
-    grasps.metrics = [{"contact_ratio": metrics_mod.contact_ratio(d), "penetration_pct":
-                       metrics_mod.penetration_percentage(d), "max_depth_mm": metrics_mod.max_penetration_depth_mm(d)}
-                      for d in sd]
-    return grasps
+
+def choose_guides(grasps, receptacle_field, n: int, k: int) -> tuple[np.ndarray, list[dict]]:
+    """The best of each consecutive group of ``k`` candidates of a GraspSet (n groups) → indices, ranking info."""
+    inside = vertices_in_receptacle(grasps, receptacle_field)
+    chosen = best_of_groups(grasps, inside, n, k)
+    return chosen, [guide_info(grasps, inside, j, k) for j in chosen]

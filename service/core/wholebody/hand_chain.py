@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from service.core.bodies.joints import ARM_CHAIN
+from service.core.bodies.joints import ARM_CHAIN, LEFT_HAND_JOINTS, RIGHT_HAND_JOINTS
 from service.core.bodies.kinematics import subtrees
 from service.core.bodies.layout import full_pose
 from service.core.bodies.subset import SubsetSmplx
@@ -23,8 +23,7 @@ class HandChain:
         self.model = model
         parents = model.parents.tolist()
         _, sh, el, wr = ARM_CHAIN[side]
-        first = 25 if side == "left" else 40
-        self.finger_joints = list(range(first, first + 15))
+        self.finger_joints = list(LEFT_HAND_JOINTS if side == "left" else RIGHT_HAND_JOINTS)
         self.joints = [sh, el, wr, *self.finger_joints]  # the optimised joints, in parameter order
         w = model.weights  # [H, 55]
         self.used = torch.as_tensor(np.flatnonzero(w.sum(0).detach().numpy() > 0), dtype=torch.long)

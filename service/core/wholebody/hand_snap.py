@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from service.core.bodies.joints import LEFT_HAND_JOINTS, RIGHT_HAND_JOINTS
 from service.core.bodies.subset import SubsetSmplx
 from service.core.grasp.snap import vertex_scores
 from service.core.wholebody.arm import arm_translation, translate_hand
@@ -102,7 +103,7 @@ def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyInd
 
     h = model.shaped.shape[1]
     link = model.weights.argmax(1).numpy()
-    first = 25 if side == "left" else 40
+    first = (LEFT_HAND_JOINTS if side == "left" else RIGHT_HAND_JOINTS)[0]
     finger_of = np.where((link >= first) & (link < first + 15), (link - first) // 3, -1)
     level_of = np.where(finger_of >= 0, (link - first) % 3, -1)
     inner = np.zeros(h, dtype=bool)

@@ -91,7 +91,7 @@ class OptimisationResult:
     final_loss: np.ndarray  # [N] stage-1 objective + stage-2 hand term of the final bodies
     iterations: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
-    params_before_contact: dict[str, np.ndarray] | None = None  # the stage-2 result when a contact stage ran
+    stage2_params: dict[str, np.ndarray] | None = None  # the stage-2 bodies, with ``keep_stage2`` (for evals)
 
 
 def _stopper(profile: Profile):
@@ -112,8 +112,9 @@ def _stopper(profile: Profile):
 
 
 def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, receptacle_field, profile: Profile, *,
-             object_field=None, progress: Progress | None = None) -> OptimisationResult:
-    """Run stages 1 and 2 (and the profile's contact stage when ``object_field`` is given) on a batch."""
+             object_field=None, progress: Progress | None = None, keep_stage2: bool = False) -> OptimisationResult:
+    """Run stages 1 and 2 (and the profile's contact stage when ``object_field`` is given) on a batch.
+    ``keep_stage2`` also returns the stage-2 bodies (evals measure the contact stage's input)."""
     timings: dict[str, float] = {}
     iters: dict[str, int] = {}
     dtype = body.dtype
@@ -239,9 +240,14 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
                                                          HAND_FACTOR_STAGE2)).numpy()
     timings["stage2"] = time.perf_counter() - t0
 
-    before_contact = None
+    def as_arrays(p: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        out = {k: v.detach().numpy().astype(np.float64) for k, v in p.items()}
+        out["betas"] = betas.numpy().astype(np.float64)
+        out["expression"] = expression.numpy().astype(np.float64)
+        return out
+
+    stage2 = as_arrays(params) if keep_stage2 else None
     if object_field is not None and profile.contact_iterations > 0:
-        before_contact = {k: v.detach().numpy().astype(np.float64) for k, v in params.items()}
         t0 = time.perf_counter()
         stage = ContactStage(poser, sets, side, object_field, receptacle_field=receptacle_field)
         params, iters["contact"] = stage.run(params, profile.contact_iterations, progress=report)
@@ -252,10 +258,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
         final_loss = (sum(WEIGHTS_STAGE1[k] * v for k, v in final.items())
                       + WEIGHTS_STAGE2["hand"] * hand_match(poser(params)["hand"], guide, emphasis,
                                                             HAND_FACTOR_STAGE2)).numpy()
-    result = {k: v.detach().numpy().astype(np.float64) for k, v in params.items()}
-    result["betas"] = betas.numpy().astype(np.float64)
-    result["expression"] = expression.numpy().astype(np.float64)
-    return OptimisationResult(params=result, objective=objective.astype(np.float64), terms=stage1_values,
-                              final_loss=final_loss.astype(np.float64), params_before_contact=before_contact,
+    return OptimisationResult(params=as_arrays(params), objective=objective.astype(np.float64), terms=stage1_values,
+                              final_loss=final_loss.astype(np.float64), stage2_params=stage2,
                               translated_back=back, iterations=iters, timings_s=timings)
 

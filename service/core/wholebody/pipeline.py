@@ -1,16 +1,12 @@
 """Whole-body grasps (CWGrasp): ReachingField → CGrasp guiding hand + CReach body → optimisation → exact metrics.
 
 For each result one reaching direction is drawn from the object's ReachingField. CGrasp proposes
-``CANDIDATES_PER_SAMPLE`` guiding hands for that direction (refined, polished against the object and the
-receptacle); they are ranked by (touching the object, hand vertices inside the receptacle, hand–object
-penetration, palm-direction error) and the best one guides. CReach then places a body whose grasping wrist is
-at the guide's wrist with the arm along the same direction; the guide's finger pose is transplanted onto the
-body's hand and its wrist turned to the guide's orientation, and :mod:`service.core.wholebody.optimisation` refines the
-body. Metrics are exact (mesh signed distances), never the optimiser's grid.
-
-The object's bounding-box centre is the network frame's origin inside
-:func:`~service.core.grasp.pipeline.generate_grasps`, so the offset the reference drops (research notes §3.8) is kept;
-the gaze target is that centre too.
+``CANDIDATES_PER_SAMPLE`` guiding hands for that direction and the best-ranked one guides
+(:mod:`service.core.wholebody.guides`). CReach then places a body whose grasping wrist is at the guide's wrist with
+the arm along the same direction; the guide's finger pose is transplanted onto the body's hand and its wrist turned
+to the guide's orientation, and :mod:`service.core.wholebody.optimise` refines the body. Metrics are exact (mesh
+signed distances), never the optimiser's grid. The gaze target is the object's bounding-box centre (the network
+frame's origin; docs/decisions/wholebody-reference-fixes.md).
 """
 
 from __future__ import annotations
@@ -25,11 +21,13 @@ import trimesh
 
 from service.core import metrics as metrics_mod
 from service.core.bodies.hands import body_to_hand, correspondence
+from service.core.bodies.models import SmplxBody
 from service.core.errors import CoreError
 from service.core.geometry.scene import ObstacleScene
 from service.core.reaching_field import compute_reaching_field
-from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, candidate_grasps, choose_guides
-from service.core.wholebody.optimise import OptimisationInput, optimise
+from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, Guides, candidate_grasps, choose_guides
+from service.core.wholebody.index_sets import BodyIndexSets
+from service.core.wholebody.optimise import OptimisationInput, OptimisationResult, optimise
 from service.core.wholebody.profiles import Profile, get_profile
 from service.core.wholebody.scene_data import (
     SceneData,
@@ -61,16 +59,11 @@ class WholeBodySample:
     hand_vertices: np.ndarray  # [H, 3] the guiding hand, world
     hand_faces: np.ndarray
     guide: dict = field(default_factory=dict)  # the chosen candidate: index, its grasp metrics, direction error
-    metrics_before_contact: dict | None = None  # the same figures after stage 2, when a contact stage ran
-    smplx_before_contact: dict | None = None  # ... and the stage-2 parameters (for evals; not in as_dict)
 
     def as_dict(self) -> dict:
-        d = {"smplx": self.smplx, "mano": self.mano, "approach_direction": self.approach_direction.tolist(),
-             "metrics": self.metrics, "timings": self.timings, "objective": self.objective,
-             "translated_back": self.translated_back, "guide": self.guide}
-        if self.metrics_before_contact is not None:
-            d["metrics_before_contact"] = self.metrics_before_contact
-        return d
+        return {"smplx": self.smplx, "mano": self.mano, "approach_direction": self.approach_direction.tolist(),
+                "metrics": self.metrics, "timings": self.timings, "objective": self.objective,
+                "translated_back": self.translated_back, "guide": self.guide}
 
 
 @dataclass
@@ -89,19 +82,161 @@ class WholeBodyResult:
                 "iterations": self.iterations}
 
 
-# ------------------------------------------------------------------------------------------------------------------
-# Cached per-scene and per-asset data
-# ------------------------------------------------------------------------------------------------------------------
+@dataclass
+class OptimisedBodies:
+    """The optimised bodies of a run, one per guide, before they are measured."""
+
+    guides: Guides
+    body_model: str
+    gender: str
+    optimisation: OptimisationResult
+    body: SmplxBody  # the SMPL-X model that poses them
+    sets: BodyIndexSets
 
 
-# ------------------------------------------------------------------------------------------------------------------
-# Candidate ranking
-# ------------------------------------------------------------------------------------------------------------------
+def check_request(hand: str, num_samples: int) -> None:
+    """Raise :class:`CoreError` for a hand other than right/left or fewer than one sample."""
+    if hand not in HANDS:
+        raise CoreError("hand must be 'right' or 'left'", field="hand", code="invalid_hand")
+    if num_samples < 1:
+        raise CoreError("num_samples must be at least 1", field="num_samples")
 
 
-# ------------------------------------------------------------------------------------------------------------------
-# The pipeline
-# ------------------------------------------------------------------------------------------------------------------
+def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
+                         num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
+                         profile: str | Profile = "fast", max_iterations: int | None = None,
+                         obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
+                         candidates: int = CANDIDATES_PER_SAMPLE, refine: bool = True) -> WholeBodyResult:
+    """Whole-body grasps of ``object_mesh`` resting on ``receptacle_mesh`` (world frame, z-up, metres).
+
+    ``progress(stage, iteration, total)`` is called often (it may raise to cancel). Raises :class:`CoreError`
+    subclasses for bad or unreachable input (``Unreachable`` from the ReachingField), ``ModelUnavailable``
+    without checkpoints.
+    """
+    check_request(hand, num_samples)
+    prof = get_profile(profile).capped(max_iterations)
+    run = WholeBodyRun(bundle, object_mesh, hand, progress)
+    dirs, hor, rf_stats = run.reaching_field(receptacle_mesh, obstacles, num_samples, seed)
+    guides = run.ranked_guides(dirs, hor, seed, candidates, refine)
+    bodies = run.reach_and_optimise(guides, gender, betas, prof, seed)
+    return run.result(bodies, prof.name, seed, rf_stats)
+
+
+class WholeBodyRun:
+    """One run of the pipeline on an object: its scene, progress callback and per-stage timings, with the stages
+    as methods (:func:`synthesize_wholebody` chains them; evals chain variants of them)."""
+
+    def __init__(self, bundle, object_mesh: trimesh.Trimesh, hand: str, progress: Progress | None = None) -> None:
+        self.bundle, self.object_mesh, self.hand = bundle, object_mesh, hand
+        self.report: Progress = progress or (lambda stage, i, total: None)
+        self.timings: dict[str, float] = {}  # seconds per stage
+        self.started = (time.perf_counter(), time.process_time())
+        self.scene: SceneData | None = None
+
+    def load_scene(self, receptacle_mesh: trimesh.Trimesh, obstacles: Sequence[trimesh.Trimesh] = ()) -> SceneData:
+        """The receptacle and obstacles as the run's (cached) scene."""
+        self.scene = scene_data(self.bundle, self.object_mesh, receptacle_mesh, obstacles)
+        return self.scene
+
+    def reaching_field(self, receptacle_mesh: trimesh.Trimesh, obstacles: Sequence[trimesh.Trimesh],
+                       num_samples: int, seed: int) -> tuple[np.ndarray, np.ndarray, dict]:
+        """Load the scene and draw ``num_samples`` reaching directions from the object's ReachingField: the
+        directions [n, 3], their horizontal parts [n, 3] and the field's stats."""
+        self.report("reaching_field", 0, 1)
+        t0 = time.perf_counter()
+        sc = self.load_scene(receptacle_mesh, obstacles)
+        rf = compute_reaching_field(np.asarray(self.object_mesh.vertices, dtype=np.float64), sc.scene, self.hand)
+        idx, _ = rf.sample(num_samples, seed)
+        dirs, hor = rf.directions[idx], rf.horizontal_directions[idx]
+        rf_stats = {"counts": rf.stats.get("counts", {}), "height_band": rf.stats.get("height_band"),
+                    "directions": len(rf.directions)}
+        self.timings["reaching_field"] = time.perf_counter() - t0
+        self.report("reaching_field", 1, 1)
+        return dirs, hor, rf_stats
+
+    def ranked_guides(self, dirs: np.ndarray, hor: np.ndarray, seed: int, candidates: int, refine: bool) -> Guides:
+        """``candidates`` CGrasp hands per direction, the best-ranked of each as its guide."""
+        self.report("grasp", 0, 1)
+        t0 = time.perf_counter()
+        field_ = self.scene.field
+        grasps = candidate_grasps(self.bundle, self.object_mesh, np.repeat(dirs, candidates, axis=0), self.hand, seed,
+                                  "cgrasp", refine, field_)
+        chosen, info = choose_guides(grasps, field_, len(dirs), candidates)
+        self.timings["grasp"] = time.perf_counter() - t0
+        self.report("grasp", 1, 1)
+        return Guides.of(grasps, chosen, dirs, hor, info)
+
+    def reach_and_optimise(self, guides: Guides, gender: str, betas, prof: Profile, seed: int, *,
+                           keep_stage2: bool = False) -> OptimisedBodies:
+        """CReach bodies for the guides, set onto them and optimised (``keep_stage2``: see :func:`optimise`)."""
+        from service.core.reach.pipeline import reaching_bodies
+
+        bundle, hand, sc, report = self.bundle, self.hand, self.scene, self.report
+        n = len(guides.mano)
+        report("reach", 0, 1)
+        t0 = time.perf_counter()
+        mano_model = bundle.bodies.get(guides.mano[0]["body_model"])
+        with torch.no_grad():
+            mp = {k: torch.as_tensor(np.stack([g[k] for g in guides.mano]), dtype=torch.float32)
+                  for k in ("global_orient", "hand_pose", "transl", "betas")}
+            wrists = mano_model(**mp).joints[:, 0].double().numpy()
+        reach = reaching_bodies(bundle, wrists, guides.directions, hand, gender=gender, betas=betas, num_samples=1,
+                                seed=seed)
+        body_model = reach.body_model
+        params0 = initial_bodies(bundle, reach.params, body_model, hand, guides.mano)
+        self.timings["reach"] = time.perf_counter() - t0
+        report("reach", 1, 1)
+
+        t0 = time.perf_counter()
+        body = bundle.bodies.get(body_model)
+        sets = index_sets(bundle, body_model, hand)
+        inp = OptimisationInput(params=params0, prior_body_pose=params0["body_pose"], guide_vertices=guides.vertices,
+                                object_centre=np.tile(sc.centre, (n, 1)), horizontal_directions=guides.horizontal,
+                                side=hand)
+        contact = object_surface(bundle, self.object_mesh).fresh() if prof.contact_iterations > 0 else None
+        res = optimise(body, sets, inp, sc.field, prof, object_field=contact, progress=report, keep_stage2=keep_stage2)
+        self.timings["optimisation"] = time.perf_counter() - t0
+        self.timings.update({f"optimisation_{stage}": t for stage, t in res.timings_s.items()})
+        return OptimisedBodies(guides=guides, body_model=body_model, gender=reach.gender, optimisation=res, body=body,
+                               sets=sets)
+
+    def measure(self, bodies: OptimisedBodies, params: dict, report: Progress | None = None
+                ) -> tuple[list[dict], np.ndarray]:
+        """DESIGN §7 figures of the bodies ``params`` (world SMPL-X arrays, one per guide of ``bodies``)."""
+        return measure_bodies(self.bundle, bodies.body, bodies.body_model, bodies.sets, params, self.scene.scene,
+                              self.object_mesh, bodies.guides.vertices, self.scene.centre, self.hand,
+                              report or (lambda *a: None))
+
+    def result(self, bodies: OptimisedBodies, profile: str, seed: int, rf_stats: dict) -> WholeBodyResult:
+        """Measure the bodies and close the run's timings: the result."""
+        res, guides = bodies.optimisation, bodies.guides
+        k = len(guides.mano)
+        self.report("metrics", 0, k)
+        t0 = time.perf_counter()
+        params = res.params
+        mets, verts = self.measure(bodies, params, self.report)
+        timings = self.timings
+        timings["metrics"] = time.perf_counter() - t0
+        timings["total"] = time.perf_counter() - self.started[0]
+        timings["cpu_total"] = time.process_time() - self.started[1]  # CPU seconds of this process (1 torch thread)
+        ms = {f"{key}_ms": 1000.0 * v for key, v in timings.items()}
+        per_sample = {key: v / k for key, v in ms.items()}
+        out = []
+        for i in range(k):
+            out.append(WholeBodySample(
+                smplx=smplx_dict(params, i, bodies.gender, bodies.body_model), mano=dict(guides.mano[i]),
+                approach_direction=guides.directions[i], metrics=mets[i], timings=per_sample,
+                objective=float(res.objective[i]), translated_back=bool(res.translated_back[i]),
+                body_vertices=verts[i], body_faces=bodies.body.faces, hand_vertices=guides.vertices[i],
+                hand_faces=guides.faces, guide=guides.info[i]))
+        return WholeBodyResult(samples=out, profile=profile, seed=seed, hand=self.hand, timings=ms,
+                               reaching_field=rf_stats, iterations=res.iterations)
+
+
+def smplx_dict(params: dict, i: int, gender: str, body_model: str) -> dict:
+    """Sample ``i`` of batched SMPL-X arrays as JSON-able world SMPL-X parameters (DESIGN §3)."""
+    return {key: np.asarray(v[i]).tolist() for key, v in params.items()} | dict(gender=gender, body_model=body_model)
+
 
 def _tensor_params(params: dict, dtype=torch.float32) -> dict[str, torch.Tensor]:
     return {k: torch.as_tensor(np.asarray(v), dtype=dtype) for k, v in params.items()
@@ -123,178 +258,10 @@ def initial_bodies(bundle, reach_params: dict, body_model: str, side: str, guide
     return params
 
 
-def _check(hand: str, num_samples: int) -> None:
-    if hand not in HANDS:
-        raise CoreError("hand must be 'right' or 'left'", field="hand", code="invalid_hand")
-    if num_samples < 1:
-        raise CoreError("num_samples must be at least 1", field="num_samples")
-
-
-def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
-                         num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
-                         profile: str | Profile = "fast", max_iterations: int | None = None,
-                         obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
-                         candidates: int = CANDIDATES_PER_SAMPLE, refine: bool = True,
-                         every_candidate: bool = False) -> WholeBodyResult:
-    """Whole-body grasps of ``object_mesh`` resting on ``receptacle_mesh`` (world frame, z-up, metres).
-
-    ``progress(stage, iteration, total)`` is called often (it may raise to cancel). Raises :class:`CoreError`
-    subclasses for bad or unreachable input (``Unreachable`` from the ReachingField), ``ModelUnavailable``
-    without checkpoints. ``every_candidate`` (for evals) optimises a body for each of a sample's ``candidates``
-    guiding hands, not only the ranked best: ``num_samples·candidates`` results, grouped by sample, each
-    ``guide["chosen"]`` saying whether it is the one the service would return.
-    """
-    _check(hand, num_samples)
-    prof = get_profile(profile).capped(max_iterations)
-    report = progress or (lambda stage, i, total: None)
-    timings: dict[str, float] = {}
-    t_start = time.perf_counter()
-    cpu_start = time.process_time()
-
-    report("reaching_field", 0, 1)
-    t0 = time.perf_counter()
-    sc = scene_data(bundle, object_mesh, receptacle_mesh, obstacles)
-    rf = compute_reaching_field(np.asarray(object_mesh.vertices, dtype=np.float64), sc.scene, hand)
-    idx, _ = rf.sample(num_samples, seed)
-    dirs, hor = rf.directions[idx], rf.horizontal_directions[idx]
-    rf_stats = {"counts": rf.stats.get("counts", {}), "height_band": rf.stats.get("height_band"),
-                "directions": len(rf.directions)}
-    timings["reaching_field"] = time.perf_counter() - t0
-    report("reaching_field", 1, 1)
-
-    report("grasp", 0, 1)
-    t0 = time.perf_counter()
-    grasps = candidate_grasps(bundle, object_mesh, np.repeat(dirs, candidates, axis=0), hand, seed, "cgrasp", refine,
-                     sc.field)
-    chosen, guide_info = choose_guides(grasps, sc.field, num_samples, candidates, every=every_candidate)
-    if every_candidate:
-        dirs, hor = np.repeat(dirs, candidates, axis=0), np.repeat(hor, candidates, axis=0)
-    timings["grasp"] = time.perf_counter() - t0
-    report("grasp", 1, 1)
-    return _reach_optimise_measure(bundle, sc, object_mesh, hand, dirs, hor, grasps, chosen, guide_info, gender,
-                                   betas, prof, seed, report, timings, (t_start, cpu_start), rf_stats)
-
-
-def random_directions(n: int, rng: np.random.Generator, elevation_deg: tuple[float, float] = (-30.0, 45.0)
-                      ) -> np.ndarray:
-    """Unit directions with uniform azimuth and elevation in ``elevation_deg`` (FLEX-like initialisation)."""
-    az = rng.uniform(0.0, 2 * np.pi, n)
-    el = np.radians(rng.uniform(*elevation_deg, n))
-    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
-
-
-def synthesize_flex_like(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
-                         num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
-                         profile: str | Profile = "fast", max_iterations: int | None = None,
-                         obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
-                         initialisations: int = CANDIDATES_PER_SAMPLE, refine: bool = True) -> WholeBodyResult:
-    """The FLEX-like baseline for the sample-efficiency comparison: no ReachingField and no direction control.
-    For each result, ``initialisations`` random directions; guiding hands from the non-controllable
-    ``cgrasp_baseline``; CReach bodies for the side each hand actually comes from (−palm direction); all are
-    optimised and the one with the lowest final objective is kept (FLEX's best-of selection)."""
-    _check(hand, num_samples)
-    prof = get_profile(profile).capped(max_iterations)
-    report = progress or (lambda stage, i, total: None)
-    timings: dict[str, float] = {"reaching_field": 0.0}
-    t_start = time.perf_counter()
-    cpu_start = time.process_time()
-    sc = scene_data(bundle, object_mesh, receptacle_mesh, obstacles)
-    report("grasp", 0, 1)
-    t0 = time.perf_counter()
-    m = num_samples * initialisations
-    rng = np.random.default_rng(seed)
-    grasps = candidate_grasps(bundle, object_mesh, random_directions(m, rng), hand, seed, "cgrasp_baseline", refine,
-                     sc.field)
-    dirs = -np.asarray(grasps.palm_direction, dtype=np.float64)
-    dirs[:, 2] = np.clip(dirs[:, 2], -0.95, 0.95)  # CReach needs a facing direction
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    hor = dirs * [1.0, 1.0, 0.0]
-    hor /= np.linalg.norm(hor, axis=1, keepdims=True)
-    info = [{"candidate": 0, "candidates": 1, "direction_error_deg": float(e), **grasps.metrics[i]}
-            for i, e in enumerate(grasps.direction_error_deg)]
-    timings["grasp"] = time.perf_counter() - t0
-    report("grasp", 1, 1)
-    return _reach_optimise_measure(bundle, sc, object_mesh, hand, dirs, hor, grasps, np.arange(m), info, gender,
-                                   betas, prof, seed, report, timings, (t_start, cpu_start),
-                                   {"initialisations": initialisations},
-                                   select=initialisations)
-
-
-def _reach_optimise_measure(bundle, sc: SceneData, object_mesh, hand: str, dirs: np.ndarray, hor: np.ndarray, grasps,
-                            chosen: np.ndarray, guide_info: list[dict], gender: str, betas, prof, seed: int,
-                            report: Progress, timings: dict, start: tuple[float, float], rf_stats: dict,
-                            select: int = 1) -> WholeBodyResult:
-    """CReach bodies for the chosen guides, optimisation, best-of-``select`` selection, exact metrics."""
-    from service.core.reach.pipeline import reaching_bodies
-
-    n = len(chosen)
-    guide_mano = [grasps.mano[j] for j in chosen]
-    guide_v = np.asarray(grasps.vertices)[chosen]
-
-    report("reach", 0, 1)
-    t0 = time.perf_counter()
-    mano_model = bundle.bodies.get(guide_mano[0]["body_model"])
-    with torch.no_grad():
-        mp = {k: torch.as_tensor(np.stack([g[k] for g in guide_mano]), dtype=torch.float32)
-              for k in ("global_orient", "hand_pose", "transl", "betas")}
-        wrists = mano_model(**mp).joints[:, 0].double().numpy()
-    reach = reaching_bodies(bundle, wrists, dirs, hand, gender=gender, betas=betas, num_samples=1, seed=seed)
-    body_model = reach.body_model
-    params0 = initial_bodies(bundle, reach.params, body_model, hand, guide_mano)
-    timings["reach"] = time.perf_counter() - t0
-    report("reach", 1, 1)
-
-    t0 = time.perf_counter()
-    body = bundle.bodies.get(body_model)
-    sets = index_sets(bundle, body_model, hand)
-    inp = OptimisationInput(params=params0, prior_body_pose=params0["body_pose"], guide_vertices=guide_v,
-                                    object_centre=np.tile(sc.centre, (n, 1)), horizontal_directions=hor,
-                                    side=hand)
-    contact = object_surface(bundle, object_mesh).fresh() if prof.contact_iterations > 0 else None
-    res = optimise(body, sets, inp, sc.field, prof, object_field=contact, progress=report)
-    keep = np.arange(n)
-    if select > 1:
-        keep = np.array([g * select + int(np.argmin(res.final_loss[g * select:(g + 1) * select]))
-                         for g in range(n // select)])
-    timings["optimisation"] = time.perf_counter() - t0
-    timings.update({f"optimisation_{stage}": t for stage, t in res.timings_s.items()})
-
-    k = len(keep)
-    report("metrics", 0, k)
-    t0 = time.perf_counter()
-    params = {key: v[keep] for key, v in res.params.items()}
-    mets, verts = _measure(bundle, body, body_model, sets, params, sc.scene, object_mesh, guide_v[keep], sc.centre,
-                           hand, report)
-    timings["metrics"] = time.perf_counter() - t0
-    timings["total"] = time.perf_counter() - start[0]
-    timings["cpu_total"] = time.process_time() - start[1]  # CPU seconds of this process (1 torch thread)
-    ms = {f"{key}_ms": 1000.0 * v for key, v in timings.items()}
-    per_sample = {key: v / k for key, v in ms.items()}
-    def smplx_of(p: dict, i: int) -> dict:  # sample i's JSON-able world SMPL-X
-        return {key: np.asarray(v[i]).tolist() for key, v in p.items()} | dict(gender=reach.gender,
-                                                                              body_model=body_model)
-
-    before, before_smplx = [None] * k, [None] * k
-    if res.params_before_contact is not None:  # for comparisons; not part of the timed pipeline
-        pb = {key: v[keep] for key, v in {**res.params, **res.params_before_contact}.items()}
-        before, _ = _measure(bundle, body, body_model, sets, pb, sc.scene, object_mesh, guide_v[keep], sc.centre,
-                             hand, lambda *a: None)
-        before_smplx = [smplx_of(pb, i) for i in range(k)]
-    hand_faces = np.asarray(grasps.faces)
-    out = []
-    for i, j in enumerate(keep):
-        out.append(WholeBodySample(
-            smplx=smplx_of(params, i), mano=dict(guide_mano[j]), approach_direction=dirs[j], metrics=mets[i],
-            timings=per_sample, objective=float(res.objective[j]), translated_back=bool(res.translated_back[j]),
-            body_vertices=verts[i], body_faces=body.faces, hand_vertices=guide_v[j], hand_faces=hand_faces,
-            guide=guide_info[j], metrics_before_contact=before[i], smplx_before_contact=before_smplx[i]))
-    return WholeBodyResult(samples=out, profile=prof.name, seed=seed, hand=hand, timings=ms,
-                           reaching_field=rf_stats, iterations=res.iterations)
-
-
-def _measure(bundle, body, body_model: str, sets, params: dict, scene: ObstacleScene, object_mesh,
-             guide_v: np.ndarray, centre: np.ndarray, hand: str, report: Progress) -> tuple[list[dict], np.ndarray]:
-    """DESIGN §7 figures of each final body, from exact signed distances; also returns the body vertices."""
+def measure_bodies(bundle, body, body_model: str, sets: BodyIndexSets, params: dict, scene: ObstacleScene,
+                   object_mesh: trimesh.Trimesh, guide_v: np.ndarray, centre: np.ndarray, hand: str,
+                   report: Progress) -> tuple[list[dict], np.ndarray]:
+    """DESIGN §7 figures of each body, from exact signed distances; also returns the body vertices."""
     from service.core.grasp.pipeline import prepare_object
 
     with torch.no_grad():

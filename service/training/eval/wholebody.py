@@ -5,10 +5,11 @@ arm, a counter under a wall cabinet, a low stool and a footstool — object heig
 held-out families (mug, wine glass, pan), each turned by a seeded yaw, and the hand alternating right/left. Every
 profile runs on the same spots with the same seeds, so ``fast`` and ``paper`` start from the same ReachingField
 draws and guiding hands and differ only in the optimiser; ``flex`` is the FLEX-like baseline of
-:func:`service.core.wholebody.pipeline.synthesize_flex_like`. Two rows come from other rows' runs: ``fast_stages_1_2``
-(fast's bodies before its contact stage) and ``paper_contact`` (paper's bodies after the same contact stage, the
-like-for-like comparison with ``fast``; the ``paper`` row is the published result, timed without that stage). The
-preview grid's paper tiles show the bodies after the contact stage (it moves only the grasping arm and fingers).
+:func:`service.training.eval.flex_like.synthesize_flex_like`. Two rows come from other rows' runs (:func:`staged_run`
+measures both of a run's bodies): ``fast_stages_1_2`` (fast's bodies before its contact stage) and ``paper_contact``
+(paper's bodies after the same contact stage, the like-for-like comparison with ``fast``; the ``paper`` row is the
+published result, timed without that stage). The preview grid's paper tiles show the bodies after the contact stage
+(it moves only the grasping arm and fingers).
 """
 
 from __future__ import annotations
@@ -20,12 +21,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import trimesh
 
 from service.procedural import scenes
+
+if TYPE_CHECKING:
+    from service.core.wholebody.pipeline import WholeBodyResult
+    from service.core.wholebody.profiles import Profile
 
 PROFILES = ("fast", "paper", "flex")
 FAMILIES = ("mug", "wine_glass", "pan")
@@ -92,27 +98,45 @@ def spots(n: int, seed: int = 0) -> list[Spot]:
     return out
 
 
-def body_diversity_cm(bundle, samples, before_contact: bool = False) -> float:
-    """Pose diversity of a spot's bodies (DESIGN §7, as for hands): aligned at the grasping wrist and its palm
-    direction (the roll about it free), mean pairwise vertex distance. ``before_contact``: of the stage-2 bodies."""
+def body_diversity_cm(bundle, bodies: list[dict], side: str) -> float:
+    """Pose diversity of a spot's bodies (world SMPL-X parameters; DESIGN §7, as for hands): aligned at the
+    grasping wrist and its palm direction (the roll about it free), mean pairwise vertex distance."""
     from service.core import metrics
     from service.core.bodies.hands import correspondence
-    from service.core.bodies.joints import LEFT_WRIST, RIGHT_WRIST
+    from service.core.bodies.joints import WRIST
     from service.core.grasp.pipeline import hand_spec
 
-    if len(samples) < 2:
+    if len(bodies) < 2:
         return float("nan")
-    d = [s.smplx_before_contact if before_contact else s.smplx for s in samples]
-    body = bundle.bodies.get(d[0]["body_model"])
-    params = {k: torch.as_tensor(np.array([x[k] for x in d]), dtype=torch.float32) for k in d[0]
+    body_model = bodies[0]["body_model"]
+    params = {k: torch.as_tensor(np.array([x[k] for x in bodies]), dtype=torch.float32) for k in bodies[0]
               if k not in ("gender", "body_model")}
     with torch.no_grad():
-        out = body(**params)
-    side = samples[0].mano["side"]
-    hand = out.vertices[:, correspondence(bundle.bodies.annotations(d[0]["body_model"]), side)].numpy()
-    wrist = RIGHT_WRIST if side == "right" else LEFT_WRIST
+        out = bundle.bodies.get(body_model)(**params)
+    hand = out.vertices[:, correspondence(bundle.bodies.annotations(body_model), side)].numpy()
     frames = metrics.palm_direction_frames(hand_spec(bundle).palm_direction(hand))
-    return metrics.pose_diversity_cm(out.vertices.numpy(), out.joints[:, wrist].numpy(), frames)
+    return metrics.pose_diversity_cm(out.vertices.numpy(), out.joints[:, WRIST[side]].numpy(), frames)
+
+
+def staged_run(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
+               num_samples: int, seed: int, profile: str | Profile, refine: bool = True
+               ) -> tuple[WholeBodyResult, list[tuple[dict, dict]]]:
+    """:func:`~service.core.wholebody.pipeline.synthesize_wholebody`'s run, and for each sample its body after
+    stage 2 (the contact stage's input), measured the same way: (result, [(metrics, SMPL-X parameters)])."""
+    from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE
+    from service.core.wholebody.pipeline import WholeBodyRun, check_request, smplx_dict
+    from service.core.wholebody.profiles import get_profile
+
+    check_request(hand, num_samples)
+    profile = get_profile(profile)
+    run = WholeBodyRun(bundle, object_mesh, hand)
+    dirs, hor, rf_stats = run.reaching_field(receptacle_mesh, (), num_samples, seed)
+    guides = run.ranked_guides(dirs, hor, seed, CANDIDATES_PER_SAMPLE, refine)
+    bodies = run.reach_and_optimise(guides, "neutral", None, profile, seed, keep_stage2=True)
+    res = run.result(bodies, profile.name, seed, rf_stats)
+    stage2 = bodies.optimisation.stage2_params
+    metrics, _ = run.measure(bodies, stage2)
+    return res, [(m, smplx_dict(stage2, i, bodies.gender, bodies.body_model)) for i, m in enumerate(metrics)]
 
 
 def warm_caches(bundle, spot: Spot) -> float:
@@ -138,7 +162,8 @@ def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0,
 
     from service.core.bundle import ModelBundle
     from service.core.errors import CoreError, ModelUnavailable
-    from service.core.wholebody.pipeline import synthesize_flex_like, synthesize_wholebody
+    from service.core.wholebody.pipeline import synthesize_wholebody
+    from service.training.eval.flex_like import synthesize_flex_like
 
     torch.set_num_threads(1)
     bundle = bundle or ModelBundle.load(torch_threads=1)
@@ -167,10 +192,15 @@ def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0,
             if prof in skipped:
                 bar.update(1)
                 continue
-            fn = synthesize_flex_like if prof == "flex" else synthesize_wholebody
+            staged = prof in DERIVED_ROWS.values()  # the run also gives another row: measure its stage-2 bodies
             try:
-                res = fn(bundle, spot.object, spot.receptacle, spot.hand, num_samples=samples, seed=seed + i,
-                         profile=_run_profile(prof), refine=refine)
+                if staged:
+                    res, stage2 = staged_run(bundle, spot.object, spot.receptacle, spot.hand, num_samples=samples,
+                                             seed=seed + i, profile=_run_profile(prof), refine=refine)
+                else:
+                    res, stage2 = synthesize_flex_like(bundle, spot.object, spot.receptacle, spot.hand,
+                                                       num_samples=samples, seed=seed + i,
+                                                       profile=_run_profile(prof), refine=refine), None
             except ModelUnavailable as exc:
                 skipped[prof] = exc.message
                 log(f"skipping {prof}: {exc.message}")
@@ -183,29 +213,30 @@ def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0,
             per_sample_s = res.timings["total_ms"] / 1000.0 / len(res.samples)
             cpu_s = res.timings["cpu_total_ms"] / 1000.0 / len(res.samples)
             contact_s = res.timings.get("optimisation_contact_ms", 0.0) / 1000.0 / len(res.samples)
-            for s in res.samples:
+            for j, s in enumerate(res.samples):
                 base = {"spot": spot.name, "hand": spot.hand, "family": spot.family, "time_s": per_sample_s,
                         "cpu_s": cpu_s,
                         "object_height_m": float(spot.object.bounds[:, 2].mean()),
                         "translated_back": s.translated_back}
                 if prof == "paper":  # the published result is the run's stage 2; its time leaves the contact out
                     records.append({**base, "profile": "paper", "time_s": per_sample_s - contact_s,
-                                    "cpu_s": cpu_s - contact_s, **s.metrics_before_contact})
+                                    "cpu_s": cpu_s - contact_s, **stage2[j][0]})
                     records.append({**base, "profile": "paper_contact", **s.metrics})
                     continue
                 records.append({**base, "profile": prof, **s.metrics})
-                if s.metrics_before_contact is not None and prof == "fast":  # same run, stage-2 result
-                    records.append({**base, "profile": "fast_stages_1_2", **s.metrics_before_contact})
-            final = body_diversity_cm(bundle, res.samples)
-            staged = res.samples[0].smplx_before_contact is not None
-            derived = next((d for d, src in DERIVED_ROWS.items() if src == prof and staged), None)
-            stage2 = body_diversity_cm(bundle, res.samples, before_contact=True) if derived else final
-            per_spot.append({"spot": spot.name, "profile": prof, "diversity_cm": stage2 if prof == "paper" else final,
+                if prof == "fast":  # same run, stage-2 result
+                    records.append({**base, "profile": "fast_stages_1_2", **stage2[j][0]})
+            side = res.samples[0].mano["side"]
+            final = body_diversity_cm(bundle, [s.smplx for s in res.samples], side)
+            derived = next((d for d, src in DERIVED_ROWS.items() if src == prof), None)
+            staged_div = body_diversity_cm(bundle, [b for _, b in stage2], side) if derived else final
+            per_spot.append({"spot": spot.name, "profile": prof,
+                             "diversity_cm": staged_div if prof == "paper" else final,
                              "time_s": per_sample_s, "cache_build_ms": cold_ms,
                              "timings_ms": res.timings, "iterations": res.iterations})
             if derived:  # the other row of the same run
                 per_spot.append({"spot": spot.name, "profile": derived,
-                                 "diversity_cm": final if prof == "paper" else stage2})
+                                 "diversity_cm": final if prof == "paper" else staged_div})
             kept[(i, prof)] = res.samples
             bar.update(1)
     bar.close()
@@ -270,94 +301,6 @@ def format_table(results: dict) -> str:
     lines.append(f"({s['configs']} configurations x {s['samples']} samples, seed {s['seed']}, 1 torch thread, "
                  f"{s['cpu_count']} CPUs, load average at the end {s['load_average'][0]:.1f}, "
                  f"wall {s['wall_s'] / 60:.1f} min)")
-    return "\n".join(lines)
-
-
-def contact_ceiling(n_configs: int = 6, samples: int = 2, seed: int = 0, bundle=None) -> dict:
-    """How much hand–object contact the fast pipeline reaches when its guide is picked in hindsight: on the spots
-    and seeds of :func:`run`, a body is optimised from *every* CGrasp candidate of each sample; per sample the
-    chosen candidate's figures and the best contact of any candidate with both penetrations within the limit (an
-    oracle, picking by the exact final metric); and the chosen results' contact ratio at several thresholds."""
-    from scipy.stats import spearmanr
-    from tqdm import tqdm
-
-    from service.core.bodies.hands import correspondence
-    from service.core.bundle import ModelBundle
-    from service.core.grasp.pipeline import hand_spec, prepare_object
-    from service.core.wholebody.pipeline import synthesize_wholebody
-
-    torch.set_num_threads(1)
-    bundle = bundle or ModelBundle.load(torch_threads=1)
-    rows, chosen_sd = [], []
-    t0 = time.perf_counter()
-    for i, spot in enumerate(tqdm(spots(n_configs, seed), unit="spot", desc="contact ceiling")):
-        warm_caches(bundle, spot)
-        res = synthesize_wholebody(bundle, spot.object, spot.receptacle, spot.hand, num_samples=samples,
-                                   seed=seed + i, every_candidate=True)
-        gobj, _ = prepare_object(bundle, spot.object)
-        hand_idx = correspondence(bundle.bodies.annotations(res.samples[0].smplx["body_model"]), spot.hand)
-        k = res.samples[0].guide["candidates"]
-        for s in range(samples):
-            group = res.samples[s * k:(s + 1) * k]
-            m = [g.metrics for g in group]
-            within = [x["hand_object_contact_ratio"] for x in m
-                      if max(x["hand_object_penetration_pct"], x["body_receptacle_penetration_pct"])
-                      <= PENETRATION_LIMIT_PCT]
-            j = next(c for c, g in enumerate(group) if g.guide["chosen"])
-            chosen_sd.append(1000.0 * gobj.signed_distance(group[j].body_vertices[hand_idx], max_distance=0.02))
-            rows.append({"spot": spot.name, "sample": s, "chosen": j,
-                         "guide_contact": [g.guide["contact_ratio"] for g in group],
-                         "contact": [x["hand_object_contact_ratio"] for x in m],
-                         "hand_object_penetration_pct": [x["hand_object_penetration_pct"] for x in m],
-                         "body_receptacle_penetration_pct": [x["body_receptacle_penetration_pct"] for x in m],
-                         "best_contact_within_limits": max(within, default=0.0)})
-    sd = np.stack(chosen_sd)
-    spec = hand_spec(bundle)
-    rest = trimesh.Trimesh(spec.right(betas=torch.zeros(1, 10)).vertices[0].detach().numpy(), spec.right.faces,
-                           process=False)
-    area = np.zeros(len(rest.vertices))  # a third of each adjacent face's area, in the rest hand
-    np.add.at(area, rest.faces.ravel(), np.repeat(rest.area_faces / 3.0, 3))
-    most = [int(np.argmax(r["guide_contact"])) for r in rows]  # the alternative ranking: the guide's own contact
-    summary = {
-        "samples": len(rows), "candidates": k,
-        "chosen_contact": float(np.mean([r["contact"][r["chosen"]] for r in rows])),
-        "chosen_hand_object_penetration_pct": float(np.mean([r["hand_object_penetration_pct"][r["chosen"]]
-                                                             for r in rows])),
-        "best_of_candidates_contact": float(np.mean([r["best_contact_within_limits"] for r in rows])),
-        "best_single_sample_contact": float(max(r["best_contact_within_limits"] for r in rows)),
-        "most_guide_contact": {
-            "contact": float(np.mean([r["contact"][j] for r, j in zip(rows, most, strict=True)])),
-            "hand_object_penetration_pct": float(np.mean([r["hand_object_penetration_pct"][j]
-                                                          for r, j in zip(rows, most, strict=True)]))},
-        "guide_to_final_contact_spearman": float(np.nanmean([spearmanr(r["guide_contact"], r["contact"])[0]
-                                                             for r in rows])),
-        "chosen_contact_by_threshold_mm": {f"{t:g}": float((sd <= t).mean()) for t in CONTACT_THRESHOLDS_MM},
-        "chosen_contact_area_weighted": float(((sd <= 1.0) * area).sum(1).mean() / area.sum()),
-        "hand_vertices": int(sd.shape[1]), "palmar_vertices": int(spec.inner.sum()),
-        "palmar_area_fraction": float(area[spec.inner].sum() / area.sum()),
-        "settings": {"configs": n_configs, "samples": samples, "seed": seed, "wall_s": time.perf_counter() - t0},
-    }
-    return {"summary": summary, "samples": rows}
-
-
-def format_ceiling(doc: dict) -> str:
-    s = doc["summary"]
-    lines = [f"{r['spot']} #{r['sample']}: chosen {r['contact'][r['chosen']]:.3f} "
-             f"({r['hand_object_penetration_pct'][r['chosen']]:.2f} %), best of {s['candidates']} within the limits "
-             f"{r['best_contact_within_limits']:.3f}" for r in doc["samples"]]
-    lines.append(f"{s['samples']} samples: contact {s['chosen_contact']:.3f} at hand–object penetration "
-                 f"{s['chosen_hand_object_penetration_pct']:.2f} %; best of {s['candidates']} candidates with both "
-                 f"penetrations <= {PENETRATION_LIMIT_PCT} % (picked in hindsight) "
-                 f"{s['best_of_candidates_contact']:.3f}, best single sample {s['best_single_sample_contact']:.3f}")
-    alt = s["most_guide_contact"]
-    lines.append(f"choosing the candidate with the most contact of its own instead: {alt['contact']:.3f} at "
-                 f"{alt['hand_object_penetration_pct']:.2f} % (rank correlation of a candidate's contact with its "
-                 f"result's, within a sample: {s['guide_to_final_contact_spearman']:.2f})")
-    lines.append("contact ratio by threshold: " + ", ".join(
-        f"{t} mm {v:.3f}" for t, v in s["chosen_contact_by_threshold_mm"].items()))
-    lines.append(f"weighted by vertex area: {s['chosen_contact_area_weighted']:.3f}; the hand has "
-                 f"{s['palmar_vertices']} palmar vertices of {s['hand_vertices']} ({s['palmar_area_fraction']:.0%} "
-                 f"of its area), and 0.3 is {round(0.3 * s['hand_vertices'])} vertices")
     return "\n".join(lines)
 
 

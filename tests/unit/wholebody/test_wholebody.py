@@ -9,6 +9,7 @@ import torch
 import trimesh
 
 from service.core.bodies.hands import hand_on_body
+from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.layout import SMPLX_PARAMS
 from service.core.bodies.subset import SubsetSmplx
 from service.core.bundle import ModelBundle
@@ -171,6 +172,36 @@ def test_translate_back_is_decided_per_sample(bundle):
     assert res.translated_back.tolist() == [True, False]
     moved = res.params["transl"][:, 1] - start["transl"][:, 1]
     assert moved[0] < -0.9 and abs(moved[1]) < 0.1
+
+
+def test_keep_stage2_returns_the_contact_stages_input(bundle):
+    """``keep_stage2`` returns the bodies stages 1 and 2 end with (those of the same run without the contact stage);
+    the contact stage then moves only the grasping arm's shoulder, elbow and wrist and that hand's fingers."""
+    from dataclasses import replace
+
+    body = bundle.bodies.get(BODY)
+    start = standing(bundle)
+    guide = guide_from_pose(bundle, start, "right")
+    box = trimesh.creation.box((0.12, 0.12, 0.05))
+    box.apply_translation(guide[0].mean(0) - np.array([0.0, 0.0, 0.03]))  # under the palm (T-pose: palm down)
+    box = box.subdivide().subdivide()
+    surf = ObjectSurface(box.vertices, box.faces, ReceptacleDistanceField(box, resolution=0.003, band=0.04))
+    sets = sets_for(bundle, "right")
+    inp = OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+                            object_centre=guide.mean(1), horizontal_directions=np.array([[0.0, -1.0, 0.0]]),
+                            side="right")
+    fast = PROFILES["fast"].capped(20)
+    staged = optimise(body, sets, inp, None, fast, object_field=surf, keep_stage2=True)
+    plain = optimise(body, sets, inp, None, replace(fast, contact_iterations=0))
+    assert plain.stage2_params is None and staged.iterations["contact"] == 20
+    assert staged.stage2_params.keys() == plain.params.keys()
+    for k, v in plain.params.items():
+        np.testing.assert_allclose(staged.stage2_params[k], v, rtol=0, atol=1e-9, err_msg=k)
+    moved = {k for k, v in staged.params.items() if not np.allclose(v, staged.stage2_params[k], rtol=0, atol=1e-9)}
+    assert moved == {"body_pose", "right_hand_pose"}, moved
+    joints = np.abs(staged.params["body_pose"] - staged.stage2_params["body_pose"]).reshape(21, 3).max(1)
+    arm = [j - 1 for j in ARM_CHAIN["right"][1:]]
+    assert joints[arm].max() > 1e-4 and np.delete(joints, arm).max() <= 1e-9
 
 
 def test_disconnected_parts_are_pulled_back():
@@ -518,31 +549,6 @@ def test_profiles():
     assert get_profile(fast) is fast
 
 
-def test_eval_runs_paper_with_the_contact_stage_after_it():
-    from service.training.eval.wholebody import _run_profile, summarise
-
-    run = _run_profile("paper")
-    paper = PROFILES["paper"]
-    assert (run.name, run.lr, run.stage1_iterations, run.stage2_iterations, run.subset, run.floored) == \
-        (paper.name, paper.lr, paper.stage1_iterations, paper.stage2_iterations, paper.subset, paper.floored)
-    assert run.contact_iterations == PROFILES["fast"].contact_iterations > 0 == paper.contact_iterations
-    assert _run_profile("flex") is PROFILES["fast"]
-
-    def record(profile: str, time_s: float, contact: float) -> dict:
-        return {"profile": profile, "time_s": time_s, "cpu_s": time_s, "body_receptacle_penetration_pct": 0.1,
-                "hand_object_penetration_pct": 0.5, "hand_object_contact_ratio": contact,
-                "hand_match_error_mm": 1.0, "lowest_vertex_z_m": 0.0, "touching": True}
-
-    records = [record("fast", 2.0, 0.1), record("fast_stages_1_2", 2.0, 0.15), record("paper", 20.0, 0.15),
-               record("paper_contact", 20.5, 0.1)]
-    per_spot = [{"spot": "a", "profile": p, "diversity_cm": d}
-                for p, d in (("fast", 50.0), ("paper", 40.0), ("paper_contact", 41.0))]
-    rows = {r["profile"]: r for r in summarise(records, per_spot, ["fast", "paper", "paper_contact"])}
-    assert (rows["paper"]["body_diversity_cm"], rows["paper_contact"]["body_diversity_cm"]) == (40.0, 41.0)
-    assert rows["paper"]["time_ratio_vs_fast"] == 10.0 and rows["paper_contact"]["time_ratio_vs_fast"] == 10.25
-    assert rows["paper_contact"]["hand_object_contact_ratio"] == 0.1
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_fast_profile_stands_and_touches(bundle, side):
@@ -563,20 +569,3 @@ def test_fast_profile_stands_and_touches(bundle, side):
     parts = dict(scene_meshes(bundle, d, scene.object, scene.receptacle))
     assert isinstance(parts["body"], trimesh.Trimesh)
     assert np.abs(np.asarray(parts["body"].vertices) - s.body_vertices).max() < 1e-4
-
-
-@pytest.mark.slow
-def test_every_candidate_returns_a_body_per_candidate_and_marks_the_chosen_one(bundle):
-    scene = scenes.sample_scene()
-    kw = dict(num_samples=1, seed=0, candidates=3, max_iterations=2)
-    try:
-        ranked = synthesize_wholebody(bundle, scene.object, scene.receptacle, "right", **kw)
-    except ModelUnavailable:
-        pytest.skip("no cgrasp/refinenet/creach checkpoints in this checkout")
-    every = synthesize_wholebody(bundle, scene.object, scene.receptacle, "right", every_candidate=True, **kw)
-    assert [s.guide["candidate"] for s in every.samples] == [0, 1, 2]
-    chosen = [s for s in every.samples if s.guide["chosen"]]
-    assert len(chosen) == 1 and chosen[0].guide["candidate"] == ranked.samples[0].guide["candidate"]
-    assert np.allclose(chosen[0].hand_vertices, ranked.samples[0].hand_vertices)
-    assert all(np.allclose(s.approach_direction, ranked.samples[0].approach_direction) for s in every.samples)
-    assert len({s.mano["hand_pose"][0] for s in every.samples}) == 3  # three different guiding hands
