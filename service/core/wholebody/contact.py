@@ -19,6 +19,7 @@ from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.poser import Poser
 
 Progress = Callable[[str, int, int], None]
+Field = Callable[[torch.Tensor], torch.Tensor]  # a signed distance (m) of points [..., 3], differentiable
 
 
 CONTACT_DTYPE = torch.float32  # the contact stage solves in this precision
@@ -72,8 +73,8 @@ class ContactStage:
     ``object_field(points [..., 3])`` is a signed distance differentiable in the points, e.g. an
     :class:`~service.core.wholebody.surface.ObjectSurface`."""
 
-    def __init__(self, poser: Poser, sets: BodyIndexSets, side: str, object_field, *, receptacle_field=None,
-                 config: ContactConfig | None = None) -> None:
+    def __init__(self, poser: Poser, sets: BodyIndexSets, side: str, object_field: Field, *,
+                 receptacle_field: Field | None = None, config: ContactConfig | None = None) -> None:
         self.config = config or CONTACT
         self.sets, self.side = sets, side
         self.object_field, self.receptacle_field = object_field, receptacle_field
@@ -130,7 +131,8 @@ class ContactStage:
             out.update(r=1000.0 * r.detach().to(dtype), gr=gr.to(dtype))
         return out
 
-    def residuals(self, dist: dict, pull: torch.Tensor, margin: float, th: torch.Tensor, w_pen: float):
+    def residuals(self, dist: dict, pull: torch.Tensor, margin: float, th: torch.Tensor, w_pen: float
+                  ) -> tuple[dict[str, tuple[torch.Tensor, torch.Tensor, float]], torch.Tensor, torch.Tensor]:
         """Per-vertex residuals with their derivative with respect to the signed distance and their weight, the
         prior's residuals, and the cost per sample [N]."""
         c = self.config

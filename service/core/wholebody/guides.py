@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+import trimesh
 
 from service.core import metrics as metrics_mod
 from service.core.errors import CoreError
 
+if TYPE_CHECKING:
+    from service.core.grasp.pipeline import GraspSet
+
 CANDIDATES_PER_SAMPLE = 8
+Field = Callable[[torch.Tensor], torch.Tensor] | None  # a signed distance (m) of points [..., 3]
 
 
 @dataclass
@@ -25,15 +32,15 @@ class Guides:
     info: list[dict]  # how each was chosen: candidate, its grasp metrics, direction error
 
     @classmethod
-    def of(cls, grasps, chosen: np.ndarray, directions: np.ndarray, horizontal: np.ndarray,
+    def of(cls, grasps: GraspSet, chosen: np.ndarray, directions: np.ndarray, horizontal: np.ndarray,
            info: list[dict]) -> Guides:
         """The candidates ``chosen`` of a GraspSet as guides."""
         return cls(mano=[grasps.mano[j] for j in chosen], vertices=np.asarray(grasps.vertices)[chosen],
                    faces=np.asarray(grasps.faces), directions=directions, horizontal=horizontal, info=info)
 
 
-def candidate_grasps(bundle, object_mesh, dirs: np.ndarray, hand: str, seed: int, network: str, refine: bool,
-                     receptacle_field):
+def candidate_grasps(bundle, object_mesh: trimesh.Trimesh, dirs: np.ndarray, hand: str, seed: int, network: str,
+                     refine: bool, receptacle_field: Field) -> GraspSet:
     """CGrasp hands (``network``: ``cgrasp`` or ``cgrasp_baseline``) for the directions, refined and polished
     against the object and the receptacle, each with its contact ratio, penetration and max depth."""
     from service.core.grasp.pipeline import generate_grasps, prepare_object
@@ -62,14 +69,14 @@ def rank_candidates(touching: np.ndarray, inside_receptacle: np.ndarray, penetra
                        np.asarray(inside_receptacle), ~np.asarray(touching, dtype=bool)))
 
 
-def vertices_in_receptacle(grasps, receptacle_field) -> np.ndarray:
+def vertices_in_receptacle(grasps: GraspSet, receptacle_field: Field) -> np.ndarray:
     """Hand vertices more than 1 mm inside the receptacle, per candidate."""
     v = torch.as_tensor(grasps.vertices, dtype=torch.float32)
     with torch.no_grad():
         return (receptacle_field(v) < -0.001).sum(-1).numpy() if receptacle_field is not None else np.zeros(len(v))
 
 
-def best_of_groups(grasps, inside: np.ndarray, n: int, k: int) -> np.ndarray:
+def best_of_groups(grasps: GraspSet, inside: np.ndarray, n: int, k: int) -> np.ndarray:
     """The best candidate (:func:`rank_candidates`) of each consecutive group of ``k`` (n groups)."""
     contact = np.array([m.get("contact_ratio", 0.0) for m in grasps.metrics])
     pen = np.array([m.get("penetration_pct", 0.0) for m in grasps.metrics])
@@ -81,13 +88,13 @@ def best_of_groups(grasps, inside: np.ndarray, n: int, k: int) -> np.ndarray:
     return np.asarray(best)
 
 
-def guide_info(grasps, inside: np.ndarray, j: int, k: int) -> dict:
+def guide_info(grasps: GraspSet, inside: np.ndarray, j: int, k: int) -> dict:
     """What a result reports of its guide, candidate ``j`` of groups of ``k``."""
     return {"candidate": int(j % k), "candidates": k, "direction_error_deg": float(grasps.direction_error_deg[j]),
             "receptacle_vertices_inside": int(inside[j]), **grasps.metrics[j]}
 
 
-def choose_guides(grasps, receptacle_field, n: int, k: int) -> tuple[np.ndarray, list[dict]]:
+def choose_guides(grasps: GraspSet, receptacle_field: Field, n: int, k: int) -> tuple[np.ndarray, list[dict]]:
     """The best of each consecutive group of ``k`` candidates of a GraspSet (n groups) → indices, ranking info."""
     inside = vertices_in_receptacle(grasps, receptacle_field)
     chosen = best_of_groups(grasps, inside, n, k)

@@ -1,4 +1,11 @@
-"""The terms of the stage 1 and stage 2 objectives and their weights (research notes §3.3–3.6)."""
+"""The terms of the stage 1 and stage 2 objectives and their weights (research notes §3.3–3.6), per sample::
+
+    stage 1: 1000·penetration + 1·floor + 20·pose prior + 20·hand(factor 10) + 1·gaze + 1·posture
+    stage 2: 2000·hand(factor 50) + 1·|Δshoulder|² + 0.8·|Δelbow|² + 0.6·|Δwrist|²
+
+*floor* is |lowest vertex z|, *pose prior* the mean squared difference to CReach's body pose, *posture* −cos between
+the initial and current :func:`posture_vector`; stage 2's priors hold the arm to its stage-1 result.
+"""
 
 from __future__ import annotations
 
@@ -8,22 +15,15 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 PEN_THRESHOLD = 0.005  # on the signed *squared* distance, m² (≈ 7 cm), as the reference
-
-
 WEIGHTS_STAGE1 = {"penetration": 1000.0, "floor": 1.0, "pose_prior": 20.0, "hand": 20.0, "gaze": 1.0,
                   "posture": 1.0}
-
-
 HAND_FACTOR_STAGE1 = 10.0
-
-
 WEIGHTS_STAGE2 = {"hand": 2000.0, "shoulder": 1.0, "elbow": 0.8, "wrist": 0.6}
-
-
 HAND_FACTOR_STAGE2 = 50.0
 
 
 def _graph(adjacency: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Both directions of the simplified vertices' edges, as (source, destination) arrays."""
     a = np.concatenate([adjacency, adjacency[:, ::-1]])
     return a[:, 0], a[:, 1]
 
@@ -45,7 +45,10 @@ def _cut_off(bad: np.ndarray, edges: tuple[np.ndarray, np.ndarray]) -> np.ndarra
 
 def penetration_terms(sd: torch.Tensor, edges: tuple[np.ndarray, np.ndarray],
                       threshold: float = PEN_THRESHOLD, cache: dict | None = None) -> torch.Tensor:
-    """Receptacle penetration per sample from signed distances sd [N, P] of the simplified vertices (§3.5).
+    """Receptacle penetration per sample from signed distances sd [N, P] of the ~600 simplified vertices to the
+    receptacle (its differentiable grid, :mod:`service.core.geometry.distance_field`; §3.5): with σ = s·d², Σ|min(σ −
+    threshold, 0)|/P, plus Σσ/P over the vertices that penetrating ones cut off from the body's largest outside
+    component (the disconnected-parts term pulls them back).
 
     ``cache`` (a dict kept across iterations) remembers the cut-off vertices per set of bad vertices: the set
     changes rarely from one iteration to the next, the graph search is the costly part."""

@@ -1,40 +1,11 @@
-"""CWGrasp's whole-body optimisation: refine a CReach body until its hand lies on the guiding CGrasp hand, its
-feet stand on the floor, it stays out of the receptacle and it looks at the object (research notes §3.2–3.7).
+"""The whole-body optimisation (research notes §3.2–3.7): refine a batch of CReach bodies until each hand lies on
+its guiding CGrasp hand, the feet stand on the floor, the body stays out of the receptacle and looks at the object.
 
-Stage 1 (body pose, global orientation, translation; the transplanted hand poses fixed)::
-
-    1000·penetration + 1·floor + 20·pose prior + 20·hand(factor 10) + 1·gaze + 1·posture
-
-Stage 2 (the grasping arm's shoulder, elbow and wrist, and that hand's fingers)::
-
-    2000·hand(factor 50) + 1·|Δshoulder|² + 0.8·|Δelbow|² + 0.6·|Δwrist|²
-
-Terms, per sample: *penetration* — signed squared distance σ = s·d² of the ~600 annotated simplified body vertices
-to the receptacle (the differentiable grid of :mod:`service.core.geometry.distance_field`), Σ|min(σ − 0.005, 0)|/P,
-plus the disconnected-parts term (vertices cut off from the body's largest outside component by penetrating ones
-are pulled back by Σσ/P); *floor* — |lowest vertex z|; *pose prior* — mean squared difference to CReach's body
-pose; *hand* — mean squared vertex error to the guide plus ``factor`` × the same over the wrist/palm vertices;
-*gaze* — angle between the head's forward vector and the direction to the object; *posture* — −cos between the
-initial and current pelvis-over-ankles vectors.
-
-The reference's bugs are fixed: the posture term is per sample (the reference builds an N×N matrix that couples
-samples), the shoulder prior uses all three components (the reference slices one), the stage-2 priors are the
-stage-1 result, and the "1 m" translate-back is decided for each sample from its own penetration (the reference
-tests sample 0 and moves all). Losses are summed over samples, so each sample's optimisation does not depend on
-the others in the batch.
-
-Profiles: ``paper`` — 800 + 700 Adam iterations at lr 0.01 over the full vertex set, as published; ``fast`` (the
-default) — lr 0.02, at most 300 + 200 iterations that stop when the objective stops improving, and
-:class:`~service.core.bodies.subset.SubsetSmplx` skinning only the vertices the losses read; its stage 1 holds the
-body on the floor (``floored``: every vertex set moved down by its lowest floor vertex's height, differentiably, as
-FLEX floors its bodies), where the published |lowest z| at weight 1 against the hand's 20 let a body rise to a guide
-it could not reach standing (3 of 48 samples of ``eval wholebody``, seeds 0 and 1 with 6 configurations and seed 2
-with 12, rose 7.3–12.6 cm; floored, every |lowest z| is within 0.6 cm, at the same metrics and time). ``fast`` adds
-a short third stage, *hand contact* (:func:`contact_stage`): Levenberg–Marquardt over the grasping hand's fingers,
-wrist, elbow and shoulder against the object's exact near-surface signed distance (:class:`ObjectSurface`) —
-penetration pushed out, near palm-side vertices pulled onto the surface, a prior to the stage-2 pose — and then a
-discrete *snap* (:func:`snap_hand`): palm shifts and per-joint finger scalings, each kept where it scores best on
-the metrics' own distances.
+A body deep inside a low receptacle first starts 1 m further out (the translate-back, per sample). Stage 1 moves the
+body pose, global orientation and translation (the transplanted hand poses fixed), stage 2 the grasping arm's
+shoulder, elbow and wrist and that hand's fingers (terms: :mod:`~service.core.wholebody.objective`); the profile's
+contact stage (:mod:`~service.core.wholebody.contact`) then settles the hand on the object. Losses are summed over
+samples, so no sample's optimisation depends on the others in the batch (docs/decisions/wholebody-reference-fixes.md).
 """
 
 from __future__ import annotations
@@ -86,7 +57,6 @@ class OptimisationInput:
 class OptimisationResult:
     params: dict[str, np.ndarray]
     objective: np.ndarray  # [N] final stage-2 objective per sample
-    terms: dict[str, np.ndarray]  # final stage-1 terms per sample (unweighted)
     translated_back: np.ndarray  # [N] bool
     final_loss: np.ndarray  # [N] stage-1 objective + stage-2 hand term of the final bodies
     iterations: dict[str, int] = field(default_factory=dict)
@@ -177,7 +147,6 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
     opt = torch.optim.Adam([params[k] for k in free1], lr=profile.lr)
     stop = _stopper(profile)
     total = profile.stage1_iterations
-    terms: dict[str, torch.Tensor] = {}
     it = 0
     for it in range(total):
         terms = stage1_terms(params)
@@ -189,7 +158,6 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
         if stop(it, loss):
             break
     iters["stage1"] = it + 1
-    stage1_values = {k: v.detach().numpy().astype(np.float64) for k, v in terms.items()}
     for k in free1:
         params[k] = params[k].detach()
     if profile.floored:  # the lift the losses took off, now in the parameters
@@ -258,7 +226,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
         final_loss = (sum(WEIGHTS_STAGE1[k] * v for k, v in final.items())
                       + WEIGHTS_STAGE2["hand"] * hand_match(poser(params)["hand"], guide, emphasis,
                                                             HAND_FACTOR_STAGE2)).numpy()
-    return OptimisationResult(params=as_arrays(params), objective=objective.astype(np.float64), terms=stage1_values,
+    return OptimisationResult(params=as_arrays(params), objective=objective.astype(np.float64),
                               final_loss=final_loss.astype(np.float64), stage2_params=stage2,
                               translated_back=back, iterations=iters, timings_s=timings)
 

@@ -1,4 +1,7 @@
-"""Optimisation profiles: how hard the whole-body optimisation runs (``paper`` as published, ``fast`` the default)."""
+"""Optimisation profiles: how the whole-body optimisation runs. ``paper``: 800 + 700 Adam iterations at lr 0.01 over
+the full vertex set, as published. ``fast`` (the default): lr 0.02, at most 300 + 200 iterations that stop when the
+objective stops improving, subset skinning of only the vertices the losses read, stage 1 held on the floor
+(docs/decisions/wholebody-floored-stage1.md) and a hand-contact stage (docs/decisions/wholebody-contact-stage.md)."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,9 +37,9 @@ def object_grid(bundle, obj_mesh: trimesh.Trimesh) -> ReceptacleDistanceField:
 
 
 def object_surface(bundle, object_mesh: trimesh.Trimesh) -> ObjectSurface:
-    """The object's exact, differentiable near-surface signed distance for the hand-contact stage (built once per
-    mesh; each run queries a :meth:`~service.core.wholebody.optimisation.ObjectSurface.fresh` copy), calibrated to the
-    distances the metrics use."""
+    """The object's exact, differentiable near-surface signed distance for the hand-contact stage (built once per mesh;
+    each run queries a :meth:`~service.core.wholebody.surface.ObjectSurface.fresh` copy), calibrated to the distances
+    the metrics use."""
     from service.core.grasp.pipeline import prepare_object
 
     gobj, _ = prepare_object(bundle, object_mesh)
@@ -50,12 +50,11 @@ def object_surface(bundle, object_mesh: trimesh.Trimesh) -> ObjectSurface:
 
 
 SNAP_EXACT_M = 0.004  # the snap's distances: the metrics' own within this of the surface (every score threshold)
-
-
 SNAP_CAP_M = 0.005
 
 
-def snap_metric(gobj, grid, exact_m: float = SNAP_EXACT_M, cap_m: float = SNAP_CAP_M):
+def snap_metric(gobj, grid: ReceptacleDistanceField, exact_m: float = SNAP_EXACT_M, cap_m: float = SNAP_CAP_M
+                ) -> Callable[[np.ndarray], np.ndarray]:
     """The signed distance the contact stage's snap scores with (numpy, m, magnitudes capped at ``cap_m``): the
     metrics' own (exact distance, ray-parity inside test) for points within ``exact_m`` of the surface, where all of
     the snap's score thresholds lie; farther points take the sign of the object's grid ``grid``, since the exact
@@ -101,12 +100,16 @@ def hand_model_id(body_model: str, side: str) -> str:
 
 @dataclass
 class SceneData:
+    """A run's scene: the obstacles (receptacle and others), their distance grid, the object's centre."""
+
     scene: ObstacleScene
     field: ReceptacleDistanceField | None
     centre: np.ndarray  # object bounding-box centre
 
 
-def scene_data(bundle, object_mesh, receptacle_mesh, obstacles) -> SceneData:
+def scene_data(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
+               obstacles: Sequence[trimesh.Trimesh]) -> SceneData:
+    """The (cached) scene of an object resting on ``receptacle_mesh`` among ``obstacles``."""
     scene = obstacle_scene(bundle, receptacle_mesh, obstacles)
     obj_v = np.asarray(object_mesh.vertices, dtype=np.float64)
     return SceneData(scene, scene.distance_field, 0.5 * (obj_v.min(0) + obj_v.max(0)))

@@ -95,10 +95,6 @@ class ObjectSurface:
         ref = torch.as_tensor(self.reference(p.reshape(-1, 3).double().numpy()), dtype=own.dtype).reshape(-1)
         self._offset = ref - own
 
-    def look_up(self, points: torch.Tensor) -> None:
-        """Look every point up again (calls do it lazily for the points that moved)."""
-        self._lookup(points.detach().reshape(-1, 3).float(), None)
-
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         shape = points.shape[:-1]
         flat = points.reshape(-1, 3)
