@@ -20,8 +20,6 @@ from service.core.wholebody.poser import Poser
 
 Progress = Callable[[str, int, int], None]
 Field = Callable[[torch.Tensor], torch.Tensor]  # a signed distance (m) of points [..., 3], differentiable
-
-
 CONTACT_DTYPE = torch.float32  # the contact stage solves in this precision
 
 
@@ -60,18 +58,15 @@ CONTACT = ContactConfig()
 
 
 class ContactStage:
-    """Settles the grasping hand of a batch on the object: a snap (:func:`snap_hand`) that frees locked fingers and a
-    stuck hand, Levenberg–Marquardt steps over the 15 finger joints, wrist, elbow and shoulder (the last two move
-    the wrist), then snaps that close the fingers onto the metrics' ±1 mm contact band.
+    """Settles the grasping hand of a batch on the object: a snap that frees locked fingers and a stuck hand
+    (:func:`snap_hand`), Levenberg–Marquardt steps over the 15 finger joints, wrist, elbow and shoulder, then snaps
+    that close the fingers onto the metrics' ±1 mm contact band.
 
-    The steps minimise Σ weight·residual² (:class:`ContactConfig`; mm and rad): hand vertices deeper than
-    ``pen_margin_mm`` are pushed out, near palm-side vertices pulled onto the surface (a pull that fades with
-    distance, so far vertices do not drag the hand), vertices in the receptacle pushed out of it, and each joint
-    held to its pose at the start of the steps. Each step solves the damped Gauss–Newton system with the analytic
-    Jacobian of :class:`HandChain` within a trust region, and is kept only if the cost fell. The last ``cleanup``
-    steps only push out and hold what touches, on distances calibrated to the metrics' (``object_field.calibrate``).
-    ``object_field(points [..., 3])`` is a signed distance differentiable in the points, e.g. an
-    :class:`~service.core.wholebody.surface.ObjectSurface`."""
+    Each step lowers Σ weight·residual² (:class:`ContactConfig`): penetrating vertices pushed out, near palm-side
+    ones pulled onto the surface, receptacle vertices pushed out, each joint held to its start (:meth:`hold`), with
+    the analytic Jacobian of :class:`HandChain` in a trust region; the last ``cleanup`` steps only push out, on
+    distances calibrated to the metrics'. ``object_field`` is a signed distance differentiable in the points (an
+    :class:`~service.core.wholebody.surface.ObjectSurface`)."""
 
     def __init__(self, poser: Poser, sets: BodyIndexSets, side: str, object_field: Field, *,
                  receptacle_field: Field | None = None, config: ContactConfig | None = None) -> None:
