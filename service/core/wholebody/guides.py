@@ -14,6 +14,7 @@ from service.core import metrics as metrics_mod
 from service.core.errors import CoreError
 
 if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
     from service.core.grasp.pipeline import GraspSet
 
 CANDIDATES_PER_SAMPLE = 8
@@ -39,11 +40,12 @@ class Guides:
                    faces=np.asarray(grasps.faces), directions=directions, horizontal=horizontal, info=info)
 
 
-def candidate_grasps(bundle, object_mesh: trimesh.Trimesh, dirs: np.ndarray, hand: str, seed: int, network: str,
-                     refine: bool, receptacle_field: Field) -> GraspSet:
+def candidate_grasps(bundle: ModelBundle, object_mesh: trimesh.Trimesh, dirs: np.ndarray, hand: str, seed: int,
+                     network: str, refine: bool, receptacle_field: Field) -> GraspSet:
     """CGrasp hands (``network``: ``cgrasp`` or ``cgrasp_baseline``) for the directions, refined and polished
     against the object and the receptacle, each with its contact ratio, penetration and max depth."""
-    from service.core.grasp.pipeline import generate_grasps, prepare_object
+    from service.core.grasp.object import prepare_object
+    from service.core.grasp.pipeline import generate_grasps
 
     try:
         grasps = generate_grasps(bundle, object_mesh, dirs, hand, seed=seed, refine=refine, polish=True,

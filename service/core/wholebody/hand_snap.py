@@ -4,6 +4,7 @@ own distances."""
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,8 @@ from service.core.bodies.subset import SubsetSmplx
 from service.core.grasp.snap import vertex_scores
 from service.core.wholebody.arm import arm_translation, translate_hand
 from service.core.wholebody.index_sets import BodyIndexSets
+
+Field = Callable[[torch.Tensor], torch.Tensor]  # a signed distance (m) of points [..., 3], differentiable
 
 
 @dataclass(frozen=True)
@@ -55,8 +58,9 @@ def _repeated(model: SubsetSmplx, k: int) -> SubsetSmplx:
     return out
 
 
-def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyIndexSets, side: str, object_field,
-              config: HandSnapConfig, *, receptacle_field=None) -> dict[str, torch.Tensor]:
+def snap_hand(model: SubsetSmplx, params: dict[str, torch.Tensor], sets: BodyIndexSets, side: str,
+              object_field: Field, config: HandSnapConfig, *, receptacle_field: Field | None = None
+              ) -> dict[str, torch.Tensor]:
     """Settle the grasping hand by a discrete search scored as the metrics count (:class:`HandSnapConfig`).
 
     Each round: the whole hand shifted along its palm direction (shoulder, elbow and wrist turned so that the

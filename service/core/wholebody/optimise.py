@@ -21,6 +21,7 @@ from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.layout import SMPLX_PARAMS
 from service.core.bodies.models import SmplxBody
 from service.core.wholebody.contact import ContactStage
+from service.core.wholebody.hand_snap import Field
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.objective import (
     HAND_FACTOR_STAGE1,
@@ -81,8 +82,9 @@ def _stopper(profile: Profile):
     return check
 
 
-def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, receptacle_field, profile: Profile, *,
-             object_field=None, progress: Progress | None = None, keep_stage2: bool = False) -> OptimisationResult:
+def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, receptacle_field: Field | None,
+             profile: Profile, *, object_field: Field | None = None, progress: Progress | None = None,
+             keep_stage2: bool = False) -> OptimisationResult:
     """Run stages 1 and 2 (and the profile's contact stage when ``object_field`` is given) on a batch.
     ``keep_stage2`` also returns the stage-2 bodies (evals measure the contact stage's input)."""
     timings: dict[str, float] = {}

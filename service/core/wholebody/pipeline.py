@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -37,6 +38,11 @@ from service.core.wholebody.scene_data import (
     object_surface,
     scene_data,
 )
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from service.core.bundle import ModelBundle
 
 Progress = Callable[[str, int, int], None]
 NEAR_RECEPTACLE_M = 0.03  # metrics: vertices the grid puts farther out than this are not tested exactly
@@ -102,8 +108,9 @@ def check_request(hand: str, num_samples: int) -> None:
         raise CoreError("num_samples must be at least 1", field="num_samples")
 
 
-def synthesize_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
-                         num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
+def synthesize_wholebody(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
+                         hand: str, *, num_samples: int = 1, seed: int = 0, gender: str = "neutral",
+                         betas: ArrayLike | None = None,
                          profile: str | Profile = "fast", max_iterations: int | None = None,
                          obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
                          candidates: int = CANDIDATES_PER_SAMPLE, refine: bool = True) -> WholeBodyResult:
@@ -126,7 +133,8 @@ class WholeBodyRun:
     """One run of the pipeline on an object: its scene, progress callback and per-stage timings, with the stages
     as methods (:func:`synthesize_wholebody` chains them; evals chain variants of them)."""
 
-    def __init__(self, bundle, object_mesh: trimesh.Trimesh, hand: str, progress: Progress | None = None) -> None:
+    def __init__(self, bundle: ModelBundle, object_mesh: trimesh.Trimesh, hand: str,
+                 progress: Progress | None = None) -> None:
         self.bundle, self.object_mesh, self.hand = bundle, object_mesh, hand
         self.report: Progress = progress or (lambda stage, i, total: None)
         self.timings: dict[str, float] = {}  # seconds per stage
@@ -166,7 +174,7 @@ class WholeBodyRun:
         self.report("grasp", 1, 1)
         return Guides.of(grasps, chosen, dirs, hor, info)
 
-    def reach_and_optimise(self, guides: Guides, gender: str, betas, prof: Profile, seed: int, *,
+    def reach_and_optimise(self, guides: Guides, gender: str, betas: ArrayLike | None, prof: Profile, seed: int, *,
                            keep_stage2: bool = False) -> OptimisedBodies:
         """CReach bodies for the guides, set onto them and optimised (``keep_stage2``: see :func:`optimise`)."""
         from service.core.reach.pipeline import reaching_bodies
@@ -243,7 +251,7 @@ def _tensor_params(params: dict, dtype=torch.float32) -> dict[str, torch.Tensor]
             if k not in ("gender", "body_model", "side")}
 
 
-def initial_bodies(bundle, reach_params: dict, body_model: str, side: str, guide_mano: list[dict]) -> dict:
+def initial_bodies(bundle: ModelBundle, reach_params: dict, body_model: str, side: str, guide_mano: list[dict]) -> dict:
     """CReach bodies with the guide's finger pose transplanted and the grasping wrist turned to the guide's
     orientation (``body_to_hand``, without its translation: the feet stay where the CReach placement put them)."""
     body = bundle.bodies.get(body_model)
@@ -258,11 +266,11 @@ def initial_bodies(bundle, reach_params: dict, body_model: str, side: str, guide
     return params
 
 
-def measure_bodies(bundle, body, body_model: str, sets: BodyIndexSets, params: dict, scene: ObstacleScene,
-                   object_mesh: trimesh.Trimesh, guide_v: np.ndarray, centre: np.ndarray, hand: str,
-                   report: Progress) -> tuple[list[dict], np.ndarray]:
+def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: BodyIndexSets, params: dict,
+                   scene: ObstacleScene, object_mesh: trimesh.Trimesh, guide_v: np.ndarray, centre: np.ndarray,
+                   hand: str, report: Progress) -> tuple[list[dict], np.ndarray]:
     """DESIGN §7 figures of each body, from exact signed distances; also returns the body vertices."""
-    from service.core.grasp.pipeline import prepare_object
+    from service.core.grasp.object import prepare_object
 
     with torch.no_grad():
         verts = body(**_tensor_params(params)).vertices.double().numpy()
@@ -295,7 +303,7 @@ def measure_bodies(bundle, body, body_model: str, sets: BodyIndexSets, params: d
     return out, verts
 
 
-def scene_meshes(bundle, sample_dict: dict, object_mesh: trimesh.Trimesh,
+def scene_meshes(bundle: ModelBundle, sample_dict: dict, object_mesh: trimesh.Trimesh,
                  receptacle_mesh: trimesh.Trimesh) -> list[tuple[str, trimesh.Trimesh]]:
     """The parts of one result as world-frame meshes, re-posed from its parameters with the body models:
     body, guiding hand, object, receptacle."""

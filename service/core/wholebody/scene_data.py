@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -15,32 +16,37 @@ from service.core.geometry.sdf import MeshSDF
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.surface import ObjectSurface
 
+if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
+    from service.core.grasp.object import GraspObject
+
 OBJECT_GRID_RESOLUTION_M = 0.003
 
 
-def obstacle_scene(bundle, receptacle: trimesh.Trimesh, obstacles: Sequence[trimesh.Trimesh] = ()) -> ObstacleScene:
+def obstacle_scene(bundle: ModelBundle, receptacle: trimesh.Trimesh,
+                   obstacles: Sequence[trimesh.Trimesh] = ()) -> ObstacleScene:
     """The receptacle and obstacles as one cached :class:`ObstacleScene` (rays, grid SDF), keyed by content."""
     meshes = [receptacle, *obstacles]
     key = mesh_key("wholebody", *meshes)
     return bundle.scene_cache.get(key, lambda: ObstacleScene.from_meshes(meshes, key=key))
 
 
-def exact_scene_sdf(bundle, scene: ObstacleScene) -> MeshSDF:
+def exact_scene_sdf(bundle: ModelBundle, scene: ObstacleScene) -> MeshSDF:
     """Exact signed distance to the obstacle scene, for the reported body–receptacle penetration."""
     return bundle.derived.get(f"exact-sdf:{scene.key}", lambda: MeshSDF(scene.mesh.vertices, scene.mesh.faces))
 
 
-def object_grid(bundle, obj_mesh: trimesh.Trimesh) -> ReceptacleDistanceField:
+def object_grid(bundle: ModelBundle, obj_mesh: trimesh.Trimesh) -> ReceptacleDistanceField:
     """A fine signed-distance grid of the object for the hand-contact stage (differentiable)."""
     return bundle.derived.get(mesh_key("object-grid", obj_mesh), lambda: ReceptacleDistanceField(
         obj_mesh, resolution=OBJECT_GRID_RESOLUTION_M, band=0.04))
 
 
-def object_surface(bundle, object_mesh: trimesh.Trimesh) -> ObjectSurface:
+def object_surface(bundle: ModelBundle, object_mesh: trimesh.Trimesh) -> ObjectSurface:
     """The object's exact, differentiable near-surface signed distance for the hand-contact stage (built once per mesh;
     each run queries a :meth:`~service.core.wholebody.surface.ObjectSurface.fresh` copy), calibrated to the distances
     the metrics use."""
-    from service.core.grasp.pipeline import prepare_object
+    from service.core.grasp.object import prepare_object
 
     gobj, _ = prepare_object(bundle, object_mesh)
     return bundle.derived.get(mesh_key("object-surface", object_mesh), lambda: ObjectSurface(
@@ -53,8 +59,8 @@ SNAP_EXACT_M = 0.004  # the snap's distances: the metrics' own within this of th
 SNAP_CAP_M = 0.005
 
 
-def snap_metric(gobj, grid: ReceptacleDistanceField, exact_m: float = SNAP_EXACT_M, cap_m: float = SNAP_CAP_M
-                ) -> Callable[[np.ndarray], np.ndarray]:
+def snap_metric(gobj: GraspObject, grid: ReceptacleDistanceField, exact_m: float = SNAP_EXACT_M,
+                cap_m: float = SNAP_CAP_M) -> Callable[[np.ndarray], np.ndarray]:
     """The signed distance the contact stage's snap scores with (numpy, m, magnitudes capped at ``cap_m``): the
     metrics' own (exact distance, ray-parity inside test) for points within ``exact_m`` of the surface, where all of
     the snap's score thresholds lie; farther points take the sign of the object's grid ``grid``, since the exact
@@ -74,11 +80,11 @@ def snap_metric(gobj, grid: ReceptacleDistanceField, exact_m: float = SNAP_EXACT
     return fn
 
 
-def index_sets(bundle, body_model: str, side: str) -> BodyIndexSets:
+def index_sets(bundle: ModelBundle, body_model: str, side: str) -> BodyIndexSets:
     """The optimiser's vertex sets for a body asset and grasping side (from its annotations)."""
 
     def build():
-        from service.core.grasp.pipeline import hand_spec
+        from service.core.grasp.hand import hand_spec
 
         body = bundle.bodies.get(body_model)
         hand = bundle.bodies.get(hand_model_id(body_model, side))
@@ -107,7 +113,7 @@ class SceneData:
     centre: np.ndarray  # object bounding-box centre
 
 
-def scene_data(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
+def scene_data(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
                obstacles: Sequence[trimesh.Trimesh]) -> SceneData:
     """The (cached) scene of an object resting on ``receptacle_mesh`` among ``obstacles``."""
     scene = obstacle_scene(bundle, receptacle_mesh, obstacles)

@@ -25,7 +25,8 @@ class ObjectSurface:
     both sides together — are as exact as flat faces. Points farther than ``near_m`` from every candidate use
     ``grid`` (values that far out only steer attraction); without a grid they read ``near_m``."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, grid=None, *, k: int = 16, keep: int = 4,
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray,
+                 grid: Callable[[torch.Tensor], torch.Tensor] | None = None, *, k: int = 16, keep: int = 4,
                  near_m: float = 0.006, requery_m: float = 0.0005,
                  reference: Callable[[np.ndarray], np.ndarray] | None = None,
                  metric: Callable[[np.ndarray], np.ndarray] | None = None) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -22,9 +23,12 @@ from service.core.wholebody.pipeline import Progress, WholeBodyResult, WholeBody
 from service.core.wholebody.profiles import Profile, get_profile
 from service.training.eval.wholebody import CONTACT_THRESHOLDS_MM, PENETRATION_LIMIT_PCT, spots, warm_caches
 
+if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
 
-def every_candidate_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
-                              num_samples: int = 1, seed: int = 0, profile: str | Profile = "fast",
+
+def every_candidate_wholebody(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
+                              hand: str, *, num_samples: int = 1, seed: int = 0, profile: str | Profile = "fast",
                               max_iterations: int | None = None, obstacles: Sequence[trimesh.Trimesh] = (),
                               progress: Progress | None = None, candidates: int = CANDIDATES_PER_SAMPLE,
                               refine: bool = True) -> WholeBodyResult:
@@ -51,7 +55,7 @@ def every_candidate_wholebody(bundle, object_mesh: trimesh.Trimesh, receptacle_m
     return run.result(bodies, prof.name, seed, rf_stats)
 
 
-def contact_ceiling(n_configs: int = 6, samples: int = 2, seed: int = 0, bundle=None) -> dict:
+def contact_ceiling(n_configs: int = 6, samples: int = 2, seed: int = 0, bundle: ModelBundle | None = None) -> dict:
     """How much hand–object contact the fast pipeline reaches when its guide is picked in hindsight: on the spots
     and seeds of :func:`service.training.eval.wholebody.run`, a body is optimised from *every* CGrasp candidate of each
     sample; per sample the chosen candidate's figures and the best contact of any candidate with both penetrations
@@ -62,7 +66,8 @@ def contact_ceiling(n_configs: int = 6, samples: int = 2, seed: int = 0, bundle=
 
     from service.core.bodies.hands import correspondence
     from service.core.bundle import ModelBundle
-    from service.core.grasp.pipeline import hand_spec, prepare_object
+    from service.core.grasp.hand import hand_spec
+    from service.core.grasp.object import prepare_object
 
     torch.set_num_threads(1)
     bundle = bundle or ModelBundle.load(torch_threads=1)

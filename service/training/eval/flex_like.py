@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
@@ -20,6 +21,11 @@ from service.core.wholebody.pipeline import (
 )
 from service.core.wholebody.profiles import Profile, get_profile
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
+    from service.core.bundle import ModelBundle
+
 
 def random_directions(n: int, rng: np.random.Generator, elevation_deg: tuple[float, float] = (-30.0, 45.0)
                       ) -> np.ndarray:
@@ -29,8 +35,9 @@ def random_directions(n: int, rng: np.random.Generator, elevation_deg: tuple[flo
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
 
 
-def synthesize_flex_like(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
-                         num_samples: int = 1, seed: int = 0, gender: str = "neutral", betas=None,
+def synthesize_flex_like(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
+                         hand: str, *, num_samples: int = 1, seed: int = 0, gender: str = "neutral",
+                         betas: ArrayLike | None = None,
                          profile: str | Profile = "fast", max_iterations: int | None = None,
                          obstacles: Sequence[trimesh.Trimesh] = (), progress: Progress | None = None,
                          initialisations: int = CANDIDATES_PER_SAMPLE, refine: bool = True) -> WholeBodyResult:

@@ -30,6 +30,7 @@ import trimesh
 from service.procedural import scenes
 
 if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
     from service.core.wholebody.pipeline import WholeBodyResult
     from service.core.wholebody.profiles import Profile
 
@@ -98,13 +99,13 @@ def spots(n: int, seed: int = 0) -> list[Spot]:
     return out
 
 
-def body_diversity_cm(bundle, bodies: list[dict], side: str) -> float:
+def body_diversity_cm(bundle: ModelBundle, bodies: list[dict], side: str) -> float:
     """Pose diversity of a spot's bodies (world SMPL-X parameters; DESIGN §7, as for hands): aligned at the
     grasping wrist and its palm direction (the roll about it free), mean pairwise vertex distance."""
     from service.core import metrics
     from service.core.bodies.hands import correspondence
     from service.core.bodies.joints import WRIST
-    from service.core.grasp.pipeline import hand_spec
+    from service.core.grasp.hand import hand_spec
 
     if len(bodies) < 2:
         return float("nan")
@@ -118,7 +119,7 @@ def body_diversity_cm(bundle, bodies: list[dict], side: str) -> float:
     return metrics.pose_diversity_cm(out.vertices.numpy(), out.joints[:, WRIST[side]].numpy(), frames)
 
 
-def staged_run(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
+def staged_run(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh, hand: str, *,
                num_samples: int, seed: int, profile: str | Profile, refine: bool = True
                ) -> tuple[WholeBodyResult, list[tuple[dict, dict]]]:
     """:func:`~service.core.wholebody.pipeline.synthesize_wholebody`'s run, and for each sample its body after
@@ -139,10 +140,10 @@ def staged_run(bundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Tr
     return res, [(m, smplx_dict(stage2, i, bodies.gender, bodies.body_model)) for i, m in enumerate(metrics)]
 
 
-def warm_caches(bundle, spot: Spot) -> float:
+def warm_caches(bundle: ModelBundle, spot: Spot) -> float:
     """Build what the service caches by mesh content (the receptacle's ray scene and grid, its exact SDF, the
     prepared object and its grid) before the timed runs, as for meshes a running service has seen; returns ms."""
-    from service.core.grasp.pipeline import prepare_object
+    from service.core.grasp.object import prepare_object
     from service.core.wholebody.scene_data import exact_scene_sdf, object_grid, object_surface, obstacle_scene
 
     t = time.perf_counter()
@@ -156,7 +157,7 @@ def warm_caches(bundle, spot: Spot) -> float:
 
 
 def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0, refine: bool = True, log=print,
-        bundle=None) -> dict:
+        bundle: ModelBundle | None = None) -> dict:
     """Run every profile on the same spots; returns per-sample records, per-spot figures and the summary."""
     from tqdm import tqdm
 
