@@ -14,9 +14,10 @@ from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.subset import SubsetSmplx
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle, unwrap_axis_angle
 from service.core.wholebody.hand_chain import HandChain
-from service.core.wholebody.hand_snap import COARSE_SNAP, FINAL_SNAP, PRE_SNAP, Field, HandSnapConfig, snap_hand
+from service.core.wholebody.hand_snap import COARSE_SNAP, FINAL_SNAP, PRE_SNAP, HandSnapConfig, snap_hand
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.poser import Poser
+from service.core.wholebody.surface import Field
 
 Progress = Callable[[str, int, int], None]
 CONTACT_DTYPE = torch.float32  # the contact stage solves in this precision

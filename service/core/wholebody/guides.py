@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -12,13 +11,13 @@ import trimesh
 
 from service.core import metrics as metrics_mod
 from service.core.errors import CoreError
+from service.core.wholebody.surface import Field
 
 if TYPE_CHECKING:
     from service.core.bundle import ModelBundle
     from service.core.grasp.pipeline import GraspSet
 
 CANDIDATES_PER_SAMPLE = 8
-Field = Callable[[torch.Tensor], torch.Tensor] | None  # a signed distance (m) of points [..., 3]
 
 
 @dataclass
@@ -41,7 +40,7 @@ class Guides:
 
 
 def candidate_grasps(bundle: ModelBundle, object_mesh: trimesh.Trimesh, dirs: np.ndarray, hand: str, seed: int,
-                     network: str, refine: bool, receptacle_field: Field) -> GraspSet:
+                     network: str, refine: bool, receptacle_field: Field | None) -> GraspSet:
     """CGrasp hands (``network``: ``cgrasp`` or ``cgrasp_baseline``) for the directions, refined and polished
     against the object and the receptacle, each with its contact ratio, penetration and max depth."""
     from service.core.grasp.object import prepare_object
@@ -71,7 +70,7 @@ def rank_candidates(touching: np.ndarray, inside_receptacle: np.ndarray, penetra
                        np.asarray(inside_receptacle), ~np.asarray(touching, dtype=bool)))
 
 
-def vertices_in_receptacle(grasps: GraspSet, receptacle_field: Field) -> np.ndarray:
+def vertices_in_receptacle(grasps: GraspSet, receptacle_field: Field | None) -> np.ndarray:
     """Hand vertices more than 1 mm inside the receptacle, per candidate."""
     v = torch.as_tensor(grasps.vertices, dtype=torch.float32)
     with torch.no_grad():
@@ -96,7 +95,7 @@ def guide_info(grasps: GraspSet, inside: np.ndarray, j: int, k: int) -> dict:
             "receptacle_vertices_inside": int(inside[j]), **grasps.metrics[j]}
 
 
-def choose_guides(grasps: GraspSet, receptacle_field: Field, n: int, k: int) -> tuple[np.ndarray, list[dict]]:
+def choose_guides(grasps: GraspSet, receptacle_field: Field | None, n: int, k: int) -> tuple[np.ndarray, list[dict]]:
     """The best of each consecutive group of ``k`` candidates of a GraspSet (n groups) → indices, ranking info."""
     inside = vertices_in_receptacle(grasps, receptacle_field)
     chosen = best_of_groups(grasps, inside, n, k)

@@ -4,7 +4,6 @@ own distances."""
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,8 +14,7 @@ from service.core.bodies.subset import SubsetSmplx
 from service.core.grasp.snap import vertex_scores
 from service.core.wholebody.arm import arm_translation, translate_hand
 from service.core.wholebody.index_sets import BodyIndexSets
-
-Field = Callable[[torch.Tensor], torch.Tensor]  # a signed distance (m) of points [..., 3], differentiable
+from service.core.wholebody.surface import Field
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,6 @@ from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.layout import SMPLX_PARAMS
 from service.core.bodies.models import SmplxBody
 from service.core.wholebody.contact import ContactStage
-from service.core.wholebody.hand_snap import Field
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.objective import (
     HAND_FACTOR_STAGE1,
@@ -36,6 +35,7 @@ from service.core.wholebody.objective import (
 )
 from service.core.wholebody.poser import Poser
 from service.core.wholebody.profiles import Profile
+from service.core.wholebody.surface import Field
 
 Progress = Callable[[str, int, int], None]
 

@@ -11,6 +11,9 @@ import trimesh
 
 from service.core.geometry.triangles import closest_offsets, region_constants
 
+# a signed distance (m) of points [..., 3], differentiable in them: an ObjectSurface or a ReceptacleDistanceField
+Field = Callable[[torch.Tensor], torch.Tensor]
+
 
 class ObjectSurface:
     """Exact signed distance to the object near its surface, differentiable, for the contact stage.
@@ -26,7 +29,7 @@ class ObjectSurface:
     ``grid`` (values that far out only steer attraction); without a grid they read ``near_m``."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray,
-                 grid: Callable[[torch.Tensor], torch.Tensor] | None = None, *, k: int = 16, keep: int = 4,
+                 grid: Field | None = None, *, k: int = 16, keep: int = 4,
                  near_m: float = 0.006, requery_m: float = 0.0005,
                  reference: Callable[[np.ndarray], np.ndarray] | None = None,
                  metric: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
