@@ -107,10 +107,10 @@ def train_creach_cmd(data: Path, out: Path, epochs: int, batch_size: int, lr: fl
     """CReach on the synthetic reaching bodies: the notes' losses, prior-sample validation, early stopping."""
     from tqdm import tqdm
 
-    from service.training.train.creach import TrainConfig, train, write_card
+    from service.training.train.creach import CReachTrainConfig, train, write_card
 
     set_torch_threads(1)
-    cfg = TrainConfig(batch_size=batch_size, lr=lr, max_epochs=epochs, kl_weight=kl_weight, patience=patience,
+    cfg = CReachTrainConfig(batch_size=batch_size, lr=lr, max_epochs=epochs, kl_weight=kl_weight, patience=patience,
                       time_limit_min=time_limit, seed=seed)
     result = train(data, out, cfg, log=tqdm.write,
                    epoch_bar=lambda total, epoch: tqdm(total=total, unit="batch", desc=f"epoch {epoch}",

@@ -44,7 +44,7 @@ DEFAULT_DATA = DATASETS_DIR / "reaches"
 
 
 @dataclass
-class TrainConfig:
+class CReachTrainConfig:
     """Hyper-parameters (notes §2.7 unless said otherwise)."""
 
     batch_size: int = 256
@@ -164,7 +164,7 @@ def reach_of(joints: torch.Tensor, grasp_type: torch.Tensor) -> tuple[torch.Tens
 
 
 def batch_losses(net: creach.CReach, skin: SubsetSkinner, sub: dict[str, np.ndarray], b: ReachTensors,
-                 cfg: TrainConfig, epoch: int) -> dict[str, torch.Tensor]:
+                 cfg: CReachTrainConfig, epoch: int) -> dict[str, torch.Tensor]:
     """Weighted loss terms of one batch (``total`` is their sum)."""
     out = net(encoder_x(b), conditions(b))
     if b.vertices is not None:
@@ -226,7 +226,7 @@ def prior_scores(net: creach.CReach, skin: SubsetSkinner, data: ReachTensors, se
 
 @torch.no_grad()
 def recon_loss(net: creach.CReach, skin: SubsetSkinner, sub: dict[str, np.ndarray], data: ReachTensors,
-               cfg: TrainConfig, epoch: int, batch: int = 1024) -> float:
+               cfg: CReachTrainConfig, epoch: int, batch: int = 1024) -> float:
     """Mean total training loss on ``data`` in eval mode (posterior samples)."""
     was = net.training
     net.eval()
@@ -253,12 +253,12 @@ class CReachTrainResult:
     wall_s: float = 0.0
 
 
-def train(data_root: Path, out: Path, cfg: TrainConfig | None = None, *, bodies: BodyModels | None = None,
+def train(data_root: Path, out: Path, cfg: CReachTrainConfig | None = None, *, bodies: BodyModels | None = None,
           progress: Callable[[int, int], object] | None = None, log: Callable[[str], None] = print,
           epoch_bar: Callable | None = None) -> CReachTrainResult:
     """Train CReach on ``data_root`` (train + val splits); the best epoch goes to ``out`` (float16), its card to
     ``out.with_suffix('.json')`` is left to :func:`write_card`. ``epoch_bar(total)`` may return a tqdm-like bar."""
-    cfg = cfg or TrainConfig()
+    cfg = cfg or CReachTrainConfig()
     t0 = time.monotonic()
     torch.manual_seed(cfg.seed)
     bodies = bodies or BodyModels()
@@ -325,7 +325,7 @@ def train(data_root: Path, out: Path, cfg: TrainConfig | None = None, *, bodies:
                        stopped=stopped, wall_s=time.monotonic() - t0)
 
 
-def write_card(out: Path, result: CReachTrainResult, cfg: TrainConfig, data_root: Path, command: str,
+def write_card(out: Path, result: CReachTrainResult, cfg: CReachTrainConfig, data_root: Path, command: str,
                bodies: BodyModels | None = None) -> dict:
     """The model card beside the checkpoint, with validation figures measured on the reloaded float16 file."""
     bodies = bodies or BodyModels()

@@ -145,13 +145,10 @@ def test_official_smplx_uses_the_library_defaults(official_dir):
 
 
 def test_models_endpoint_lists_body_assets(official_dir):
-    from fastapi.testclient import TestClient
-
-    from service.api.app import create_app
-    from service.settings import Settings
+    from tests.helpers.clients import make_client
 
     bundle = ModelBundle.load(device="cpu", model_dir=official_dir)
-    client = TestClient(create_app(Settings(model_dir=official_dir), bundle=bundle))
+    client = make_client(bundle=bundle, model_dir=official_dir)
     body = client.get("/v1/models").json()
     by_id = {m["id"]: m for m in body["models"]}
     for g in ("neutral", "female", "male"):

@@ -1,4 +1,4 @@
-"""Grasp inference (service/core/grasping.py): frames, mirroring, seeds, open meshes, distances and the polish."""
+"""Grasp inference (service/core/grasp/): frames, mirroring, seeds, open meshes, distances and the polish."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import trimesh
 
 from service.core import metrics as metrics_mod
 from service.core import rotations
-from service.core.bundle import CHECKPOINT_DIR, ModelBundle
+from service.core.bundle import CHECKPOINT_DIR
 from service.core.errors import ModelUnavailable
 from service.core.geometry.sdf import MeshSDF
 from service.core.grasp.hand import hand_spec
@@ -18,6 +18,7 @@ from service.core.grasp.pipeline import _mano, generate_grasps, grasp_metrics, t
 from service.core.grasp.polish import align_palm_direction, polish_grasps
 from service.procedural.objects import generate, list_objects
 from service.training.synth import grasps as gs
+from tests.helpers.clients import bundle_with_checkpoints
 from tests.helpers.paths import DATA
 
 SAMPLE = DATA / "grasps_sample"
@@ -203,10 +204,8 @@ def test_plane_distance_is_to_the_plane_of_the_grid_nodes_nearest_sample(random_
 
 
 def test_missing_checkpoint_is_model_unavailable(tmp_path, cylinder):
-    b = ModelBundle.load()
-    b.checkpoint_dir = tmp_path
     with pytest.raises(ModelUnavailable):
-        generate_grasps(b, cylinder, _dirs(1))
+        generate_grasps(bundle_with_checkpoints(tmp_path), cylinder, _dirs(1))
 
 
 def test_bad_arguments_are_refused(random_bundle, cylinder):

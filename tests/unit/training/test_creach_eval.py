@@ -8,18 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from service.core.bundle import ModelBundle
 from service.core.render import decode_png
 from service.training.eval.creach import eval_requests, evaluate, format_table, render_preview, update_card
 from service.training.synth.reaches import load_split
 from tests.helpers.paths import DATA
 
 SAMPLE = DATA / "reaches_sample"
-
-
-@pytest.fixture(scope="module")
-def bundle():
-    return ModelBundle.load()
 
 
 def test_requests_cross_height_and_direction_centres():

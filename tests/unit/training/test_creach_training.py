@@ -14,7 +14,7 @@ from service.core.bodies.kinematics import SubsetSkinner
 from service.core.bodies.registry import BodyModels
 from service.core.checksums import sha256_file
 from service.core.nets import creach
-from service.training.train.creach import TrainConfig, load_tensors, make_skinner, prior_scores, train, write_card
+from service.training.train.creach import CReachTrainConfig, load_tensors, make_skinner, prior_scores, train, write_card
 from tests.helpers.paths import DATA
 
 SAMPLE = DATA / "reaches_sample"
@@ -77,7 +77,7 @@ def test_dataset_tensors_reproduce_the_stored_reach(bodies):
 @pytest.mark.slow
 def test_tiny_training_run_reduces_the_loss_and_writes_a_card(tmp_path, bodies):
     out = tmp_path / "creach.pt"
-    cfg = TrainConfig(batch_size=30, max_epochs=6, patience=50, seed=1)
+    cfg = CReachTrainConfig(batch_size=30, max_epochs=6, patience=50, seed=1)
     logs: list[str] = []
     result = train(SAMPLE, out, cfg, bodies=bodies, log=logs.append)
     losses = [r["train"]["total"] for r in result.history]

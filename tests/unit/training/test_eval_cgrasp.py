@@ -7,9 +7,7 @@ import pytest
 import torch
 
 from service.core import render
-from service.core.bundle import ModelBundle
 from service.training.eval import cgrasp as ev
-from tests.helpers.checkpoints import random_checkpoints
 
 
 def test_spherical_kmeans_finds_separated_clusters():
@@ -28,14 +26,14 @@ def test_palm_direction_centres_are_unit_vectors_in_the_object_frame():
     np.testing.assert_allclose(np.linalg.norm(c, axis=1), 1.0)
 
 
-def test_articulation_ceiling_bounds_finger_only_diversity():
+def test_articulation_ceiling_bounds_finger_only_diversity(bundle):
     """Flat against fist with the root rotation undone is the fingers' widest spread: a few cm on a ~20 cm hand,
     more than any random curls reach, and below the paper's 6.7 cm (the reason the headline leaves the roll free)."""
     from service.core import metrics
     from service.core.bodies.hand_poses import FINGER_JOINTS, curl_pose
     from service.core.grasp.hand import hand_spec
 
-    spec = hand_spec(ModelBundle.load(torch_threads=1))
+    spec = hand_spec(bundle)
     ceiling = ev.articulation_ceiling_cm(spec)
     assert 3.0 < ceiling < 6.7
     rest_joints = spec.right(betas=torch.zeros(1, 10)).joints[0, :16].detach().double().numpy()
@@ -48,10 +46,8 @@ def test_articulation_ceiling_bounds_finger_only_diversity():
 
 
 @pytest.mark.slow
-def test_tiny_eval_reports_every_config_and_writes_pictures(tmp_path):
-    bundle = ModelBundle.load(torch_threads=1)
-    bundle.checkpoint_dir = random_checkpoints(tmp_path)
-    rep = ev.run_eval(bundle, per_family=1, centres=2, samples=2, batch=2, volume_per_object=1,
+def test_tiny_eval_reports_every_config_and_writes_pictures(tmp_path, random_bundle):
+    rep = ev.run_eval(random_bundle, per_family=1, centres=2, samples=2, batch=2, volume_per_object=1,
                       heatmap=tmp_path / "heat.png", preview=tmp_path / "preview.png", progress=False)
     assert set(rep["configs"]) == {"CGrasp", "CGrasp + polish", "baseline", "baseline + polish"}
     for c in rep["configs"].values():

@@ -6,6 +6,7 @@ The checks here pose the stored parameters with the ``smplx`` library directly a
 
 from __future__ import annotations
 
+import functools
 import json
 import warnings
 
@@ -39,17 +40,18 @@ def _all(splits) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-_MODELS: dict[str, object] = {}
+@functools.cache
+def _smplx(gender: str):
+    """The smplx library's own SMPL-X model of the stand-in (an independent oracle), built once per gender."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return smplx.create(str(STANDIN), model_type="smplx", gender=gender, num_betas=10, ext="npz",
+                            use_pca=False, flat_hand_mean=True, batch_size=1)
 
 
 def _pose(gender: str, fullpose: np.ndarray, transl: np.ndarray, betas: np.ndarray):
     """Vertices and the 55 joints of records, posed by smplx itself (float64 numpy)."""
-    if gender not in _MODELS:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            _MODELS[gender] = smplx.create(str(STANDIN), model_type="smplx", gender=gender, num_betas=10, ext="npz",
-                                           use_pca=False, flat_hand_mean=True, batch_size=1)
-    model = _MODELS[gender]
+    model = _smplx(gender)
     n = len(fullpose)
     model.batch_size = n
     fp = torch.as_tensor(fullpose, dtype=torch.float32)

@@ -1,4 +1,4 @@
-"""CGrasp / RefineNet training (service/training/train_cgrasp.py, train_refinenet.py, grasp_tensors.py): the
+"""CGrasp / RefineNet training (service/training/train/: cgrasp, refinenet, grasp_tensors): the
 training tensors match the data, tiny runs on the committed sample reduce their losses, the saved float16
 checkpoints reload strictly, and a trained CGrasp actually follows its direction condition."""
 
@@ -23,10 +23,12 @@ SAMPLE = DATA / "grasps_sample"
 SPLIT = "val"  # the sample's only split: tiny runs train and validate on it
 
 
-@pytest.fixture(autouse=True)
-def _cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("GRASP_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "cache"))
-    torch.set_num_threads(1)
+@pytest.fixture(scope="module", autouse=True)
+def _cache(tmp_path_factory):
+    """The training tensors' cache in the session's temporary folder, not the user's (restored after)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("GRASP_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "cache"))
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -36,10 +38,7 @@ def hand():
 
 
 @pytest.fixture(scope="module")
-def tensors(hand, tmp_path_factory):
-    import os
-
-    os.environ["GRASP_CACHE_DIR"] = str(tmp_path_factory.getbasetemp() / "cache")
+def tensors(hand):
     _, layer, ann = hand
     return build_grasp_tensors(SAMPLE, SPLIT, layer, ann, n_rotations=6, seed=3)
 

@@ -5,21 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
-from service.core.bundle import ModelBundle
 from service.core.errors import ModelUnavailable
 from service.core.wholebody.pipeline import synthesize_wholebody
 from service.core.wholebody.profiles import PROFILES, get_profile
 from service.procedural import scenes
 from service.training.eval.contact_ceiling import every_candidate_wholebody
 from service.training.eval.wholebody import _run_profile, staged_run, summarise
-
-
-@pytest.fixture(scope="module")
-def bundle() -> ModelBundle:
-    torch.set_num_threads(1)
-    return ModelBundle.load()
 
 
 def test_eval_runs_paper_with_the_contact_stage_after_it():

@@ -12,7 +12,6 @@ from service.core.bodies.hands import hand_on_body
 from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.layout import SMPLX_PARAMS
 from service.core.bodies.subset import SubsetSmplx
-from service.core.bundle import ModelBundle
 from service.core.errors import ModelUnavailable
 from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.sdf import MeshSDF
@@ -33,12 +32,6 @@ from service.core.wholebody.surface import ObjectSurface
 from service.procedural import scenes
 
 BODY = "standin-smplx-neutral"
-
-
-@pytest.fixture(scope="module")
-def bundle() -> ModelBundle:
-    torch.set_num_threads(1)
-    return ModelBundle.load()
 
 
 def standing(bundle, n: int = 1) -> dict[str, np.ndarray]:
