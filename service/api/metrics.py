@@ -6,10 +6,11 @@ One registry per app (so several apps in one process, as in tests, do not collid
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 
 from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Histogram, generate_latest
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.core import GaugeMetricFamily, Metric
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.jobs.states import JobStatus
@@ -23,7 +24,7 @@ class ServiceCollector:
     def __init__(self, app) -> None:
         self.app = app
 
-    def collect(self):
+    def collect(self) -> Iterator[Metric]:
         jobs = GaugeMetricFamily("grasp_jobs", "Jobs by status", labels=["status"])
         backend = getattr(self.app.state, "jobs", None)
         if backend is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import click
@@ -23,7 +24,7 @@ METRIC_LABELS = (
 
 
 def run_demo(out_dir: Path, *, hand: str = "right", num_samples: int = 1, seed: int = 0, profile: str = "fast",
-             gender: str = "neutral", log=print) -> dict:
+             gender: str = "neutral", log: Callable[..., None] = print) -> dict:
     """Synthesise whole-body grasps of the sample scene; write result.json, scene.glb and preview.png (sample 0)
     into ``out_dir``; returns the result dict."""
     import numpy as np

@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import click
 
 from service.core.paths import REPO_ROOT
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 def command_line() -> str:
@@ -46,7 +49,7 @@ class _RepoPathOption(click.Option):
 
 
 def path_option(*param_decls: str, default: Path | None = None, path_type: type = Path, exists: bool = False,
-                file_okay: bool = True, dir_okay: bool = True, **option_kw: Any):
+                file_okay: bool = True, dir_okay: bool = True, **option_kw: Any) -> Callable[[F], F]:
     """A click option holding a file or folder path. Its default is a repository path (absolute, so a command finds
     the same file from any folder) shown relative to the repository; a path the user passes stays as typed, that is
     relative to the working directory. ``option_kw`` goes to :func:`click.option` (``help``, ``required``)."""

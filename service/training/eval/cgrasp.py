@@ -25,8 +25,10 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -39,6 +41,10 @@ from service.core.grasp.hand import HandSpec, hand_spec
 from service.core.grasp.object import GraspObject, prepare_object
 from service.core.grasp.pipeline import generate_grasps, grasp_metrics
 from service.procedural.objects import DEFAULT_TEST_FAMILIES, generate, list_objects
+
+if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
+    from service.procedural.objects import ProceduralObject
 
 CONFIGS = (("cgrasp", False), ("cgrasp", True), ("cgrasp_baseline", False), ("cgrasp_baseline", True))
 
@@ -78,7 +84,7 @@ def palm_direction_centres(grasp_dir: str | Path = "datasets/grasps", k: int = 2
     return spherical_kmeans(d, k, seed)
 
 
-def test_objects(per_family: int = 2, families=DEFAULT_TEST_FAMILIES) -> list:
+def test_objects(per_family: int = 2, families: Sequence[str] = DEFAULT_TEST_FAMILIES) -> list[ProceduralObject]:
     """The first ``per_family`` test instances of each held-out family."""
     specs = [s for s in list_objects(max(per_family, 1) * 4, seed=0) if s.split == "test" and s.family in families]
     out = []
@@ -149,9 +155,9 @@ def articulation_ceiling_cm(spec: HandSpec) -> float:
     return metrics.pose_diversity_cm(out.vertices.numpy(), out.joints[:, 0].numpy(), np.stack([np.eye(3)] * 2))
 
 
-def run_eval(bundle, *, per_family: int = 2, centres: int = 200, samples: int = 2, batch: int = 50, seed: int = 0,
-             volume_per_object: int = 10, depth_per_object: int = 25, diversity_grasps: int = 100,
-             configs=CONFIGS, grasp_dir: str | Path = "datasets/grasps",
+def run_eval(bundle: ModelBundle, *, per_family: int = 2, centres: int = 200, samples: int = 2, batch: int = 50,
+             seed: int = 0, volume_per_object: int = 10, depth_per_object: int = 25, diversity_grasps: int = 100,
+             configs: Sequence[tuple[str, bool]] = CONFIGS, grasp_dir: str | Path = "datasets/grasps",
              heatmap: str | Path | None = None, preview: str | Path | None = None, progress: bool = True) -> dict:
     """Run every configuration on every (object, centre, sample); returns the JSON-ready report."""
     t_start = time.perf_counter()
@@ -295,7 +301,7 @@ def _colormap(x: np.ndarray) -> np.ndarray:
     return np.where(x < 0.5, lo + (mid - lo) * (x / 0.5), mid + (hi - mid) * ((x - 0.5) / 0.5))
 
 
-def write_contact_heatmap(bundle, frequency: np.ndarray, path: str | Path, bins: int = 12) -> None:
+def write_contact_heatmap(bundle: ModelBundle, frequency: np.ndarray, path: str | Path, bins: int = 12) -> None:
     """Per-vertex contact frequency painted on the flat right hand (palm and back views); red = most often."""
     spec = hand_spec(bundle)
     with torch.no_grad():

@@ -15,9 +15,10 @@ share one placement frame), mean pairwise vertex distance in cm (DESIGN §7).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -27,6 +28,9 @@ from service.core.bodies.joints import WRIST
 from service.core.nets import creach
 from service.core.reach.pipeline import reaching_bodies
 from service.training.synth.reaches import HEIGHT_BANDS, load_split
+
+if TYPE_CHECKING:
+    from service.core.bundle import ModelBundle
 
 SUPPORT_HEIGHT_M = 0.1
 SUPPORT_ELEVATION_DEG = 10.0
@@ -80,7 +84,7 @@ def _summary(res: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, float]:
             "lowest_z_cm": float(np.abs(res["lowest"][mask]).mean() * 100)}
 
 
-def run_side(bundle, req: EvalRequests, side: str, correct: bool, seed: int, chunk: int = 400,
+def run_side(bundle: ModelBundle, req: EvalRequests, side: str, correct: bool, seed: int, chunk: int = 400,
              progress: Callable[[int], object] | None = None) -> tuple[dict, float, float]:
     """All pairs of one arm and mode: per-pair errors and the mean inference time per body (ms): wall clock and
     process CPU time (what it costs on a free core; wall time stretches on a shared machine)."""
@@ -101,7 +105,7 @@ def run_side(bundle, req: EvalRequests, side: str, correct: bool, seed: int, chu
     return {k: np.concatenate(v) for k, v in out.items()}, elapsed / n * 1000.0, cpu / n * 1000.0
 
 
-def diversity_cm(bundle, req: EvalRequests, side: str, correct: bool, n_pairs: int = 24, samples: int = 8,
+def diversity_cm(bundle: ModelBundle, req: EvalRequests, side: str, correct: bool, n_pairs: int = 24, samples: int = 8,
                  seed: int = 0) -> float:
     """Mean over supported pairs of the pose diversity of ``samples`` bodies, aligned at the reaching wrist."""
     rng = np.random.default_rng(seed)
@@ -117,8 +121,8 @@ def diversity_cm(bundle, req: EvalRequests, side: str, correct: bool, n_pairs: i
     return float(np.mean([metrics.pose_diversity_cm(verts[i], wrists[i], eye) for i in range(len(ids))]))
 
 
-def evaluate(bundle, data_root: Path, k: int = 60, seed: int = 0, split: str = "test", diversity_pairs: int = 24,
-             progress: Callable[[int], object] | None = None) -> dict:
+def evaluate(bundle: ModelBundle, data_root: Path, k: int = 60, seed: int = 0, split: str = "test",
+             diversity_pairs: int = 24, progress: Callable[[int], object] | None = None) -> dict:
     """The full table: per arm, per mode (corrected / network only), all pairs and the supported subset."""
     rec = load_split(Path(data_root), split)
     reaching_bodies(bundle, [[0.0, 0.0, 1.0]], [[0.0, 1.0, 0.0]], "right")  # warm-up: models and caches built
@@ -158,8 +162,8 @@ def format_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def render_preview(bundle, path: Path, heights=(0.15, 0.5, 0.9, 1.3, 1.7), per_row: int = 5, seed: int = 0,
-                   size: int = 260) -> Path:
+def render_preview(bundle: ModelBundle, path: Path, heights: Sequence[float] = (0.15, 0.5, 0.9, 1.3, 1.7),
+                   per_row: int = 5, seed: int = 0, size: int = 260) -> Path:
     """A PNG grid: one row per wrist height, corrected right-arm bodies for elevations across the reachable band,
     seen from the body's right and front-right; red cube = target, red dots = the requested arm direction."""
     from service.core.render import PALETTE, MeshItem, encode_png, render_views

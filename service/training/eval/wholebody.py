@@ -18,7 +18,7 @@ import math
 import os
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -156,7 +156,8 @@ def warm_caches(bundle: ModelBundle, spot: Spot) -> float:
     return 1000.0 * (time.perf_counter() - t)
 
 
-def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0, refine: bool = True, log=print,
+def run(profiles: Sequence[str] = PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0, refine: bool = True,
+        log: Callable[..., None] = print,
         bundle: ModelBundle | None = None) -> dict:
     """Run every profile on the same spots; returns per-sample records, per-spot figures and the summary."""
     from tqdm import tqdm
@@ -253,7 +254,8 @@ def run(profiles=PROFILES, n_configs: int = 12, samples: int = 2, seed: int = 0,
     return {"summary_doc": doc, "summary": summary, "samples": kept, "spots": spot_list, "profiles": profiles}
 
 
-def summarise(records: list[dict], per_spot: list[dict], profiles) -> list[dict]:
+def summarise(records: list[dict], per_spot: list[dict], profiles: Sequence[str]) -> list[dict]:
+    """The table's rows: per profile, the means of the per-sample figures and the median time."""
     rows = []
     for prof in profiles:
         rs = [r for r in records if r["profile"] == prof]

@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch.nn import functional as F
@@ -94,7 +94,7 @@ def ship_best(trainer: GraspNetTrainer, best_state: dict, out_path: str | Path, 
 
 def training_card(cfg: GraspNetConfig, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str,
                   best_epoch: int, epochs_run: int, wall_s: float, final_val: dict, history: list,
-                  history_keys: tuple[str, ...], **head) -> dict:
+                  history_keys: tuple[str, ...], **head: Any) -> dict:
     """The fields every grasp-network model card shares (DESIGN §4): data, command, seed, config, epochs, wall time,
     validation figures of the reloaded file, history, licence; ``head`` (name, what, storage, ...) goes first."""
     return {
