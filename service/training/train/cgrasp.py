@@ -17,9 +17,7 @@ input and no direction loss, as GrabNet is trained without one.
 
 from __future__ import annotations
 
-import copy
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,13 +29,12 @@ from torch.nn import functional as F
 
 from service.core.bodies.palm import palm_direction
 from service.core.nets.cgrasp import N_BPS, CGrasp, load_cgrasp
-from service.core.nets.checkpoints import save_checkpoint
 from service.training.train.common import (
     GraspNetTrainResult,
     grasp_losses,
     grasp_training_data,
     hand_and_annotations,
-    round_floats,
+    run_epochs,
     ship_best,
     training_card,
 )
@@ -185,58 +182,29 @@ def train_cgrasp(cfg: CGraspTrainConfig, out_path: str | Path, *, command: str =
                  train_split: str = "train", val_split: str = "val", show_progress: bool = True,
                  on_epoch: Callable[[dict, CGraspTrainer], None] | None = None) -> GraspNetTrainResult:
     """Train, early-stop on the validation loss, save the best weights (float16) and a model card beside them."""
-    from tqdm import tqdm
-
     t0 = time.perf_counter()
     layer, annotations, train, val = grasp_training_data(cfg, train_split, val_split, show_progress)
     trainer = CGraspTrainer(cfg, train, val, layer, annotations)
-    n = len(train)
-    steps = max(1, n // cfg.batch_size)
-    best, best_epoch, best_state, bad = math.inf, -1, None, 0
-    history = []
-    bar = tqdm(range(cfg.epochs), desc="cgrasp" if cfg.direction else "cgrasp-baseline", unit="epoch",
-               disable=not show_progress)
-    epoch = -1
-    for epoch in bar:
-        kl_scale = 1.0 if cfg.init_from else min(1.0, (epoch + 1) / max(cfg.kl_warmup_epochs, 1))
-        perm = torch.randperm(n, generator=trainer.gen)
-        agg: dict[str, float] = {}
-        for s in range(steps):
-            terms = trainer.step(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size], kl_scale)
-            for key, v in terms.items():
-                agg[key] = agg.get(key, 0.0) + v / steps
-        val_res = trainer.validate()
-        score = val_res["val_total"]
-        trainer.sched.step(score)
-        rec = {"epoch": epoch, "lr": trainer.opt.param_groups[0]["lr"], "kl_scale": kl_scale,
-               **{f"train_{k}": v for k, v in agg.items()}, **val_res, "elapsed_s": time.perf_counter() - t0}
-        history.append(rec)
-        if score < best:
-            best, best_epoch, bad = score, epoch, 0
-            best_state = copy.deepcopy(trainer.net.state_dict())
-        else:
-            bad += 1
-        if bad == 0:  # best so far: keep the file current so colleagues can integrate against it
-            save_checkpoint(trainer.net, out_path)
-        bar.set_postfix(loss=f"{agg['total']:.4f}", val=f"{score:.4f}",
-                        dir=f"{val_res['val_dir_err_prior_mean_deg']:.1f}", kl=f"{agg['kl_nats']:.1f}",
-                        zs=f"{val_res['val_z_spread_fingers_cm']:.2f}")
-        if show_progress:
-            shown = {k: v for k, v in rec.items() if k in HISTORY_KEYS or k.startswith("train_")}
-            tqdm.write(json.dumps(round_floats(shown, 4)))
-        if on_epoch is not None:
-            on_epoch(rec, trainer)
-        if bad >= cfg.patience:
-            break
-        if cfg.time_limit_min is not None and time.perf_counter() - t0 > cfg.time_limit_min * 60:
-            break
-    bar.close()
-    out, sha, final_val = ship_best(trainer, best_state, out_path, load_cgrasp)
+
+    def kl_scale(epoch: int) -> float:
+        return 1.0 if cfg.init_from else min(1.0, (epoch + 1) / max(cfg.kl_warmup_epochs, 1))
+
+    run = run_epochs(
+        trainer, cfg, out_path, len(train), t0, desc="cgrasp" if cfg.direction else "cgrasp-baseline",
+        show_progress=show_progress, step=lambda idx, epoch: trainer.step(idx, kl_scale(epoch)),
+        epoch_fields=lambda epoch: {"kl_scale": kl_scale(epoch)},
+        postfix=lambda agg, val: dict(loss=f"{agg['total']:.4f}", val=f"{val['val_total']:.4f}",
+                                      dir=f"{val['val_dir_err_prior_mean_deg']:.1f}", kl=f"{agg['kl_nats']:.1f}",
+                                      zs=f"{val['val_z_spread_fingers_cm']:.2f}"),
+        shown=lambda rec: {k: v for k, v in rec.items() if k in HISTORY_KEYS or k.startswith("train_")},
+        on_epoch=on_epoch)
+    out, sha, final_val = ship_best(trainer, run.best_state, out_path, load_cgrasp)
     wall = time.perf_counter() - t0
-    card = cgrasp_card(cfg, out, sha, train, val, command, best_epoch, epoch + 1, wall, final_val, history)
+    card = cgrasp_card(cfg, out, sha, train, val, command, run.best_epoch, run.epochs_run, wall, final_val, run.history)
     card_path = out.with_suffix(".json")
     card_path.write_text(json.dumps(card, indent=2) + "\n")
-    return GraspNetTrainResult(str(out), str(card_path), best_epoch, epoch + 1, wall, final_val, history)
+    return GraspNetTrainResult(str(out), str(card_path), run.best_epoch, run.epochs_run, wall, final_val,
+                               run.history)
 
 
 def cgrasp_card(cfg: CGraspTrainConfig, path: Path, sha: str, train: GraspTensors, val: GraspTensors, command: str,

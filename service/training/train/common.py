@@ -3,6 +3,9 @@ result, shipping the best epoch, and the model card's common fields."""
 
 from __future__ import annotations
 
+import copy
+import json
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -134,3 +137,61 @@ def grasp_training_data(cfg: GraspNetConfig, train_split: str, val_split: str, s
         train = build_grasp_tensors(cfg.data_dir, train_split, layer, annotations, progress=bar.update, **kw)
         val = build_grasp_tensors(cfg.data_dir, val_split, layer, annotations, progress=bar.update, **kw)
     return layer, annotations, train, val
+
+
+@dataclass
+class EpochRun:
+    """What :func:`run_epochs` leaves: the best epoch's weights, the epochs run and one history row per epoch."""
+
+    best_epoch: int
+    epochs_run: int
+    best_state: dict | None
+    history: list[dict]
+
+
+def run_epochs(trainer: GraspNetTrainer, cfg: GraspNetConfig, out_path: str | Path, n_train: int, t0: float, *,
+               desc: str, show_progress: bool, step: Callable[[torch.Tensor, int], dict[str, float]],
+               postfix: Callable[[dict[str, float], dict[str, float]], dict[str, str]],
+               shown: Callable[[dict], dict], epoch_fields: Callable[[int], dict] | None = None,
+               on_epoch: Callable[[dict, GraspNetTrainer], None] | None = None) -> EpochRun:
+    """The epochs of a grasp-network run: shuffled batches through ``step(indices, epoch)``, validation, the
+    plateau scheduler, the best weights kept (and written to ``out_path`` as they improve), early stopping after
+    ``cfg.patience`` epochs without improvement or past ``cfg.time_limit_min``."""
+    from tqdm import tqdm
+
+    steps = max(1, n_train // cfg.batch_size)
+    best, best_epoch, best_state, bad = float("inf"), -1, None, 0
+    history: list[dict] = []
+    bar = tqdm(range(cfg.epochs), desc=desc, unit="epoch", disable=not show_progress)
+    epoch = -1
+    for epoch in bar:
+        perm = torch.randperm(n_train, generator=trainer.gen)
+        agg: dict[str, float] = {}
+        for s in range(steps):
+            terms = step(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size], epoch)
+            for key, v in terms.items():
+                agg[key] = agg.get(key, 0.0) + v / steps
+        val_res = trainer.validate()
+        score = val_res["val_total"]
+        trainer.sched.step(score)
+        rec = {"epoch": epoch, "lr": trainer.opt.param_groups[0]["lr"],
+               **(epoch_fields(epoch) if epoch_fields is not None else {}),
+               **{f"train_{k}": v for k, v in agg.items()}, **val_res, "elapsed_s": time.perf_counter() - t0}
+        history.append(rec)
+        if score < best:  # best so far: the file stays current, so others can integrate against it
+            best, best_epoch, bad = score, epoch, 0
+            best_state = copy.deepcopy(trainer.net.state_dict())
+            save_checkpoint(trainer.net, out_path)
+        else:
+            bad += 1
+        bar.set_postfix(**postfix(agg, val_res))
+        if show_progress:
+            tqdm.write(json.dumps(round_floats(shown(rec), 4)))
+        if on_epoch is not None:
+            on_epoch(rec, trainer)
+        if bad >= cfg.patience:
+            break
+        if cfg.time_limit_min is not None and time.perf_counter() - t0 > cfg.time_limit_min * 60:
+            break
+    bar.close()
+    return EpochRun(best_epoch, epoch + 1, best_state, history)

@@ -13,9 +13,7 @@ Adam lr 1e-3, ReduceLROnPlateau and early stopping on a fixed, seeded validation
 
 from __future__ import annotations
 
-import copy
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,14 +22,13 @@ import torch
 from torch.nn import functional as F
 
 from service.core import rotations
-from service.core.nets.checkpoints import save_checkpoint
 from service.core.nets.refinenet import RefineNet, load_refinenet
 from service.training.synth.grasps.hand_kit import HAND_ASSET
 from service.training.train.common import (
     GraspNetTrainResult,
     grasp_losses,
     grasp_training_data,
-    round_floats,
+    run_epochs,
     ship_best,
     training_card,
 )
@@ -191,53 +188,25 @@ def train_refinenet(cfg: RefineNetTrainConfig, out_path: str | Path, *, command:
                     train_split: str = "train", val_split: str = "val",
                     show_progress: bool = True) -> GraspNetTrainResult:
     """Train, early-stop on the validation loss, save the best weights (float16) and a model card beside them."""
-    from tqdm import tqdm
 
     t0 = time.perf_counter()
     layer, _, train, val = grasp_training_data(cfg, train_split, val_split, show_progress)
     trainer = RefineNetTrainer(cfg, train, val, layer)
-    n = len(train)
-    steps = max(1, n // cfg.batch_size)
-    best, best_epoch, best_state, bad = math.inf, -1, None, 0
-    history = []
-    bar = tqdm(range(cfg.epochs), desc="refinenet", unit="epoch", disable=not show_progress)
-    epoch = -1
-    for epoch in bar:
-        perm = torch.randperm(n, generator=trainer.gen)
-        agg: dict[str, float] = {}
-        for s in range(steps):
-            terms = trainer.step(perm[s * cfg.batch_size:(s + 1) * cfg.batch_size])
-            for key, v in terms.items():
-                agg[key] = agg.get(key, 0.0) + v / steps
-        val_res = trainer.validate()
-        score = val_res["val_total"]
-        trainer.sched.step(score)
-        rec = {"epoch": epoch, "lr": trainer.opt.param_groups[0]["lr"], **{f"train_{k}": v for k, v in agg.items()},
-               **val_res, "elapsed_s": time.perf_counter() - t0}
-        history.append(rec)
-        if score < best:
-            best, best_epoch, bad = score, epoch, 0
-            best_state = copy.deepcopy(trainer.net.state_dict())
-            save_checkpoint(trainer.net, out_path)
-        else:
-            bad += 1
-        bar.set_postfix(loss=f"{agg['total']:.4f}", val=f"{score:.4f}",
-                        err=f"{val_res['val_verr_before_mm']:.1f}->{val_res['val_verr_after_mm']:.1f}mm")
-        if show_progress:
-            tqdm.write(json.dumps(round_floats({k: v for k, v in rec.items() if k in HISTORY_KEYS}, 4)))
-        if bad >= cfg.patience:
-            break
-        if cfg.time_limit_min is not None and time.perf_counter() - t0 > cfg.time_limit_min * 60:
-            break
-    bar.close()
-    out, sha, final_val = ship_best(trainer, best_state, out_path, load_refinenet)
+    run = run_epochs(
+        trainer, cfg, out_path, len(train), t0, desc="refinenet", show_progress=show_progress,
+        step=lambda idx, epoch: trainer.step(idx),
+        postfix=lambda agg, val: dict(loss=f"{agg['total']:.4f}", val=f"{val['val_total']:.4f}",
+                                      err=f"{val['val_verr_before_mm']:.1f}->{val['val_verr_after_mm']:.1f}mm"),
+        shown=lambda rec: {k: v for k, v in rec.items() if k in HISTORY_KEYS})
+    out, sha, final_val = ship_best(trainer, run.best_state, out_path, load_refinenet)
     wall = time.perf_counter() - t0
     card = training_card(
-        cfg, out, sha, train, val, command, best_epoch, epoch + 1, wall, final_val, history, HISTORY_KEYS,
+        cfg, out, sha, train, val, command, run.best_epoch, run.epochs_run, wall, final_val, run.history, HISTORY_KEYS,
         what=(f"RefineNet (GrabNet's layout, 57 keys; input sized for the {layer.n_verts}-vertex {HAND_ASSET} "
               f"hand: bn1 [{layer.n_verts}], rb1 fc1 [256, {layer.n_verts + 99}]): 3 additive refinement "
               "iterations of a MANO grasp from its unsigned hand-to-object distances"),
         storage="float16 state_dict (loads into float32 through service.core.nets.refinenet.load_refinenet)")
     card_path = out.with_suffix(".json")
     card_path.write_text(json.dumps(card, indent=2) + "\n")
-    return GraspNetTrainResult(str(out), str(card_path), best_epoch, epoch + 1, wall, final_val, history)
+    return GraspNetTrainResult(str(out), str(card_path), run.best_epoch, run.epochs_run, wall, final_val,
+                               run.history)
