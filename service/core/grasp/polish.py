@@ -25,13 +25,13 @@ from service.core.grasp.snap import SnapConfig, snap_grasps
 
 # the snap's rounds: two wide ones that reward vertices up to 10 and 4 mm out (bringing fingers and the
 # palm onto the surface), then three that settle them on the metrics' ±1 mm band
-COARSE_SNAP = (SnapConfig(rounds=1, reward_out_m=0.01, scales=(0.7, 0.85, 1.0, 1.15, 1.3, 1.5),
+GRASP_COARSE_SNAP = (SnapConfig(rounds=1, reward_out_m=0.01, scales=(0.7, 0.85, 1.0, 1.15, 1.3, 1.5),
                           shifts_mm=(-4.0, 0.0, 4.0, 8.0, 12.0)),
                SnapConfig(rounds=1, reward_out_m=0.004, scales=(0.8, 0.9, 1.0, 1.1, 1.25),
                           shifts_mm=(-2.0, 0.0, 2.0, 4.0), reach_m=0.012))
 
 
-FINE_SNAP = SnapConfig(rounds=3, reach_m=0.012, scales=(0.85, 0.91, 0.96, 1.0, 1.04, 1.09, 1.16), w_deep=0.8,
+GRASP_FINE_SNAP = SnapConfig(rounds=3, reach_m=0.012, scales=(0.85, 0.91, 0.96, 1.0, 1.04, 1.09, 1.16), w_deep=0.8,
                        shifts_mm=(-0.5, 0.0, 0.5), normal_mm=(0.5, 1.0))
 
 
@@ -56,8 +56,8 @@ class PolishConfig:
     w_transl_prior: float = 100.0
     w_receptacle: float = 5.0
     align_direction: bool = True  # turn each hand so that its palm direction is the requested one, then snap
-    coarse: tuple[SnapConfig, ...] = COARSE_SNAP  # wide snap rounds before ``snap``: far fingers and the palm in
-    snap: SnapConfig | None = FINE_SNAP  # the discrete settle afterwards (None: off, and no ``coarse`` either)
+    coarse: tuple[SnapConfig, ...] = GRASP_COARSE_SNAP  # wide snap rounds before ``snap``: far fingers and the palm in
+    snap: SnapConfig | None = GRASP_FINE_SNAP  # the discrete settle afterwards (None: off, and no ``coarse`` either)
 
     def adam_arguments(self) -> dict:
         """The schedule and loss of the Adam steps as :func:`~service.core.grasp.adam_steps.adam_polish` takes them

@@ -14,7 +14,13 @@ from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.subset import SubsetSmplx
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle, unwrap_axis_angle
 from service.core.wholebody.hand_chain import HandChain
-from service.core.wholebody.hand_snap import COARSE_SNAP, FINAL_SNAP, PRE_SNAP, HandSnapConfig, snap_hand
+from service.core.wholebody.hand_snap import (
+    CONTACT_COARSE_SNAP,
+    CONTACT_FINAL_SNAP,
+    CONTACT_PRE_SNAP,
+    HandSnapConfig,
+    snap_hand,
+)
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.poser import Poser
 from service.core.wholebody.surface import Field
@@ -47,11 +53,13 @@ class ContactConfig:
     cleanup_margin_mm: float = 0.6
     cleanup_pen_factor: float = 30.0  # the push is this much stronger in the clean-up
     cleanup_band_mm: float = 1.0
-    snap: HandSnapConfig | None = field(default_factory=lambda: FINAL_SNAP)  # the discrete settle at the end
-    coarse: tuple[HandSnapConfig, ...] = field(default_factory=lambda: COARSE_SNAP)  # snaps before ``snap`` (only
-    # with it) that also reward vertices a few mm outside: fingers opened by the earlier snap close again
-    pre_snap: HandSnapConfig | None = field(default_factory=lambda: PRE_SNAP)  # a snap before the Levenberg–Marquardt
-    # steps: opens locked fingers and moves a stuck hand out, so that the steps start from a free hand
+    snap: HandSnapConfig | None = field(default_factory=lambda: CONTACT_FINAL_SNAP)  # the discrete settle at the end
+    # snaps before ``snap`` (only with it) that also reward vertices a few mm outside: fingers opened by the earlier
+    # snap close again
+    coarse: tuple[HandSnapConfig, ...] = field(default_factory=lambda: CONTACT_COARSE_SNAP)
+    # a snap before the Levenberg–Marquardt steps: opens locked fingers and moves a stuck hand out, so that the steps
+    # start from a free hand
+    pre_snap: HandSnapConfig | None = field(default_factory=lambda: CONTACT_PRE_SNAP)
 
 
 CONTACT = ContactConfig()

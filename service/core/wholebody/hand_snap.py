@@ -40,10 +40,10 @@ class HandSnapConfig:
 
 # the contact stage's three snaps (docs/decisions/wholebody-snap-schedule.md): before its steps, frees locked
 # fingers and a stuck hand; after them, closes the opened fingers (coarse) and settles them on the band (final)
-PRE_SNAP = HandSnapConfig(rounds=1, normal_mm=(1.0, 2.0, 4.0))
-COARSE_SNAP = (HandSnapConfig(rounds=1, reward_out_mm=4.0, w_deep=5.5),
+CONTACT_PRE_SNAP = HandSnapConfig(rounds=1, normal_mm=(1.0, 2.0, 4.0))
+CONTACT_COARSE_SNAP = (HandSnapConfig(rounds=1, reward_out_mm=4.0, w_deep=5.5),
                HandSnapConfig(rounds=1, reward_out_mm=2.0, w_deep=5.5))
-FINAL_SNAP = HandSnapConfig(w_deep=6.5, normal_mm=(0.5, 1.0))
+CONTACT_FINAL_SNAP = HandSnapConfig(w_deep=6.5, normal_mm=(0.5, 1.0))
 
 
 def _repeated(model: SubsetSmplx, k: int) -> SubsetSmplx:

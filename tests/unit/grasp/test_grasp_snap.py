@@ -11,7 +11,7 @@ from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistan
 from service.core.geometry.plane_grid import PlaneGrid
 from service.core.grasp import snap as S
 from service.core.grasp.hand import hand_spec
-from service.core.grasp.polish import COARSE_SNAP, FINE_SNAP
+from service.core.grasp.polish import GRASP_COARSE_SNAP, GRASP_FINE_SNAP
 from service.core.grasp.snap import CAP_SCORE, SnapConfig, joint_levels, snap_grasps, vertex_scores
 from tests.helpers.hands import lean_hand
 
@@ -82,7 +82,7 @@ def test_a_wide_reward_band_brings_a_far_hand_in(spec):
     signed = _plane(d, float((v @ d).max()) + 0.006)
     fine = snap_grasps(spec.skinned, spec.palm_pair, signed, go, hp, tr, SnapConfig())
     wide = (go, hp, tr)
-    for c in (*COARSE_SNAP, FINE_SNAP):  # the polish's rounds
+    for c in (*GRASP_COARSE_SNAP, GRASP_FINE_SNAP):  # the polish's rounds
         wide = snap_grasps(spec.skinned, spec.palm_pair, signed, *wide, c)
     band_fine, _ = _counts(signed(spec.skinned(*fine)[0])[0])
     band_wide, deep_wide = _counts(signed(spec.skinned(*wide)[0])[0])

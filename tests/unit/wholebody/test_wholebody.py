@@ -20,7 +20,7 @@ from service.core.wholebody.arm import arm_translation, translate_hand
 from service.core.wholebody.contact import CONTACT, ContactStage
 from service.core.wholebody.guides import rank_candidates
 from service.core.wholebody.hand_chain import HandChain
-from service.core.wholebody.hand_snap import FINAL_SNAP, PRE_SNAP, snap_hand
+from service.core.wholebody.hand_snap import CONTACT_FINAL_SNAP, CONTACT_PRE_SNAP, snap_hand
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.objective import _graph, penetration_terms
 from service.core.wholebody.optimise import OptimisationInput, optimise
@@ -459,10 +459,10 @@ def test_snap_keeps_a_hand_that_touches_nothing(bundle):
     box = trimesh.creation.box((0.05, 0.05, 0.05))
     box.apply_translation(hand.mean(0) + np.array([0.0, 0.0, -0.3]))
     surf, _ = _surface(box)
-    out = snap_hand(model, params, sets, "right", surf, FINAL_SNAP)
+    out = snap_hand(model, params, sets, "right", surf, CONTACT_FINAL_SNAP)
     for key in ("right_hand_pose", "body_pose"):
         assert torch.equal(out[key], params[key]), key
-    moved = snap_hand(model, params, sets, "right", surf, replace(FINAL_SNAP, prefer_still=False))
+    moved = snap_hand(model, params, sets, "right", surf, replace(CONTACT_FINAL_SNAP, prefer_still=False))
     assert float((moved["right_hand_pose"] - params["right_hand_pose"]).abs().max()) > 0.1
 
 
@@ -482,7 +482,7 @@ def test_snap_moves_a_hand_out_along_the_object_normal(bundle):
     counts = {}
     for name, normal in (("without", ()), ("with", (1.0, 2.0, 4.0))):
         surf, exact = _surface(wall)
-        out = snap_hand(model, params, sets, "right", surf, replace(PRE_SNAP, normal_mm=normal))
+        out = snap_hand(model, params, sets, "right", surf, replace(CONTACT_PRE_SNAP, normal_mm=normal))
         with torch.no_grad():
             sd = exact.signed_distance(model(**out)[0][0].numpy())
         counts[name] = int((sd <= -0.001).sum()), int((sd <= 0.001).sum())
