@@ -27,9 +27,8 @@ import numba
 import numpy as np
 import torch
 import trimesh
-from scipy import ndimage
 
-from service.core.geometry.triangles import distance_to_triangles
+from service.core.geometry.distance_grid import build_grid
 
 
 @dataclass(frozen=True)
@@ -123,45 +122,18 @@ class ReceptacleDistanceField:
         hi = lo + (shape - 1) * resolution
         self.lo, self.hi, self.resolution, self.band = lo, hi, resolution, band
 
-        samples, face_idx = surface_points(mesh, resolution / 2.0)
-        # Each sample votes for its nearest grid node; per node keep the closest sample as the node's surface point.
-        cell = np.clip(np.rint((samples - lo) / resolution).astype(np.int64), 0, shape - 1)
-        flat = np.ravel_multi_index(cell.T, tuple(shape))
-        d2 = ((samples - (lo + cell * resolution)) ** 2).sum(1)
-        order = np.lexsort((d2, flat))
-        first = order[np.r_[True, flat[order][1:] != flat[order][:-1]]]
-        rep = np.full(int(np.prod(shape)), -1, dtype=np.int64)
-        rep[flat[first]] = first
-        occupied = (rep >= 0).reshape(tuple(shape))
-        # Euclidean distance transform: every node's nearest occupied node; distance to that node's surface point
-        nearest_node = ndimage.distance_transform_edt(~occupied, return_distances=False, return_indices=True)
-        nearest = rep[np.ravel_multi_index(nearest_node.reshape(3, -1), tuple(shape))]
-        axes = [lo[k] + resolution * np.arange(shape[k]) for k in range(3)]
-        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        # the exact distance to that point's triangle: never more than to the point itself, exact off edges
-        dist = distance_to_triangles(nodes, mesh.triangles[face_idx[nearest]]).reshape(tuple(shape))
-        surface = dist <= resolution
-        inside = ndimage.binary_fill_holes(surface) & ~surface
-        face = face_idx[nearest]
-        outward = np.einsum("ij,ij->i", nodes - samples[nearest], mesh.face_normals[face]).reshape(tuple(shape))
         labels = part_labels(mesh)
         solid_faces = closed_faces(mesh, labels=labels)
-        solid = solid_faces[face].reshape(tuple(shape))
-        # nearest face bounds a solid: sign from the voxel inside, or on the shell from its outward normal;
-        # nearest face is an open sheet: a shell 2·shell_half_thickness thick, continuous everywhere
-        inner = inside | (surface & (outward < 0))
-        grid = np.where(solid, np.where(inner, -dist, dist), dist - shell_half_thickness)
-        grid = np.clip(grid, -band, band).astype(np.float32)
-        n_inside = int(inside.sum())
+        built = build_grid(mesh, solid_faces, lo, shape, resolution, band, shell_half_thickness)
         parts = len(np.unique(labels))
 
         # grid_sample wants [N, C, D, H, W] with coordinates ordered (x → W, y → H, z → D)
-        self._volume = torch.from_numpy(np.ascontiguousarray(grid.transpose(2, 1, 0)))[None, None]
+        self._volume = torch.from_numpy(built.values_zyx)[None, None]
         self._lo = torch.as_tensor(lo, dtype=torch.float32)
         self._span = torch.as_tensor(hi - lo, dtype=torch.float32)
         self.report = DistanceFieldReport(
             resolution_m=float(resolution), shape=tuple(int(s) for s in shape), parts=parts,
-            inside_cells=n_inside, samples=len(samples), solid_faces=int(solid_faces.sum()),
+            inside_cells=built.inside_cells, samples=built.samples, solid_faces=int(solid_faces.sum()),
             open_faces=int((~solid_faces).sum()), band_m=band, build_ms=1000.0 * (time.perf_counter() - t0))
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:

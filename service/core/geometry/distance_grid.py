@@ -1,0 +1,248 @@
+"""The voxel build of a mesh's signed-distance grid, in compiled code (numba): the steps of
+:mod:`service.core.geometry.distance_field` without the arrays of every surface sample and every node's triangle.
+
+1. **votes**: every deterministic surface sample (see :func:`sample_plan`) votes for its nearest grid node; per node
+   the sample nearest to it is kept (ties: the first sample in the samples' order);
+2. **nearest occupied node** of every node: scipy's Euclidean feature transform of the voted nodes;
+3. per node the exact distance to the kept sample's triangle, whether the node lies behind that triangle and whether
+   the triangle bounds a solid; the surface shell, its enclosed interior (``binary_fill_holes``), the signed value.
+
+Every float operation is the one the array formulation did, in the same order (sums left to right; the outward
+test's dot product as ``numpy.einsum`` sums three products here: x, z, then y), so the values are the same bit for
+bit; ``tests/unit/geometry/test_distance_grid.py`` holds the array formulation as the oracle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import torch
+import trimesh
+from scipy import ndimage
+
+_EPS = 1e-20
+
+
+@dataclass(frozen=True)
+class SamplePlan:
+    """The order of a mesh's surface samples at some spacing: lattice samples face by face, faces grouped by their
+    (``n1``, ``n2``) edge step counts in sorted order, then the samples inside edge b→c, grouped by ``n3``."""
+
+    n1: np.ndarray  # [F] steps along edge a→b
+    n2: np.ndarray  # [F] steps along edge a→c
+    n3: np.ndarray  # [F] steps along edge b→c
+    lattice_faces: np.ndarray  # faces in the lattice samples' order
+    edge_faces: np.ndarray  # faces in the edge samples' order (only those with n3 ≥ 2)
+
+
+def sample_plan(triangles: np.ndarray, spacing: float) -> SamplePlan:
+    """As many lattice steps along each edge as it needs for samples at most about ``spacing`` apart."""
+    ab, ac, bc = (triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0],
+                  triangles[:, 2] - triangles[:, 1])
+    n1 = np.maximum(np.ceil(np.linalg.norm(ab, axis=1) / spacing).astype(np.int64), 1)
+    n2 = np.maximum(np.ceil(np.linalg.norm(ac, axis=1) / spacing).astype(np.int64), 1)
+    n3 = np.maximum(np.ceil(np.linalg.norm(bc, axis=1) / spacing).astype(np.int64), 1)
+    faces = np.arange(len(triangles))
+    lattice = np.lexsort((faces, n2, n1))
+    edges = np.lexsort((faces, n3))
+    return SamplePlan(n1, n2, n3, lattice, edges[n3[edges] >= 2])
+
+
+@numba.njit(cache=True)
+def _lattice_keep(i: int, j: int, a: int, b: int) -> bool:
+    return (i / a + j / b) <= 1.0 + 1e-9
+
+
+@numba.njit(cache=True)
+def _vote(tris, n1, n2, n3, lattice_faces, edge_faces, lo, res, shape, best_d2, best_face, best_code):
+    """Per node the nearest sample (first in order on ties): its face and code (lattice i·(n2+1)+j, or −k for the
+    k-th point inside edge b→c). Returns the number of samples."""
+    sx, sy, sz = shape[0], shape[1], shape[2]
+    count = 0
+    for pass_ in range(2):
+        faces = lattice_faces if pass_ == 0 else edge_faces
+        for q in range(len(faces)):
+            f = faces[q]
+            ax, ay, az = tris[f, 0, 0], tris[f, 0, 1], tris[f, 0, 2]
+            if pass_ == 0:
+                a, b = n1[f], n2[f]
+                abx, aby, abz = tris[f, 1, 0] - ax, tris[f, 1, 1] - ay, tris[f, 1, 2] - az
+                acx, acy, acz = tris[f, 2, 0] - ax, tris[f, 2, 1] - ay, tris[f, 2, 2] - az
+                ni, nj = a + 1, b + 1
+            else:
+                c = n3[f]
+                bx, by, bz = tris[f, 1, 0], tris[f, 1, 1], tris[f, 1, 2]
+                bcx, bcy, bcz = tris[f, 2, 0] - bx, tris[f, 2, 1] - by, tris[f, 2, 2] - bz
+                ni, nj = c - 1, 1
+            for i in range(ni):
+                for j in range(nj):
+                    if pass_ == 0:
+                        if not _lattice_keep(i, j, a, b):
+                            continue
+                        u, v = i / a, j / b
+                        px, py, pz = ax + u * abx + v * acx, ay + u * aby + v * acy, az + u * abz + v * acz
+                        code = i * (b + 1) + j
+                    else:
+                        w = (i + 1) / c
+                        px, py, pz = bx + w * bcx, by + w * bcy, bz + w * bcz
+                        code = -(i + 1)
+                    count += 1
+                    cx = min(max(np.int64(np.rint((px - lo[0]) / res)), 0), sx - 1)
+                    cy = min(max(np.int64(np.rint((py - lo[1]) / res)), 0), sy - 1)
+                    cz = min(max(np.int64(np.rint((pz - lo[2]) / res)), 0), sz - 1)
+                    dx = px - (lo[0] + cx * res)
+                    dy = py - (lo[1] + cy * res)
+                    dz = pz - (lo[2] + cz * res)
+                    d2 = dx * dx + dy * dy + dz * dz
+                    node = (cx * sy + cy) * sz + cz
+                    if d2 < best_d2[node]:
+                        best_d2[node] = d2
+                        best_face[node] = f
+                        best_code[node] = code
+    return count
+
+
+@numba.njit(cache=True)
+def _sample_point(tris, n1, n2, n3, f, code):
+    """The position of sample ``code`` of face ``f`` (see :func:`_vote`)."""
+    if code >= 0:
+        b = n2[f]
+        i, j = code // (b + 1), code % (b + 1)
+        u, v = i / n1[f], j / b
+        ax, ay, az = tris[f, 0, 0], tris[f, 0, 1], tris[f, 0, 2]
+        abx, aby, abz = tris[f, 1, 0] - ax, tris[f, 1, 1] - ay, tris[f, 1, 2] - az
+        acx, acy, acz = tris[f, 2, 0] - ax, tris[f, 2, 1] - ay, tris[f, 2, 2] - az
+        return ax + u * abx + v * acx, ay + u * aby + v * acy, az + u * abz + v * acz
+    w = -code / n3[f]
+    bx, by, bz = tris[f, 1, 0], tris[f, 1, 1], tris[f, 1, 2]
+    return (bx + w * (tris[f, 2, 0] - bx), by + w * (tris[f, 2, 1] - by), bz + w * (tris[f, 2, 2] - bz))
+
+
+@numba.njit(cache=True)
+def _safe(x: float) -> float:
+    return _EPS if abs(x) < _EPS else x
+
+
+@numba.njit(cache=True)
+def triangle_distance_squared(px, py, pz, tris, f) -> float:
+    """Squared exact distance of a point to triangle ``f`` (Ericson §5.1.5, the operations of
+    :func:`service.core.geometry.triangles.closest_offsets` in its order; the square root is left to torch, whose
+    float64 ``sqrt`` is not always the correctly rounded one the compiled code would take)."""
+    ax, ay, az = tris[f, 0, 0], tris[f, 0, 1], tris[f, 0, 2]
+    abx, aby, abz = tris[f, 1, 0] - ax, tris[f, 1, 1] - ay, tris[f, 1, 2] - az
+    acx, acy, acz = tris[f, 2, 0] - ax, tris[f, 2, 1] - ay, tris[f, 2, 2] - az
+    abab = abx * abx + aby * aby + abz * abz
+    abac = abx * acx + aby * acy + abz * acz
+    acac = acx * acx + acy * acy + acz * acz
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    d3, d4 = d1 - abab, d2 - abac
+    d5, d6 = d1 - abac, d2 - acac
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    denom = _safe(va + vb + vc)
+    s, t = vb / denom, vc / denom
+    if va <= 0 and d4 - d3 >= 0 and d5 - d6 >= 0:  # edge BC
+        w = (d4 - d3) / _safe((d4 - d3) + (d5 - d6))
+        s, t = 1 - w, w
+    if vb <= 0 and d2 >= 0 and d6 <= 0:  # edge AC
+        s, t = 0.0, d2 / _safe(d2 - d6)
+    if d6 >= 0 and d5 <= d6:  # vertex C
+        s, t = 0.0, 1.0
+    if vc <= 0 and d1 >= 0 and d3 <= 0:  # edge AB
+        s, t = d1 / _safe(d1 - d3), 0.0
+    if d3 >= 0 and d4 <= d3:  # vertex B
+        s, t = 1.0, 0.0
+    if d1 <= 0 and d2 <= 0:  # vertex A
+        s, t = 0.0, 0.0
+    dx = apx - s * abx - t * acx
+    dy = apy - s * aby - t * acy
+    dz = apz - s * abz - t * acz
+    return dx * dx + dy * dy + dz * dz
+
+
+@numba.njit(cache=True)
+def _node_pass(feature, best_face, best_code, tris, n1, n2, n3, normals, solid_faces, lo, res, shape, dist, flags):
+    """Per node: the squared distance to its nearest occupied node's sample's triangle, and flags (1: behind that
+    triangle, 2: the triangle bounds a solid)."""
+    sx, sy, sz = shape[0], shape[1], shape[2]
+    for i in range(sx):
+        x = lo[0] + res * i
+        for j in range(sy):
+            y = lo[1] + res * j
+            for k in range(sz):
+                z = lo[2] + res * k
+                o = (feature[0, i, j, k] * sy + feature[1, i, j, k]) * sz + feature[2, i, j, k]
+                f = best_face[o]
+                node = (i * sy + j) * sz + k
+                dist[node] = triangle_distance_squared(x, y, z, tris, f)
+                qx, qy, qz = _sample_point(tris, n1, n2, n3, f, best_code[o])
+                px, pz, py = (x - qx) * normals[f, 0], (z - qz) * normals[f, 2], (y - qy) * normals[f, 1]
+                flag = 1 if (px + pz) + py < 0 else 0
+                if solid_faces[f]:
+                    flag += 2
+                flags[node] = flag
+
+
+@numba.njit(cache=True)
+def _assemble(dist, flags, filled, res, band, shell, shape, out_zyx):
+    """The signed, clamped values, written z first; returns the number of enclosed nodes."""
+    sx, sy, sz = shape[0], shape[1], shape[2]
+    n_inside = 0
+    for i in range(sx):
+        for j in range(sy):
+            for k in range(sz):
+                node = (i * sy + j) * sz + k
+                d = dist[node]
+                surface = d <= res
+                inside = filled[i, j, k] and not surface
+                n_inside += inside
+                if flags[node] >= 2:
+                    inner = inside or (surface and (flags[node] & 1) == 1)
+                    v = -d if inner else d
+                else:
+                    v = d - shell
+                out_zyx[k, j, i] = np.float32(min(max(v, -band), band))
+    return n_inside
+
+
+@dataclass
+class GridBuild:
+    """A built grid: values [Z, Y, X] float32 and what the build counted."""
+
+    values_zyx: np.ndarray
+    samples: int
+    inside_cells: int
+
+
+def build_grid(mesh: trimesh.Trimesh, solid_faces: np.ndarray, lo: np.ndarray, shape: np.ndarray, resolution: float,
+               band: float, shell_half_thickness: float) -> GridBuild:
+    """The signed distance of ``mesh`` at nodes ``lo + resolution·(i, j, k)``, ``shape`` nodes along x, y, z, clamped
+    to ±``band``; open sheets (faces not in ``solid_faces``) are ``2·shell_half_thickness`` thick."""
+    tris = np.ascontiguousarray(mesh.triangles, dtype=np.float64)
+    plan = sample_plan(tris, resolution / 2.0)
+    shape = np.asarray(shape, dtype=np.int64)
+    n = int(np.prod(shape))
+    lo = np.asarray(lo, dtype=np.float64)
+    best_d2 = np.full(n, np.inf)
+    best_face = np.full(n, -1, dtype=np.int32)
+    best_code = np.zeros(n, dtype=np.int32)
+    samples = _vote(tris, plan.n1, plan.n2, plan.n3, plan.lattice_faces, plan.edge_faces, lo, float(resolution),
+                    shape, best_d2, best_face, best_code)
+    del best_d2
+    free = (best_face < 0).reshape(tuple(shape))
+    feature = ndimage.distance_transform_edt(free, return_distances=False, return_indices=True)
+    del free
+    dist = np.empty(n)
+    flags = np.empty(n, dtype=np.uint8)
+    normals = np.ascontiguousarray(mesh.face_normals, dtype=np.float64)
+    _node_pass(feature, best_face, best_code, tris, plan.n1, plan.n2, plan.n3, normals,
+               np.asarray(solid_faces, dtype=np.bool_), lo, float(resolution), shape, dist, flags)
+    del feature, best_face, best_code
+    torch.sqrt_(torch.from_numpy(dist))
+    filled = ndimage.binary_fill_holes((dist <= resolution).reshape(tuple(shape)))
+    out = np.empty((shape[2], shape[1], shape[0]), dtype=np.float32)
+    n_inside = _assemble(dist, flags, filled, float(resolution), float(band), float(shell_half_thickness), shape, out)
+    return GridBuild(out, int(samples), int(n_inside))
