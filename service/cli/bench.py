@@ -88,3 +88,22 @@ def bench_load(url: str, clients: int, duration: float, max_jobs: int, json_out:
         write_json(json_out, result.as_dict(), indent=2, announce=False)
     if fail_on_error and not result.ok:
         raise SystemExit(1)
+
+
+@bench.command("cold")
+@click.option("--tree", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="Benchmark the service of this checkout (default: this one), e.g. for before/after figures.")
+@click.option("--repeats", default=2, show_default=True, help="Repeated jobs per scene after its first.")
+@click.option("--jobs", default=50, show_default=True, help="Jobs the restarted service runs before memory is read.")
+@click.option("--scene", "names", multiple=True, help="Only these scenes (default: all).")
+@path_option("--json-out", dir_okay=False, help="Also write the results as JSON.")
+def bench_cold(tree: Path | None, repeats: int, jobs: int, names: tuple[str, ...], json_out: Path | None) -> None:
+    """Whole-body jobs on never-seen receptacles (1k-50k faces), again, and after a restart: wall time, stages,
+    API and worker memory, against a real service with one worker."""
+    from service.benchmarks.cold import format_table, run
+    from service.core.paths import REPO_ROOT
+
+    report = run(tree or REPO_ROOT, repeats=repeats, jobs=jobs, names=names, log=click.echo)
+    click.echo(format_table(report))
+    if json_out is not None:
+        write_json(json_out, report, indent=2, announce=False)

@@ -105,6 +105,41 @@ def place(mesh: trimesh.Trimesh, x: float, y: float, z: float) -> trimesh.Trimes
     return m
 
 
+def open_bin(extents: tuple[float, float, float], centre: tuple[float, float, float]) -> trimesh.Trimesh:
+    """An axis-aligned box without its top (an open sheet of five sides), centred at ``centre``."""
+    m = trimesh.creation.box(extents=extents)
+    m.update_faces(m.face_normals[:, 2] < 0.5)
+    m.remove_unreferenced_vertices()
+    m.apply_translation(centre)
+    return m
+
+
+def storage_pod(levels: int = 9, columns: int = 5, rows: int = 4, width: float = 1.0, depth: float = 1.0,
+                height: float = 2.3, thickness: float = 0.02, free: tuple[int, int] = (3, 2)) -> Scene:
+    """A storage unit of many separate parts (front towards −y): four posts, a back panel, ``levels`` + 1 shelves,
+    dividers between ``columns`` cubbies and ``rows`` open bins in each cubby (not watertight: the bins are open
+    sheets). The front bin of cubby ``free`` = (level, column) is left out and a cup stands there."""
+    w, d, h, t = width, depth, height, thickness
+    parts = [box((0.04, 0.04, h), (sx * (w / 2 - 0.02), sy * (d / 2 - 0.02), h / 2)) for sx in (-1, 1)
+             for sy in (-1, 1)]
+    parts.append(box((w, t, h), (0, d / 2 - t / 2, h / 2)))
+    shelves = np.linspace(0.1, h - 0.05, levels + 1)
+    parts += [box((w, d, t), (0, 0, z)) for z in shelves]
+    cw, cd = w / columns, d / rows
+    for level in range(levels):
+        z0, z1 = shelves[level] + t / 2, shelves[level + 1] - t / 2
+        parts += [box((t, d - 0.1, z1 - z0), (-w / 2 + c * cw, -0.05, (z0 + z1) / 2)) for c in range(1, columns)]
+        bin_h = 0.6 * (z1 - z0)
+        for c in range(columns):
+            for r in range(rows):
+                if (level, c) != free or r:
+                    parts.append(open_bin((cw - 0.05, cd - 0.08, bin_h),
+                                          (-w / 2 + (c + 0.5) * cw, -d / 2 + (r + 0.5) * cd, z0 + bin_h / 2 + 0.002)))
+    level, column = free
+    cup_at = (-w / 2 + (column + 0.5) * cw, -d / 2 + 0.5 * cd, float(shelves[level]) + t / 2)
+    return Scene(name="cup_in_storage_pod", object=place(cup(), *cup_at), receptacle=union_of_boxes(parts))
+
+
 def subdivide_to(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
     """Subdivide a mesh (same geometry) until it has about ``faces`` faces; used to make large test meshes."""
     m = mesh
