@@ -4,8 +4,10 @@
 1. **votes**: every deterministic surface sample (see :func:`sample_plan`) votes for its nearest grid node; per node
    the sample nearest to it is kept (ties: the first sample in the samples' order);
 2. **nearest occupied node** of every node: scipy's Euclidean feature transform of the voted nodes;
-3. per node the exact distance to the kept sample's triangle, whether the node lies behind that triangle and whether
-   the triangle bounds a solid; the surface shell, its enclosed interior (``binary_fill_holes``), the signed value.
+3. slab by slab (x = const) the exact distance of each node to the kept sample's triangle, whether the node lies
+   behind that triangle and whether the triangle bounds a solid, and the clamped value; then the surface shell's
+   enclosed interior (``binary_fill_holes``) and the signs. About 26 bytes a node at the peak (the feature transform's
+   indices are half of it), where the arrays took several hundred.
 
 Every float operation is the one the array formulation did, in the same order (sums left to right; the outward
 test's dot product as ``numpy.einsum`` sums three products here: x, z, then y), so the values are the same bit for
@@ -126,7 +128,7 @@ def _safe(x: float) -> float:
 
 
 @numba.njit(cache=True)
-def triangle_distance_squared(px, py, pz, tris, f) -> float:
+def triangle_distance_squared(px: float, py: float, pz: float, tris: np.ndarray, f: int) -> float:
     """Squared exact distance of a point to triangle ``f`` (Ericson §5.1.5, the operations of
     :func:`service.core.geometry.triangles.closest_offsets` in its order; the square root is left to torch, whose
     float64 ``sqrt`` is not always the correctly rounded one the compiled code would take)."""
@@ -163,12 +165,18 @@ def triangle_distance_squared(px, py, pz, tris, f) -> float:
     return dx * dx + dy * dy + dz * dz
 
 
+BEHIND, SOLID, SURFACE = 1, 2, 4  # node flags
+SLAB_NODES = 1 << 19  # nodes per square-root call
+
+
 @numba.njit(cache=True)
-def _node_pass(feature, best_face, best_code, tris, n1, n2, n3, normals, solid_faces, lo, res, shape, dist, flags):
-    """Per node: the squared distance to its nearest occupied node's sample's triangle, and flags (1: behind that
-    triangle, 2: the triangle bounds a solid)."""
-    sx, sy, sz = shape[0], shape[1], shape[2]
-    for i in range(sx):
+def _slabs_squared(i0, i1, feature, best_face, best_code, tris, n1, n2, n3, normals, solid_faces, lo, res, d2,
+                   flags_zyx):
+    """Nodes ``(i0..i1−1, ·, ·)``: squared distance to the kept sample's triangle of the nearest occupied node (into
+    ``d2``, [((i − i0)·ny + j)·nz + k]), and the flags BEHIND (the node is behind that triangle) and SOLID (the
+    triangle bounds a solid)."""
+    sy, sz = feature.shape[2], feature.shape[3]
+    for i in range(i0, i1):
         x = lo[0] + res * i
         for j in range(sy):
             y = lo[1] + res * j
@@ -176,35 +184,47 @@ def _node_pass(feature, best_face, best_code, tris, n1, n2, n3, normals, solid_f
                 z = lo[2] + res * k
                 o = (feature[0, i, j, k] * sy + feature[1, i, j, k]) * sz + feature[2, i, j, k]
                 f = best_face[o]
-                node = (i * sy + j) * sz + k
-                dist[node] = triangle_distance_squared(x, y, z, tris, f)
+                d2[((i - i0) * sy + j) * sz + k] = triangle_distance_squared(x, y, z, tris, f)
                 qx, qy, qz = _sample_point(tris, n1, n2, n3, f, best_code[o])
                 px, pz, py = (x - qx) * normals[f, 0], (z - qz) * normals[f, 2], (y - qy) * normals[f, 1]
-                flag = 1 if (px + pz) + py < 0 else 0
+                flag = BEHIND if (px + pz) + py < 0 else 0
                 if solid_faces[f]:
-                    flag += 2
-                flags[node] = flag
+                    flag += SOLID
+                flags_zyx[k, j, i] = flag
 
 
 @numba.njit(cache=True)
-def _assemble(dist, flags, filled, res, band, shell, shape, out_zyx):
-    """The signed, clamped values, written z first; returns the number of enclosed nodes."""
-    sx, sy, sz = shape[0], shape[1], shape[2]
-    n_inside = 0
-    for i in range(sx):
+def _slabs_values(i0, i1, dist, flags_zyx, res, band, shell, out_zyx):
+    """Nodes ``(i0..i1−1, ·, ·)`` from their distances: the SURFACE flag (within ``res``) and the clamped value, its
+    sign left positive where the node's triangle bounds a solid (decided once the enclosed nodes are known)."""
+    sz, sy = out_zyx.shape[0], out_zyx.shape[1]
+    for i in range(i0, i1):
         for j in range(sy):
             for k in range(sz):
-                node = (i * sy + j) * sz + k
-                d = dist[node]
-                surface = d <= res
-                inside = filled[i, j, k] and not surface
+                d = dist[((i - i0) * sy + j) * sz + k]
+                flag = flags_zyx[k, j, i]
+                if d <= res:
+                    flag += SURFACE
+                    flags_zyx[k, j, i] = flag
+                v = min(d, band) if flag & SOLID else min(max(d - shell, -band), band)
+                out_zyx[k, j, i] = np.float32(v)
+
+
+@numba.njit(cache=True)
+def _signs(flags_zyx, filled_zyx, out_zyx):
+    """Negate the values of nodes inside a solid (enclosed, or on the shell behind their triangle); returns the number
+    of enclosed nodes."""
+    nz, ny, nx = out_zyx.shape
+    n_inside = 0
+    for k in range(nz):
+        for j in range(ny):
+            for i in range(nx):
+                flag = flags_zyx[k, j, i]
+                surface = (flag & SURFACE) != 0
+                inside = filled_zyx[k, j, i] and not surface
                 n_inside += inside
-                if flags[node] >= 2:
-                    inner = inside or (surface and (flags[node] & 1) == 1)
-                    v = -d if inner else d
-                else:
-                    v = d - shell
-                out_zyx[k, j, i] = np.float32(min(max(v, -band), band))
+                if flag & SOLID and (inside or (surface and flag & BEHIND)):
+                    out_zyx[k, j, i] = -out_zyx[k, j, i]
     return n_inside
 
 
@@ -235,14 +255,20 @@ def build_grid(mesh: trimesh.Trimesh, solid_faces: np.ndarray, lo: np.ndarray, s
     free = (best_face < 0).reshape(tuple(shape))
     feature = ndimage.distance_transform_edt(free, return_distances=False, return_indices=True)
     del free
-    dist = np.empty(n)
-    flags = np.empty(n, dtype=np.uint8)
     normals = np.ascontiguousarray(mesh.face_normals, dtype=np.float64)
-    _node_pass(feature, best_face, best_code, tris, plan.n1, plan.n2, plan.n3, normals,
-               np.asarray(solid_faces, dtype=np.bool_), lo, float(resolution), shape, dist, flags)
+    solid = np.asarray(solid_faces, dtype=np.bool_)
+    sx, sy, sz = (int(v) for v in shape)
+    flags = np.empty((sz, sy, sx), dtype=np.uint8)
+    out = np.empty((sz, sy, sx), dtype=np.float32)
+    step = max(1, SLAB_NODES // (sy * sz))
+    d2 = np.empty(step * sy * sz)
+    for i0 in range(0, sx, step):  # slabs of x, so that torch takes the square roots (as the arrays did)
+        i1 = min(sx, i0 + step)
+        _slabs_squared(i0, i1, feature, best_face, best_code, tris, plan.n1, plan.n2, plan.n3, normals, solid, lo,
+                       float(resolution), d2, flags)
+        torch.sqrt_(torch.from_numpy(d2))
+        _slabs_values(i0, i1, d2, flags, float(resolution), float(band), float(shell_half_thickness), out)
     del feature, best_face, best_code
-    torch.sqrt_(torch.from_numpy(dist))
-    filled = ndimage.binary_fill_holes((dist <= resolution).reshape(tuple(shape)))
-    out = np.empty((shape[2], shape[1], shape[0]), dtype=np.float32)
-    n_inside = _assemble(dist, flags, filled, float(resolution), float(band), float(shell_half_thickness), shape, out)
+    filled = ndimage.binary_fill_holes((flags & SURFACE) != 0)
+    n_inside = _signs(flags, filled, out)
     return GridBuild(out, int(samples), int(n_inside))
