@@ -12,7 +12,7 @@ import trimesh
 
 from service.core.bodies import registry as body_registry
 from service.core.bodies.registry import BodyModels
-from service.core.cache import LRUCache
+from service.core.cache import DiskCache, LRUCache
 from service.core.checksums import sha256_file
 from service.core.device import resolve_device
 from service.core.errors import ModelUnavailable
@@ -39,6 +39,14 @@ NETWORKS: dict[str, tuple[str | None, str]] = {
     "cgrasp_baseline": (None, "service.core.nets.cgrasp:load_cgrasp"),
     "refinenet": ("refinenet.pt", "service.core.nets.refinenet:load_refinenet"),
     "creach": ("creach.pt", "service.core.nets.creach:load_creach"),
+}
+
+
+# modules a network needs only to be trained (the cVAEs' encoders): a service process drops them after loading
+TRAINING_ONLY: dict[str, tuple[str, ...]] = {
+    "cgrasp": ("enc_bn0", "enc_bn1", "enc_rb1", "enc_rb2", "enc_mu", "enc_var"),
+    "cgrasp_baseline": ("enc_bn0", "enc_bn1", "enc_rb1", "enc_rb2", "enc_mu", "enc_var"),
+    "creach": ("enc_bn1", "enc_rb1", "enc_rb2", "enc_rb3", "enc_mu", "enc_var"),
 }
 
 
@@ -93,20 +101,28 @@ class ModelBundle:
     checkpoint_dir: Path = CHECKPOINT_DIR
     # data core modules derive once per object or asset (grasping: prepared objects, hand specs), LRU by key
     derived: LRUCache = field(default_factory=lambda: LRUCache(64), repr=False)
+    # grids and prepared objects kept across processes and restarts (GRASP_DATA_DIR/cache), None: not kept
+    disk_cache: DiskCache | None = field(default=None, repr=False)
+    inference_only: bool = False  # networks without their training-only modules (a service process's bundle)
     _networks: dict = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @classmethod
     def load(cls, *, device: str = "auto", model_dir: Path | None = None, cache_size: int = 32,
-             torch_threads: int = 0) -> ModelBundle:
+             torch_threads: int = 0, disk_cache: DiskCache | None = None,
+             inference_only: bool = False, scene_cache_mb: int = 0) -> ModelBundle:
         """Load every shipped asset (and the official ones in ``model_dir``) for use on ``device``; a positive
-        ``torch_threads`` sets this process's torch intra-op threads (``GRASP_TORCH_THREADS``)."""
+        ``torch_threads`` sets this process's torch intra-op threads (``GRASP_TORCH_THREADS``); ``disk_cache``
+        keeps built grids and prepared objects across processes; ``inference_only`` drops the networks' training-only
+        modules (:data:`TRAINING_ONLY`) once loaded; a positive ``scene_cache_mb`` bounds the scenes kept in memory
+        by their resident size too (the disk cache keeps the rest)."""
         if torch_threads > 0:
             import torch
 
             torch.set_num_threads(torch_threads)
-        bundle = cls(device=str(resolve_device(device)), model_dir=model_dir, scene_cache=LRUCache(cache_size),
-                     loaded=True)
+        scenes = LRUCache(cache_size, max_bytes=scene_cache_mb << 20, sizeof=lambda scene: scene.nbytes())
+        bundle = cls(device=str(resolve_device(device)), model_dir=model_dir, scene_cache=scenes,
+                     loaded=True, disk_cache=disk_cache, inference_only=inference_only)
         bundle.bodies = BodyModels(model_dir=model_dir, device=bundle.device)
         for asset in bundle.bodies.assets.values():  # cheap: files are hashed, no torch model is built here
             d = body_registry.describe(asset)
@@ -132,6 +148,9 @@ class ModelBundle:
                                            details={"network": name})
                 module, func = NETWORKS[name][1].split(":")
                 net, _report = getattr(importlib.import_module(module), func)(path)
+                if self.inference_only:
+                    for module_name in TRAINING_ONLY.get(name, ()):
+                        setattr(net, module_name, None)
                 self._networks[name] = net.to(self.device).eval()
             return self._networks[name]
 

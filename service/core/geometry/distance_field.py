@@ -102,6 +102,11 @@ def closed_faces(mesh: trimesh.Trimesh, max_thickness: float = 1.0, labels: np.n
     return out
 
 
+REPORT_NUMBERS = ("resolution_m", "parts", "inside_cells", "samples", "solid_faces", "open_faces", "band_m",
+                  "build_ms")
+FIELD_VERSION = 1  # the build's; part of the keys of stored fields, so a changed build never reads older files
+
+
 class ReceptacleDistanceField:
     """Signed distance to a mesh on a grid covering its bounds plus ``band`` (cropped to ``region`` if given)."""
 
@@ -127,14 +132,40 @@ class ReceptacleDistanceField:
         built = build_grid(mesh, solid_faces, lo, shape, resolution, band, shell_half_thickness)
         parts = len(np.unique(labels))
 
-        # grid_sample wants [N, C, D, H, W] with coordinates ordered (x → W, y → H, z → D)
-        self._volume = torch.from_numpy(built.values_zyx)[None, None]
-        self._lo = torch.as_tensor(lo, dtype=torch.float32)
-        self._span = torch.as_tensor(hi - lo, dtype=torch.float32)
+        self._set_volume(built.values_zyx)
         self.report = DistanceFieldReport(
             resolution_m=float(resolution), shape=tuple(int(s) for s in shape), parts=parts,
             inside_cells=built.inside_cells, samples=built.samples, solid_faces=int(solid_faces.sum()),
             open_faces=int((~solid_faces).sum()), band_m=band, build_ms=1000.0 * (time.perf_counter() - t0))
+
+    def _set_volume(self, values_zyx: np.ndarray) -> None:
+        # grid_sample wants [N, C, D, H, W] with coordinates ordered (x → W, y → H, z → D)
+        self._volume = torch.from_numpy(values_zyx)[None, None]
+        self._lo = torch.as_tensor(self.lo, dtype=torch.float32)
+        self._span = torch.as_tensor(self.hi - self.lo, dtype=torch.float32)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The field as named arrays (for :class:`~service.core.cache.DiskCache`); :meth:`from_arrays` inverts it."""
+        report = self.report.as_dict()
+        return {"values_zyx": self.values_zyx, "lo": self.lo, "hi": self.hi,
+                "scalars": np.array([self.resolution, self.band]),
+                "report": np.array([report[k] for k in REPORT_NUMBERS], dtype=np.float64),
+                "shape": np.asarray(report["shape"], dtype=np.int64)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> ReceptacleDistanceField:
+        values = np.ascontiguousarray(arrays["values_zyx"], dtype=np.float32)
+        shape = tuple(int(s) for s in arrays["shape"])
+        if values.shape != shape[::-1]:
+            raise ValueError(f"grid of shape {values.shape} for nodes {shape}")
+        field = cls.__new__(cls)
+        field.lo, field.hi = np.asarray(arrays["lo"], dtype=np.float64), np.asarray(arrays["hi"], dtype=np.float64)
+        field.resolution, field.band = (float(v) for v in arrays["scalars"])
+        numbers = dict(zip(REPORT_NUMBERS, arrays["report"].tolist(), strict=True))
+        field.report = DistanceFieldReport(shape=shape, **{k: v if k.endswith("_m") or k == "build_ms" else int(v)
+                                                           for k, v in numbers.items()})
+        field._set_volume(values)
+        return field
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """Signed distances [...] of points [..., 3] (metres); differentiable in the points."""

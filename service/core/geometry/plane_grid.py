@@ -66,6 +66,19 @@ class PlaneGrid:
                    offsets=np.array([offset], np.float32), shift=np.ones(3, np.float32),
                    hi=np.full(3, 2.0, np.float32), strides=np.array([9, 3, 1], dtype=np.int64), resolution=1.0)
 
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The grid as named arrays (for :class:`~service.core.cache.DiskCache`); :meth:`from_arrays` inverts it."""
+        return {"grid": self.grid, "normals": self.normals, "offsets": self.offsets, "shift": self.shift,
+                "hi": self.hi, "strides": self.strides, "resolution": np.array(self.resolution)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> PlaneGrid:
+        return cls(grid=np.ascontiguousarray(arrays["grid"], dtype=np.int32),
+                   normals=np.ascontiguousarray(arrays["normals"], dtype=np.float32),
+                   offsets=np.ascontiguousarray(arrays["offsets"], dtype=np.float32),
+                   shift=np.asarray(arrays["shift"], dtype=np.float32), hi=np.asarray(arrays["hi"], dtype=np.float32),
+                   strides=np.asarray(arrays["strides"], dtype=np.int64), resolution=float(arrays["resolution"]))
+
     def __post_init__(self) -> None:
         self._grid_t = torch.from_numpy(self.grid)
         self._normals_t = torch.from_numpy(self.normals)

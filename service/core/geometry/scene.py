@@ -1,5 +1,10 @@
 """Obstacle scenes: the receptacle plus extra obstacles as one mesh with its ray, collision and distance structures,
-kept in an LRU cache keyed by the content hash of the meshes as sent."""
+kept in an LRU cache keyed by the content hash of the meshes as sent.
+
+The distance grid is built on first use and only of the parts that reach into a region when one is asked for (the
+parts a body around the object can touch; a part is never cut, so closed parts stay closed); with a
+:class:`~service.core.cache.DiskCache` it is loaded from there when any process built it before.
+"""
 
 from __future__ import annotations
 
@@ -7,12 +12,18 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
 import trimesh
 
+from service.core.cache import DiskCache, array_bytes, mesh_key, on_disk
 from service.core.geometry.collision import Collider
-from service.core.geometry.distance_field import ReceptacleDistanceField
+from service.core.geometry.distance_field import FIELD_VERSION, ReceptacleDistanceField, part_labels
 from service.core.geometry.mesh import RepairReport
 from service.core.geometry.raycast import RayCaster
+
+Region = tuple[np.ndarray, np.ndarray]  # (lo, hi) corners, world frame
+EMBREE_BYTES_PER_FACE = 200  # resident bytes of a ray scene, measured (docs/decisions/process-memory.md)
+FCL_BYTES_PER_FACE = 550  # and of an fcl collision structure
 
 
 @dataclass
@@ -22,23 +33,26 @@ class ObstacleScene:
     mesh: trimesh.Trimesh | None
     repairs: list[RepairReport] = field(default_factory=list)
     key: str = ""
+    store: DiskCache | None = field(default=None, repr=False)  # where built grids are kept across processes
 
     def __post_init__(self) -> None:
         self.caster = RayCaster(self.mesh)
+        self._forget_mesh_cache()
         self._collider: Collider | None = None
-        self._field: ReceptacleDistanceField | None = None
+        self._fields: dict[str, ReceptacleDistanceField] = {}
+        self._parts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # face labels, part lo, part hi
         self._lock = threading.Lock()
 
     @classmethod
     def from_meshes(cls, meshes: Sequence[trimesh.Trimesh], repairs: Sequence[RepairReport] = (),
-                    key: str = "") -> ObstacleScene:
+                    key: str = "", store: DiskCache | None = None) -> ObstacleScene:
         parts = [m for m in meshes if m is not None and len(m.faces)]
         mesh = None
         if len(parts) == 1:
             mesh = parts[0]
         elif parts:
             mesh = trimesh.util.concatenate(parts)
-        return cls(mesh=mesh, repairs=list(repairs), key=key)
+        return cls(mesh=mesh, repairs=list(repairs), key=key, store=store)
 
     @property
     def face_count(self) -> int:
@@ -46,11 +60,67 @@ class ObstacleScene:
 
     @property
     def distance_field(self) -> ReceptacleDistanceField | None:
-        """The signed-distance grid for optimisation losses, built on first use; None when nothing blocks."""
+        """The signed-distance grid of the whole scene for optimisation losses, built on first use; None when nothing
+        blocks."""
+        return self.distance_field_near(None)
+
+    def distance_field_near(self, region: Region | None, *, cell_key: str = "") -> ReceptacleDistanceField | None:
+        """The signed-distance grid of the parts whose bounds reach into ``region`` (all parts for None, or when
+        all reach into it), built on first use or loaded from the disk cache; None when nothing blocks. ``cell_key``
+        names the region in cache keys (regions of one key must select the same parts)."""
+        if self.mesh is None:
+            return None
+        faces = self.faces_near(region)
+        if faces is not None and not len(faces):
+            return None
+        name = "all" if faces is None else f"near:{cell_key}"
         with self._lock:
-            if self._field is None and self.mesh is not None:
-                self._field = ReceptacleDistanceField(self.mesh)
-            return self._field
+            if name not in self._fields:
+                mesh = self.mesh if faces is None else self.mesh.submesh([faces], append=True)
+                key = f"receptacle-field:v{FIELD_VERSION}:{mesh_key('mesh', mesh)}"
+                self._fields[name] = on_disk(self.store, "receptacle-field", key,
+                                             lambda: ReceptacleDistanceField(mesh),
+                                             ReceptacleDistanceField.to_arrays, ReceptacleDistanceField.from_arrays)
+                self._forget_mesh_cache()
+            return self._fields[name]
+
+    def faces_near(self, region: Region | None) -> np.ndarray | None:
+        """The faces of the connected parts whose bounding boxes overlap ``region``, or None when that is all."""
+        if region is None or self.mesh is None:
+            return None
+        if self._parts is None:
+            labels = part_labels(self.mesh)
+            tris = self.mesh.triangles
+            lo = np.full((int(labels.max()) + 1, 3), np.inf)
+            hi = np.full_like(lo, -np.inf)
+            np.minimum.at(lo, labels, tris.min(1))
+            np.maximum.at(hi, labels, tris.max(1))
+            self._parts = labels, lo, hi
+        labels, lo, hi = self._parts
+        near = np.all((lo <= region[1]) & (hi >= region[0]), axis=1)
+        if near.all():
+            return None
+        return np.flatnonzero(near[labels])
+
+    def _forget_mesh_cache(self) -> None:
+        """Drop what trimesh cached on the mesh while a structure was built (edges, adjacency, a second ray scene:
+        several times the mesh's own arrays); later builds recompute what they need from vertices and faces."""
+        if self.mesh is not None:
+            self.mesh._cache.clear()
+
+    def nbytes(self) -> int:
+        """Resident bytes of what the scene holds: its mesh, grids and the structures derived once on it (see
+        :func:`~service.core.cache.once_per`), the ray and collision structures estimated per face."""
+        if self.mesh is None:
+            return 0
+        faces = len(self.mesh.faces)
+        total = array_bytes(np.asarray(self.mesh.vertices), np.asarray(self.mesh.faces),
+                            [v for v in self.mesh._cache.cache.values() if isinstance(v, np.ndarray)])
+        total += EMBREE_BYTES_PER_FACE * faces + (FCL_BYTES_PER_FACE * faces if self._collider is not None else 0)
+        total += sum(f.values_zyx.nbytes for f in self._fields.values())
+        for value in self.__dict__.get("_derived_once", {}).values():
+            total += value.nbytes() if callable(getattr(value, "nbytes", None)) else array_bytes(value)
+        return total
 
     @property
     def collider(self) -> Collider:

@@ -152,7 +152,7 @@ class MeshSDF:
         np.maximum.at(g_radius, gid, np.linalg.norm(center - g_center[gid], axis=1) + radius)
         g_normal = np.stack([np.bincount(gid, normal_sum[:, i], n_groups) for i in range(3)], 1)
         self._g = g
-        self._tris = torch.from_numpy(tris)
+        self._cluster_size = tris.shape[1]
         # component-major copy [9, K, S] (a.xyz, b.xyz, c.xyz): gathers give contiguous per-component slices
         ta, tab, tac = tris[:, :, 0], tris[:, :, 1] - tris[:, :, 0], tris[:, :, 2] - tris[:, :, 0]
         comps = [ta[..., i] for i in range(3)] + [tab[..., i] for i in range(3)] + [tac[..., i] for i in range(3)]
@@ -175,11 +175,25 @@ class MeshSDF:
         self.report = SDFReport(method=method, watertight=watertight, winding_consistent=consistent,
                                 repairs=tuple(repairs), n_faces=n_faces)
 
+    def nbytes(self) -> int:
+        """Resident bytes of the structure: its tensors, the mesh's arrays and what trimesh cached on it."""
+        tensors = sum(t.numel() * t.element_size() for t in vars(self).values() if isinstance(t, torch.Tensor))
+        cached = sum(v.nbytes for v in self.mesh._cache.cache.values() if isinstance(v, np.ndarray))
+        mesh = np.asarray(self.mesh.vertices).nbytes + np.asarray(self.mesh.faces).nbytes
+        return tensors + cached + mesh + self._vertex_tree.data.nbytes * 3
+
+    def drop_mesh_cache(self) -> None:
+        """Forget what trimesh cached on the repaired mesh while it was checked and repaired (edges, adjacency,
+        ...; about 14 MiB for 50k faces): queries recompute what they need from the vertices and faces. (Not for a
+        mesh whose users read cached normals of a repair: an inversion negates cached normals, which then differ in
+        the last bit from recomputed ones.)"""
+        self.mesh._cache.clear()
+
     # -- internals ------------------------------------------------------------------------------------------------
 
     def _pair_step(self) -> int:
         # (point, cluster) pairs per batch, so one batch touches about 2^17 triangles
-        return max(1, (1 << 17) // self._tris.shape[1])
+        return max(1, (1 << 17) // self._cluster_size)
 
     def _cluster_distance(self, p: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         # exact distance of points p [m, 3] to the nearest triangle of clusters k [m]

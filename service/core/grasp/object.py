@@ -9,6 +9,7 @@ watertight meshes, winding numbers otherwise) and the exact distance to the tria
 
 from __future__ import annotations
 
+import hashlib
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -16,7 +17,7 @@ import trimesh
 from pykdtree.kdtree import KDTree
 
 from service.core import rotations
-from service.core.cache import mesh_key, once_per
+from service.core.cache import DiskCache, mesh_key, on_disk, once_per
 from service.core.geometry.plane_grid import PlaneGrid
 from service.core.geometry.sdf import MeshSDF
 from service.core.geometry.triangles import distance_to_triangles
@@ -27,13 +28,16 @@ if TYPE_CHECKING:
 
 MIRROR = np.array([-1.0, 1.0, 1.0])  # x-mirror: a left hand is solved as the mirrored right-hand problem
 SAMPLE_SPACING_M = 0.0015  # dense surface samples for distances
+PLANE_GRID_VERSION = "plane-grid:v1"  # part of stored plane grids' keys: bump it when their build changes
 
 
 class GraspObject:
     """Object data the generator needs: network-frame points and BPS, surface samples, the inside test."""
 
     def __init__(self, mesh: trimesh.Trimesh, basis: np.ndarray, *, rotation: np.ndarray | None = None,
-                 translation: np.ndarray | None = None, spacing: float = SAMPLE_SPACING_M) -> None:
+                 translation: np.ndarray | None = None, spacing: float = SAMPLE_SPACING_M,
+                 store: DiskCache | None = None, key: str = "") -> None:
+        self.store, self.key = store, key  # where its grids are kept across processes, under this key
         v = np.asarray(mesh.vertices, dtype=np.float64)
         f = np.asarray(mesh.faces, dtype=np.int64)
         r = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
@@ -99,7 +103,10 @@ class GraspObject:
             s, n_s, tree = self.samples_net(side)
             return PlaneGrid.from_samples(s, n_s, resolution, band, tree=tree)
 
-        return once_per(self, f"plane-distance:{side}:{resolution}:{band}", build)
+        name = f"plane-distance:{side}:{resolution}:{band}"
+        return once_per(self, name, lambda: on_disk(
+            self.store if self.key else None, "plane-grid", f"{PLANE_GRID_VERSION}:{name}:{self.key}", build,
+            PlaneGrid.to_arrays, PlaneGrid.from_arrays))
 
     def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
         """Unsigned distance of network-frame points [..., 3] to the nearest of the 2048 object points (h2o)."""
@@ -164,8 +171,16 @@ def prepare_object(bundle: ModelBundle, object_mesh: trimesh.Trimesh,
                    object_pose: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[GraspObject, bool]:
     """The cached :class:`GraspObject` of a world-frame mesh (and its pose, if the mesh came posed); → (obj, hit)."""
     r, t = (None, None) if object_pose is None else object_pose
-    return bundle.derived.get_or_build(object_key(object_mesh, r, t), lambda: GraspObject(
-        object_mesh, bundle_basis(bundle), rotation=r, translation=t))
+    key = object_key(object_mesh, r, t)
+    return bundle.derived.get_or_build(key, lambda: GraspObject(
+        object_mesh, bundle_basis(bundle), rotation=r, translation=t, store=bundle.disk_cache,
+        key=f"{key}:{basis_key(bundle)}"))
+
+
+def basis_key(bundle: ModelBundle) -> str:
+    """A short digest of the bundle's BPS basis (the network-frame data derived from it depend on it)."""
+    return bundle.derived.get("bps-basis-key", lambda: hashlib.blake2b(
+        np.ascontiguousarray(bundle_basis(bundle)).tobytes(), digest_size=8).hexdigest())
 
 
 def bundle_basis(bundle: ModelBundle) -> np.ndarray:

@@ -24,6 +24,7 @@ from service.core import metrics as metrics_mod
 from service.core.bodies.hands import body_to_hand, correspondence
 from service.core.bodies.models import SmplxBody
 from service.core.errors import CoreError
+from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.scene import ObstacleScene
 from service.core.reaching_field import compute_reaching_field
 from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, Guides, candidate_grasps, choose_guides
@@ -213,7 +214,7 @@ class WholeBodyRun:
         """DESIGN §7 figures of the bodies ``params`` (world SMPL-X arrays, one per guide of ``bodies``)."""
         return measure_bodies(self.bundle, bodies.body, bodies.body_model, bodies.sets, params, self.scene.scene,
                               self.object_mesh, bodies.guides.vertices, self.scene.centre, self.hand,
-                              report or (lambda *a: None))
+                              report or (lambda *a: None), grid=self.scene.field)
 
     def result(self, bodies: OptimisedBodies, profile: str, seed: int, rf_stats: dict) -> WholeBodyResult:
         """Measure the bodies and close the run's timings: the result."""
@@ -268,8 +269,10 @@ def initial_bodies(bundle: ModelBundle, reach_params: dict, body_model: str, sid
 
 def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: BodyIndexSets, params: dict,
                    scene: ObstacleScene, object_mesh: trimesh.Trimesh, guide_v: np.ndarray, centre: np.ndarray,
-                   hand: str, report: Progress) -> tuple[list[dict], np.ndarray]:
-    """DESIGN §7 figures of each body, from exact signed distances; also returns the body vertices."""
+                   hand: str, report: Progress, grid: ReceptacleDistanceField | None = None
+                   ) -> tuple[list[dict], np.ndarray]:
+    """DESIGN §7 figures of each body, from exact signed distances; also returns the body vertices. ``grid`` (the
+    scene's by default) picks the vertices near the receptacle, which alone are measured exactly."""
     from service.core.grasp.object import prepare_object
 
     with torch.no_grad():
@@ -279,7 +282,7 @@ def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: 
     corr = correspondence(bundle.bodies.annotations(body_model), hand)
     back, front = sets.gaze
     out = []
-    grid = scene.distance_field
+    grid = scene.distance_field if grid is None else grid
     for i, v in enumerate(verts):
         # exact distances where the grid says the surface is near; farther vertices are outside for certain
         sd_rec = np.ones(len(v))

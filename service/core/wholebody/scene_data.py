@@ -9,9 +9,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import trimesh
 
-from service.core.cache import mesh_key
-from service.core.geometry.distance_field import ReceptacleDistanceField
-from service.core.geometry.scene import ObstacleScene
+from service.core.cache import mesh_key, on_disk, once_per
+from service.core.geometry.distance_field import FIELD_VERSION, ReceptacleDistanceField
+from service.core.geometry.scene import ObstacleScene, Region
 from service.core.geometry.sdf import MeshSDF
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.surface import ObjectSurface
@@ -21,25 +21,53 @@ if TYPE_CHECKING:
     from service.core.grasp.object import GraspObject
 
 OBJECT_GRID_RESOLUTION_M = 0.003
+OBJECT_GRID_BAND_M = 0.04
+
+
+BODY_REACH_M = 3.5  # horizontally from the object: standing places up to 2 m, the translate-back's 1 m, half a body
+BODY_FLOOR_M, BODY_TOP_M = -1.0, 3.0  # heights a body's vertices stay between
+REGION_CELL_M = 0.5  # objects in one cell of this lattice share the grid of a scene larger than the region
 
 
 def obstacle_scene(bundle: ModelBundle, receptacle: trimesh.Trimesh,
                    obstacles: Sequence[trimesh.Trimesh] = ()) -> ObstacleScene:
-    """The receptacle and obstacles as one cached :class:`ObstacleScene` (rays, grid SDF), keyed by content."""
+    """The receptacle and obstacles as one cached :class:`ObstacleScene` (rays, grid SDF), keyed by content; its
+    grids go through the bundle's disk cache."""
     meshes = [receptacle, *obstacles]
     key = mesh_key("wholebody", *meshes)
-    return bundle.scene_cache.get(key, lambda: ObstacleScene.from_meshes(meshes, key=key))
+    return bundle.scene_cache.get(key, lambda: ObstacleScene.from_meshes(meshes, key=key, store=bundle.disk_cache))
+
+
+def body_region(centre: np.ndarray) -> tuple[Region, str]:
+    """Where the vertices of a body reaching an object centred at ``centre`` can be, as a box that covers every
+    centre of ``centre``'s lattice cell (so that its objects share a grid), and the cell's name."""
+    cell = np.round(np.asarray(centre, dtype=np.float64)[:2] / REGION_CELL_M) * REGION_CELL_M
+    reach = BODY_REACH_M + REGION_CELL_M
+    lo = np.array([cell[0] - reach, cell[1] - reach, BODY_FLOOR_M])
+    hi = np.array([cell[0] + reach, cell[1] + reach, BODY_TOP_M])
+    return (lo, hi), f"{cell[0]:.2f},{cell[1]:.2f}"
 
 
 def exact_scene_sdf(bundle: ModelBundle, scene: ObstacleScene) -> MeshSDF:
-    """Exact signed distance to the obstacle scene, for the reported body–receptacle penetration."""
-    return bundle.derived.get(f"exact-sdf:{scene.key}", lambda: MeshSDF(scene.mesh.vertices, scene.mesh.faces))
+    """Exact signed distance to the obstacle scene, for the reported body–receptacle penetration (built once per
+    scene, and kept with it: it goes when the scene leaves the cache)."""
+
+    def build() -> MeshSDF:
+        sdf = MeshSDF(scene.mesh.vertices, scene.mesh.faces)
+        sdf.drop_mesh_cache()
+        return sdf
+
+    return once_per(scene, "exact-sdf", build)
 
 
 def object_grid(bundle: ModelBundle, obj_mesh: trimesh.Trimesh) -> ReceptacleDistanceField:
-    """A fine signed-distance grid of the object for the hand-contact stage (differentiable)."""
-    return bundle.derived.get(mesh_key("object-grid", obj_mesh), lambda: ReceptacleDistanceField(
-        obj_mesh, resolution=OBJECT_GRID_RESOLUTION_M, band=0.04))
+    """A fine signed-distance grid of the object for the hand-contact stage (differentiable), built once per mesh
+    (or loaded from the disk cache)."""
+    key = mesh_key("object-grid", obj_mesh)
+    return bundle.derived.get(key, lambda: on_disk(
+        bundle.disk_cache, "object-grid", f"v{FIELD_VERSION}:{key}:{OBJECT_GRID_RESOLUTION_M}:{OBJECT_GRID_BAND_M}",
+        lambda: ReceptacleDistanceField(obj_mesh, resolution=OBJECT_GRID_RESOLUTION_M, band=OBJECT_GRID_BAND_M),
+        ReceptacleDistanceField.to_arrays, ReceptacleDistanceField.from_arrays))
 
 
 def object_surface(bundle: ModelBundle, object_mesh: trimesh.Trimesh) -> ObjectSurface:
@@ -115,7 +143,10 @@ class SceneData:
 
 def scene_data(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
                obstacles: Sequence[trimesh.Trimesh]) -> SceneData:
-    """The (cached) scene of an object resting on ``receptacle_mesh`` among ``obstacles``."""
+    """The (cached) scene of an object resting on ``receptacle_mesh`` among ``obstacles``, with the grid of the
+    parts a body reaching the object can touch (all parts of furniture-sized scenes)."""
     scene = obstacle_scene(bundle, receptacle_mesh, obstacles)
     obj_v = np.asarray(object_mesh.vertices, dtype=np.float64)
-    return SceneData(scene, scene.distance_field, 0.5 * (obj_v.min(0) + obj_v.max(0)))
+    centre = 0.5 * (obj_v.min(0) + obj_v.max(0))
+    region, cell = body_region(centre)
+    return SceneData(scene, scene.distance_field_near(region, cell_key=cell), centre)

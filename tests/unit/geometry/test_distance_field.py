@@ -96,3 +96,52 @@ def test_the_field_is_built_once_per_cached_scene():
     first = scene.distance_field
     assert first is scene.distance_field
     assert ObstacleScene.from_meshes([]).distance_field is None
+
+
+def test_a_field_survives_its_arrays_and_a_second_scene_loads_it_from_the_disk_cache(tmp_path):
+    from service.core.cache import DiskCache
+
+    shelf = scenes.shelf_unit(width=0.5, height=0.6, shelf_tops=(0.3,))
+    built = ReceptacleDistanceField(shelf)
+    again = ReceptacleDistanceField.from_arrays(built.to_arrays())
+    assert np.array_equal(again.values_zyx, built.values_zyx) and again.report == built.report
+    pts = torch.as_tensor(RNG.uniform(-0.4, 0.4, (500, 3)))
+    assert torch.equal(again(pts), built(pts))
+
+    store = DiskCache(tmp_path)
+    first = ObstacleScene.from_meshes([shelf], store=store).distance_field  # built and written
+    second = ObstacleScene.from_meshes([shelf.copy()], store=store).distance_field  # another process's scene
+    assert store.misses == 1 and store.hits == 1
+    assert np.array_equal(first.values_zyx, second.values_zyx) and np.array_equal(second.values_zyx,
+                                                                                   built.values_zyx)
+
+
+def test_the_grid_near_a_region_keeps_whole_parts_that_reach_into_it():
+    near_box, far_box = scenes.box((0.4, 0.4, 0.4), (0, 0, 0.2)), scenes.box((0.4, 0.4, 0.4), (9.0, 0, 0.2))
+    scene = ObstacleScene.from_meshes([near_box, far_box])
+    region = (np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 3.0]))
+    assert scene.faces_near(None) is None
+    assert len(scene.faces_near(region)) == len(near_box.faces)
+    assert scene.faces_near((region[0] - 9, region[1] + 9)) is None  # every part reaches in: the whole scene
+    assert scene.faces_near((region[0] + 50, region[1] + 50)).size == 0
+    near = scene.distance_field_near(region, cell_key="0,0")
+    alone = ReceptacleDistanceField(near_box)
+    assert np.array_equal(near.values_zyx, alone.values_zyx)  # the far box is not in the grid at all
+    assert scene.distance_field_near(region, cell_key="0,0") is near
+    assert scene.distance_field_near((region[0] + 50, region[1] + 50), cell_key="far") is None
+    assert scene.nbytes() > near.values_zyx.nbytes
+
+
+def test_a_scene_forgets_trimeshs_caches_and_its_exact_distances_go_with_it(bundle):
+    from service.core.wholebody.scene_data import exact_scene_sdf
+
+    shelf = scenes.shelf_unit()
+    scene = ObstacleScene.from_meshes([shelf])
+    assert not scene.mesh._cache.cache  # the caster is built, trimesh's arrays are gone
+    before = scene.nbytes()
+    sdf = exact_scene_sdf(bundle, scene)
+    assert exact_scene_sdf(bundle, scene) is sdf and scene.nbytes() >= before + sdf.nbytes()
+    pts = RNG.uniform([-0.5, -0.3, 0.0], [0.5, 0.3, 1.9], (300, 3))
+    from service.core.geometry.sdf import MeshSDF
+
+    assert np.array_equal(sdf.signed_distance(pts), MeshSDF(shelf.vertices, shelf.faces).signed_distance(pts))
