@@ -24,6 +24,7 @@ from service.heap import freeze_startup_heap
 from service.jobs.backend import Progress
 from service.jobs.states import JobStatus
 from service.jobs.store import JobStore, as_json
+from service.memory import release
 
 log = logging.getLogger("service.jobs")
 
@@ -118,6 +119,7 @@ def run_one(store: JobStore, handlers: dict[str, Handler], bundle: Any, worker: 
     finally:
         done.set()
         beat.join(timeout=5)
+        release()  # what the job allocated goes back to the system (service.memory)
     return True
 
 

@@ -93,6 +93,7 @@ class SmplxBody(_SmplxLibraryModel):
             ann = load_annotations(asset)["smplx"]["extra_joint_vertices"]
             ids = torch.tensor([ann[k] for k, _ in EXTRA_JOINT_KEYS], dtype=torch.long)
             self.model.vertex_joint_selector.extra_joints_idxs = ids
+        _untouched_if_zero(self.model, "posedirs")
         self.model.to(device)
         self._lock = threading.Lock()
         self.faces = np.asarray(self.model.faces, dtype=np.int64)
@@ -114,6 +115,17 @@ class SmplxBody(_SmplxLibraryModel):
 
         v = self.model.v_template + blend_shapes(p["betas"], self.model.shapedirs)
         return vertices2joints(self.model.J_regressor, v)
+
+
+def _untouched_if_zero(model: torch.nn.Module, name: str) -> None:
+    """Replace an all-zero buffer (the stand-in bodies' pose blend shapes: 76 MiB of zeros for SMPL-X) by zeros the
+    process never writes: a calloc'd array, whose pages the kernel maps to its one zero page, so reading them (every
+    forward's blend-shape product, the same product as before) costs no resident memory."""
+    buf = getattr(model, name)
+    if buf.device.type == "cpu" and not bool(buf.any()):
+        dtype = {torch.float32: np.float32, torch.float64: np.float64}.get(buf.dtype)
+        if dtype is not None:
+            setattr(model, name, torch.from_numpy(np.zeros(tuple(buf.shape), dtype=dtype)))
 
 
 def _fix_official_left_shapedirs(left, right) -> None:
@@ -145,6 +157,7 @@ class ManoHand(_SmplxLibraryModel):
                                      data_struct=Struct(**read_mano_pkl(right_asset.path)), use_pca=False,
                                      num_pca_comps=45, flat_hand_mean=True, dtype=dtype)
                 _fix_official_left_shapedirs(self.model, right)
+        _untouched_if_zero(self.model, "posedirs")
         self.model.to(device)
         self.faces = np.asarray(self.model.faces, dtype=np.int64)
         self.parents = MANO_PARENTS

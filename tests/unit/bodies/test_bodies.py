@@ -93,6 +93,25 @@ def test_wrapper_any_batch_size(body, hands):
         body(bogus=torch.zeros(1, 3))
 
 
+def test_all_zero_pose_blend_shapes_take_no_memory_and_pose_the_same(body, hands):
+    """The stand-in bodies' pose blend shapes are all zero: kept as never-written pages, they give the same
+    vertices as the zeros the file holds, bit for bit."""
+    p = {"betas": 0.5 * torch.randn(3, 10), "body_pose": 0.3 * torch.randn(3, 63),
+         "right_hand_pose": 0.3 * torch.randn(3, 45), "global_orient": torch.randn(3, 3)}
+    for model, params in ((body, p), (hands["right"], {"hand_pose": 0.3 * torch.randn(3, 45)})):
+        stored = model.model.posedirs
+        assert not stored.any()
+        out = model(**params).vertices
+        model.model.posedirs = torch.zeros_like(stored)
+        try:
+            assert torch.equal(model(**params).vertices, out)
+        finally:
+            model.model.posedirs = stored
+    sx = _quiet_create(str(STANDIN), model_type="smplx", gender="neutral", num_betas=10, ext="npz", use_pca=False,
+                       flat_hand_mean=True, batch_size=3)
+    assert torch.equal(sx(**p).vertices, body(**p).vertices)  # the smplx library with the file's own arrays
+
+
 def test_extra_joints_use_annotated_vertices(body, ann):
     out = body(body_pose=0.3 * torch.randn(1, 63))
     ids = [ann["smplx"]["extra_joint_vertices"][k] for k, _ in EXTRA_JOINT_KEYS]
