@@ -47,4 +47,14 @@ class Settings(BaseSettings):
     mesh_cache_size: int = Field(
         32, ge=0, description="Receptacle/obstacle meshes kept with their ray and collision structures (LRU)."
     )
+    scene_cache_mb: int = Field(
+        64, ge=0, description="Most MiB of receptacle scenes (ray scene, grids, exact distances) a process keeps in "
+        "memory, besides `GRASP_MESH_CACHE_SIZE` (least recently used go first; the disk cache keeps their grids; 0: "
+        "no bound).")
+    worker_warm_up: bool = Field(
+        True, description="Worker processes run one small whole-body job before they take jobs, so that the first "
+        "job finds networks, body models and compiled kernels ready.")
+    disk_cache_mb: int = Field(
+        2048, ge=0, description="Most MiB of built receptacle grids and prepared objects kept under "
+        "`GRASP_DATA_DIR/cache` for restarts and other workers (least recently used go first; 0: none kept).")
 

@@ -16,7 +16,7 @@ from service.api.routers import grasp, health, jobs, reaching_body, reaching_fie
 from service.heap import freeze_startup_heap, thaw
 from service.jobs.backend import JobBackend
 from service.jobs.embedded import EmbeddedBackend
-from service.runtime import ModelBundle, bundle_loader, load_bundle, warm_up
+from service.runtime import ModelBundle, bundle_loader_for, load_bundle, warm_up
 from service.settings import Settings
 from service.usecases.jobs import JOB_KINDS
 
@@ -28,8 +28,7 @@ def embedded_backend(settings: Settings, handler_specs: dict[str, str] | None = 
     """The embedded job backend configured from settings (job kinds default to the service's own)."""
     return EmbeddedBackend(
         settings.data_dir, JOB_KINDS if handler_specs is None else handler_specs,
-        bundle_factory=bundle_loader(settings.device, str(settings.model_dir) if settings.model_dir else None,
-                                     settings.mesh_cache_size, settings.torch_threads),
+        bundle_factory=bundle_loader_for(settings, wholebody=handler_specs is None),
         workers=settings.workers, queue_limit=settings.queue_limit, max_attempts=settings.job_max_attempts,
         result_ttl_s=settings.result_ttl_s, heartbeat_timeout_s=settings.job_heartbeat_timeout_s,
     )

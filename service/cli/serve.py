@@ -31,15 +31,14 @@ def worker() -> None:
     import logging
 
     from service.jobs.worker import run_worker
-    from service.runtime import bundle_loader
+    from service.runtime import bundle_loader_for
     from service.settings import Settings
     from service.usecases.jobs import JOB_KINDS
 
     settings = Settings()
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     run_worker(settings.data_dir / "jobs.sqlite3", JOB_KINDS,
-               bundle_factory=bundle_loader(settings.device, str(settings.model_dir) if settings.model_dir else None,
-                                             settings.mesh_cache_size, settings.torch_threads))
+               bundle_factory=bundle_loader_for(settings))
 
 
 @click.command()

@@ -1,0 +1,34 @@
+"""service/runtime.py: a worker's bundle as the settings say (disk cache, scene bound, lean networks) and the
+whole-body warm-up that makes its first job find everything loaded."""
+
+from __future__ import annotations
+
+from service.core.cache import DiskCache
+from service.runtime import bundle_loader_for, cache_dir, warm_up_wholebody
+from service.settings import Settings
+
+
+def test_the_worker_factory_carries_the_caches_and_the_warm_up_choice(tmp_path):
+    settings = Settings(data_dir=tmp_path, disk_cache_mb=8, scene_cache_mb=16, worker_warm_up=False)
+    factory = bundle_loader_for(settings)
+    assert cache_dir(settings) == str(tmp_path / "cache")
+    assert factory.args[4:] == (str(tmp_path / "cache"), 8, False, 16)
+    assert bundle_loader_for(Settings(data_dir=tmp_path), wholebody=False).args[6] is False
+    assert cache_dir(Settings(data_dir=tmp_path, disk_cache_mb=0)) is None
+    bundle = factory()
+    assert isinstance(bundle.disk_cache, DiskCache) and bundle.disk_cache.max_bytes == 8 << 20
+    assert bundle.inference_only and bundle.scene_cache.max_bytes == 16 << 20
+
+
+def test_the_whole_body_warm_up_runs_the_pipeline_once(bundle):
+    seconds = warm_up_wholebody(bundle, iterations=1)
+    assert seconds is not None and seconds > 0
+    assert {"cgrasp", "refinenet", "creach"} <= set(bundle._networks)
+
+
+def test_a_failed_warm_up_is_logged_not_raised(caplog):
+    class Broken:
+        pass
+
+    assert warm_up_wholebody(Broken()) is None
+    assert "warming the whole-body path failed" in caplog.text
