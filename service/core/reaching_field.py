@@ -132,6 +132,21 @@ def height_weights(directions: np.ndarray, centre_z: float, config: ReachingFiel
     return w / w.sum()
 
 
+REGION_CELL_M = 0.5  # objects in one cell of this lattice share the collision structure of a large scene
+
+
+def volumetric_region(centre: np.ndarray, config: ReachingFieldConfig) -> tuple[tuple[np.ndarray, np.ndarray], str]:
+    """A box holding every shape the volumetric checks test for an object centred anywhere in ``centre``'s lattice
+    cell (arm capsules, body cylinders at the standing places, wiggled), and the cell's name; the scene's parts
+    outside it cannot block them."""
+    cell = np.round(np.asarray(centre, dtype=np.float64) / REGION_CELL_M) * REGION_CELL_M + 0.0  # (no -0.0)
+    arm = config.arm_span_m[1] + config.arm_radius_m
+    reach = max(max(config.standing_distances_m) + config.body_radius_m, arm) + REGION_CELL_M
+    lo = np.array([cell[0] - reach, cell[1] - reach, min(0.0, cell[2] - arm - REGION_CELL_M)]) - 0.01
+    hi = np.array([cell[0] + reach, cell[1] + reach, max(config.body_height_m, cell[2] + arm + REGION_CELL_M)]) + 0.01
+    return (lo, hi), "{:.2f},{:.2f},{:.2f}".format(*cell)
+
+
 class _Casts:
     """Collects ray groups and casts them in one batch (or one cast per group, reference style)."""
 
@@ -182,8 +197,11 @@ def compute_reaching_field(object_vertices: np.ndarray, scene: ObstacleScene, ha
 
     # Filter 1: the arm's 3D ray.
     if volumetric:
+        region, cell = volumetric_region(centre, config)
+        collider = scene.collider_near(region, cell_key=cell)
+    if volumetric:
         lo, hi = config.arm_span_m
-        blocked = scene.collider.capsules(centre + lo * grid, centre + hi * grid, config.arm_radius_m)
+        blocked = collider.capsules(centre + lo * grid, centre + hi * grid, config.arm_radius_m)
         collision_tests += len(grid)
         free1 = ~blocked
     else:
@@ -225,7 +243,7 @@ def compute_reaching_field(object_vertices: np.ndarray, scene: ObstacleScene, ha
         g_h = [casts.add(centre, rotated[:, a]) for a in range(len(angles))]
     # Filters 3 and 4: standing places below the centre height (rays), or a body-sized cylinder (volumetric).
     if volumetric:
-        blocked = scene.collider.vertical_cylinders(stands[..., :2].reshape(-1, 2), config.body_radius_m,
+        blocked = collider.vertical_cylinders(stands[..., :2].reshape(-1, 2), config.body_radius_m,
                                                     0.0, config.body_height_m)
         collision_tests += blocked.size
         stand_free = ~blocked.reshape(stands.shape[:3])

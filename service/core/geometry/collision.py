@@ -28,6 +28,7 @@ class Collider:
 
     def __init__(self, mesh: trimesh.Trimesh | None) -> None:
         self._object = None
+        self.face_count = 0 if mesh is None else len(mesh.faces)
         if mesh is not None and len(mesh.faces):
             bvh = fcl.BVHModel()
             bvh.beginModel(len(mesh.vertices), len(mesh.faces))

@@ -38,7 +38,7 @@ class ObstacleScene:
     def __post_init__(self) -> None:
         self.caster = RayCaster(self.mesh)
         self._forget_mesh_cache()
-        self._collider: Collider | None = None
+        self._colliders: dict[str, Collider] = {}
         self._fields: dict[str, ReceptacleDistanceField] = {}
         self._parts: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # face labels, part lo, part hi
         self._lock = threading.Lock()
@@ -116,7 +116,8 @@ class ObstacleScene:
         faces = len(self.mesh.faces)
         total = array_bytes(np.asarray(self.mesh.vertices), np.asarray(self.mesh.faces),
                             [v for v in self.mesh._cache.cache.values() if isinstance(v, np.ndarray)])
-        total += EMBREE_BYTES_PER_FACE * faces + (FCL_BYTES_PER_FACE * faces if self._collider is not None else 0)
+        total += EMBREE_BYTES_PER_FACE * faces
+        total += FCL_BYTES_PER_FACE * sum(c.face_count for c in self._colliders.values())
         total += sum(f.values_zyx.nbytes for f in self._fields.values())
         for value in self.__dict__.get("_derived_once", {}).values():
             total += value.nbytes() if callable(getattr(value, "nbytes", None)) else array_bytes(value)
@@ -124,8 +125,17 @@ class ObstacleScene:
 
     @property
     def collider(self) -> Collider:
-        """The fcl collision structure, built on first use (only volumetric checks need it)."""
+        """The fcl collision structure of the whole scene, built on first use (only volumetric checks need it)."""
+        return self.collider_near(None)
+
+    def collider_near(self, region: Region | None, *, cell_key: str = "") -> Collider:
+        """The fcl collision structure of the parts whose bounds reach into ``region`` (all parts for None, or when
+        all reach into it): shapes inside the region collide with nothing else. Built on first use."""
+        faces = self.faces_near(region)
+        name = "all" if faces is None else f"near:{cell_key}"
         with self._lock:
-            if self._collider is None:
-                self._collider = Collider(self.mesh)
-            return self._collider
+            if name not in self._colliders:
+                mesh = self.mesh if faces is None or not len(faces) else self.mesh.submesh([faces], append=True)
+                self._colliders[name] = Collider(mesh if faces is None or len(faces) else None)
+                self._forget_mesh_cache()
+            return self._colliders[name]

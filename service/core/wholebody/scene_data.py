@@ -41,7 +41,7 @@ def obstacle_scene(bundle: ModelBundle, receptacle: trimesh.Trimesh,
 def body_region(centre: np.ndarray) -> tuple[Region, str]:
     """Where the vertices of a body reaching an object centred at ``centre`` can be, as a box that covers every
     centre of ``centre``'s lattice cell (so that its objects share a grid), and the cell's name."""
-    cell = np.round(np.asarray(centre, dtype=np.float64)[:2] / REGION_CELL_M) * REGION_CELL_M
+    cell = np.round(np.asarray(centre, dtype=np.float64)[:2] / REGION_CELL_M) * REGION_CELL_M + 0.0  # (no -0.0)
     reach = BODY_REACH_M + REGION_CELL_M
     lo = np.array([cell[0] - reach, cell[1] - reach, BODY_FLOOR_M])
     hi = np.array([cell[0] + reach, cell[1] + reach, BODY_TOP_M])

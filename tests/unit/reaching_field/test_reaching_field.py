@@ -286,3 +286,22 @@ def test_capsule_rotations_take_z_onto_each_direction():
     np.testing.assert_allclose(r[:, :, 2], d, atol=1e-6)
     np.testing.assert_allclose(r @ r.transpose(0, 2, 1), np.broadcast_to(np.eye(3), r.shape), atol=1e-6)
     np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-6)
+
+
+def test_volumetric_checks_collide_only_with_the_parts_they_can_reach():
+    from service.core.reaching_field import object_centre, volumetric_region
+
+    obj = scenes.place(scenes.cup(), 0.0, -0.05, 0.90)
+    shelf = scenes.shelf_unit()
+    far = scenes.box((1.0, 1.0, 2.0), (12.0, 0.0, 1.0))  # a wardrobe across a large room
+    config = ReachingFieldConfig(checks="volumetric")
+    scene = ObstacleScene.from_meshes([shelf, far])
+    alone = compute_reaching_field(obj.vertices, ObstacleScene.from_meshes([shelf]), "right", config)
+    with_far = compute_reaching_field(obj.vertices, scene, "right", config)
+    assert np.array_equal(with_far.directions, alone.directions) and with_far.stats["counts"] == alone.stats["counts"]
+    region, _ = volumetric_region(object_centre(obj.vertices), config)
+    assert len(scene.faces_near(region)) == len(shelf.faces)  # the wardrobe is not in the collision structure
+    assert set(scene._colliders) == {"near:0.00,0.00,1.00"}
+    furniture = ObstacleScene.from_meshes([shelf])
+    compute_reaching_field(obj.vertices, furniture, "right", config)
+    assert furniture.collider_near(region) is furniture.collider  # all parts: the scene's one structure
