@@ -4,7 +4,9 @@ rounds, then the medians and their ratio. For a change that should not move spee
     python benchmarks/side_by_side.py OLD_TREE NEW_TREE OUT_JSON [ROUNDS] [grasp,reaching-field,reaching-body,wholebody]
 
 Each tree runs its own ``grasp-service`` (``PYTHONPATH`` set to the tree; ``PYTHON`` names the interpreter, the
-running one by default) with one torch thread; the machine should be otherwise idle.
+running one by default) with one torch thread; the machine should be otherwise idle. ``SIDE_BY_SIDE_KEEP=DIR`` also
+keeps every run's own JSON document there (``DIR/<side>_<benchmark>_<round>.json``: the eval's quality figures, to
+compare them old against new).
 """
 
 from __future__ import annotations
@@ -66,7 +68,12 @@ def main() -> None:
             args, parse = BENCHES[name]
             for side, tree in (("old", old), ("new", new)):
                 t0 = time.perf_counter()
-                for key, value in parse(run(tree, args)).items():
+                doc = run(tree, args)
+                if os.environ.get("SIDE_BY_SIDE_KEEP"):
+                    keep = Path(os.environ["SIDE_BY_SIDE_KEEP"])
+                    keep.mkdir(parents=True, exist_ok=True)
+                    (keep / f"{side}_{name}_{r}.json").write_text(json.dumps(doc, indent=1) + "\n")
+                for key, value in parse(doc).items():
                     raw[side].setdefault(key, []).append(value)
                 print(f"round {r} {side} {name} {time.perf_counter() - t0:.0f} s", flush=True)
     rows = [(k, statistics.median(raw["old"][k]), statistics.median(raw["new"][k])) for k in raw["old"]]

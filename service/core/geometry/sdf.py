@@ -175,6 +175,37 @@ class MeshSDF:
         self.report = SDFReport(method=method, watertight=watertight, winding_consistent=consistent,
                                 repairs=tuple(repairs), n_faces=n_faces)
 
+    STATE = ("_tc", "_mask", "_center", "_radius", "_normal_sum", "_g_center", "_g_radius", "_g_normal")
+    VERSION = 1  # of the build: part of stored structures' keys
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The structure as named arrays (for :class:`~service.core.cache.DiskCache`); :meth:`from_arrays` inverts
+        it."""
+        r = self.report
+        return {**{name: getattr(self, name).numpy() for name in self.STATE},
+                "vertices": np.asarray(self.mesh.vertices), "faces": np.asarray(self.mesh.faces),
+                "scalars": np.array([self.beta, self.chunk, self._g, self._cluster_size, self._max_edge,
+                                     self._use_ray, r.watertight, r.winding_consistent, r.n_faces], dtype=np.float64),
+                "method": np.array(r.method), "repairs": np.array(",".join(r.repairs))}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> MeshSDF:
+        sdf = cls.__new__(cls)
+        sdf.mesh = trimesh.Trimesh(arrays["vertices"], arrays["faces"], process=False)
+        beta, chunk, g, size, max_edge, use_ray, watertight, consistent, n_faces = arrays["scalars"].tolist()
+        sdf.beta, sdf.chunk, sdf._g, sdf._cluster_size, sdf._max_edge = beta, int(chunk), int(g), int(size), max_edge
+        sdf._use_ray = bool(use_ray)
+        sdf._vertex_tree = cKDTree(sdf.mesh.vertices)
+        for name in cls.STATE:
+            setattr(sdf, name, torch.from_numpy(np.ascontiguousarray(arrays[name])))
+        sdf._g_nc = (sdf._g_normal * sdf._g_center).sum(1)
+        sdf._c3 = sdf._center.T.contiguous()
+        sdf._n3 = sdf._normal_sum.T.contiguous()
+        repairs = tuple(r for r in str(arrays["repairs"]).split(",") if r)
+        sdf.report = SDFReport(method=str(arrays["method"]), watertight=bool(watertight),
+                               winding_consistent=bool(consistent), repairs=repairs, n_faces=int(n_faces))
+        return sdf
+
     def nbytes(self) -> int:
         """Resident bytes of the structure: its tensors, the mesh's arrays and what trimesh cached on it."""
         tensors = sum(t.numel() * t.element_size() for t in vars(self).values() if isinstance(t, torch.Tensor))

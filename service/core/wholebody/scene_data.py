@@ -50,14 +50,16 @@ def body_region(centre: np.ndarray) -> tuple[Region, str]:
 
 def exact_scene_sdf(bundle: ModelBundle, scene: ObstacleScene) -> MeshSDF:
     """Exact signed distance to the obstacle scene, for the reported body–receptacle penetration (built once per
-    scene, and kept with it: it goes when the scene leaves the cache)."""
+    scene or loaded from the disk cache, and kept with the scene: it goes when the scene leaves the cache)."""
 
     def build() -> MeshSDF:
         sdf = MeshSDF(scene.mesh.vertices, scene.mesh.faces)
         sdf.drop_mesh_cache()
         return sdf
 
-    return once_per(scene, "exact-sdf", build)
+    return once_per(scene, "exact-sdf", lambda: on_disk(
+        bundle.disk_cache, "exact-sdf", f"exact-sdf:v{MeshSDF.VERSION}:{mesh_key('mesh', scene.mesh)}", build,
+        MeshSDF.to_arrays, MeshSDF.from_arrays))
 
 
 def object_grid(bundle: ModelBundle, obj_mesh: trimesh.Trimesh) -> ReceptacleDistanceField:
