@@ -15,7 +15,7 @@ from pathlib import Path
 from service.core.bundle import ModelBundle
 from service.core.cache import DiskCache
 from service.core.grasp import warm_up as warm_up_kernels
-from service.memory import configure_process
+from service.memory import configure_process, release
 from service.settings import Settings
 
 __all__ = ["ModelBundle", "bundle_loader", "bundle_loader_for", "load_bundle", "warm_up", "warm_up_wholebody"]
@@ -77,6 +77,7 @@ def _worker_bundle(device: str, model_dir: str | None, cache_size: int, torch_th
     warm_up(bundle)
     if wholebody:
         warm_up_wholebody(bundle)
+    release()  # what loading and warming left free goes back to the system before the first job
     return bundle
 
 
