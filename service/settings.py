@@ -25,7 +25,8 @@ class Settings(BaseSettings):
         1, ge=0, description="Torch intra-op threads per process (0: torch's default). One thread per process is "
         "fastest on a small CPU shared by the API process and the workers.")
     log_level: str = Field("info", description="Log level of the service and uvicorn.")
-    data_dir: Path = Field(Path("data"), description="Where job records and results live (`jobs.sqlite3`).")
+    data_dir: Path = Field(Path("data"), description="Where job records and results live (`jobs.sqlite3`), and the "
+                           "disk cache (`cache/`).")
     workers: int = Field(1, ge=0, description="Worker processes the service starts for jobs (0: only external "
                          "`grasp-service worker` processes run them).")
     queue_limit: int = Field(64, ge=1, description="Most jobs queued or running at once; more get HTTP 429.")
