@@ -39,3 +39,21 @@ class ManoOut(BaseModel):
     betas: list[float] = Field(min_length=10, max_length=10)
     side: Hand
     body_model: str = Field(description="Asset id of the MANO model these parameters are for.")
+
+
+class PlausibilityOut(BaseModel):
+    """Could a person stand there (DESIGN §7): balance, support, trunk lean and head clearance of a posed body."""
+
+    centre_of_mass_m: Vec3 = Field(description="Volumetric centroid of the posed mesh at uniform density.")
+    balance_margin_cm: float | None = Field(
+        description="Signed distance of the centre of mass's floor projection to the boundary of the base of support "
+                    "(hull of the vertices within 2 cm of the floor), positive inside; null with no such vertex.")
+    balanced: bool = Field(description="Whether the balance margin is ≥ 0.")
+    centre_of_pressure_distance_cm: float | None = Field(
+        description="Floor distance of the centre of mass from IPMAN's centre of pressure (vertices up to 10 cm "
+                    "high, weighted exp(−100·h)); null with no such vertex.")
+    left_leg_supported: bool = Field(description="The left leg's lowest vertex is within 3 cm of the floor.")
+    right_leg_supported: bool = Field(description="The right leg's lowest vertex is within 3 cm of the floor.")
+    trunk_lean_deg: float = Field(description="Angle between the pelvis→neck joint vector and the vertical.")
+    head_in_receptacle_share: float | None = Field(
+        None, description="Share of head vertices inside the receptacle's convex hull (whole-body results only).")

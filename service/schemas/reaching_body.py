@@ -6,7 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.schemas.bodies import Gender, SmplxOut
+from service.schemas.bodies import Gender, PlausibilityOut, SmplxOut
 from service.schemas.common import SEED_MAX, Hand, TimingMs, Vec3
 
 
@@ -34,6 +34,7 @@ class ReachingBodyOut(BaseModel):
     direction_error_deg: float = Field(description="Angle between the achieved and the requested arm direction.")
     wrist_error_m: float = Field(description="Distance of the reaching wrist joint from the target.")
     lowest_vertex_z_m: float = Field(description="Height of the body's lowest vertex (0 = standing on the floor).")
+    plausibility: PlausibilityOut
 
 
 class ReachingBodyResponse(BaseModel):

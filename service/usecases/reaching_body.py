@@ -50,7 +50,8 @@ def reaching_body(req: ReachingBodyRequest, bundle: ModelBundle, *, max_samples:
                                       arm_direction=res.arm_direction[i].tolist(),
                                       direction_error_deg=float(errors[i]),
                                       wrist_error_m=float(res.wrist_error_m[i]),
-                                      lowest_vertex_z_m=float(res.lowest_z_m[i])))
+                                      lowest_vertex_z_m=float(res.lowest_z_m[i]),
+                                      plausibility=res.plausibility[i]))
     models = models_used(bundle, networks=("creach",), body_models=(res.body_model,))
     return ReachingBodyResponse(bodies=bodies, seed=seed, models=models,
                                 timing_ms={**res.timing_ms, "total": (time.perf_counter() - t0) * 1000.0})

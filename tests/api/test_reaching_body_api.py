@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from tests.helpers.clients import error, make_client
 from tests.helpers.paths import ROOT
@@ -43,6 +44,15 @@ def test_bodies_reach_the_target_along_the_direction(client):
         assert np.degrees(np.arccos(np.clip(arm @ requested, -1, 1))) == pytest.approx(b["direction_error_deg"],
                                                                                       abs=0.05)
         assert abs(float(out.vertices[0, :, 2].min())) < 1e-4 and b["lowest_vertex_z_m"] == 0.0
+        # plausibility, against trimesh's mass properties and the joints posed here
+        mesh = trimesh.Trimesh(out.vertices[0].double().numpy(), smplx_body.faces, process=False)
+        plaus = b["plausibility"]
+        np.testing.assert_allclose(plaus["centre_of_mass_m"], mesh.center_mass, atol=1e-4)
+        neck = out.joints[0, 12].double().numpy() - out.joints[0, 0].double().numpy()
+        assert plaus["trunk_lean_deg"] == pytest.approx(np.degrees(np.arccos(neck[2] / np.linalg.norm(neck))), abs=0.05)
+        assert plaus["balance_margin_cm"] is not None and plaus["balanced"] == (plaus["balance_margin_cm"] >= 0)
+        assert plaus["left_leg_supported"] or plaus["right_leg_supported"]  # the lowest vertex is on the floor
+        assert plaus["head_in_receptacle_share"] is None
 
 
 def test_same_seed_same_bodies_left_hand_and_alias(client):

@@ -17,6 +17,7 @@ from service.core.bodies.kinematics import SubsetSkinner
 from service.core.cache import once_per
 from service.core.errors import CoreError
 from service.core.nets import creach
+from service.core.plausibility import plausibility, regions_of
 from service.core.reach.correction import CorrectionConfig, correct_reach, lowest_z
 from service.core.reach.placement import canonical_conditions, world_from_canonical
 
@@ -52,6 +53,7 @@ class ReachResult:
     targets: np.ndarray  # [N,3]
     wrist_error_m: np.ndarray  # [N]
     lowest_z_m: np.ndarray  # [N] lowest vertex height (0 = on the floor)
+    plausibility: list[dict]  # [N] balance, support and trunk lean (:func:`~service.core.plausibility.plausibility`)
     z: np.ndarray  # [N,8] latent samples
     corrected: bool = True
     timing_ms: dict[str, float] = field(default_factory=dict)
@@ -151,18 +153,22 @@ def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike
         params["transl"] = transl_t.numpy().astype(np.float64)
         params["betas"] = np.array(b, dtype=np.float64)
         params["expression"] = np.zeros((n, 10))
-        if exact:  # joints from the kinematic chain, heights of every vertex: exact, and cheaper
-            _, pos, _ = full.fk(rot32, betas_t, g0)
+        if exact:  # joints from the kinematic chain, every vertex skinned: exact, and cheaper
+            g_rot, pos, rest = full.fk(rot32, betas_t, g0)
             joints = (pos + transl_t[:, None]).double().numpy()
-            verts_z = lowest_z(full, rot32, betas_t, g0, transl_t).double().numpy()
+            verts = (full.skin(g_rot, pos, rest, betas_t, g0) + transl_t[:, None]).double().numpy()
         else:
             posed = body(**{k: torch.as_tensor(v, dtype=body.dtype) for k, v in params.items()})
-            verts_z = posed.vertices[..., 2].min(1).values.double().numpy()
+            verts = posed.vertices.double().numpy()
             joints = posed.joints[:, :creach.N_JOINTS].double().numpy()
+    verts_z = verts[..., 2].min(1)
     if correct:
         params["transl"][:, 2] -= verts_z
         joints[..., 2] -= verts_z[:, None]
+        verts[..., 2] -= verts_z[:, None]
         verts_z = np.zeros_like(verts_z)
+    regions = regions_of(body)
+    plaus = [plausibility(v, body.faces, j, regions) for v, j in zip(verts, joints, strict=True)]
     wrist = joints[:, WRIST[hand]]
     arm = joints[:, ELBOW[hand]] - wrist
     arm /= np.linalg.norm(arm, axis=1, keepdims=True) + 1e-12
@@ -170,6 +176,6 @@ def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike
     ms = 1000.0
     return ReachResult(params=params, gender=gender, body_model=asset_id, hand=hand, arm_direction=arm,
                        requested_direction=unit, targets=targets, wrist_error_m=np.linalg.norm(wrist - targets, axis=1),
-                       lowest_z_m=verts_z, z=out["z"].numpy(), corrected=correct,
+                       lowest_z_m=verts_z, plausibility=plaus, z=out["z"].numpy(), corrected=correct,
                        timing_ms={"setup": (t1 - t0) * ms, "network": (t2 - t1) * ms, "correction": (t3 - t2) * ms,
                                   "measure": (t4 - t3) * ms, "total": (t4 - t0) * ms})

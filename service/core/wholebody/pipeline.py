@@ -25,6 +25,7 @@ from service.core.bodies.hands import body_to_hand, correspondence
 from service.core.bodies.models import SmplxBody
 from service.core.errors import CoreError
 from service.core.geometry.scene import ObstacleScene
+from service.core.plausibility import plausibility, regions_of
 from service.core.reaching_field import compute_reaching_field
 from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, Guides, candidate_grasps, choose_guides
 from service.core.wholebody.index_sets import BodyIndexSets
@@ -213,7 +214,7 @@ class WholeBodyRun:
         """DESIGN §7 figures of the bodies ``params`` (world SMPL-X arrays, one per guide of ``bodies``)."""
         return measure_bodies(self.bundle, bodies.body, bodies.body_model, bodies.sets, params, self.scene.scene,
                               self.object_mesh, bodies.guides.vertices, self.scene.centre, self.hand,
-                              report or (lambda *a: None))
+                              report or (lambda *a: None), self.scene.receptacle_hull)
 
     def result(self, bodies: OptimisedBodies, profile: str, seed: int, rf_stats: dict) -> WholeBodyResult:
         """Measure the bodies and close the run's timings: the result."""
@@ -268,12 +269,16 @@ def initial_bodies(bundle: ModelBundle, reach_params: dict, body_model: str, sid
 
 def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: BodyIndexSets, params: dict,
                    scene: ObstacleScene, object_mesh: trimesh.Trimesh, guide_v: np.ndarray, centre: np.ndarray,
-                   hand: str, report: Progress) -> tuple[list[dict], np.ndarray]:
-    """DESIGN §7 figures of each body, from exact signed distances; also returns the body vertices."""
+                   hand: str, report: Progress, receptacle_hull: np.ndarray | None = None
+                   ) -> tuple[list[dict], np.ndarray]:
+    """DESIGN §7 figures of each body, from exact signed distances, with its plausibility (balance, support, trunk
+    lean, head clearance: :func:`~service.core.plausibility.plausibility`); also returns the body vertices."""
     from service.core.grasp.object import prepare_object
 
     with torch.no_grad():
-        verts = body(**_tensor_params(params)).vertices.double().numpy()
+        posed = body(**_tensor_params(params))
+    verts, joints = posed.vertices.double().numpy(), posed.joints[:, :55].double().numpy()
+    regions = regions_of(body)
     rec_sdf = exact_scene_sdf(bundle, scene)
     gobj, _ = prepare_object(bundle, object_mesh)
     corr = correspondence(bundle.bodies.annotations(body_model), hand)
@@ -298,6 +303,7 @@ def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: 
             "lowest_vertex_z_m": float(v[:, 2].min()),
             "gaze_angle_deg": float(metrics_mod.direction_error_deg(centre - v[back], v[front] - v[back])),
             "touching": bool(contact > 0.0),
+            **plausibility(v, body.faces, joints[i], regions, receptacle_hull),
         })
         report("metrics", i + 1, len(verts))
     return out, verts

@@ -106,11 +106,13 @@ def hand_model_id(body_model: str, side: str) -> str:
 
 @dataclass
 class SceneData:
-    """A run's scene: the obstacles (receptacle and others), their distance grid, the object's centre."""
+    """A run's scene: the obstacles (receptacle and others), their distance grid, the object's centre and the
+    receptacle's convex hull (for the head-clearance figure)."""
 
     scene: ObstacleScene
     field: ReceptacleDistanceField | None
     centre: np.ndarray  # object bounding-box centre
+    receptacle_hull: np.ndarray  # [K, 3] vertices of the receptacle's convex hull
 
 
 def scene_data(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
@@ -118,4 +120,6 @@ def scene_data(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mes
     """The (cached) scene of an object resting on ``receptacle_mesh`` among ``obstacles``."""
     scene = obstacle_scene(bundle, receptacle_mesh, obstacles)
     obj_v = np.asarray(object_mesh.vertices, dtype=np.float64)
-    return SceneData(scene, scene.distance_field, 0.5 * (obj_v.min(0) + obj_v.max(0)))
+    hull = bundle.derived.get(mesh_key("convex-hull", receptacle_mesh),
+                              lambda: np.asarray(receptacle_mesh.convex_hull.vertices, dtype=np.float64))
+    return SceneData(scene, scene.distance_field, 0.5 * (obj_v.min(0) + obj_v.max(0)), hull)

@@ -81,14 +81,34 @@ def _summary(res: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, float]:
             "direction_deg_median": float(np.median(res["direction"][mask])),
             "wrist_cm": float(res["wrist"][mask].mean() * 100),
             "wrist_cm_median": float(np.median(res["wrist"][mask]) * 100),
-            "lowest_z_cm": float(np.abs(res["lowest"][mask]).mean() * 100)}
+            "lowest_z_cm": float(np.abs(res["lowest"][mask]).mean() * 100),
+            **plausibility_summary(res, mask)}
+
+
+def plausibility_columns(plaus: list[dict]) -> dict[str, np.ndarray]:
+    """Per-body plausibility figures (:func:`~service.core.plausibility.plausibility`) as columns."""
+    margin = [np.nan if p["balance_margin_cm"] is None else p["balance_margin_cm"] for p in plaus]
+    return {"balanced": np.array([p["balanced"] for p in plaus], bool), "margin_cm": np.array(margin, float),
+            "both_legs": np.array([p["left_leg_supported"] and p["right_leg_supported"] for p in plaus], bool),
+            "lean_deg": np.array([p["trunk_lean_deg"] for p in plaus], float)}
+
+
+def plausibility_summary(res: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, float]:
+    """Share balanced, mean balance margin (over bodies with a base of support), share with both legs supported,
+    mean trunk lean."""
+    margin = res["margin_cm"][mask]
+    return {"balanced_share": float(res["balanced"][mask].mean()),
+            "balance_margin_cm": float(np.nanmean(margin)) if np.isfinite(margin).any() else float("nan"),
+            "both_legs_share": float(res["both_legs"][mask].mean()),
+            "trunk_lean_deg": float(res["lean_deg"][mask].mean())}
 
 
 def run_side(bundle: ModelBundle, req: EvalRequests, side: str, correct: bool, seed: int, chunk: int = 400,
              progress: Callable[[int], object] | None = None) -> tuple[dict, float, float]:
     """All pairs of one arm and mode: per-pair errors and the mean inference time per body (ms): wall clock and
     process CPU time (what it costs on a free core; wall time stretches on a shared machine)."""
-    out = {"direction": [], "wrist": [], "lowest": []}
+    out = {"direction": [], "wrist": [], "lowest": [], "balanced": [], "margin_cm": [], "both_legs": [],
+           "lean_deg": []}
     elapsed = cpu = 0.0
     for i in range(0, len(req.targets), chunk):
         sl = slice(i, i + chunk)
@@ -99,6 +119,8 @@ def run_side(bundle: ModelBundle, req: EvalRequests, side: str, correct: bool, s
         out["direction"].append(r.direction_error_deg)
         out["wrist"].append(r.wrist_error_m)
         out["lowest"].append(r.lowest_z_m)
+        for key, col in plausibility_columns(r.plausibility).items():
+            out[key].append(col)
         if progress:
             progress(len(r.wrist_error_m))
     n = len(req.targets)
@@ -148,8 +170,8 @@ def evaluate(bundle: ModelBundle, data_root: Path, k: int = 60, seed: int = 0, s
 
 def format_table(results: dict) -> str:
     """The eval as a Markdown table."""
-    lines = ["| arm | mode | pairs | direction ° (median) | wrist cm (median) | lowest z cm | diversity cm | ms/body "
-             "(CPU ms) |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| arm | mode | pairs | direction ° (median) | wrist cm (median) | lowest z cm | balanced % (margin cm) "
+             "| both legs % | trunk lean ° | diversity cm | ms/body (CPU ms) |", "|---" * 11 + "|"]
     for side, arm in results["arms"].items():
         for mode in ("corrected", "network_only"):
             m = arm[mode]
@@ -157,8 +179,18 @@ def format_table(results: dict) -> str:
                 s = m[subset]
                 lines.append(f"| {side} | {mode.replace('_', ' ')} | {subset} {s['pairs']} | "
                              f"{s['direction_deg']:.2f} ({s['direction_deg_median']:.2f}) | {s['wrist_cm']:.2f} "
-                             f"({s['wrist_cm_median']:.2f}) | {s['lowest_z_cm']:.2f} | {m['diversity_cm']:.1f} | "
+                             f"({s['wrist_cm_median']:.2f}) | {s['lowest_z_cm']:.2f} | "
+                             f"{100 * s['balanced_share']:.0f} ({s['balance_margin_cm']:.1f}) | "
+                             f"{100 * s['both_legs_share']:.0f} | {s['trunk_lean_deg']:.1f} | "
+                             f"{m['diversity_cm']:.1f} | "
                              f"{m['ms_per_body']:.1f} ({m['cpu_ms_per_body']:.1f}) |")
+    lines += ["", "Corrected bodies by wrist height (supported pairs):", "",
+              "| arm | band | pairs | balanced % (margin cm) | both legs % | trunk lean ° |", "|---" * 6 + "|"]
+    for side, arm in results["arms"].items():
+        for name, s in arm["corrected"]["supported_by_band"].items():
+            lines.append(f"| {side} | {name} | {s['pairs']} | {100 * s['balanced_share']:.0f} "
+                         f"({s['balance_margin_cm']:.1f}) | {100 * s['both_legs_share']:.0f} | "
+                         f"{s['trunk_lean_deg']:.1f} |")
     return "\n".join(lines)
 
 

@@ -246,7 +246,8 @@ def run(profiles: Sequence[str] = PROFILES, n_configs: int = 12, samples: int = 
              if p in profiles or DERIVED_ROWS.get(p) in profiles]
     summary = summarise(records, per_spot, shown)
     networks = {a["id"]: a["sha256"] for a in bundle.describe() if a["kind"] == "network"}
-    doc = {"summary": summary, "spots": per_spot, "records": records, "skipped": skipped,
+    doc = {"summary": summary, "plausibility_by_band": plausibility_by_band(records, shown), "spots": per_spot,
+           "records": records, "skipped": skipped,
            "networks": networks,
            "settings": {"configs": n_configs, "samples": samples, "seed": seed, "refine": refine, "torch_threads": 1,
                         "cpu_count": os.cpu_count(), "load_average": list(os.getloadavg()),
@@ -280,11 +281,54 @@ def summarise(records: list[dict], per_spot: list[dict], profiles: Sequence[str]
             "abs_lowest_z_cm": float(np.mean([abs(r["lowest_vertex_z_m"]) * 100 for r in rs])),
             "touching_pct": 100.0 * mean("touching"),
             "failed_spots": sum(1 for p in per_spot if p["profile"] == src and "error" in p),
+            **plausibility_summary(rs),
+            "trunk_lean_deg_0.6_1.2": plausibility_summary(
+                [r for r in rs if 0.6 <= r["object_height_m"] < 1.2])["trunk_lean_deg"],
         })
     fast = next((r for r in rows if r["profile"] == "fast"), None)
     for r in rows:
         if fast is not None:
             r["time_ratio_vs_fast"] = r["time_s_median"] / fast["time_s_median"]
+    return rows
+
+
+HEIGHT_BANDS_M = ((0.0, 0.4), (0.4, 0.6), (0.6, 1.2), (1.2, 1.6), (1.6, math.inf))
+HEAD_INSIDE_SHARE = 0.05  # a head counts as inside the receptacle when more than this share of it is
+
+
+def plausibility_summary(records: list[dict]) -> dict:
+    """Balance, support, trunk lean and head clearance over records (DESIGN §7): balanced %, mean balance margin
+    (cm, bodies with a base of support), both legs supported %, mean trunk lean (°), heads inside the receptacle
+    (%, more than ``HEAD_INSIDE_SHARE`` of the head), mean centre-of-pressure distance (cm)."""
+    if not records:
+        return {k: float("nan") for k in ("balanced_pct", "balance_margin_cm", "both_legs_supported_pct",
+                                          "trunk_lean_deg", "head_inside_pct", "centre_of_pressure_distance_cm")}
+
+    def mean_of(key: str) -> float:
+        vals = [float(r[key]) for r in records if r.get(key) is not None]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    return {
+        "balanced_pct": 100.0 * float(np.mean([bool(r["balanced"]) for r in records])),
+        "balance_margin_cm": mean_of("balance_margin_cm"),
+        "both_legs_supported_pct": 100.0 * float(np.mean([r["left_leg_supported"] and r["right_leg_supported"]
+                                                           for r in records])),
+        "trunk_lean_deg": mean_of("trunk_lean_deg"),
+        "head_inside_pct": 100.0 * float(np.mean([r.get("head_in_receptacle_share", 0.0) > HEAD_INSIDE_SHARE
+                                                  for r in records])),
+        "centre_of_pressure_distance_cm": mean_of("centre_of_pressure_distance_cm"),
+    }
+
+
+def plausibility_by_band(records: list[dict], profiles: Sequence[str]) -> list[dict]:
+    """:func:`plausibility_summary` per profile and object-height band (``HEIGHT_BANDS_M``)."""
+    rows = []
+    for prof in profiles:
+        for lo, hi in HEIGHT_BANDS_M:
+            rs = [r for r in records if r["profile"] == prof and lo <= r["object_height_m"] < hi]
+            if rs:
+                rows.append({"profile": prof, "band_m": [lo, None if math.isinf(hi) else hi], "samples": len(rs),
+                             **plausibility_summary(rs)})
     return rows
 
 
@@ -300,6 +344,22 @@ def format_table(results: dict) -> str:
     lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for r in results["summary"]:
         lines.append("| " + " | ".join(fmt.format(r.get(k, float("nan"))) for k, fmt in cols) + " |")
+    heads = ["profile", "samples", "balanced %", "margin cm", "both legs %", "trunk lean °", "lean ° (0.6–1.2 m)",
+             "head inside %", "CoP distance cm"]
+    cols = [("profile", "{}"), ("samples", "{}"), ("balanced_pct", "{:.0f}"), ("balance_margin_cm", "{:.1f}"),
+            ("both_legs_supported_pct", "{:.0f}"), ("trunk_lean_deg", "{:.1f}"), ("trunk_lean_deg_0.6_1.2", "{:.1f}"),
+            ("head_inside_pct", "{:.0f}"), ("centre_of_pressure_distance_cm", "{:.1f}")]
+    lines += ["", "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+    for r in results["summary"]:
+        lines.append("| " + " | ".join(fmt.format(r.get(k, float("nan"))) for k, fmt in cols) + " |")
+    lines += ["", "| profile | object height m | samples | balanced % | margin cm | both legs % | trunk lean ° | "
+                  "head inside % |", "|---|---|---|---|---|---|---|---|"]
+    for r in results["summary_doc"].get("plausibility_by_band", []):
+        lo, hi = r["band_m"]
+        band = f"< {hi:.1f}" if lo == 0 else (f"> {lo:.1f}" if hi is None else f"{lo:.1f}–{hi:.1f}")
+        lines.append(f"| {r['profile']} | {band} | {r['samples']} | {r['balanced_pct']:.0f} | "
+                     f"{r['balance_margin_cm']:.1f} | {r['both_legs_supported_pct']:.0f} | {r['trunk_lean_deg']:.1f} | "
+                     f"{r['head_inside_pct']:.0f} |")
     s = results["summary_doc"]["settings"]
     lines.append(f"({s['configs']} configurations x {s['samples']} samples, seed {s['seed']}, 1 torch thread, "
                  f"{s['cpu_count']} CPUs, load average at the end {s['load_average'][0]:.1f}, "

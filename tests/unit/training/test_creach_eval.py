@@ -42,8 +42,16 @@ def test_evaluate_table_card_and_preview(bundle, tmp_path):
         assert fixed["wrist_cm"] < raw["wrist_cm"] and fixed["direction_deg"] < raw["direction_deg"]
         assert arm["corrected"]["all"]["lowest_z_cm"] < 1e-3 < arm["network_only"]["all"]["lowest_z_cm"]
         assert arm["corrected"]["diversity_cm"] > 0 and arm["corrected"]["ms_per_body"] > 0
+        every = arm["corrected"]["all"]
+        assert 0.0 <= every["balanced_share"] <= 1.0 and np.isfinite(every["balance_margin_cm"])
+        assert every["both_legs_share"] <= 1.0 and 0.0 <= every["trunk_lean_deg"] < 180.0
+        bands = arm["corrected"]["supported_by_band"]
+        assert sum(b["pairs"] for b in bands.values()) == fixed["pairs"]
     table = format_table(results)
-    assert len(table.splitlines()) == 2 + 8 and "network only" in table
+    main, by_band = table.split("\n\n", 1)
+    assert len(main.splitlines()) == 2 + 8 and "network only" in main
+    band_rows = [ln for ln in by_band.splitlines() if ln.startswith("| right |") or ln.startswith("| left |")]
+    assert len(band_rows) == sum(len(results["arms"][s]["corrected"]["supported_by_band"]) for s in ("right", "left"))
     card = tmp_path / "creach.json"
     card.write_text(json.dumps({"sha256": "abc", "figures": {"validation": {"x": 1}}}))
     assert not update_card(card, results, "cmd", "other")
