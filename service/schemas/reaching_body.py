@@ -24,8 +24,10 @@ class ReachingBodyRequest(BaseModel):
     betas: list[float] | None = Field(None, min_length=10, max_length=10, description="SMPL-X shape (default 0).")
     num_samples: int = Field(1, ge=1, description="Bodies to sample (at most the server's max_samples).")
     seed: int | None = Field(None, ge=0, le=SEED_MAX, description="Makes the bodies reproducible.")
-    correct: bool = Field(True, description="Refine the network's body: lowest vertex on the floor, then spine and "
-                                            "arm steps that put the wrist on the target along the direction.")
+    correct: bool = Field(True, description="Refine the network's body: lowest vertex on the floor, spine and arm "
+                                            "steps that put the wrist on the target along the direction, then a "
+                                            "stance step that steadies a body whose centre of mass is not well "
+                                            "inside its base of support.")
 
 
 class ReachingBodyOut(BaseModel):

@@ -11,6 +11,7 @@ import torch
 from service.core import rotations
 from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.kinematics import SubsetSkinner
+from service.core.least_squares import levenberg_marquardt
 
 SPINE_JOINTS = (3, 6, 9)
 
@@ -86,38 +87,24 @@ def correct_reach(skin: SubsetSkinner, rotmats: torch.Tensor, transl: torch.Tens
     rest = skin.rest_joints(betas, torch.zeros(n, dtype=torch.long))[:, chain]
     rel = torch.cat([torch.zeros_like(rest[:, :1]), rest[:, 1:] - rest[:, :-1]], dim=1)
     root = rest[:, 0] + transl
-    k3 = 3 * (len(chain) - 2)
     prior = torch.tensor([cfg.spine_prior] * 3 * len(SPINE_JOINTS) + [cfg.arm_prior] * 3 * 3, dtype=rotmats.dtype)
     args = (rel, root, targets, directions, cfg.direction_weight)
-    local = rotmats[:, chain].clone()
-    acc = torch.zeros(n, k3, dtype=local.dtype)  # accumulated increments (the prior's argument)
-    r, jac = _reach_residuals(local, *args)
-    cost = (r * r).sum(1)
-    mu = torch.full((n, 1), cfg.damping, dtype=local.dtype)
-    eye = torch.eye(k3, dtype=local.dtype)
     wrist_tol2 = cfg.tolerance_m ** 2
     dir_tol = cfg.direction_weight * 2 * math.sin(math.radians(cfg.tolerance_deg) / 2)  # chord of that angle
-    for _ in range(cfg.steps):
-        if bool(((r[:, :3] ** 2).sum(1) < wrist_tol2).all() and (r[:, 3:].norm(dim=1) < dir_tol).all()):
-            break
-        jt = jac.transpose(1, 2)
-        lhs = jt @ jac + torch.diag_embed(prior.expand(n, -1)) + mu[:, :, None] * eye
-        rhs = -(jt @ r[..., None])[..., 0] - prior * acc
-        delta = torch.linalg.solve(lhs, rhs).reshape(n, -1, 3)
-        norm = delta.norm(dim=-1, keepdim=True)
-        delta = delta * (cfg.max_step_rad / norm.clamp_min(cfg.max_step_rad))
-        cand = local.clone()
-        cand[:, 1:-1] = local[:, 1:-1] @ rotations.axis_angle_to_matrix(delta)
-        cand_acc = acc + delta.reshape(n, -1)
-        r2, jac2 = _reach_residuals(cand, *args)
-        cost2 = (r2 * r2).sum(1) + (prior * cand_acc * cand_acc).sum(1)
-        ok = cost2 < cost
-        local = torch.where(ok[:, None, None, None], cand, local)
-        acc = torch.where(ok[:, None], cand_acc, acc)
-        r = torch.where(ok[:, None], r2, r)
-        jac = torch.where(ok[:, None, None], jac2, jac)
-        cost = torch.where(ok, cost2, cost)
-        mu = torch.where(ok[:, None], mu * 0.3, mu * 10.0)
+
+    def residuals(state: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        return _reach_residuals(state[0], *args)
+
+    def apply(state: tuple[torch.Tensor, ...], delta: torch.Tensor) -> tuple[torch.Tensor]:
+        cand = state[0].clone()
+        cand[:, 1:-1] = state[0][:, 1:-1] @ rotations.axis_angle_to_matrix(delta.reshape(n, -1, 3))
+        return (cand,)
+
+    def done(r: torch.Tensor) -> bool:
+        return bool(((r[:, :3] ** 2).sum(1) < wrist_tol2).all() and (r[:, 3:].norm(dim=1) < dir_tol).all())
+
+    (local,) = levenberg_marquardt(residuals, apply, (rotmats[:, chain].clone(),), prior, steps=cfg.steps,
+                                   damping=cfg.damping, max_block=cfg.max_step_rad, done=done)
     out = rotmats.clone()
     out[:, chain] = local
     return out

@@ -14,12 +14,14 @@ from numpy.typing import ArrayLike
 
 from service.core.bodies.joints import ELBOW, WRIST
 from service.core.bodies.kinematics import SubsetSkinner
+from service.core.bodies.mass import vertex_masses
 from service.core.cache import once_per
 from service.core.errors import CoreError
 from service.core.nets import creach
 from service.core.plausibility import plausibility, regions_of
 from service.core.reach.correction import CorrectionConfig, correct_reach, lowest_z
 from service.core.reach.placement import canonical_conditions, world_from_canonical
+from service.core.reach.stance import STANCE, StanceConfig, steady
 
 if TYPE_CHECKING:
     from service.core.bodies.models import SmplxBody
@@ -76,6 +78,15 @@ def body_skinner(body: SmplxBody) -> tuple[SubsetSkinner, bool]:
     return once_per(body, "body-skinner", build)
 
 
+def vertex_masses_of(body: SmplxBody) -> torch.Tensor:
+    """The rest-pose vertex masses of ``body`` (:func:`~service.core.bodies.mass.vertex_masses`), found once."""
+    def build() -> torch.Tensor:
+        rest = body.model.v_template.detach().double().cpu().numpy()
+        return torch.as_tensor(vertex_masses(rest, body.faces), dtype=torch.float32)
+
+    return once_per(body, "vertex-masses", build)
+
+
 def body_model_id(bodies: BodyModels, gender: str) -> str:
     """The SMPL-X asset of ``gender``: the official one when the deployment has it, else the stand-in."""
     if gender not in GENDERS:
@@ -90,7 +101,8 @@ def body_model_id(bodies: BodyModels, gender: str) -> str:
 def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike, hand: str, *, gender: str = "neutral",
                     betas: ArrayLike | None = None,
                     num_samples: int = 1, seed: int = 0, correct: bool = True,
-                    correction: CorrectionConfig | None = None) -> ReachResult:
+                    correction: CorrectionConfig | None = None,
+                    stance: StanceConfig | None = STANCE) -> ReachResult:
     """SMPL-X bodies whose ``hand`` ('right'|'left') wrist reaches each world target [N,3] with the arm along the
     matching approach direction [N,3] (unit wrist→elbow, pointing where the hand comes from), seeded.
 
@@ -146,8 +158,12 @@ def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike
         transl_t = torch.as_tensor(transl, dtype=dtype)
         if correct:
             transl_t[:, 2] -= lowest_z(full, rot32, betas_t, g0, transl_t)
-            rot32 = correct_reach(full, rot32, transl_t, betas_t, torch.as_tensor(targets, dtype=dtype),
-                                  torch.as_tensor(unit, dtype=dtype), hand, correction)
+            targets_t, unit_t = torch.as_tensor(targets, dtype=dtype), torch.as_tensor(unit, dtype=dtype)
+            rot32 = correct_reach(full, rot32, transl_t, betas_t, targets_t, unit_t, hand, correction)
+            if stance is not None:
+                regions = regions_of(body)
+                rot32, transl_t = steady(full, vertex_masses_of(body), (regions.legs["left"], regions.legs["right"]),
+                                         rot32, transl_t, betas_t, g0, targets_t, unit_t, hand, stance)
         t3 = time.perf_counter()
         params = {k: v.numpy().astype(np.float64) for k, v in creach.split_fullpose(rot32).items()}
         params["transl"] = transl_t.numpy().astype(np.float64)
@@ -162,12 +178,12 @@ def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike
             verts = posed.vertices.double().numpy()
             joints = posed.joints[:, :creach.N_JOINTS].double().numpy()
     verts_z = verts[..., 2].min(1)
+    regions = regions_of(body)
     if correct:
         params["transl"][:, 2] -= verts_z
         joints[..., 2] -= verts_z[:, None]
         verts[..., 2] -= verts_z[:, None]
         verts_z = np.zeros_like(verts_z)
-    regions = regions_of(body)
     plaus = [plausibility(v, body.faces, j, regions) for v, j in zip(verts, joints, strict=True)]
     wrist = joints[:, WRIST[hand]]
     arm = joints[:, ELBOW[hand]] - wrist
