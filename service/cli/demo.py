@@ -20,6 +20,12 @@ METRIC_LABELS = (
     ("lowest_vertex_z_m", "lowest vertex z", "m"),
     ("gaze_angle_deg", "gaze angle", "°"),
     ("touching", "hand touches the object", ""),
+    ("balanced", "balanced", ""),
+    ("balance_margin_cm", "balance margin", "cm"),
+    ("left_leg_supported", "left leg supported", ""),
+    ("right_leg_supported", "right leg supported", ""),
+    ("trunk_lean_deg", "trunk lean", "°"),
+    ("head_in_receptacle_share", "head inside the receptacle", ""),
 )
 
 
@@ -59,7 +65,7 @@ def run_demo(out_dir: Path, *, hand: str = "right", num_samples: int = 1, seed: 
             f"translated back: {s.translated_back}")
         for key, label, unit in METRIC_LABELS:
             v = s.metrics[key]
-            text = str(v) if isinstance(v, bool) else f"{v:.3f}"
+            text = str(v) if isinstance(v, bool) or v is None else f"{v:.3f}"
             log(f"  {label:<28} {text} {unit}".rstrip())
     log("stage timings (ms, whole batch): " + ", ".join(f"{k[:-3]} {v:.0f}" for k, v in result.timings.items()))
     log(f"optimisation iterations: {result.iterations}")

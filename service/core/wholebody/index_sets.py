@@ -20,6 +20,10 @@ class BodyIndexSets:
     contact: np.ndarray  # positions in ``hand`` attracted to the object in the contact stage
     finger: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # [H] finger of each, −1 palm
     palm_pair: tuple[int, int] | None = None  # positions in ``hand``: unit(v[b] − v[a]) points out of the palm
+    head: np.ndarray | None = None  # positions in ``simplified`` on the head (kept out of the receptacle's hull)
+    mass: np.ndarray | None = None  # [P] masses of ``simplified``: Σ m·v is the centre of mass (bodies/mass.py)
+    support_leg: np.ndarray | None = None  # [len(soles) + P] leg of each sole and simplified vertex (the Poser's
+    # floor group): 0 left, 1 right, −1 neither
 
     @classmethod
     def from_annotations(cls, annotations: dict, side: str, mano_weights: np.ndarray,

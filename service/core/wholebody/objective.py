@@ -17,6 +17,14 @@ from scipy.sparse.csgraph import connected_components
 PEN_THRESHOLD = 0.005  # on the signed *squared* distance, m² (≈ 7 cm), as the reference
 WEIGHTS_STAGE1 = {"penetration": 1000.0, "floor": 1.0, "pose_prior": 20.0, "hand": 20.0, "gaze": 1.0,
                   "posture": 1.0}
+# with the standing terms (Profile.balance; docs/decisions/wholebody-balance.md), which also raise the hand's weight
+# so that the guide still wins
+WEIGHTS_STANDING = {"balance": 300.0, "legs": 300.0, "lean": 40.0, "head": 1000.0, "hand": 60.0}
+
+
+def stage1_weights(balance: bool) -> dict[str, float]:
+    """Stage 1's term weights: the published ones, with the standing terms' when ``balance``."""
+    return {**WEIGHTS_STAGE1, **WEIGHTS_STANDING} if balance else dict(WEIGHTS_STAGE1)
 HAND_FACTOR_STAGE1 = 10.0
 WEIGHTS_STAGE2 = {"hand": 2000.0, "shoulder": 1.0, "elbow": 0.8, "wrist": 0.6}
 HAND_FACTOR_STAGE2 = 50.0

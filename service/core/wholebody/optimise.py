@@ -20,18 +20,19 @@ import torch
 from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.layout import SMPLX_PARAMS
 from service.core.bodies.models import SmplxBody
+from service.core.wholebody.balance import StandingTerms
 from service.core.wholebody.contact import ContactStage
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.objective import (
     HAND_FACTOR_STAGE1,
     HAND_FACTOR_STAGE2,
-    WEIGHTS_STAGE1,
     WEIGHTS_STAGE2,
     _graph,
     gaze_angle,
     hand_match,
     penetration_terms,
     posture_vector,
+    stage1_weights,
 )
 from service.core.wholebody.poser import Poser
 from service.core.wholebody.profiles import Profile
@@ -52,6 +53,7 @@ class OptimisationInput:
     object_centre: np.ndarray  # [N, 3] gaze target
     horizontal_directions: np.ndarray  # [N, 3] unit floor directions towards the body (translate-back)
     side: str
+    receptacle_planes: np.ndarray | None = None  # [F, 4] the receptacle's convex hull (the head stays out of it)
 
 
 @dataclass
@@ -140,7 +142,11 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
             "hand": hand_match(out["hand"], guide, emphasis, HAND_FACTOR_STAGE1),
             "gaze": gaze_angle(out["gaze"][:, 0], out["gaze"][:, 1], target),
             "posture": -(h0 * posture_vector(out["joints"])).sum(1),
+            **(standing(out) if standing is not None else {}),
         }
+
+    standing = StandingTerms(sets, target[:, 2], inp.receptacle_planes, dtype) if profile.balance else None
+    weights1 = stage1_weights(profile.balance)
 
     # ---- stage 1
     free1 = ("body_pose", "global_orient", "transl")
@@ -152,7 +158,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
     it = 0
     for it in range(total):
         terms = stage1_terms(params)
-        loss = sum(WEIGHTS_STAGE1[k] * v for k, v in terms.items())
+        loss = sum(weights1[k] * v for k, v in terms.items())
         opt.zero_grad(set_to_none=True)
         loss.sum().backward()
         opt.step()
@@ -225,7 +231,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
 
     with torch.no_grad():  # the whole objective at the end, for best-of-K selection
         final = stage1_terms(params)
-        final_loss = (sum(WEIGHTS_STAGE1[k] * v for k, v in final.items())
+        final_loss = (sum(weights1[k] * v for k, v in final.items())
                       + WEIGHTS_STAGE2["hand"] * hand_match(poser(params)["hand"], guide, emphasis,
                                                             HAND_FACTOR_STAGE2)).numpy()
     return OptimisationResult(params=as_arrays(params), objective=objective.astype(np.float64),

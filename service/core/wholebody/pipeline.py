@@ -201,7 +201,7 @@ class WholeBodyRun:
         sets = index_sets(bundle, body_model, hand)
         inp = OptimisationInput(params=params0, prior_body_pose=params0["body_pose"], guide_vertices=guides.vertices,
                                 object_centre=np.tile(sc.centre, (n, 1)), horizontal_directions=guides.horizontal,
-                                side=hand)
+                                side=hand, receptacle_planes=sc.receptacle_planes)
         contact = object_surface(bundle, self.object_mesh).fresh() if prof.contact_iterations > 0 else None
         res = optimise(body, sets, inp, sc.field, prof, object_field=contact, progress=report, keep_stage2=keep_stage2)
         self.timings["optimisation"] = time.perf_counter() - t0

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class Profile:
     """How the optimisation is run; the objective is the same for every profile, but ``floored`` makes its floor
-    term a constraint."""
+    term a constraint and ``balance`` off leaves out the standing terms."""
 
     name: str
     lr: float
@@ -24,6 +24,8 @@ class Profile:
     subset: bool = False
     contact_iterations: int = 0
     floored: bool = False  # stage 1 holds the lowest vertex on z = 0 instead of weighing |lowest z| by 1
+    balance: bool = True  # stage 1 also keeps the body standing: balanced, legs and soles on the floor, the trunk
+    # not folded, the head out of the receptacle (docs/decisions/wholebody-balance.md); off: the published objective
 
     def capped(self, max_iterations: int | None) -> Profile:
         """The profile with each stage capped at ``max_iterations`` (None: unchanged)."""

@@ -8,11 +8,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
+from scipy.spatial import ConvexHull
 
+from service.core.bodies.mass import vertex_masses
 from service.core.cache import mesh_key
 from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.scene import ObstacleScene
 from service.core.geometry.sdf import MeshSDF
+from service.core.plausibility import regions_of
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.surface import ObjectSurface
 
@@ -94,6 +97,13 @@ def index_sets(bundle: ModelBundle, body_model: str, side: str) -> BodyIndexSets
         spec = hand_spec(bundle, body_model.split("-smplx-")[0])
         sets.contact = np.flatnonzero(spec.inner)  # palm side
         sets.palm_pair = spec.palm_pair
+        rest = body.model.v_template.detach().double().numpy()
+        sets.mass = vertex_masses(rest, body.faces, sets.simplified)
+        regions = regions_of(body)
+        sets.head = np.flatnonzero(np.isin(sets.simplified, regions.head))
+        support = np.concatenate([sets.soles, sets.simplified])
+        sets.support_leg = np.where(np.isin(support, regions.legs["left"]), 0,
+                                    np.where(np.isin(support, regions.legs["right"]), 1, -1))
         return sets
 
     return bundle.derived.get(f"wholebody-sets:{body_model}:{side}", build)
@@ -113,6 +123,7 @@ class SceneData:
     field: ReceptacleDistanceField | None
     centre: np.ndarray  # object bounding-box centre
     receptacle_hull: np.ndarray  # [K, 3] vertices of the receptacle's convex hull
+    receptacle_planes: np.ndarray  # [F, 4] its face planes: unit outward normal n and offset d, n·x + d > 0 outside
 
 
 def scene_data(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
@@ -120,6 +131,11 @@ def scene_data(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mes
     """The (cached) scene of an object resting on ``receptacle_mesh`` among ``obstacles``."""
     scene = obstacle_scene(bundle, receptacle_mesh, obstacles)
     obj_v = np.asarray(object_mesh.vertices, dtype=np.float64)
-    hull = bundle.derived.get(mesh_key("convex-hull", receptacle_mesh),
-                              lambda: np.asarray(receptacle_mesh.convex_hull.vertices, dtype=np.float64))
-    return SceneData(scene, scene.distance_field, 0.5 * (obj_v.min(0) + obj_v.max(0)), hull)
+    hull, planes = bundle.derived.get(mesh_key("convex-hull", receptacle_mesh), lambda: convex_hull(receptacle_mesh))
+    return SceneData(scene, scene.distance_field, 0.5 * (obj_v.min(0) + obj_v.max(0)), hull, planes)
+
+
+def convex_hull(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices [K, 3] and face planes [F, 4] (outward unit normal, offset) of a mesh's convex hull."""
+    hull = ConvexHull(np.asarray(mesh.vertices, dtype=np.float64))
+    return hull.points[hull.vertices], hull.equations

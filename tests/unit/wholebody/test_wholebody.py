@@ -46,10 +46,8 @@ def standing(bundle, n: int = 1) -> dict[str, np.ndarray]:
 
 
 def sets_for(bundle, side: str) -> BodyIndexSets:
-    body = bundle.bodies.get(BODY)
-    hand = bundle.bodies.get(f"standin-mano-{side}")
-    return BodyIndexSets.from_annotations(bundle.bodies.annotations(BODY), side,
-                                             hand.model.lbs_weights.numpy(), body.model.v_template.numpy())
+    """The service's index sets of the stand-in body (with its masses, legs and head)."""
+    return index_sets(bundle, BODY, side)
 
 
 def guide_from_pose(bundle, params: dict, side: str) -> np.ndarray:
@@ -104,8 +102,8 @@ def _lowest_z(body, params: dict) -> float:
 
 
 def test_fast_profile_keeps_the_body_on_the_floor_under_a_high_guide(bundle):
-    """The published |lowest z| weight (1, against 20 for the hand) lets a body rise to a guide above its reach;
-    the fast profile holds the lowest vertex on the floor and reaches with the pose instead."""
+    """The published objective (|lowest z| weighed 1, against 20 for the hand) lets a body rise to a guide above its
+    reach; the fast profile holds the lowest vertex on the floor and reaches with the pose instead."""
     from dataclasses import replace
 
     body = bundle.bodies.get(BODY)
@@ -116,7 +114,7 @@ def test_fast_profile_keeps_the_body_on_the_floor_under_a_high_guide(bundle):
                                object_centre=guide.mean(1), horizontal_directions=np.array([[0.0, -1.0, 0.0]]),
                                side="right")
     fast = PROFILES["fast"].capped(150)
-    floating = optimise(body, sets_for(bundle, "right"), inp, None, replace(fast, floored=False))
+    floating = optimise(body, sets_for(bundle, "right"), inp, None, replace(fast, floored=False, balance=False))
     floored = optimise(body, sets_for(bundle, "right"), inp, None, fast)
     assert _lowest_z(body, floating.params) > 0.03
     assert abs(_lowest_z(body, floored.params)) < 0.005
