@@ -12,7 +12,7 @@ from service.api import metrics
 from service.api.errors import install_error_handlers
 from service.api.limits import BodySizeLimit
 from service.api.metrics import Metrics, MetricsMiddleware
-from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, wholebody
+from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, samples, viewer, wholebody
 from service.heap import freeze_startup_heap, thaw
 from service.jobs.backend import JobBackend
 from service.jobs.embedded import EmbeddedBackend
@@ -21,7 +21,7 @@ from service.settings import Settings
 from service.usecases.jobs import JOB_KINDS
 
 V1_ROUTERS: list[APIRouter] = [health.models_router, reaching_field.router, grasp.router, reaching_body.router,
-                               jobs.router, wholebody.router]
+                               jobs.router, wholebody.router, samples.router]
 
 
 def embedded_backend(settings: Settings, handler_specs: dict[str, str] | None = None) -> EmbeddedBackend:
@@ -62,7 +62,7 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
             thaw(thresholds)
 
     app = FastAPI(title="Whole-body grasp service", version=__version__, description=DESCRIPTION,
-                  lifespan=lifespan)
+                  lifespan=lifespan, docs_url=None, redoc_url=None)  # /docs, /redoc: routers.viewer, no CDN
     app.state.settings = settings
     app.state.bundle = bundle
     app.state.jobs = jobs_backend
@@ -72,6 +72,8 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.include_router(health.router)
     app.include_router(metrics.router)
+    app.include_router(viewer.router)
+    viewer.mount_static(app)
     for router in V1_ROUTERS:
         app.include_router(router, prefix="/v1")
         app.include_router(router, include_in_schema=False)

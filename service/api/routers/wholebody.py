@@ -1,8 +1,10 @@
-"""``POST /v1/wholebody`` (a job) and the scene files of a finished whole-body job: ``scene.glb``, ``preview.png``."""
+"""``POST /v1/wholebody`` (a job) and the scene files of a finished whole-body job: ``scene.glb``, ``avatar.glb``,
+``preview.png``."""
 
 from __future__ import annotations
 
 import asyncio
+from typing import Literal
 
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import Response
@@ -17,6 +19,7 @@ from service.schemas.common import ERROR_RESPONSES, ErrorResponse
 from service.schemas.jobs import JobAccepted
 from service.schemas.wholebody import WholeBodyJobOut, WholeBodyRequest
 from service.settings import Settings
+from service.usecases import avatar as avatar_use_case
 from service.usecases import wholebody as use_case
 from service.usecases.common import mesh_limits
 
@@ -65,18 +68,65 @@ def _finished_sample(job_id: str, sample: int, jobs: JobBackend) -> tuple[dict, 
     return job.request, samples[sample]
 
 
+SAMPLE = Query(0, ge=0, description="Index into `result.samples`.")
+INFLUENCES = Query(8, description="Joints per vertex of the skinned body: 8 carries every weight of the stand-in "
+                                  "body; 4 (renormalised) for engines that take no more, e.g. three.js. The error it "
+                                  "costs is in the `X-Skinning-*` headers and the file's `asset.extras`.")
+AVATAR_HEADERS = {
+    "X-Skinning-Influences": {"description": "Joints per vertex in the file", "schema": {"type": "integer"}},
+    "X-Skinning-Vertices-Truncated": {"description": "Vertices that had more non-zero weights than that",
+                                      "schema": {"type": "integer"}},
+    "X-Skinning-Error-Max-Mm": {"description": "Largest vertex displacement the cut costs in the grasp pose (mm)",
+                                "schema": {"type": "number"}},
+    "X-Skinning-Error-Mean-Mm": {"description": "Mean vertex displacement the cut costs in the grasp pose (mm)",
+                                 "schema": {"type": "number"}},
+    "X-Pose-Corrective-Targets": {"description": "Morph targets that carry the asset's pose correctives (0: none)",
+                                  "schema": {"type": "integer"}},
+}
+
+
+def _glb(data: bytes, job_id: str, sample: int, stem: str = "", headers: dict | None = None) -> Response:
+    return Response(data, media_type="model/gltf-binary",
+                    headers={"Content-Disposition": f'inline; filename="{job_id}_{sample}{stem}.glb"',
+                             **(headers or {})})
+
+
 @router.get("/jobs/{job_id}/scene.glb", response_class=Response, tags=["jobs"],
             responses={**SCENE_ERRORS, 200: {"content": {"model/gltf-binary": {}},
                                              "description": "Body, guiding hand, object and receptacle"}},
             summary="One sample of a whole-body job as a binary glTF scene")
-async def job_scene_glb(job_id: str, sample: int = Query(0, ge=0, description="Index into `result.samples`."),
+async def job_scene_glb(job_id: str, sample: int = SAMPLE,
+                        rigged: bool = Query(False, description="The body as the skinned, animated rig of "
+                                                                "`avatar.glb` (with the guiding hand beside it)."),
+                        influences: Literal[4, 8] = INFLUENCES,
                         jobs: JobBackend = Depends(get_jobs), bundle: ModelBundle = Depends(get_bundle)) -> Response:
     found = await asyncio.to_thread(_finished_sample, job_id, sample, jobs)
     if isinstance(found, Response):
         return found
-    data = await asyncio.to_thread(use_case.sample_glb, bundle, *found)
-    return Response(data, media_type="model/gltf-binary",
-                    headers={"Content-Disposition": f'inline; filename="{job_id}_{sample}.glb"'})
+    if rigged:
+        avatar = await asyncio.to_thread(avatar_use_case.sample_avatar, bundle, *found, influences=influences,
+                                         guide_hand=True)
+        return _glb(avatar.data, job_id, sample, headers=avatar_use_case.report_headers(avatar.report))
+    return _glb(await asyncio.to_thread(use_case.sample_glb, bundle, *found), job_id, sample)
+
+
+@router.get("/jobs/{job_id}/avatar.glb", response_class=Response, tags=["jobs"],
+            responses={**SCENE_ERRORS, 200: {"content": {"model/gltf-binary": {}}, "headers": AVATAR_HEADERS,
+                                             "description": "The skinned SMPL-X body with its reach clip; object "
+                                                            "and receptacle nodes"}},
+            summary="One sample of a whole-body job as a rigged, animated glTF avatar for game engines")
+async def job_avatar_glb(job_id: str, sample: int = SAMPLE, influences: Literal[4, 8] = INFLUENCES,
+                         jobs: JobBackend = Depends(get_jobs),
+                         bundle: ModelBundle = Depends(get_bundle)) -> Response:
+    """The body as a glTF skin: the SMPL-X kinematic tree as joint nodes (named as SMPL-X's joints, rotations =
+    the returned pose), rest-pose inverse bind matrices, the asset's weights as `JOINTS_0/1`, `WEIGHTS_0/1`; an
+    animation `reach` from a neutral standing pose to the grasp (last frame = the returned pose); the asset's pose
+    correctives, if any, as morph targets. glTF y-up, metres; the node `world` turns the request's z-up frame."""
+    found = await asyncio.to_thread(_finished_sample, job_id, sample, jobs)
+    if isinstance(found, Response):
+        return found
+    avatar = await asyncio.to_thread(avatar_use_case.sample_avatar, bundle, *found, influences=influences)
+    return _glb(avatar.data, job_id, sample, "_avatar", avatar_use_case.report_headers(avatar.report))
 
 
 @router.get("/jobs/{job_id}/preview.png", response_class=Response, tags=["jobs"],
