@@ -1,4 +1,4 @@
-// Builds the browser assets the service serves from its package (service/api/static/build/): the viewer bundled
+// Builds the browser assets the service serves from its package (service/api/static/bundle/): the viewer bundled
 // with three.js by esbuild, Swagger UI and ReDoc for /docs and /redoc, their licences, and MANIFEST.json (package
 // versions and sha256 of every file). `npm run build` writes them; `npm run check` rebuilds into a temporary folder
 // and fails if the committed files differ (CI runs it after `npm ci`).
@@ -10,7 +10,7 @@ import { dirname, join } from "node:path";
 import { fileURLToPath } from "node:url";
 
 const here = dirname(fileURLToPath(import.meta.url));
-const target = join(here, "..", "service", "api", "static", "build");
+const target = join(here, "..", "service", "api", "static", "bundle");
 const modules = join(here, "node_modules");
 const check = process.argv.includes("--check");
 
@@ -72,11 +72,11 @@ if (check) {
   }
   await rm(tmp, { recursive: true, force: true });
   if (want !== have || differ.length) {
-    console.error(`service/api/static/build is not what web/build.mjs makes (${[...new Set(differ)].join(", ") ||
+    console.error(`service/api/static/bundle is not what web/build.mjs makes (${[...new Set(differ)].join(", ") ||
                   "MANIFEST.json"}): run 'cd web && npm ci && npm run build' and commit the result`);
     process.exit(1);
   }
-  console.log("service/api/static/build matches web/build.mjs");
+  console.log("service/api/static/bundle matches web/build.mjs");
 } else {
   await buildInto(target);
   console.log(`wrote ${target}`);

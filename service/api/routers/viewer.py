@@ -13,7 +13,7 @@ from fastapi.staticfiles import StaticFiles
 
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 STATIC_URL = "/static"
-BUILD_URL = f"{STATIC_URL}/build"
+BUNDLE_URL = f"{STATIC_URL}/bundle"
 
 router = APIRouter()
 
@@ -35,8 +35,8 @@ async def viewer_page() -> FileResponse:
 async def swagger_ui(request: Request) -> HTMLResponse:
     root = request.scope.get("root_path", "")
     return get_swagger_ui_html(openapi_url=f"{root}{request.app.openapi_url}", title=f"{request.app.title} — docs",
-                               swagger_js_url=f"{root}{BUILD_URL}/swagger-ui-bundle.js",
-                               swagger_css_url=f"{root}{BUILD_URL}/swagger-ui.css",
+                               swagger_js_url=f"{root}{BUNDLE_URL}/swagger-ui-bundle.js",
+                               swagger_css_url=f"{root}{BUNDLE_URL}/swagger-ui.css",
                                swagger_favicon_url=f"{root}{STATIC_URL}/viewer/favicon.svg",
                                swagger_ui_parameters={"validatorUrl": None})  # no badge from an outside host
 
@@ -45,5 +45,5 @@ async def swagger_ui(request: Request) -> HTMLResponse:
 async def redoc(request: Request) -> HTMLResponse:
     root = request.scope.get("root_path", "")
     return get_redoc_html(openapi_url=f"{root}{request.app.openapi_url}", title=f"{request.app.title} — ReDoc",
-                          redoc_js_url=f"{root}{BUILD_URL}/redoc.standalone.js",
+                          redoc_js_url=f"{root}{BUNDLE_URL}/redoc.standalone.js",
                           redoc_favicon_url=f"{root}{STATIC_URL}/viewer/favicon.svg", with_google_fonts=False)
