@@ -145,7 +145,7 @@ async function showSample(i) {
     downloadLink("scene.glb", `${base}/scene.glb?sample=${i}`),
     downloadLink("preview.png", `${base}/preview.png?sample=${i}`));
   state.model = await view.load(api.url(`${base}/scene.glb?sample=${i}&rigged=true&influences=4`), api.headers(),
-                                state.hand);
+                                state.hand, sample.approach_direction);
   for (const name of PARTS) view.setVisible(name, $(`show-${name}`).checked);
   $("result").hidden = false;
   setStatus("succeeded", `succeeded — job ${state.job}, sample ${i}`);
@@ -163,8 +163,9 @@ function init() {
   $("submit").onclick = submit;
   $("cancel").onclick = cancel;
   $("play").onclick = () => view.play();
-  $("close-up").onclick = () => view.closeUp();
-  $("overview").onclick = () => view.overview();
+  $("close-up").onclick = () => { view.closeUp(); $("show-receptacle").checked = false; };
+  $("overview").onclick = () => { $("show-receptacle").checked = true; view.setVisible("receptacle", true);
+                                  view.overview(); };
   $("sample-index").onchange = (ev) => showSample(Number(ev.target.value)).catch(showError);
   for (const name of PARTS) $(`show-${name}`).onchange = (ev) => view.setVisible(name, ev.target.checked);
   for (const radio of document.querySelectorAll("input[name=source]")) {

@@ -25,7 +25,7 @@ export class SceneView {
     this.scene.add(sun);
     const grid = new THREE.GridHelper(6, 30, 0xb8bcc4, 0xd8dbe0);
     this.scene.add(grid);
-    this.clock = new THREE.Clock();
+    this.timer = new THREE.Timer();
     this.model = null;
     this.mixer = null;
     this.action = null;
@@ -44,7 +44,8 @@ export class SceneView {
   }
 
   frame() {
-    const dt = this.clock.getDelta();
+    this.timer.update();
+    const dt = this.timer.getDelta();
     if (this.mixer) this.mixer.update(dt);
     this.controls.update();
     this.renderer.render(this.scene, this.camera);
@@ -57,11 +58,13 @@ export class SceneView {
   }
 
   // Load a GLB (the rigged scene of a sample) in place of the current one.
-  async load(url, headers, side) {
+  // side: the grasping hand; approach: the sample's approach direction (z-up world, object → hand).
+  async load(url, headers, side, approach = [0, -1, 0]) {
     const gltf = await this.loader(headers).loadAsync(url);
     if (this.model) this.scene.remove(this.model);
     this.model = gltf.scene;
     this.side = side;
+    this.approach = new THREE.Vector3(approach[0], approach[2], -approach[1]).normalize();  // to y-up
     this.model.traverse((o) => { if (o.isSkinnedMesh) o.frustumCulled = false; });  // bounds are the bind pose
     this.scene.add(this.model);
     this.mixer = new THREE.AnimationMixer(this.model);
@@ -84,6 +87,8 @@ export class SceneView {
     if (node) node.visible = visible;
   }
 
+  // Everything in view, from beyond where the person stands (seen from the object), turned towards the grasping
+  // arm's side and raised; of a few such turns, the first from which the receptacle does not hide the hand.
   overview() {
     const box = new THREE.Box3();
     for (const name of PARTS) {
@@ -92,17 +97,45 @@ export class SceneView {
     }
     if (box.isEmpty()) return;
     const centre = box.getCenter(new THREE.Vector3());
-    const size = box.getSize(new THREE.Vector3()).length();
+    const distance = box.getSize(new THREE.Vector3()).length() * 1.3;
     this.controls.target.copy(centre);
+    const pelvis = this.part("pelvis")?.getWorldPosition(new THREE.Vector3());
     const obj = this.part("object");
-    const towards = obj ? new THREE.Box3().setFromObject(obj).getCenter(new THREE.Vector3()) : centre;
     const wrist = this.wrist();
-    // look from the side where the person stands, a little to the side and above
-    const from = wrist ? wrist.clone().sub(towards).setY(0).normalize() : new THREE.Vector3(0, 0, 1);
-    const sideways = new THREE.Vector3(-from.z, 0, from.x);
-    const eye = centre.clone().addScaledVector(from, size * 0.9).addScaledVector(sideways, size * 0.6);
-    eye.y += size * 0.35;
+    const stand = pelvis && obj ? pelvis.clone().sub(new THREE.Box3().setFromObject(obj).getCenter(
+      new THREE.Vector3())).setY(0) : this.approach.clone().setY(0);
+    if (stand.lengthSq() < 1e-8) stand.set(0, 0, 1);
+    stand.normalize();
+    const turn = this.side === "left" ? -1 : 1;
+    const receptacle = this.part("receptacle");
+    const ray = new THREE.Raycaster();
+    let eye = null;
+    for (const degrees of [35, -35, 70, -70, 0, 110, -110]) {
+      const dir = stand.clone().applyAxisAngle(new THREE.Vector3(0, 1, 0), THREE.MathUtils.degToRad(turn * degrees));
+      dir.y = 0.45;
+      const candidate = centre.clone().addScaledVector(dir.normalize(), distance);
+      eye ??= candidate;
+      if (!wrist || !receptacle?.visible) break;
+      const towards = wrist.clone().sub(candidate);
+      ray.set(candidate, towards.clone().normalize());
+      ray.far = towards.length();
+      if (!ray.intersectObject(receptacle, true).length) {
+        eye = candidate;
+        break;
+      }
+    }
     this.camera.position.copy(eye);
+  }
+
+  // A three-quarter view (as core/export.approach_views): from where the hand came in (`along`), to the side of the
+  // grasping arm (`across`), and above.
+  viewDirection(along = 0.9, across = 0.45) {
+    const h = this.approach.clone().setY(0);
+    if (h.lengthSq() < 1e-8) h.set(0, 0, 1);
+    h.normalize();
+    const right = new THREE.Vector3().crossVectors(h.clone().negate(), new THREE.Vector3(0, 1, 0));  // the person's
+    const side = right.multiplyScalar(this.side === "left" ? -1 : 1);
+    return h.multiplyScalar(along).add(side.multiplyScalar(across)).add(new THREE.Vector3(0, 0.45, 0)).normalize();
   }
 
   wrist() {
@@ -110,19 +143,16 @@ export class SceneView {
     return bone ? bone.getWorldPosition(new THREE.Vector3()) : null;
   }
 
-  // Frame the grasping hand and the object from close by.
+  // Frame the grasping hand and the object from close by, from where the hand came in (the receptacle hidden,
+  // as in the PNG preview's close-ups, so it hides nothing).
   closeUp() {
     const obj = this.part("object");
     const wrist = this.wrist();
     if (!obj || !wrist) return;
-    const centre = new THREE.Box3().setFromObject(obj).getCenter(new THREE.Vector3()).lerp(wrist, 0.5);
-    const out = wrist.clone().sub(centre).setY(0);
-    if (out.lengthSq() < 1e-8) out.set(0, 0, 1);
-    out.normalize();
-    const side = new THREE.Vector3(-out.z, 0, out.x);
+    const centre = new THREE.Box3().setFromObject(obj).getCenter(new THREE.Vector3()).lerp(wrist, 0.3);
+    this.setVisible("receptacle", false);
     this.controls.target.copy(centre);
-    this.camera.position.copy(centre).addScaledVector(out, 0.25).addScaledVector(side, 0.25).add(
-      new THREE.Vector3(0, 0.15, 0));
+    this.camera.position.copy(centre).addScaledVector(this.viewDirection(0.35, 0.9), 0.4);
   }
 
   play() {
