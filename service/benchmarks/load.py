@@ -123,8 +123,11 @@ def run_load(base_url: str = "http://127.0.0.1:8000", *, clients: int = 8, durat
 
     At most ``max_jobs`` whole-body jobs are submitted, the k-th not before ``k · duration_s / (max_jobs + 1)``
     seconds, so they spread over the run; the client that submits one follows it (``GET /v1/jobs/{id}`` every
-    ``poll_s``) until it ends or ``job_timeout_s`` passes, which may outlast ``duration_s``."""
+    ``poll_s``) until it ends or ``job_timeout_s`` passes, which may outlast ``duration_s``. Requests go through
+    :class:`service.client.GraspClient`."""
     import httpx
+
+    from service.client import GraspClient, GraspServiceError
 
     mix = request_mix()
     result = LoadResult(duration_s=duration_s, clients=clients)
@@ -149,7 +152,7 @@ def run_load(base_url: str = "http://127.0.0.1:8000", *, clients: int = 8, durat
             if code not in EXPECTED.get(kind, {200}):
                 result.unexpected[kind][code] += 1
 
-    def follow(http, submitted, t_submit: float) -> None:
+    def follow(api: GraspClient, submitted, t_submit: float) -> None:
         """Poll a submitted job to its end; record its outcome and end-to-end latency."""
         job = submitted.json()
         job_id = job["job_id"]
@@ -158,14 +161,15 @@ def run_load(base_url: str = "http://127.0.0.1:8000", *, clients: int = 8, durat
             time.sleep(poll_s)
             t = time.perf_counter()
             try:
-                r = http.get(f"/v1/jobs/{job_id}")
+                job = api.job(job_id).model_dump()
+                code = 200
+            except GraspServiceError as exc:
+                code = exc.status
             except httpx.HTTPError as exc:
                 with lock:
                     result.errors.append(f"job-status: {type(exc).__name__}: {exc}")
                 continue
-            record("job-status", r.status_code, 1000.0 * (time.perf_counter() - t))
-            if r.status_code == 200:
-                job = r.json()
+            record("job-status", code, 1000.0 * (time.perf_counter() - t))
         status = job.get("status", "lost")
         if status not in ("succeeded", "failed", "cancelled"):
             status = f"unfinished after {job_timeout_s:.0f} s ({status})"
@@ -180,7 +184,7 @@ def run_load(base_url: str = "http://127.0.0.1:8000", *, clients: int = 8, durat
 
     def client(i: int) -> None:
         rng = random.Random(seed * 1000 + i)
-        with httpx.Client(base_url=base_url, timeout=timeout_s) as http:
+        with GraspClient(base_url, timeout=timeout_s) as api:
             for _ in range(max_requests_per_client):
                 if time.monotonic() >= stop_at:
                     return
@@ -193,7 +197,7 @@ def run_load(base_url: str = "http://127.0.0.1:8000", *, clients: int = 8, durat
                     body = {**body, "seed": rng.randrange(2**31)}
                 t = time.perf_counter()
                 try:
-                    r = http.request(method, path, json=body)
+                    r = api.request(method, path, json=body)
                     code = r.status_code
                 except httpx.HTTPError as exc:
                     with lock:
@@ -201,7 +205,7 @@ def run_load(base_url: str = "http://127.0.0.1:8000", *, clients: int = 8, durat
                     continue
                 record(kind, code, 1000.0 * (time.perf_counter() - t))
                 if kind == "wholebody-submit" and code in (200, 202):
-                    follow(http, r, t)
+                    follow(api, r, t)
 
     threads = [threading.Thread(target=client, args=(i,), daemon=True) for i in range(clients)]
     for t in threads:
