@@ -1,5 +1,6 @@
 """The bundled sample scenes: procedural objects on procedural furniture, each as a ready whole-body request
-(meshes as base64 binary PLY, right hand, one sample, the fast profile), built once per process."""
+(meshes as base64 binary PLY, right hand, one sample, the fast profile, a fixed seed so a sample gives the same
+avatar every time), built once per process."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ class SampleSpec:
     title: str
     description: str
     build: Callable[[], scenes.Scene]
+    seed: int = 7
 
 
 def _cup_on_table() -> scenes.Scene:
@@ -62,6 +64,6 @@ def sample_request(bundle: ModelBundle, name: str) -> dict:
     def build() -> dict:
         sc = _scene(bundle, name)
         return {"object": {"mesh": ply(sc.object)}, "receptacle": {"mesh": ply(sc.receptacle)}, "hand": "right",
-                "num_samples": 1, "optimization": {"profile": "fast"}}
+                "num_samples": 1, "seed": SAMPLES[name].seed, "optimization": {"profile": "fast"}}
 
     return once_per(bundle, ("sample_request", name), build)

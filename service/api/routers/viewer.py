@@ -15,6 +15,10 @@ STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 STATIC_URL = "/static"
 BUNDLE_URL = f"{STATIC_URL}/bundle"
 
+# Images, fonts and fetches only from this service: a bundled asset that links elsewhere (ReDoc's logo) is refused by
+# the browser instead of reaching out (the scripts and styles are all served from here already).
+OFFLINE_CSP = "img-src 'self' data: blob:; font-src 'self' data:; connect-src 'self'"
+
 router = APIRouter()
 
 
@@ -28,22 +32,27 @@ def mount_static(app: FastAPI) -> None:
             summary="Browser viewer: submit a whole-body job, watch its progress, orbit the result; `?job=<id>` "
                     "opens a finished job")
 async def viewer_page() -> FileResponse:
-    return FileResponse(STATIC_DIR / "viewer" / "index.html", media_type="text/html")
+    return FileResponse(STATIC_DIR / "viewer" / "index.html", media_type="text/html",
+                        headers={"Content-Security-Policy": OFFLINE_CSP})
 
 
 @router.get("/docs", include_in_schema=False)
 async def swagger_ui(request: Request) -> HTMLResponse:
     root = request.scope.get("root_path", "")
-    return get_swagger_ui_html(openapi_url=f"{root}{request.app.openapi_url}", title=f"{request.app.title} — docs",
+    page = get_swagger_ui_html(openapi_url=f"{root}{request.app.openapi_url}", title=f"{request.app.title} — docs",
                                swagger_js_url=f"{root}{BUNDLE_URL}/swagger-ui-bundle.js",
                                swagger_css_url=f"{root}{BUNDLE_URL}/swagger-ui.css",
                                swagger_favicon_url=f"{root}{STATIC_URL}/viewer/favicon.svg",
                                swagger_ui_parameters={"validatorUrl": None})  # no badge from an outside host
+    page.headers["Content-Security-Policy"] = OFFLINE_CSP
+    return page
 
 
 @router.get("/redoc", include_in_schema=False)
 async def redoc(request: Request) -> HTMLResponse:
     root = request.scope.get("root_path", "")
-    return get_redoc_html(openapi_url=f"{root}{request.app.openapi_url}", title=f"{request.app.title} — ReDoc",
+    page = get_redoc_html(openapi_url=f"{root}{request.app.openapi_url}", title=f"{request.app.title} — ReDoc",
                           redoc_js_url=f"{root}{BUNDLE_URL}/redoc.standalone.js",
                           redoc_favicon_url=f"{root}{STATIC_URL}/viewer/favicon.svg", with_google_fonts=False)
+    page.headers["Content-Security-Policy"] = OFFLINE_CSP
+    return page
