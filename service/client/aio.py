@@ -152,7 +152,7 @@ class AsyncGraspClient:
                             done = on_progress(event)
                             if asyncio.iscoroutine(done):
                                 await done
-                        if event.event == "status":
+                        if event.event == "status" or time.monotonic() >= deadline:
                             break
                 except httpx.ReadTimeout:
                     break

@@ -148,7 +148,7 @@ class GraspClient:
                     for event in self.events(job_id, timeout_s=max(1.0, deadline - time.monotonic())):
                         if on_progress is not None:
                             on_progress(event)
-                        if event.event == "status":
+                        if event.event == "status" or time.monotonic() >= deadline:
                             break
                 except httpx.ReadTimeout:
                     break
