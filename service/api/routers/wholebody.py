@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import asyncio
-from typing import Literal
+from enum import IntEnum
 
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import Response
@@ -68,10 +68,18 @@ def _finished_sample(job_id: str, sample: int, jobs: JobBackend) -> tuple[dict, 
     return job.request, samples[sample]
 
 
+class Influences(IntEnum):
+    """Joints per vertex of a skinned body."""
+
+    four = 4
+    eight = 8
+
+
 SAMPLE = Query(0, ge=0, description="Index into `result.samples`.")
-INFLUENCES = Query(8, description="Joints per vertex of the skinned body: 8 carries every weight of the stand-in "
-                                  "body; 4 (renormalised) for engines that take no more, e.g. three.js. The error it "
-                                  "costs is in the `X-Skinning-*` headers and the file's `asset.extras`.")
+INFLUENCES = Query(Influences.eight, description=(
+    "Joints per vertex of the skinned body: 8 carries every weight of the stand-in body; 4 (renormalised) for engines "
+    "that take no more, e.g. three.js. The error it costs is in the `X-Skinning-*` headers and the file's "
+    "`asset.extras`."))
 AVATAR_HEADERS = {
     "X-Skinning-Influences": {"description": "Joints per vertex in the file", "schema": {"type": "integer"}},
     "X-Skinning-Vertices-Truncated": {"description": "Vertices that had more non-zero weights than that",
@@ -98,13 +106,13 @@ def _glb(data: bytes, job_id: str, sample: int, stem: str = "", headers: dict | 
 async def job_scene_glb(job_id: str, sample: int = SAMPLE,
                         rigged: bool = Query(False, description="The body as the skinned, animated rig of "
                                                                 "`avatar.glb` (with the guiding hand beside it)."),
-                        influences: Literal[4, 8] = INFLUENCES,
+                        influences: Influences = INFLUENCES,
                         jobs: JobBackend = Depends(get_jobs), bundle: ModelBundle = Depends(get_bundle)) -> Response:
     found = await asyncio.to_thread(_finished_sample, job_id, sample, jobs)
     if isinstance(found, Response):
         return found
     if rigged:
-        avatar = await asyncio.to_thread(avatar_use_case.sample_avatar, bundle, *found, influences=influences,
+        avatar = await asyncio.to_thread(avatar_use_case.sample_avatar, bundle, *found, influences=int(influences),
                                          guide_hand=True)
         return _glb(avatar.data, job_id, sample, headers=avatar_use_case.report_headers(avatar.report))
     return _glb(await asyncio.to_thread(use_case.sample_glb, bundle, *found), job_id, sample)
@@ -115,7 +123,7 @@ async def job_scene_glb(job_id: str, sample: int = SAMPLE,
                                              "description": "The skinned SMPL-X body with its reach clip; object "
                                                             "and receptacle nodes"}},
             summary="One sample of a whole-body job as a rigged, animated glTF avatar for game engines")
-async def job_avatar_glb(job_id: str, sample: int = SAMPLE, influences: Literal[4, 8] = INFLUENCES,
+async def job_avatar_glb(job_id: str, sample: int = SAMPLE, influences: Influences = INFLUENCES,
                          jobs: JobBackend = Depends(get_jobs),
                          bundle: ModelBundle = Depends(get_bundle)) -> Response:
     """The body as a glTF skin: the SMPL-X kinematic tree as joint nodes (named as SMPL-X's joints, rotations =
@@ -125,7 +133,7 @@ async def job_avatar_glb(job_id: str, sample: int = SAMPLE, influences: Literal[
     found = await asyncio.to_thread(_finished_sample, job_id, sample, jobs)
     if isinstance(found, Response):
         return found
-    avatar = await asyncio.to_thread(avatar_use_case.sample_avatar, bundle, *found, influences=influences)
+    avatar = await asyncio.to_thread(avatar_use_case.sample_avatar, bundle, *found, influences=int(influences))
     return _glb(avatar.data, job_id, sample, "_avatar", avatar_use_case.report_headers(avatar.report))
 
 

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from service.core.bodies.joints import NUM_SMPLX_JOINTS, SMPLX_JOINTS
 from service.core.bodies.kinematics import KinematicTree
+from service.core.bodies.layout import SMPLX_POSE_PARTS
 from service.core.bodies.models import SmplxBody
 
 
@@ -84,8 +85,6 @@ def smplx_rig(body: SmplxBody, betas: ArrayLike | None = None, expression: Array
 
 def params_pose(rig: Rig, params: Mapping[str, ArrayLike]) -> Pose:
     """The one-frame pose of SMPL-X parameters (DESIGN §3: axis-angle, flat hand mean, ``transl``)."""
-    from service.core.bodies.layout import SMPLX_POSE_PARTS
-
     aa = np.concatenate([np.asarray(params.get(k, np.zeros(3 * n)), dtype=np.float64).reshape(n, 3)
                          for k, n in SMPLX_POSE_PARTS])
     transl = np.asarray(params.get("transl", np.zeros(3)), dtype=np.float64).reshape(3)

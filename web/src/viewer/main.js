@@ -106,8 +106,8 @@ async function openJob(jobId) {
     return;
   }
   setStatus("loading", "succeeded — loading the avatar…");
-  const request = job.result.samples.length;
-  $("sample-index").replaceChildren(...Array.from({ length: request }, (_, i) => new Option(`sample ${i}`, i)));
+  const count = job.result.samples.length;
+  $("sample-index").replaceChildren(...Array.from({ length: count }, (_, i) => new Option(`sample ${i}`, i)));
   state.result = job.result;
   state.hand = job.result.samples[0]?.mano?.side || "right";
   await showSample(0);
