@@ -3,7 +3,8 @@
 
 The viewer submits the demo sample, follows the job to "succeeded", shows the avatar (skin-coloured pixels that go
 when the body is switched off), plays the reach and comes back to the grasp; three.js loads the 4-influence
-``avatar.glb``; ``/viewer?job=<id>`` opens the job; ``/docs`` and ``/redoc`` render the operations. A screenshot of
+``avatar.glb``; ``/viewer?job=<id>`` opens the job; uploaded meshes and the left hand work too; ``/docs`` and
+``/redoc`` render the operations. A screenshot of
 the viewer goes to ``$GRASP_SCREENSHOT_DIR/viewer.png`` (``GRASP_SCREENSHOT_DIR=docs`` refreshes docs/viewer.png),
 else into the test's temporary folder."""
 
@@ -150,6 +151,29 @@ def test_a_job_link_opens_the_finished_job(browser, served, finished):
     pg.goto(f"{served.base_url}/viewer?job={finished}")
     pg.wait_for_function("document.body.dataset.status === 'succeeded'", timeout=60_000)
     assert finished in pg.inner_text("#status")
+    assert pg.evaluate("window.graspViewer.state.model.skinnedMeshes") == 1
+    pg.close()
+
+
+def test_uploaded_meshes_and_the_left_hand(browser, served, tmp_path):
+    """The upload path: the demo's meshes as PLY files, the left hand."""
+    from service.procedural.scenes import sample_scene
+
+    scene = sample_scene()
+    scene.object.export(tmp_path / "mug.ply")
+    scene.receptacle.export(tmp_path / "shelf.ply")
+    ctx, _ = browser
+    pg = ctx.new_page()
+    pg.goto(f"{served.base_url}/viewer")
+    pg.check("input[name=source][value=upload]")
+    pg.set_input_files("#object-file", str(tmp_path / "mug.ply"))
+    pg.set_input_files("#receptacle-file", str(tmp_path / "shelf.ply"))
+    pg.select_option("#hand", "left")
+    pg.click("#submit")
+    pg.wait_for_function("['succeeded', 'failed', 'cancelled', 'error'].includes(document.body.dataset.status)",
+                         timeout=JOB_TIMEOUT_MS)
+    assert pg.evaluate("document.body.dataset.status") == "succeeded", pg.inner_text("#status")
+    assert pg.evaluate("window.graspViewer.state.hand") == "left"
     assert pg.evaluate("window.graspViewer.state.model.skinnedMeshes") == 1
     pg.close()
 
