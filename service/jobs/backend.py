@@ -35,6 +35,7 @@ class JobRecord:
     started_at: str | None = None
     finished_at: str | None = None
     version: int = 0  # increases on every change; lets event streams see updates
+    owner: str = ""  # the name of the API key that submitted it ('' when keys were off)
 
     def as_dict(self, *, include_result: bool = True) -> dict:
         out = {"job_id": self.job_id, "kind": self.kind, "status": str(self.status),
@@ -59,6 +60,14 @@ class QueueFull(JobError):
         self.depth, self.limit, self.retry_after_s = depth, limit, retry_after_s
 
 
+class QuotaExceeded(JobError):
+    """The submitting key already has its most jobs queued or running."""
+
+    def __init__(self, active: int, limit: int, retry_after_s: int) -> None:
+        super().__init__(f"this key has {active} jobs queued or running; the limit is {limit}")
+        self.active, self.limit, self.retry_after_s = active, limit, retry_after_s
+
+
 class IdempotencyConflict(JobError):
     """The Idempotency-Key was used before with a different request."""
 
@@ -68,18 +77,28 @@ class JobFinished(JobError):
 
 
 class JobBackend(Protocol):
-    """The queue interface used by the API."""
+    """The queue interface used by the API.
 
-    def submit(self, kind: str, request: dict, *, idempotency_key: str | None = None) -> tuple[JobRecord, bool]:
-        """Queue a job; returns it and whether it was created (False: an idempotent resubmission)."""
+    ``owner`` is the name of the caller's API key: a job belongs to the key that submitted it, and every call with
+    an ``owner`` sees only that owner's jobs (another owner's job is :class:`JobNotFound`, as if it did not exist);
+    Idempotency-Keys are unique per owner. ``owner=None`` (keys off) sees every job."""
 
-    def get(self, job_id: str) -> JobRecord:
+    def submit(self, kind: str, request: dict, *, idempotency_key: str | None = None,
+               owner: str | None = None) -> tuple[JobRecord, bool]:
+        """Queue a job; returns it and whether it was created (False: an idempotent resubmission).
+        :class:`QueueFull` or :class:`QuotaExceeded` (the owner's cap on queued and running jobs) when over."""
+
+    def get(self, job_id: str, *, owner: str | None = None) -> JobRecord:
         """The job, or :class:`JobNotFound`."""
 
-    def list(self, *, status: JobStatus | None = None, limit: int = 50) -> list[JobRecord]:
+    def version(self, job_id: str, *, owner: str | None = None) -> tuple[int, JobStatus]:
+        """The job's version and status (a cheap poll), or :class:`JobNotFound`."""
+
+    def list(self, *, status: JobStatus | None = None, limit: int = 50,
+             owner: str | None = None) -> list[JobRecord]:
         """Newest first."""
 
-    def cancel(self, job_id: str) -> JobRecord:
+    def cancel(self, job_id: str, *, owner: str | None = None) -> JobRecord:
         """Cancel at once when queued, at the next iteration when running; :class:`JobFinished` when final."""
 
     def ready(self) -> bool:

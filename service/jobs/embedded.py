@@ -19,7 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from service.jobs.backend import JobRecord, QueueFull
+from service.jobs.backend import JobRecord, QueueFull, QuotaExceeded
 from service.jobs.states import JobStatus
 from service.jobs.store import JobStore
 
@@ -52,12 +52,14 @@ class EmbeddedBackend:
 
     def __init__(self, data_dir: str | Path, handler_specs: dict[str, str], *, bundle_factory: Callable[[], Any],
                  workers: int = 1, queue_limit: int = 64, max_attempts: int = 3, result_ttl_s: float = 86400.0,
-                 heartbeat_timeout_s: float = 30.0, supervise_every_s: float = 0.5) -> None:
+                 heartbeat_timeout_s: float = 30.0, supervise_every_s: float = 0.5,
+                 owner_limit: int | None = None) -> None:
         self.db_path = Path(data_dir) / "jobs.sqlite3"
         self.store = JobStore(self.db_path)
         self.handler_specs = dict(handler_specs)
         self.workers = workers if self.handler_specs else 0  # nothing to run, no processes
         self.queue_limit = queue_limit
+        self.owner_limit = owner_limit  # most jobs one owner may have queued or running (None: no cap)
         self.max_attempts = max_attempts
         self.result_ttl_s = result_ttl_s
         self.heartbeat_timeout_s = heartbeat_timeout_s
@@ -155,27 +157,31 @@ class EmbeddedBackend:
 
     # --- the JobBackend interface --------------------------------------------------------------------------
 
-    def submit(self, kind: str, request: dict, *, idempotency_key: str | None = None) -> tuple[JobRecord, bool]:
+    def submit(self, kind: str, request: dict, *, idempotency_key: str | None = None,
+               owner: str | None = None) -> tuple[JobRecord, bool]:
         if kind not in self.handler_specs:
             raise ValueError(f"no handler for job kind {kind!r}")
         try:
-            return self.store.submit(kind, request, idempotency_key=idempotency_key, max_depth=self.queue_limit)
-        except QueueFull as full:
+            return self.store.submit(kind, request, idempotency_key=idempotency_key, max_depth=self.queue_limit,
+                                     owner=owner, max_owner_active=self.owner_limit)
+        except (QueueFull, QuotaExceeded) as over:
             per_job = self.store.median_duration(kind) or 5.0
-            full.retry_after_s = max(1, math.ceil(per_job * full.depth / max(1, self.workers)))
+            ahead = over.depth if isinstance(over, QueueFull) else 1  # a key's own next job frees a place
+            over.retry_after_s = max(1, math.ceil(per_job * ahead / max(1, self.workers)))
             raise
 
-    def get(self, job_id: str) -> JobRecord:
-        return self.store.get(job_id)
+    def get(self, job_id: str, *, owner: str | None = None) -> JobRecord:
+        return self.store.get(job_id, owner=owner)
 
-    def version(self, job_id: str) -> tuple[int, JobStatus]:
-        return self.store.version(job_id)
+    def version(self, job_id: str, *, owner: str | None = None) -> tuple[int, JobStatus]:
+        return self.store.version(job_id, owner=owner)
 
-    def list(self, *, status: JobStatus | None = None, limit: int = 50) -> list[JobRecord]:
-        return self.store.list(status=status, limit=limit)
+    def list(self, *, status: JobStatus | None = None, limit: int = 50,
+             owner: str | None = None) -> list[JobRecord]:
+        return self.store.list(status=status, limit=limit, owner=owner)
 
-    def cancel(self, job_id: str) -> JobRecord:
-        return self.store.cancel(job_id)
+    def cancel(self, job_id: str, *, owner: str | None = None) -> JobRecord:
+        return self.store.cancel(job_id, owner=owner)
 
     def ready(self) -> bool:
         with contextlib.suppress(Exception):

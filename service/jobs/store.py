@@ -16,17 +16,25 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from service.jobs.backend import IdempotencyConflict, JobFinished, JobNotFound, JobRecord, Progress, QueueFull
+from service.jobs.backend import (
+    IdempotencyConflict,
+    JobFinished,
+    JobNotFound,
+    JobRecord,
+    Progress,
+    QueueFull,
+    QuotaExceeded,
+)
 from service.jobs.states import FINAL, JobStatus
 
-SCHEMA = """
-CREATE TABLE IF NOT EXISTS jobs (
+COLUMNS = """
     job_id TEXT PRIMARY KEY,
     kind TEXT NOT NULL,
     status TEXT NOT NULL,
     request TEXT NOT NULL,
     request_hash TEXT NOT NULL,
-    idempotency_key TEXT UNIQUE,
+    idempotency_key TEXT,
+    owner TEXT NOT NULL DEFAULT '',
     progress TEXT NOT NULL,
     result TEXT,
     error TEXT,
@@ -40,10 +48,20 @@ CREATE TABLE IF NOT EXISTS jobs (
     finished_ts REAL,
     version INTEGER NOT NULL DEFAULT 0,
     seq INTEGER
-);
-CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, seq);
+"""
+SCHEMA = f"""
+CREATE TABLE IF NOT EXISTS jobs ({COLUMNS});
 CREATE TABLE IF NOT EXISTS durations (kind TEXT NOT NULL, seconds REAL NOT NULL, finished_ts REAL NOT NULL);
 """
+# An Idempotency-Key is unique per owner (the API key's name; '' when keys are off).
+INDEXES = """
+CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, seq);
+CREATE INDEX IF NOT EXISTS jobs_by_owner ON jobs (owner, status, seq);
+CREATE UNIQUE INDEX IF NOT EXISTS jobs_idempotency ON jobs (owner, idempotency_key);
+"""
+# Columns of the first schema (before owners), copied over when an older file is opened.
+V1_COLUMNS = ("job_id, kind, status, request, request_hash, idempotency_key, progress, result, error, attempts, "
+              "cancel_requested, worker, heartbeat, created_at, started_at, finished_at, finished_ts, version, seq")
 
 
 def now_iso() -> str:
@@ -64,6 +82,24 @@ class JobStore:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._local = threading.local()
         self._db().executescript(SCHEMA)
+        self._migrate()
+        self._db().executescript(INDEXES)
+
+    def _migrate(self) -> None:
+        """A file written before jobs had owners: rebuild the table with the ``owner`` column (its jobs have none)
+        and without the old file-wide UNIQUE on ``idempotency_key``."""
+        if "owner" in self._columns():
+            return
+        with self._tx() as db:
+            if "owner" in self._columns():  # another process migrated it meanwhile
+                return
+            db.execute("ALTER TABLE jobs RENAME TO jobs_v1")
+            db.execute(f"CREATE TABLE jobs ({COLUMNS})")
+            db.execute(f"INSERT INTO jobs ({V1_COLUMNS}) SELECT {V1_COLUMNS} FROM jobs_v1")
+            db.execute("DROP TABLE jobs_v1")
+
+    def _columns(self) -> set[str]:
+        return {row[1] for row in self._db().execute("PRAGMA table_info(jobs)")}
 
     def _db(self) -> sqlite3.Connection:
         db = getattr(self._local, "db", None)
@@ -100,28 +136,30 @@ class JobStore:
             result=json.loads(row["result"]) if row["result"] is not None else None,
             error=json.loads(row["error"]) if row["error"] is not None else None,
             attempts=row["attempts"], created_at=row["created_at"], started_at=row["started_at"],
-            finished_at=row["finished_at"], version=row["version"],
+            finished_at=row["finished_at"], version=row["version"], owner=row["owner"],
         )
 
-    def get(self, job_id: str) -> JobRecord:
-        row = self._db().execute("SELECT * FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
+    def get(self, job_id: str, *, owner: str | None = None) -> JobRecord:
+        """The job; with ``owner``, only if that owner submitted it (else :class:`JobNotFound`, as if absent)."""
+        row = self._db().execute("SELECT * FROM jobs WHERE job_id = ? AND (? IS NULL OR owner = ?)",
+                                 (job_id, owner, owner)).fetchone()
         if row is None:
             raise JobNotFound(job_id)
         return self._record(row)
 
-    def version(self, job_id: str) -> tuple[int, JobStatus]:
+    def version(self, job_id: str, *, owner: str | None = None) -> tuple[int, JobStatus]:
         """Cheap poll for event streams: the record's version and status."""
-        row = self._db().execute("SELECT version, status FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
+        row = self._db().execute("SELECT version, status FROM jobs WHERE job_id = ? AND (? IS NULL OR owner = ?)",
+                                 (job_id, owner, owner)).fetchone()
         if row is None:
             raise JobNotFound(job_id)
         return row["version"], JobStatus(row["status"])
 
-    def list(self, *, status: JobStatus | None = None, limit: int = 50) -> list[JobRecord]:
-        if status is None:
-            rows = self._db().execute("SELECT * FROM jobs ORDER BY seq DESC LIMIT ?", (limit,)).fetchall()
-        else:
-            rows = self._db().execute("SELECT * FROM jobs WHERE status = ? ORDER BY seq DESC LIMIT ?",
-                                      (str(status), limit)).fetchall()
+    def list(self, *, status: JobStatus | None = None, limit: int = 50, owner: str | None = None) -> list[JobRecord]:
+        """Newest first; with ``owner``, only that owner's jobs."""
+        rows = self._db().execute(
+            "SELECT * FROM jobs WHERE (? IS NULL OR status = ?) AND (? IS NULL OR owner = ?) ORDER BY seq DESC "
+            "LIMIT ?", (status and str(status), status and str(status), owner, owner, limit)).fetchall()
         return [self._record(r) for r in rows]
 
     def counts(self) -> dict[str, int]:
@@ -155,16 +193,27 @@ class JobStore:
     # --- writing -------------------------------------------------------------------------------------------
 
     def submit(self, kind: str, request: dict, *, idempotency_key: str | None = None,
-               max_depth: int | None = None) -> tuple[JobRecord, bool]:
-        """Insert a queued job (or return the earlier one for the same Idempotency-Key and request)."""
+               max_depth: int | None = None, owner: str | None = None,
+               max_owner_active: int | None = None) -> tuple[JobRecord, bool]:
+        """Insert a queued job of ``owner`` (or return its earlier one for the same Idempotency-Key and request).
+
+        ``max_depth`` caps the jobs queued or running in all (:class:`QueueFull`), ``max_owner_active`` those of
+        ``owner`` (:class:`QuotaExceeded`); both are counted in the insert's transaction."""
         digest = request_hash(kind, request)
+        scope = owner or ""
         with self._tx() as db:
             if idempotency_key is not None:
-                row = db.execute("SELECT * FROM jobs WHERE idempotency_key = ?", (idempotency_key,)).fetchone()
+                row = db.execute("SELECT * FROM jobs WHERE owner = ? AND idempotency_key = ?",
+                                 (scope, idempotency_key)).fetchone()
                 if row is not None:
                     if row["request_hash"] != digest:
                         raise IdempotencyConflict(idempotency_key)
                     return self._record(row), False
+            if max_owner_active is not None and owner is not None:
+                active = db.execute("SELECT COUNT(*) FROM jobs WHERE owner = ? AND status IN ('queued', 'running')",
+                                    (owner,)).fetchone()[0]
+                if active >= max_owner_active:
+                    raise QuotaExceeded(active, max_owner_active, 0)
             if max_depth is not None:
                 depth = db.execute("SELECT COUNT(*) FROM jobs WHERE status IN ('queued', 'running')").fetchone()[0]
                 if depth >= max_depth:
@@ -172,9 +221,9 @@ class JobStore:
             job_id = uuid.uuid4().hex
             seq = db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM jobs").fetchone()[0]
             db.execute(
-                "INSERT INTO jobs (job_id, kind, status, request, request_hash, idempotency_key, progress, "
-                "created_at, seq) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?)",
-                (job_id, kind, json.dumps(request), digest, idempotency_key, json.dumps(Progress().as_dict()),
+                "INSERT INTO jobs (job_id, kind, status, request, request_hash, idempotency_key, owner, progress, "
+                "created_at, seq) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?)",
+                (job_id, kind, json.dumps(request), digest, idempotency_key, scope, json.dumps(Progress().as_dict()),
                  now_iso(), seq),
             )
         return self.get(job_id), True
@@ -241,10 +290,12 @@ class JobStore:
                            "(SELECT rowid FROM durations ORDER BY finished_ts DESC LIMIT 200)")
         return True
 
-    def cancel(self, job_id: str) -> JobRecord:
-        """Queued: cancelled at once. Running: flagged, the worker stops at its next iteration."""
+    def cancel(self, job_id: str, *, owner: str | None = None) -> JobRecord:
+        """Queued: cancelled at once. Running: flagged, the worker stops at its next iteration. With ``owner``, only
+        that owner's job (another's is :class:`JobNotFound`)."""
         with self._tx() as db:
-            row = db.execute("SELECT status FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
+            row = db.execute("SELECT status FROM jobs WHERE job_id = ? AND (? IS NULL OR owner = ?)",
+                             (job_id, owner, owner)).fetchone()
             if row is None:
                 raise JobNotFound(job_id)
             status = JobStatus(row[0])
