@@ -48,3 +48,27 @@ class Settings(BaseSettings):
         32, ge=0, description="Receptacle/obstacle meshes kept with their ray and collision structures (LRU)."
     )
 
+    api_keys: str | None = Field(
+        None, description="API keys for development, `name:key` pairs separated by commas; setting it (or "
+        "`GRASP_API_KEYS_FILE`) turns keys on: every `/v1` route then needs one. Never log or commit it.")
+    api_keys_file: Path | None = Field(
+        None, description="File of API keys for production, one `name sha256-hex-of-key` per line (`grasp-service "
+        "keys new NAME` prints one); `#` starts a comment. Read at startup.")
+    metrics_public: bool = Field(
+        False, description="Serve `/metrics` without a key even when keys are on (a scraper on a private network); "
+        "`/healthz` and `/readyz` are always open.")
+    rate_limit_per_min: int = Field(
+        600, ge=0, description="Requests a key may make per minute (token bucket, bursts up to the same number; "
+        "0: no limit); more get HTTP 429 `rate_limited`. Only with keys on.")
+    max_jobs_per_key: int = Field(
+        16, ge=0, description="Jobs one key may have queued or running at once (0: no cap); more get HTTP 429 "
+        "`quota_exceeded`. Only with keys on.")
+    max_sync_samples: int = Field(
+        64, ge=1, description="Most `num_samples` of a synchronous `/v1/grasp` or `/v1/reaching-body` request; "
+        "larger ones are a 422 `too_many_sync_samples` that points to their job route (up to `GRASP_MAX_SAMPLES`).")
+    body_timeout_s: float = Field(
+        30.0, gt=0, description="A request body must arrive within this many seconds of the request's start; "
+        "slower uploads get HTTP 408 and the connection is closed.")
+    keep_alive_timeout_s: float = Field(
+        5.0, gt=0, description="An idle keep-alive connection is closed after this many seconds (uvicorn).")
+

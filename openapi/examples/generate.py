@@ -52,6 +52,14 @@ def wholebody_shelf() -> dict:
     }
 
 
+def wholebody_small() -> dict:
+    """The cup on the shelf of ``reaching_field_shelf`` as a short whole-body job (one sample, 30 iterations a stage):
+    the OpenAPI document's example, which the contract fuzzing submits to reach the job routes."""
+    scene = reaching_field_shelf()
+    return {"object": scene["object"], "receptacle": scene["receptacle"], "hand": "right", "num_samples": 1,
+            "seed": 7, "optimization": {"profile": "fast", "max_iterations": 30}}
+
+
 def grasp_cup() -> dict:
     """Two right-hand grasps of a cup at 0.90 m, the hand coming from the front (−y), seed 0."""
     return {
@@ -65,7 +73,7 @@ def grasp_cup() -> dict:
 
 
 EXAMPLES = {"reaching_field_shelf.json": reaching_field_shelf, "wholebody_shelf.json": wholebody_shelf,
-            "grasp_cup.json": grasp_cup}
+            "grasp_cup.json": grasp_cup, "wholebody_small.json": wholebody_small}
 
 if __name__ == "__main__":
     for name, make in EXAMPLES.items():

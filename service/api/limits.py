@@ -1,9 +1,12 @@
-"""Request-size limit as pure ASGI middleware: 413 before the body is read when Content-Length says so, and as
-soon as a streamed body passes the limit otherwise."""
+"""Request limits as pure ASGI middleware: size (413 before the body is read when Content-Length says so, and as
+soon as a streamed body passes the limit otherwise) and time (408 when the body is still arriving after
+``timeout_s``: a slow upload cannot hold a connection and its buffers)."""
 
 from __future__ import annotations
 
+import asyncio
 import json
+import time
 
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -49,3 +52,34 @@ class BodySizeLimit:
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
         await send({"type": "http.response.body", "body": body})
+
+
+class BodyTimeout:
+    """The whole request body must arrive within ``timeout_s`` of the request's start; after the body, ``receive``
+    (a disconnect, for long polls and event streams) is left alone."""
+
+    def __init__(self, app: ASGIApp, timeout_s: float) -> None:
+        self.app = app
+        self.timeout_s = timeout_s
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        deadline = time.monotonic() + self.timeout_s
+        done = False
+
+        async def timed_receive() -> Message:
+            nonlocal done
+            if done:
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                raise HTTPException(408, f"the request body did not arrive within {self.timeout_s:g} s",
+                                    headers={"Connection": "close"}) from None
+            if message["type"] != "http.request" or not message.get("more_body", False):
+                done = True
+            return message
+
+        await self.app(scope, timed_receive, send)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from service.cli import assets, bench, demo, evaluate, serve, synth, train
+from service.cli import assets, bench, demo, evaluate, keys, serve, synth, train
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -14,7 +14,7 @@ def main() -> None:
 
 
 for command in (serve.serve, serve.worker, serve.openapi, assets.build_assets, assets.build_bps, synth.synth,
-                train.train, evaluate.evaluate, demo.demo, bench.bench):
+                train.train, evaluate.evaluate, demo.demo, bench.bench, keys.keys):
     main.add_command(command)
 
 

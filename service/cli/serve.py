@@ -18,11 +18,14 @@ def serve(host: str | None, port: int | None) -> None:
     import uvicorn
 
     from service.api.app import create_app
+    from service.api.request_context import configure_access_log
     from service.settings import Settings
 
     settings = Settings()
     app = create_app(settings)
-    uvicorn.run(app, host=host or settings.host, port=port or settings.port, log_level=settings.log_level)
+    configure_access_log(settings.log_level)  # one JSON line per request, in place of uvicorn's access log
+    uvicorn.run(app, host=host or settings.host, port=port or settings.port, log_level=settings.log_level,
+                access_log=False, timeout_keep_alive=settings.keep_alive_timeout_s)
 
 
 @click.command()

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
 from service.schemas.bodies import ManoOut
-from service.schemas.common import SEED_MAX, Hand, ObjectIn, ReceptacleIn, TimingMs, Vec3
+from service.schemas.common import REQUEST, Hand, Integer, ObjectIn, ReceptacleIn, Seed, TimingMs, Vec3
+from service.schemas.jobs import JobOut
 
 
 class GraspRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
 
     object: ObjectIn
     receptacle: ReceptacleIn | None = Field(
@@ -21,8 +22,9 @@ class GraspRequest(BaseModel):
     approach_direction: Vec3 | None = Field(
         None, description="Unit vector from the object centre towards where the hand comes from (world frame). "
                           "Without it: ReachingField samples when a receptacle is given, else uniform directions.")
-    num_samples: int = Field(1, ge=1, description="Grasps to generate.")
-    seed: int | None = Field(None, ge=0, le=SEED_MAX, description="Makes the grasps reproducible.")
+    num_samples: Integer = Field(1, ge=1, description="Grasps to generate (at most `GRASP_MAX_SYNC_SAMPLES` here, "
+                             "`GRASP_MAX_SAMPLES` as a job).")
+    seed: Seed | None = Field(None, description="Makes the grasps reproducible.")
     refine: bool = Field(True, description="Run RefineNet (3 iterations) after CGrasp.")
     polish: bool = Field(True, description="Run the short test-time contact/penetration polish.")
     network: Literal["cgrasp", "cgrasp_baseline"] = Field(
@@ -60,3 +62,13 @@ class GraspResponse(BaseModel):
                                   "watertight meshes, (fast_)winding_number otherwise), `watertight`, repairs.")
     stats: dict = Field(default_factory=dict, description="Seed used, object repairs and cache use.")
     timing_ms: TimingMs
+
+
+class GraspJobRequest(GraspRequest):
+    """``POST /v1/grasp-jobs``: a grasp request run as a job (up to ``GRASP_MAX_SAMPLES`` grasps)."""
+
+
+class GraspJobOut(JobOut):
+    """A grasp job; ``result`` once it has succeeded."""
+
+    result: GraspResponse | None = None

@@ -4,27 +4,27 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
-from service.schemas.common import SEED_MAX, Hand, MeshIn, ObjectIn, ReceptacleIn, TimingMs, Vec3
+from service.schemas.common import REQUEST, Hand, Integer, MeshIn, ObjectIn, ReceptacleIn, Seed, TimingMs, Vec3
 
 
 class ReachingFieldRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
 
     object: ObjectIn
     receptacle: ReceptacleIn | None = None
     obstacles: list[MeshIn] = Field(default_factory=list, max_length=64,
                                     description="Extra meshes that block rays like the receptacle.")
     hand: Hand = "right"
-    num_samples: int = Field(1, ge=1, description="Directions to sample (with replacement).")
-    seed: int | None = Field(None, ge=0, le=SEED_MAX, description="Makes the samples reproducible.")
+    num_samples: Integer = Field(1, ge=1, description="Directions to sample (with replacement).")
+    seed: Seed | None = Field(None, description="Makes the samples reproducible.")
     return_field: bool = Field(False, description="Also return every surviving direction and its probability.")
     checks: Literal["rays", "volumetric"] = Field(
         "rays", description="`rays`: the paper's thin rays. `volumetric`: body cylinder and arm capsule (fcl).")
     grid: Literal["sphere", "fibonacci"] = Field(
         "sphere", description="`sphere`: the reference's 762-ray UV sphere. `fibonacci`: a uniform grid.")
-    grid_size: int = Field(762, ge=16, le=20000, description="Number of Fibonacci directions.")
+    grid_size: Integer = Field(762, ge=16, le=20000, description="Number of Fibonacci directions.")
 
 
 class DirectionSample(BaseModel):

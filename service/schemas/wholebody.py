@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 from service.schemas.bodies import Gender, ManoOut, SmplxOut
-from service.schemas.common import SEED_MAX, Hand, MeshIn, ObjectIn, ReceptacleIn, Vec3
+from service.schemas.common import REQUEST, Hand, Integer, MeshIn, ObjectIn, ReceptacleIn, Seed, Vec3, whole_number
 from service.schemas.jobs import JobOut
 
 BETAS = 10
@@ -18,28 +18,30 @@ class OptimizationIn(BaseModel):
     """How hard to optimise: ``fast`` (default: early stopping, the body held on the floor, a hand-contact stage) or
     ``paper`` (800 + 700 Adam steps as published)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
 
     profile: Literal["fast", "paper"] = "fast"
-    max_iterations: int | None = Field(
-        None, ge=1, le=5000, description="Cap on the iterations of each optimisation stage (a quick, rougher run).")
+    max_iterations: Annotated[int, Field(ge=1, le=5000), BeforeValidator(whole_number)] | None = Field(
+        None, description="Cap on the iterations of each optimisation stage (a quick, rougher run).")
 
 
 class WholeBodyRequest(BaseModel):
     """A whole-body grasp job: an object resting on a receptacle, the grasping hand, how many avatars."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
 
     object: ObjectIn
     receptacle: ReceptacleIn
     obstacles: list[MeshIn] = Field(default_factory=list, max_length=64,
                                     description="Extra meshes the arm and body must avoid, like the receptacle.")
     hand: Hand = "right"
-    num_samples: int = Field(1, ge=1, description="Avatars to synthesise, each from its own reaching direction.")
-    seed: int | None = Field(None, ge=0, le=SEED_MAX,
+    num_samples: Integer = Field(1, ge=1, description="Avatars to synthesise, each from its own reaching direction.")
+    seed: Seed | None = Field(None,
                              description="Makes the job reproducible; without it the job id picks one (reported).")
     gender: Gender = "neutral"
-    betas: list[float] | None = Field(None, description=f"{BETAS} SMPL-X shape coefficients (default: zeros).")
+    betas: list[float] | None = Field(None, description=f"{BETAS} SMPL-X shape coefficients (default: zeros).",
+                                      json_schema_extra={"minItems": BETAS, "maxItems": BETAS, "items": {
+                                          "type": "number", "minimum": -BETA_LIMIT, "maximum": BETA_LIMIT}})
     optimization: OptimizationIn = Field(default_factory=OptimizationIn)
     wait_s: float = Field(0.0, ge=0.0, le=60.0,
                           description="Wait up to this long for the job to finish; a finished job is answered "

@@ -11,6 +11,10 @@ from service.core.geometry.mesh import MeshLimits
 from service.schemas.common import SEED_MAX
 from service.settings import Settings
 
+# Jobs' requests were validated against the service's limits when they were submitted.
+STORED_LIMITS = MeshLimits(max_vertices=2**62, max_faces=2**62, max_bytes=2**62)
+STORED_MAX_SAMPLES = 2**62
+
 
 def check_num_samples(num_samples: int, limit: int, limit_text: str = "the limit is") -> None:
     """Reject a request for more than ``limit`` samples (``too_many_samples``, 422)."""

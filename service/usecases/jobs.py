@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
-from service.usecases import wholebody
+from service.usecases import grasp, reaching_body, wholebody
 
 JOB_KINDS: dict[str, str] = {
     wholebody.KIND: "service.usecases.wholebody:wholebody_job",
+    grasp.KIND: "service.usecases.grasp:grasp_job",
+    reaching_body.KIND: "service.usecases.reaching_body:reaching_body_job",
 }

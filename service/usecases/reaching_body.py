@@ -1,4 +1,6 @@
-"""``POST /v1/reaching-body``: SMPL-X bodies whose wrist reaches a point with the arm along a direction (CReach)."""
+"""``POST /v1/reaching-body``: SMPL-X bodies whose wrist reaches a point with the arm along a direction (CReach);
+``POST /v1/reaching-body-jobs``: the same as a job (:func:`reaching_body_job`), for more bodies than a synchronous
+request takes."""
 
 from __future__ import annotations
 
@@ -6,13 +8,21 @@ import time
 
 import numpy as np
 
-from service.core.bundle import ModelBundle
-from service.core.errors import CoreError
+from service.core.bundle import ModelBundle, network_path
+from service.core.errors import CoreError, ModelUnavailable
 from service.core.reach.pipeline import reaching_bodies
-from service.schemas.reaching_body import ReachingBodyOut, ReachingBodyRequest, ReachingBodyResponse
-from service.usecases.common import check_num_samples, models_used, request_seed
+from service.jobs.worker import JobContext, JobFailed
+from service.schemas.reaching_body import (
+    REACH_HEIGHT_M,
+    WORLD_EXTENT_M,
+    ReachingBodyOut,
+    ReachingBodyRequest,
+    ReachingBodyResponse,
+)
+from service.usecases.common import STORED_MAX_SAMPLES, check_num_samples, job_seed, models_used, request_seed
 
-REACH_HEIGHT_M = (0.05, 2.0)
+KIND = "reaching_body"
+
 UNIT_TOLERANCE = 1e-3
 
 
@@ -23,6 +33,8 @@ def validate(req: ReachingBodyRequest, max_samples: int) -> tuple[np.ndarray, np
     approach = np.asarray(req.approach_direction, dtype=np.float64)
     if not np.isfinite(target).all():
         raise CoreError("target must be finite", field="target")
+    if np.abs(target[:2]).max() > WORLD_EXTENT_M:
+        raise CoreError(f"target x and y must lie within ±{WORLD_EXTENT_M:g} m", field="target", code="out_of_bounds")
     lo, hi = REACH_HEIGHT_M
     if not lo <= target[2] <= hi:
         raise CoreError(f"target height {target[2]:.3f} m is outside the reachable {lo}–{hi} m", field="target",
@@ -54,3 +66,23 @@ def reaching_body(req: ReachingBodyRequest, bundle: ModelBundle, *, max_samples:
     models = models_used(bundle, networks=("creach",), body_models=(res.body_model,))
     return ReachingBodyResponse(bodies=bodies, seed=seed, models=models,
                                 timing_ms={**res.timing_ms, "total": (time.perf_counter() - t0) * 1000.0})
+
+
+def check_submission(req: ReachingBodyRequest, bundle: ModelBundle, *, max_samples: int) -> None:
+    """What a reaching-body job would reject, checked before it is queued (the CReach checkpoint included)."""
+    validate(req, max_samples)
+    path, _ = network_path("creach", bundle.model_dir, bundle.checkpoint_dir)
+    if not path.is_file():
+        raise ModelUnavailable(f"no checkpoint for the creach network (looked for {path.name})",
+                               details={"network": "creach"})
+
+
+def reaching_body_job(request: dict, ctx: JobContext) -> dict:
+    """The job handler: :func:`reaching_body` on the stored request; without a seed, the job id picks one."""
+    req = ReachingBodyRequest.model_validate(request)
+    req = req.model_copy(update={"seed": job_seed(req.seed, ctx.job_id)})
+    ctx.progress("reaching_body", 0, 1)
+    try:
+        return reaching_body(req, ctx.bundle, max_samples=STORED_MAX_SAMPLES).model_dump(mode="json")
+    except CoreError as exc:
+        raise JobFailed(exc.code, exc.message, exc.details or None) from exc

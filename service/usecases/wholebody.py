@@ -20,12 +20,11 @@ from service.core.geometry.mesh import MeshLimits
 from service.core.reaching_field import compute_reaching_field
 from service.jobs.worker import JobContext, JobFailed
 from service.schemas.wholebody import WholeBodyRequest
-from service.usecases.common import check_num_samples, job_seed, models_used
+from service.usecases.common import STORED_LIMITS, check_num_samples, job_seed, models_used
 from service.usecases.scene_input import object_from_request, obstacles_from_request, scene_mesh_from_request
 
 KIND = "wholebody"
-# Requests were validated against the service's limits when they were submitted.
-STORED = MeshLimits(max_vertices=2**62, max_faces=2**62, max_bytes=2**62)
+STORED = STORED_LIMITS
 NETWORKS_USED = ("cgrasp", "refinenet", "creach")
 
 

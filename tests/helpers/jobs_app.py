@@ -9,6 +9,8 @@ from __future__ import annotations
 from fastapi import APIRouter, Body, Depends, Header, Query, Request
 
 from service.api.app import create_app, embedded_backend
+from service.api.auth import Caller, authenticate, owner_of
+from service.api.quotas import within_rate
 from service.api.routers.jobs import get_jobs, submit_job
 from service.jobs.backend import JobBackend
 from service.settings import Settings
@@ -16,19 +18,20 @@ from tests.helpers.job_kinds import TEST_KINDS
 
 
 def test_router() -> APIRouter:
-    router = APIRouter()
+    router = APIRouter(dependencies=[Depends(within_rate)])  # keyed like the service's own routes
 
     @router.post("/v1/test-jobs/{kind}", status_code=202)
     async def submit(kind: str, request: Request, body: dict = Body(...),
                      idempotency_key: str | None = Header(None), wait_s: float = Query(0.0, ge=0, le=60),
-                     jobs: JobBackend = Depends(get_jobs)):
-        return await submit_job(request, jobs, kind, body, idempotency_key=idempotency_key, wait_s=wait_s)
+                     jobs: JobBackend = Depends(get_jobs), caller: Caller | None = Depends(authenticate)):
+        return await submit_job(request, jobs, kind, body, idempotency_key=idempotency_key, wait_s=wait_s,
+                                owner=owner_of(caller))
 
     return router
 
 
-def make_app(settings: Settings):
-    app = create_app(settings, jobs_backend=embedded_backend(settings, TEST_KINDS))
+def make_app(settings: Settings, **create):
+    app = create_app(settings, jobs_backend=embedded_backend(settings, TEST_KINDS), **create)
     app.include_router(test_router())
     return app
 

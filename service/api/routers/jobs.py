@@ -10,15 +10,26 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse
 from sse_starlette.sse import EventSourceResponse
 
+from service.api.auth import Caller, authenticate, owner_of
 from service.jobs.backend import JobBackend, JobRecord
 from service.jobs.states import JobStatus
-from service.schemas.common import ErrorResponse
+from service.schemas.common import ERROR_RESPONSES, ErrorResponse
 from service.schemas.jobs import JobList, JobOut, JobStatusName
 
 router = APIRouter(tags=["jobs"])
 
 EVENT_POLL_S = 0.2
-JOB_ERRORS = {404: {"model": ErrorResponse, "description": "No such job (or its retention expired)"}}
+JOB_ERRORS = {404: {"model": ErrorResponse, "description": "No such job of this key (or its retention expired)"}}
+RETRY_AFTER = {"Retry-After": {"description": "Seconds to wait", "schema": {"type": "integer"}, "required": True}}
+JOB_SUBMIT_RESPONSES = {
+    **ERROR_RESPONSES,
+    409: {"model": ErrorResponse, "description": "The Idempotency-Key was used with a different request"},
+    429: {"model": ErrorResponse, "headers": RETRY_AFTER,
+          "description": "`queue_full` (the queue), `quota_exceeded` (this key's jobs) or `rate_limited`; see "
+                         "`Retry-After`"},
+    503: {"model": ErrorResponse, "description": "A network the job needs has no checkpoint here"},
+}
+IDEMPOTENCY_KEY = {"max_length": 200, "description": "Same key and request: the same job (per API key)."}
 
 
 def get_jobs(request: Request) -> JobBackend:
@@ -35,13 +46,14 @@ def job_out(request: Request, job: JobRecord, *, include_result: bool = True) ->
 
 
 async def submit_job(request: Request, jobs: JobBackend, kind: str, body: dict, *, idempotency_key: str | None,
-                     wait_s: float) -> JSONResponse:
-    """Queue a job; answer 202 with ``Location``, or 200 with the finished job if it ends within ``wait_s``."""
-    job, created = await asyncio.to_thread(jobs.submit, kind, body, idempotency_key=idempotency_key)
+                     wait_s: float, owner: str | None = None) -> JSONResponse:
+    """Queue a job of ``owner``; answer 202 with ``Location``, or 200 with the finished job if it ends within
+    ``wait_s``."""
+    job, created = await asyncio.to_thread(jobs.submit, kind, body, idempotency_key=idempotency_key, owner=owner)
     deadline = time.monotonic() + wait_s
     while not job.status.final and time.monotonic() < deadline:
         await asyncio.sleep(min(EVENT_POLL_S, max(0.0, deadline - time.monotonic())))
-        job = await asyncio.to_thread(jobs.get, job.job_id)
+        job = await asyncio.to_thread(jobs.get, job.job_id, owner=owner)
     headers = {"Location": links(request, job.job_id)["self"]}
     if not created:
         headers["Idempotent-Replayed"] = "true"
@@ -51,36 +63,42 @@ async def submit_job(request: Request, jobs: JobBackend, kind: str, body: dict, 
                         status_code=202, headers=headers)
 
 
-@router.get("/jobs", response_model=JobList, summary="Recent jobs, newest first")
+@router.get("/jobs", response_model=JobList, operation_id="listJobs",
+            summary="Recent jobs of the caller's key, newest first")
 def list_jobs(request: Request, status: JobStatusName | None = None, limit: int = Query(50, ge=1, le=500),
-              jobs: JobBackend = Depends(get_jobs)) -> dict:
-    records = jobs.list(status=JobStatus(status) if status else None, limit=limit)
+              jobs: JobBackend = Depends(get_jobs), caller: Caller | None = Depends(authenticate)) -> dict:
+    records = jobs.list(status=JobStatus(status) if status else None, limit=limit, owner=owner_of(caller))
     return {"jobs": [job_out(request, j, include_result=False) for j in records]}
 
 
-@router.get("/jobs/{job_id}", response_model=JobOut, responses=JOB_ERRORS, summary="A job, with its result")
-def get_job(job_id: str, request: Request, jobs: JobBackend = Depends(get_jobs)) -> dict:
-    return job_out(request, jobs.get(job_id))
+@router.get("/jobs/{job_id}", response_model=JobOut, responses=JOB_ERRORS, operation_id="getJob",
+            summary="A job, with its result")
+def get_job(job_id: str, request: Request, jobs: JobBackend = Depends(get_jobs),
+            caller: Caller | None = Depends(authenticate)) -> dict:
+    return job_out(request, jobs.get(job_id, owner=owner_of(caller)))
 
 
-@router.delete("/jobs/{job_id}", response_model=JobOut,
+@router.delete("/jobs/{job_id}", response_model=JobOut, operation_id="cancelJob",
                responses={**JOB_ERRORS, 409: {"model": ErrorResponse, "description": "The job already finished"}},
-               summary="Cancel a job: queued at once, running at its next iteration")
-def cancel_job(job_id: str, request: Request, jobs: JobBackend = Depends(get_jobs)) -> dict:
-    return job_out(request, jobs.cancel(job_id))
+               summary="Cancel a job: queued at once, running at its next iteration (it stays readable)")
+def cancel_job(job_id: str, request: Request, jobs: JobBackend = Depends(get_jobs),
+               caller: Caller | None = Depends(authenticate)) -> dict:
+    return job_out(request, jobs.cancel(job_id, owner=owner_of(caller)))
 
 
 @router.get("/jobs/{job_id}/events", responses={**JOB_ERRORS, 200: {"content": {"text/event-stream": {}},
                                                                         "description": "Server-sent events"}},
-            response_class=EventSourceResponse,
+            response_class=EventSourceResponse, operation_id="jobEvents",
             summary="Server-sent events: `progress` on every change, then one final `status` event")
-async def job_events(job_id: str, jobs: JobBackend = Depends(get_jobs)) -> EventSourceResponse:
-    await asyncio.to_thread(jobs.version, job_id)  # answers 404 before the stream starts
+async def job_events(job_id: str, jobs: JobBackend = Depends(get_jobs),
+                     caller: Caller | None = Depends(authenticate)) -> EventSourceResponse:
+    owner = owner_of(caller)
+    await asyncio.to_thread(jobs.version, job_id, owner=owner)  # answers 404 before the stream starts
 
     async def stream():
         seen = -1
         while True:
-            job = await asyncio.to_thread(jobs.get, job_id)
+            job = await asyncio.to_thread(jobs.get, job_id, owner=owner)
             if job.status.final:
                 yield {"event": "status", "id": str(job.version),
                        "data": json.dumps({"job_id": job.job_id, "status": str(job.status), "error": job.error,

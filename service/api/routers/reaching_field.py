@@ -16,6 +16,7 @@ router = APIRouter(tags=["reaching field"])
 
 
 @router.post("/reaching-field", response_model=ReachingFieldResponse, responses=ERROR_RESPONSES,
+             operation_id="reachingField",
              summary="Sample reaching directions for an object on a receptacle")
 def reaching_field(req: ReachingFieldRequest, bundle: ModelBundle = Depends(get_bundle),
                    settings: Settings = Depends(get_settings)) -> ReachingFieldResponse:
