@@ -36,8 +36,9 @@ PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} SCHEMATHESIS_HOOKS=tests.contract.sch
     schemathesis --config-file tests/contract/schemathesis.toml --no-color run "http://127.0.0.1:$port/openapi.json" \
     --checks all --exclude-checks use_after_free --seed 20261224 --max-examples "$examples" --phases examples,coverage,fuzzing,stateful \
     --auth-wfc "$data/auth.json" --workers 2 --request-timeout 120 \
-    --generation-database none --report junit --report-dir "$report" || status=$?
+    --generation-database none --report junit,ndjson --report-dir "$report" || status=$?
 echo "contract fuzzing took $(( $(date +%s) - start )) s; report in $report"
+python -m tests.contract.summarize "$report"/ndjson-*.ndjson || status=1  # cases per phase, per check
 if grep -q "Traceback\|internal_error" "$data/serve.log"; then
     echo "the server logged an internal error:"; cat "$data/serve.log"; status=1
 fi

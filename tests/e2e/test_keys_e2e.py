@@ -6,8 +6,14 @@ use cases as the endpoints themselves."""
 from __future__ import annotations
 
 import json
+import os
+import shlex
+import shutil
 import socket
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -160,3 +166,31 @@ def test_grasp_and_reaching_body_jobs_answer_what_the_synchronous_routes_answer(
             direct = c.post(sync, json=body, headers=as_(ALICE)).json()
             assert job["result"][items] == direct[items]  # same request, same seed: the same figures
             assert c.get(f"/v1/jobs/{job['job_id']}", headers=as_(BOB)).status_code == 404
+
+
+def readme_key_commands() -> tuple[str, str]:
+    """The README's `keys new` and keyed curl lines (Run, API keys)."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    new = next(ln for ln in lines if ln.startswith("grasp-service keys new"))
+    call = next(ln for ln in lines if ln.startswith("curl") and "$KEY" in ln)
+    return new.split("#")[0].strip(), call.split("   #")[0].strip()
+
+
+@pytest.mark.skipif(shutil.which("curl") is None, reason="curl is not installed")
+def test_the_readme_key_steps_work(tmp_path):
+    new, call = readme_key_commands()
+    exe = str(Path(sys.executable).parent / "grasp-service")
+    out = subprocess.run([exe, *shlex.split(new)[1:]], capture_output=True, text=True, check=True).stdout
+    key = out.split("key:", 1)[1].split()[0]
+    line = out.split("file line:", 1)[1].strip()
+    (tmp_path / "keys.txt").write_text(line + "\n")
+    env = {"GRASP_API_KEYS_FILE": str(tmp_path / "keys.txt"), "GRASP_WORKERS": "0"}
+    with ServiceProcess(tmp_path / "data", env=env) as s:
+        cmd = call.replace("127.0.0.1:8000", f"127.0.0.1:{s.port}")
+        keyed = subprocess.run(["bash", "-c", cmd], env={**os.environ, "KEY": key}, capture_output=True, text=True,
+                               timeout=60, check=True)
+        assert json.loads(keyed.stdout) == {"jobs": []}
+        unkeyed = subprocess.run(["bash", "-c", cmd], env={**os.environ, "KEY": "gsk_nope"}, capture_output=True,
+                                 text=True, timeout=60, check=True)
+        assert json.loads(unkeyed.stdout)["error"]["code"] == "unauthenticated"
+    assert key not in s.log()
