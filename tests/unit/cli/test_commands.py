@@ -21,6 +21,7 @@ COMMANDS = {
     "train cgrasp", "train refinenet", "train cgrasp-preview", "train creach",
     "eval cgrasp", "eval creach", "eval wholebody", "eval contact-ceiling",
     "bench grasp", "bench bodies", "bench reaching-field", "bench reaching-body", "bench load",
+    "keys new",
 }
 
 
@@ -38,7 +39,7 @@ def test_the_command_tree_keeps_its_names():
     leaves = {" ".join(p) for p, c in TREE.items() if not isinstance(c, click.Group)}
     assert leaves == COMMANDS
     assert {" ".join(p) for p, c in TREE.items() if isinstance(c, click.Group) and p} == {"synth", "train", "eval",
-                                                                                            "bench"}
+                                                                                            "bench", "keys"}
 
 
 @pytest.mark.parametrize("path", sorted(TREE), ids=lambda p: " ".join(p) or "grasp-service")
@@ -74,3 +75,17 @@ def test_openapi_writes_the_committed_document_relative_to_the_working_directory
     assert res.exit_code == 0, res.output
     assert res.output == "wrote docs/openapi.json\n"
     assert (tmp_path / "docs" / "openapi.json").read_text() == (REPO_ROOT / "openapi" / "openapi.json").read_text()
+
+
+def test_keys_new_prints_a_fresh_key_and_the_line_that_admits_it():
+    from service.api.auth import ApiKeys, parse_key_file
+
+    outputs = [CliRunner().invoke(main, ["keys", "new", "game-backend"]) for _ in range(2)]
+    assert all(r.exit_code == 0 for r in outputs), outputs[0].output
+    keys = [r.output.split("key:", 1)[1].split()[0] for r in outputs]
+    lines = [r.output.split("file line:", 1)[1].strip() for r in outputs]
+    assert keys[0] != keys[1] and keys[0].startswith("gsk_")
+    assert ApiKeys(parse_key_file(lines[0])).identify(keys[0]) == "game-backend"
+    assert keys[0] not in lines[0]
+    bad = CliRunner().invoke(main, ["keys", "new", "two words"])
+    assert bad.exit_code == 2 and "key name" in bad.output
