@@ -4,7 +4,7 @@ A schema-valid request may still be refused for what JSON Schema cannot say — 
 the vertex count, an unreachable object, a direction that is not a unit vector — with a 422 and a named code
 (docs/api.md, Errors); so ``positive_data_acceptance`` is told 422 is expected (schemathesis.toml), and
 ``schema_valid_is_not_malformed`` keeps the rest of its meaning: a schema-valid request is never refused as
-malformed (``invalid_request``, ``malformed_json``). ``JobRoutesReached`` fails the run unless the job resources were
+malformed (``invalid_request``, ``malformed_json``). ``JobRoutesReached`` fails the run unless every job route was
 reached with a real job, through the links from a submission."""
 
 from __future__ import annotations
@@ -12,7 +12,8 @@ from __future__ import annotations
 import schemathesis
 
 MALFORMED = {"invalid_request", "malformed_json"}
-JOB_OPERATIONS = ("GET /v1/jobs/{job_id}", "DELETE /v1/jobs/{job_id}", "GET /v1/jobs/{job_id}/events")
+JOB_OPERATIONS = ("GET /v1/jobs/{job_id}", "DELETE /v1/jobs/{job_id}", "GET /v1/jobs/{job_id}/events",
+                  "GET /v1/jobs/{job_id}/scene.glb", "GET /v1/jobs/{job_id}/preview.png")
 
 
 def _code(response) -> str | None:
@@ -47,16 +48,17 @@ def error_responses_name_a_code(ctx, response, case) -> bool | None:
 
 @schemathesis.check
 class JobRoutesReached:
-    """The run reached each job route with an existing job (a 2xx), i.e. through a submission's links."""
+    """The run reached each job route with a job that exists, i.e. through a submission's links: a 2xx, or the 409
+    that only an existing job gets (cancelling a finished job, the scene of one that has not succeeded)."""
 
     def __init__(self) -> None:
         self.reached: set[str] = set()
 
     def after_response(self, ctx, response, case) -> None:
-        if 200 <= response.status_code < 300:
+        if 200 <= response.status_code < 300 or response.status_code == 409:
             self.reached.add(case.operation.label)
 
     def after_run(self, ctx) -> None:
         missing = [label for label in JOB_OPERATIONS if label not in self.reached]
         if missing:
-            raise AssertionError("never answered 2xx (no job reached): " + ", ".join(missing))
+            raise AssertionError("no existing job reached (never a 2xx or 409): " + ", ".join(missing))
