@@ -18,13 +18,13 @@ from service.usecases import samples as use_case
 router = APIRouter(tags=["samples"])
 
 
-@router.get("/samples", response_model=SampleList, summary="The bundled sample scenes")
+@router.get("/samples", response_model=SampleList, operation_id="listSamples", summary="The bundled sample scenes")
 async def list_samples(bundle: ModelBundle = Depends(get_bundle)) -> dict:
     return {"samples": await asyncio.to_thread(use_case.list_samples, bundle)}
 
 
 @router.get("/samples/{name}", response_model=WholeBodyRequest, response_model_exclude_unset=True,
-            responses={404: {"model": ErrorResponse, "description": "No such sample"}},
+            responses={404: {"model": ErrorResponse, "description": "No such sample"}}, operation_id="getSample",
             summary="A sample scene as a whole-body request (object and receptacle as base64 PLY, right hand)")
 async def get_sample(name: str, bundle: ModelBundle = Depends(get_bundle)) -> dict | JSONResponse:
     if name not in use_case.SAMPLES:

@@ -27,7 +27,7 @@ def mount_static(app: FastAPI) -> None:
     app.mount(STATIC_URL, StaticFiles(directory=STATIC_DIR), name="static")
 
 
-@router.get("/viewer", response_class=FileResponse, tags=["viewer"],
+@router.get("/viewer", response_class=FileResponse, tags=["viewer"], operation_id="viewer",
             responses={200: {"content": {"text/html": {}}, "description": "The viewer page"}},
             summary="Browser viewer: submit a whole-body job, watch its progress, orbit the result; `?job=<id>` "
                     "opens a finished job")
@@ -43,7 +43,8 @@ async def swagger_ui(request: Request) -> HTMLResponse:
                                swagger_js_url=f"{root}{BUNDLE_URL}/swagger-ui-bundle.js",
                                swagger_css_url=f"{root}{BUNDLE_URL}/swagger-ui.css",
                                swagger_favicon_url=f"{root}{STATIC_URL}/viewer/favicon.svg",
-                               swagger_ui_parameters={"validatorUrl": None})  # no badge from an outside host
+                               swagger_ui_parameters={"validatorUrl": None,  # no badge from an outside host
+                                                      "persistAuthorization": True})
     page.headers["Content-Security-Policy"] = OFFLINE_CSP
     return page
 
