@@ -18,8 +18,8 @@ from service.core.cache import once_per
 if TYPE_CHECKING:
     from service.core.bodies.models import SmplxBody
 
-SUPPORT_M = 0.02  # vertices this close to the floor make the base of support
-LEG_SUPPORT_M = 0.03  # a leg whose lowest vertex is this close to the floor is supported
+SUPPORT_M = 0.02  # vertices this close to the floor (above or below it) make the base of support
+LEG_SUPPORT_M = 0.03  # a leg whose lowest vertex is this close to the floor (above or below it) is supported
 COP_DECAY_PER_M = 100.0  # IPMAN's pressure exp(−k·h) of a vertex h above the floor ...
 COP_CONTACT_M = 0.1  # ... for vertices up to this high
 PELVIS, NECK = 0, 12
@@ -119,9 +119,9 @@ def plausibility(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray, re
     the share of head vertices inside the receptacle's convex hull (``receptacle_hull``: its vertices)."""
     v = np.asarray(vertices, dtype=np.float64)
     com = volume_centroid(v, faces)
-    margin = hull_margin(v[v[:, 2] <= SUPPORT_M, :2], com[:2])
+    margin = hull_margin(v[np.abs(v[:, 2]) <= SUPPORT_M, :2], com[:2])
     cop = centre_of_pressure(v)
-    legs = {side: bool(v[ids, 2].min() <= LEG_SUPPORT_M) for side, ids in regions.legs.items()}
+    legs = {side: bool(abs(v[ids, 2].min()) <= LEG_SUPPORT_M) for side, ids in regions.legs.items()}
     out = {
         "centre_of_mass_m": com.tolist(),
         "balance_margin_cm": None if not np.isfinite(margin) else 100.0 * margin,

@@ -14,7 +14,7 @@ from service.core.wholebody.index_sets import BodyIndexSets
 
 SUPPORT_NEAR_M = 0.02  # the base of support: the sole and simplified vertices this close to the floor
 BALANCE_MARGIN_M = 0.04  # the centre of mass is pulled this far inside the base of support
-LEG_ON_FLOOR_M = 0.01  # each leg's lowest vertex is pulled this close to the floor
+LEG_ON_FLOOR_M = 0.01  # each leg's lowest vertex is held this close to the floor (above or below it)
 LEAN_FREE_RAD = float(np.radians(28.0))  # trunk lean past this costs ...
 LEAN_LOW_M = 0.6  # ... for objects this high or higher; lower ones allow more lean, ...
 LEAN_FREE_PER_M = float(np.radians(90.0))  # ... this much more per metre below that height
@@ -23,14 +23,14 @@ HEAD_CLEARANCE_M = 0.03  # the head's vertices are kept this far outside the rec
 
 def support_margin(com: torch.Tensor, points: torch.Tensor, near_m: float) -> torch.Tensor:
     """Signed distance [N] (m) of each centre of mass's floor projection com [N, 3] to the convex hull of the points
-    [N, P, 3] within ``near_m`` of the floor, positive inside, differentiable in both: the least signed distance to
+    [N, P, 3] within ``near_m`` of the floor (above or below it), positive inside, differentiable in both: the least signed distance to
     the hull's edges (the hull is found on the detached points); with fewer than three such points, minus the
     distance to the nearest; with none, minus the distance to the lowest point."""
     out = []
     q_all, p_all = com[:, :2], points[..., :2]
     for i in range(len(com)):
         z = points[i, :, 2].detach()
-        sel = torch.nonzero(z <= near_m).reshape(-1)
+        sel = torch.nonzero(z.abs() <= near_m).reshape(-1)
         if len(sel) == 0:
             sel = z.argmin().reshape(1)
         p, q = p_all[i, sel], q_all[i]
@@ -59,7 +59,7 @@ def lean_angle(joints: torch.Tensor, pelvis: int = 0, neck: int = 12) -> torch.T
 
 class StandingTerms:
     """Stage 1's standing terms of a batch (per sample [N], from the Poser's output): the centre of mass inside the
-    base of support (``balance``), each leg on the floor (``legs``), the trunk not folded past ``LEAN_FREE_RAD``
+    base of support (``balance``), each leg on the floor, neither above nor in it (``legs``), the trunk not folded past ``LEAN_FREE_RAD``
     (more for low objects; ``lean``) and the head out of the receptacle's convex hull (``head``, with
     ``receptacle_planes`` [F, 4])."""
 
@@ -73,10 +73,10 @@ class StandingTerms:
 
     def __call__(self, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         com = (self.mass[None, :, None] * out["simplified"]).sum(1)
-        margin = support_margin(com, out["floor"], SUPPORT_NEAR_M)
-        low = [out["floor"][:, ids, 2].min(1).values for ids in self.legs]
+        margin = support_margin(com, out["support"], SUPPORT_NEAR_M)
+        low = [out["support"][:, ids, 2].min(1).values for ids in self.legs]
         terms = {"balance": torch.relu(BALANCE_MARGIN_M - margin) ** 2,
-                 "legs": sum(torch.relu(z - LEG_ON_FLOOR_M) ** 2 for z in low),
+                 "legs": sum(torch.relu(z.abs() - LEG_ON_FLOOR_M) ** 2 for z in low),
                  "lean": torch.relu(lean_angle(out["joints"]) - self.lean_free) ** 2}
         if self.planes is not None:
             head = out["simplified"][:, self.head]

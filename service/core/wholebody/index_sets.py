@@ -23,7 +23,7 @@ class BodyIndexSets:
     head: np.ndarray | None = None  # positions in ``simplified`` on the head (kept out of the receptacle's hull)
     mass: np.ndarray | None = None  # [P] masses of ``simplified``: Σ m·v is the centre of mass (bodies/mass.py)
     support_leg: np.ndarray | None = None  # [len(soles) + P] leg of each sole and simplified vertex (the Poser's
-    # floor group): 0 left, 1 right, −1 neither
+    # support group): 0 left, 1 right, −1 neither
 
     @classmethod
     def from_annotations(cls, annotations: dict, side: str, mano_weights: np.ndarray,

@@ -20,7 +20,8 @@ class Poser:
         self.betas = torch.as_tensor(betas, dtype=body.dtype)
         self.expression = torch.as_tensor(expression, dtype=body.dtype)
         groups = {"simplified": sets.simplified, "hand": sets.hand, "gaze": np.asarray(sets.gaze),
-                  "floor": np.concatenate([sets.soles, sets.simplified])}
+                  "floor": np.concatenate([sets.soles, sets.simplified]),
+                  "support": np.concatenate([sets.soles, sets.simplified])}  # floor's vertices in either mode
         if subset:
             idx, inverse = np.unique(np.concatenate(list(groups.values())), return_inverse=True)
             self.model = SubsetSmplx(body, idx, betas=self.betas, expression=self.expression, batch=n)

@@ -71,6 +71,8 @@ def test_a_lifted_body_has_no_support_and_a_head_in_a_box_is_inside(bundle):
     v, f, j, regions = _posed(bundle, lift=0.05)
     m = P.plausibility(v, f, j, regions, receptacle_hull=trimesh.creation.box((0.1, 0.1, 0.1)).vertices)
     assert not m["balanced"] and m["balance_margin_cm"] is None
+    sunk = P.plausibility(*_posed(bundle, lift=-0.5)[:3], regions)  # half a metre into the floor: no support either
+    assert not sunk["left_leg_supported"] and not sunk["right_leg_supported"]
     assert not m["left_leg_supported"] and not m["right_leg_supported"]
     assert m["head_in_receptacle_share"] == 0.0
     head = v[regions.head]

@@ -56,6 +56,9 @@ def test_standing_terms_on_constructed_bodies(bundle):
     lifted = standing(bundle)
     lifted["transl"][:, 2] += 0.05
     assert _terms(bundle, lifted, 0.9)["legs"] > 0.0
+    sunk = standing(bundle)
+    sunk["transl"][:, 2] -= 0.05
+    assert _terms(bundle, sunk, 0.9)["legs"] > 0.0  # the floor is not to be sunk into either
     body = bundle.bodies.get(BODY)
     with torch.no_grad():
         v = body(**{k: torch.as_tensor(x, dtype=torch.float32) for k, x in standing(bundle).items()}).vertices[0]
@@ -83,9 +86,13 @@ def test_a_falling_body_is_brought_back_over_its_feet_with_its_hand_on_the_guide
                             regions)
 
     assert not measure(start)["balanced"]
-    res = optimise(body, sets_for(bundle, "right"), inp, None, PROFILES["fast"].capped(150))
-    after = measure(res.params)
-    assert after["balanced"] and after["balance_margin_cm"] > 1.0
-    assert after["left_leg_supported"] and after["right_leg_supported"]
-    reach = np.linalg.norm(guide_from_pose(bundle, res.params, "right") - guide, axis=-1).mean()
-    assert reach < 0.005, f"hand {reach * 1000:.1f} mm from the guide"
+    for profile in (PROFILES["fast"].capped(150), PROFILES["paper"].capped(150)):  # floored or not
+        res = optimise(body, sets_for(bundle, "right"), inp, None, profile)
+        after = measure(res.params)
+        assert after["balanced"] and after["balance_margin_cm"] > 1.0, profile.name
+        assert after["left_leg_supported"] and after["right_leg_supported"], profile.name
+        with torch.no_grad():
+            lowest = body(**{k: torch.as_tensor(v, dtype=torch.float32) for k, v in res.params.items()}).vertices
+        assert abs(float(lowest[..., 2].min())) < 0.02, profile.name
+        reach = np.linalg.norm(guide_from_pose(bundle, res.params, "right") - guide, axis=-1).mean()
+        assert reach < 0.005, f"{profile.name}: hand {reach * 1000:.1f} mm from the guide"
