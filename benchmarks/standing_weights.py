@@ -5,7 +5,8 @@ standing terms were chosen (docs/decisions/wholebody-balance.md).
 
 ``key`` is a term of ``WEIGHTS_STANDING`` or ``WEIGHTS_STAGE1`` (its weight) or a constant of
 ``service/core/wholebody/balance.py`` (e.g. ``LEAN_FREE_RAD=0.4887``). Prints the eval's tables (12 spots × 2 samples,
-fast profile) and the mean knee flexion per object-height band. ``CONFIGS`` sets the number of spots.
+fast profile) and the mean knee flexion per object-height band. ``CONFIGS`` sets the number of spots, ``PREVIEW`` a
+PNG path for the eval's grid.
 """
 
 from __future__ import annotations
@@ -51,3 +52,7 @@ if __name__ == "__main__":
     print(" ".join(sys.argv[1:]) or "defaults")
     print(wholebody.format_table(res))
     print("knee flexion °:", knee_flexion(res))
+    if os.environ.get("PREVIEW"):  # the eval's grid: each spot's first sample
+        from pathlib import Path
+
+        print(wholebody.render_grid(res, Path(os.environ["PREVIEW"])))

@@ -23,9 +23,9 @@ HEAD_CLEARANCE_M = 0.03  # the head's vertices are kept this far outside the rec
 
 def support_margin(com: torch.Tensor, points: torch.Tensor, near_m: float) -> torch.Tensor:
     """Signed distance [N] (m) of each centre of mass's floor projection com [N, 3] to the convex hull of the points
-    [N, P, 3] within ``near_m`` of the floor (above or below it), positive inside, differentiable in both: the least signed distance to
-    the hull's edges (the hull is found on the detached points); with fewer than three such points, minus the
-    distance to the nearest; with none, minus the distance to the lowest point."""
+    [N, P, 3] within ``near_m`` of the floor (above or below it), positive inside, differentiable in both: the least
+    signed distance to the hull's edges (the hull is found on the detached points); with fewer than three such
+    points, minus the distance to the nearest; with none, minus the distance to the lowest point."""
     out = []
     q_all, p_all = com[:, :2], points[..., :2]
     for i in range(len(com)):
@@ -59,9 +59,9 @@ def lean_angle(joints: torch.Tensor, pelvis: int = 0, neck: int = 12) -> torch.T
 
 class StandingTerms:
     """Stage 1's standing terms of a batch (per sample [N], from the Poser's output): the centre of mass inside the
-    base of support (``balance``), each leg on the floor, neither above nor in it (``legs``), the trunk not folded past ``LEAN_FREE_RAD``
-    (more for low objects; ``lean``) and the head out of the receptacle's convex hull (``head``, with
-    ``receptacle_planes`` [F, 4])."""
+    base of support (``balance``), each leg on the floor, neither above nor in it (``legs``), the trunk not folded
+    past ``LEAN_FREE_RAD`` (more for low objects; ``lean``) and the head out of the receptacle's convex hull
+    (``head``, with ``receptacle_planes`` [F, 4])."""
 
     def __init__(self, sets: BodyIndexSets, object_height: torch.Tensor, receptacle_planes: np.ndarray | None,
                  dtype: torch.dtype) -> None:
