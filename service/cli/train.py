@@ -102,8 +102,13 @@ def train_cgrasp_preview(cgrasp_path: str, refinenet_path: str, data_dir: str, s
 @click.option("--patience", default=14, show_default=True, help="Early stopping: epochs without a better val score.")
 @click.option("--time-limit", default=None, type=float, help="Stop before an epoch would end past this many minutes.")
 @click.option("--seed", default=3407, show_default=True)
+@click.option("--max-lean", "max_lean", default=None, type=float,
+              help="Only records whose trunk leans at most this many degrees from the vertical.")
+@click.option("--min-com-margin", default=None, type=float,
+              help="Only records whose centre of mass lies at least this many metres inside their support.")
 def train_creach_cmd(data: Path, out: Path, epochs: int, batch_size: int, lr: float, kl_weight: float,
-                     patience: int, time_limit: float | None, seed: int) -> None:
+                     patience: int, time_limit: float | None, seed: int, max_lean: float | None,
+                     min_com_margin: float | None) -> None:
     """CReach on the synthetic reaching bodies: the notes' losses, prior-sample validation, early stopping."""
     from tqdm import tqdm
 
@@ -111,7 +116,8 @@ def train_creach_cmd(data: Path, out: Path, epochs: int, batch_size: int, lr: fl
 
     set_torch_threads(1)
     cfg = CReachTrainConfig(batch_size=batch_size, lr=lr, max_epochs=epochs, kl_weight=kl_weight, patience=patience,
-                      time_limit_min=time_limit, seed=seed)
+                            time_limit_min=time_limit, seed=seed, max_lean_deg=max_lean,
+                            min_com_margin_m=min_com_margin)
     result = train(data, out, cfg, log=tqdm.write,
                    epoch_bar=lambda total, epoch: tqdm(total=total, unit="batch", desc=f"epoch {epoch}",
                                                        leave=False, mininterval=5.0))

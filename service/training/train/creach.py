@@ -38,7 +38,7 @@ from service.core.checksums import sha256_file
 from service.core.nets import creach
 from service.core.nets.checkpoints import save_checkpoint
 from service.core.paths import DATASETS_DIR
-from service.training.synth.reaches import GENDERS, load_split
+from service.training.synth.reaches import GENDERS, load_split, trunk_lean_deg
 
 DEFAULT_DATA = DATASETS_DIR / "reaches"
 
@@ -66,6 +66,8 @@ class CReachTrainConfig:
     identity_init: bool = True  # start the pose head at identity rotations (see init_near_identity)
     time_limit_min: float | None = None
     val_seed: int = 0
+    max_lean_deg: float | None = None  # train and validate only on records whose trunk leans at most this far ...
+    min_com_margin_m: float | None = None  # ... and whose centre of mass lies this far inside their support
 
 
 def loss_vertex_ids(bodies: BodyModels, asset: str = "standin-smplx-female") -> dict[str, np.ndarray]:
@@ -99,6 +101,7 @@ class ReachTensors:
     betas: torch.Tensor  # [N,10]
     gender: torch.Tensor  # [N] long
     grasp_type: torch.Tensor  # [N] float
+    com_margin: torch.Tensor | None = None  # [N] m, the synthesiser's balance margin
     vertices: torch.Tensor | None = None  # [N,S,3] ground-truth loss vertices, precomputed by :func:`attach_vertices`
 
     def __len__(self) -> int:
@@ -139,7 +142,21 @@ def load_tensors(root: Path, split: str) -> ReachTensors:
     return ReachTensors(rotmats=rotations.axis_angle_to_matrix(aa), transl=f("transl"), transl_rel=f("transl_rel"),
                         wrist=f("wrist"), height=f("height"), direction=f("direction"), betas=f("betas"),
                         gender=torch.as_tensor(np.asarray(rec["gender"]), dtype=torch.long),
-                        grasp_type=f("grasp_type"))
+                        grasp_type=f("grasp_type"), com_margin=f("com_margin"))
+
+
+@torch.no_grad()
+def standing_records(data: ReachTensors, skin: SubsetSkinner, cfg: CReachTrainConfig) -> ReachTensors:
+    """The records whose trunk lean (DESIGN §7, :func:`~service.training.synth.reaches.trunk_lean_deg`) and balance
+    margin pass ``cfg``'s limits (all of them when it sets none): the synthesiser's own checks, applied to a dataset
+    made before it had them."""
+    keep = torch.ones(len(data), dtype=torch.bool)
+    if cfg.max_lean_deg is not None:
+        _, pos, _ = skin.fk(data.rotmats, data.betas, data.gender)
+        keep &= torch.as_tensor(trunk_lean_deg(pos.numpy()) <= cfg.max_lean_deg)
+    if cfg.min_com_margin_m is not None:
+        keep &= data.com_margin >= cfg.min_com_margin_m
+    return data if bool(keep.all()) else data.take(torch.nonzero(keep).reshape(-1))
 
 
 def conditions(b: ReachTensors) -> dict[str, torch.Tensor]:
@@ -263,9 +280,11 @@ def train(data_root: Path, out: Path, cfg: CReachTrainConfig | None = None, *, b
     torch.manual_seed(cfg.seed)
     bodies = bodies or BodyModels()
     skin, sub = make_skinner(bodies)
-    tr = attach_vertices(load_tensors(data_root, "train"), skin)
-    va = attach_vertices(load_tensors(data_root, "val"), skin)
-    log(f"train {len(tr)} / val {len(va)} records; {len(sub['ids'])} loss vertices")
+    tr_all, va_all = load_tensors(data_root, "train"), load_tensors(data_root, "val")
+    tr = attach_vertices(standing_records(tr_all, skin, cfg), skin)
+    va = attach_vertices(standing_records(va_all, skin, cfg), skin)
+    log(f"train {len(tr)} / val {len(va)} records (of {len(tr_all)} / {len(va_all)}); {len(sub['ids'])} loss "
+        "vertices")
     net = creach.CReach()
     if cfg.identity_init:
         init_near_identity(net, tr.transl_rel.mean(0))
@@ -331,7 +350,7 @@ def write_card(out: Path, result: CReachTrainResult, cfg: CReachTrainConfig, dat
     bodies = bodies or BodyModels()
     net, _ = creach.load_creach(out)
     skin, _ = make_skinner(bodies)
-    va = load_tensors(data_root, "val")
+    va = standing_records(load_tensors(data_root, "val"), skin, cfg)
     figures = prior_scores(net, skin, va, seed=cfg.val_seed)
     manifest = Path(data_root) / "manifest.json"
     card = {

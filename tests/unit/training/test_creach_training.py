@@ -114,3 +114,32 @@ def test_identity_init_starts_every_joint_near_the_rest_pose():
     angle = torch.rad2deg(rotations.geodesic_angle(out["rotmats"], torch.eye(3).expand(32, 55, 3, 3)))
     assert angle.max() < 15.0
     torch.testing.assert_close(out["trans"].mean(0), torch.tensor([0.1, -0.9, 0.2]), atol=0.25, rtol=0)
+
+
+def test_standing_records_keep_what_the_limits_allow(bodies):
+    """The training filter: lean and balance margin as the smplx body posed from each record measures them."""
+    from service.training.synth.reaches import trunk_lean_deg
+    from service.training.train.creach import standing_records
+
+    data = load_tensors(SAMPLE, "train")
+    skin, _ = make_skinner(bodies)
+    assert standing_records(data, skin, CReachTrainConfig()) is data  # no limits: every record
+    fem = bodies.get("standin-smplx-female")
+    male = bodies.get("standin-smplx-male")
+    lean = []
+    for i in range(len(data)):  # the oracle: the smplx library's joints of each record
+        body = fem if int(data.gender[i]) == 0 else male
+        aa = rotations.matrix_to_axis_angle(data.rotmats[i].double()).float().reshape(1, -1)
+        with torch.no_grad():
+            j = body(global_orient=aa[:, :3], body_pose=aa[:, 3:66], betas=data.betas[i:i + 1]).joints[:, :55]
+        lean.append(float(trunk_lean_deg(j.double().numpy())[0]))
+    lean = np.array(lean)
+    gaps = np.diff(np.sort(lean))
+    i = len(lean) // 2 + int(np.argmax(gaps[len(lean) // 2:] > 0.01))  # a limit well away from any record's lean
+    limit = float(np.sort(lean)[i] + gaps[i] / 2)
+    kept = standing_records(data, skin, CReachTrainConfig(max_lean_deg=limit, min_com_margin_m=0.01))
+    margin = data.com_margin.numpy()
+    assert np.abs(margin - 0.01).min() > 1e-6
+    expect = (lean <= limit) & (margin >= 0.01)
+    assert 0 < len(kept) == int(expect.sum()) < len(data)
+    np.testing.assert_allclose(kept.height.numpy(), data.height.numpy()[expect])

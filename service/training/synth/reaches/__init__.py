@@ -35,7 +35,7 @@ arm direction 3, betas 10, grasp type 1) and what training needs to pose the bod
 gender). :mod:`.dataset` writes and reads the sharded splits, :mod:`.preview` draws a sheet of them.
 """
 
-from service.training.synth.reaches.balance import support_margin, volume_centroid
+from service.training.synth.reaches.balance import support_margin, trunk_lean_deg, volume_centroid
 from service.training.synth.reaches.config import (
     ARM_STYLES,
     GENDERS,
@@ -60,5 +60,6 @@ __all__ = [
     "ARM_STYLES", "GENDERS", "HEIGHT_BANDS", "HEIGHT_RANGE", "NUM_BODY", "RECORD_FIELDS", "SPLITS", "STYLES", "Batch",
     "BodyKit", "ReachSynthConfig", "Solver", "body_kit", "canonicalise", "elevation_band", "generate", "height_band",
     "joint_limits", "load_split", "make_condition", "mirror_records", "pose_smplx", "render_preview", "sample_batch",
-    "sample_directions", "smplx_model", "split_of", "support_margin", "synthesise_batch", "volume_centroid",
+    "sample_directions", "smplx_model", "split_of", "support_margin", "synthesise_batch", "trunk_lean_deg",
+    "volume_centroid",
 ]

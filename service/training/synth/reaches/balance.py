@@ -8,7 +8,9 @@ import numpy as np
 
 from service.core.plausibility import hull_margin, volume_centroid
 
-__all__ = ["support_margin", "volume_centroid"]
+__all__ = ["support_margin", "trunk_lean_deg", "volume_centroid"]
+
+PELVIS, NECK = 0, 12
 
 
 def support_margin(verts: np.ndarray, com: np.ndarray, contact_m: float = 0.015) -> np.ndarray:
@@ -19,3 +21,10 @@ def support_margin(verts: np.ndarray, com: np.ndarray, contact_m: float = 0.015)
         y = verts[i, :, 1]
         out[i] = hull_margin(verts[i, y < y.min() + contact_m][:, [0, 2]], com[i, [0, 2]])
     return out
+
+
+def trunk_lean_deg(joints: np.ndarray) -> np.ndarray:
+    """Trunk lean (degrees) [B] of canonical bodies' joints [B, J, 3] (y up): the pelvis→neck vector's angle to the
+    vertical, DESIGN §7's figure."""
+    d = np.asarray(joints, dtype=np.float64)[:, NECK] - np.asarray(joints, dtype=np.float64)[:, PELVIS]
+    return np.degrees(np.arccos(np.clip(d[:, 1] / np.linalg.norm(d, axis=1), -1.0, 1.0)))

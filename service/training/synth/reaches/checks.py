@@ -1,5 +1,6 @@
 """Verification of solved candidates on the full smplx mesh, after canonicalisation: wrist and arm-direction errors,
-balance (centre of mass over the support), joint limits, gaze angle, arm-torso clearance, kneeling contact."""
+balance (centre of mass over the support), trunk lean, joint limits, gaze angle, arm-torso clearance, kneeling
+contact."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import numpy as np
 import torch
 
 from service.core.bodies.joints import ELBOW, WRIST
-from service.training.synth.reaches.balance import support_margin, volume_centroid
+from service.training.synth.reaches.balance import support_margin, trunk_lean_deg, volume_centroid
 from service.training.synth.reaches.capsules import TORSO_RADII, capsule_depth, torso_capsules
 from service.training.synth.reaches.config import GENDERS, NUM_BODY, ReachSynthConfig
 from service.training.synth.reaches.kit import BodyKit, body_kit
@@ -37,7 +38,7 @@ def verify(batch: Batch, fullpose: np.ndarray, transl: np.ndarray, pre: np.ndarr
     n = len(batch.height)
     metrics = {k: np.full(n, np.nan) for k in ("wrist_error", "direction_error_deg", "com_margin", "gaze_error_deg",
                                                "limit_excess", "torso", "height", "wrist_x", "wrist_z",
-                                               "kneel_gap")}
+                                               "kneel_gap", "trunk_lean_deg")}
     dirs = np.zeros((n, 3))
     for g, gname in enumerate(GENDERS):
         idx = np.nonzero((batch.gender == g) & pre)[0]
@@ -58,6 +59,7 @@ def verify(batch: Batch, fullpose: np.ndarray, transl: np.ndarray, pre: np.ndarr
                                                                            1)))
         com = volume_centroid(verts, kit.faces)
         metrics["com_margin"][idx] = support_margin(verts, com, cfg.floor_contact_m)
+        metrics["trunk_lean_deg"][idx] = trunk_lean_deg(joints)
         gz = verts[:, kit.gaze[1]] - verts[:, kit.gaze[0]]
         to = tgt - verts[:, kit.gaze[1]]
         cosg = (gz * to).sum(1) / np.linalg.norm(gz, axis=1) / np.linalg.norm(to, axis=1)
@@ -70,6 +72,7 @@ def verify(batch: Batch, fullpose: np.ndarray, transl: np.ndarray, pre: np.ndarr
         "wrist": metrics["wrist_error"] <= cfg.wrist_tol_m,
         "direction": metrics["direction_error_deg"] <= cfg.direction_tol_deg,
         "balance": metrics["com_margin"] >= cfg.com_margin_m,
+        "lean": metrics["trunk_lean_deg"] <= cfg.max_lean_deg,
         "gaze": metrics["gaze_error_deg"] <= cfg.gaze_tol_deg,
         "limits": metrics["limit_excess"] <= cfg.limit_tol_rad,
         "torso": metrics["torso"] <= cfg.torso_clearance_m,

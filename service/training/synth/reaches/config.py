@@ -37,7 +37,9 @@ class ReachSynthConfig:
     gaze_tol_deg: float = 40.0
     limit_tol_rad: float = 0.05
     floor_contact_m: float = 0.015   # vertices this close to the floor support the body
-    com_margin_m: float = 0.0        # the centre of mass must lie this far inside the support polygon
+    com_margin_m: float = 0.02       # the centre of mass must lie this far inside the support polygon (the committed
+    # datasets/reaches: 0.0)
+    max_lean_deg: float = 75.0       # the trunk may lean this far from the vertical (datasets/reaches: no limit, 180)
     torso_clearance_m: float = 0.0   # arm points may not enter the shrunk torso capsules
     threads: int = 1
     com_refresh: tuple[float, ...] = (0.5, 0.8)  # fractions of the iterations at which the COM correction updates

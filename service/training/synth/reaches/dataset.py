@@ -189,7 +189,8 @@ def generate(count: int, out: Path, seed: int = 0, cfg: ReachSynthConfig | None 
         },
         "tolerances": {"wrist_m": cfg.wrist_tol_m, "direction_deg": cfg.direction_tol_deg,
                        "gaze_deg": cfg.gaze_tol_deg, "limit_rad": cfg.limit_tol_rad,
-                       "floor_contact_m": cfg.floor_contact_m, "com_margin_m": cfg.com_margin_m},
+                       "floor_contact_m": cfg.floor_contact_m, "com_margin_m": cfg.com_margin_m,
+                       "max_lean_deg": cfg.max_lean_deg},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
