@@ -26,6 +26,7 @@ from service.core.bodies.models import SmplxBody
 from service.core.errors import CoreError
 from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.scene import ObstacleScene
+from service.core.plausibility import plausibility, regions_of
 from service.core.reaching_field import compute_reaching_field
 from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, Guides, candidate_grasps, choose_guides
 from service.core.wholebody.index_sets import BodyIndexSets
@@ -201,7 +202,7 @@ class WholeBodyRun:
         sets = index_sets(bundle, body_model, hand)
         inp = OptimisationInput(params=params0, prior_body_pose=params0["body_pose"], guide_vertices=guides.vertices,
                                 object_centre=np.tile(sc.centre, (n, 1)), horizontal_directions=guides.horizontal,
-                                side=hand)
+                                side=hand, receptacle_planes=sc.receptacle_planes)
         contact = object_surface(bundle, self.object_mesh).fresh() if prof.contact_iterations > 0 else None
         res = optimise(body, sets, inp, sc.field, prof, object_field=contact, progress=report, keep_stage2=keep_stage2)
         self.timings["optimisation"] = time.perf_counter() - t0
@@ -214,7 +215,7 @@ class WholeBodyRun:
         """DESIGN §7 figures of the bodies ``params`` (world SMPL-X arrays, one per guide of ``bodies``)."""
         return measure_bodies(self.bundle, bodies.body, bodies.body_model, bodies.sets, params, self.scene.scene,
                               self.object_mesh, bodies.guides.vertices, self.scene.centre, self.hand,
-                              report or (lambda *a: None), grid=self.scene.field)
+                              report or (lambda *a: None), self.scene.receptacle_hull, grid=self.scene.field)
 
     def result(self, bodies: OptimisedBodies, profile: str, seed: int, rf_stats: dict) -> WholeBodyResult:
         """Measure the bodies and close the run's timings: the result."""
@@ -269,14 +270,17 @@ def initial_bodies(bundle: ModelBundle, reach_params: dict, body_model: str, sid
 
 def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: BodyIndexSets, params: dict,
                    scene: ObstacleScene, object_mesh: trimesh.Trimesh, guide_v: np.ndarray, centre: np.ndarray,
-                   hand: str, report: Progress, grid: ReceptacleDistanceField | None = None
-                   ) -> tuple[list[dict], np.ndarray]:
-    """DESIGN §7 figures of each body, from exact signed distances; also returns the body vertices. ``grid`` (the
-    scene's by default) picks the vertices near the receptacle, which alone are measured exactly."""
+                   hand: str, report: Progress, receptacle_hull: np.ndarray | None = None,
+                   grid: ReceptacleDistanceField | None = None) -> tuple[list[dict], np.ndarray]:
+    """DESIGN §7 figures of each body, from exact signed distances, with its plausibility (balance, support, trunk
+    lean, head clearance: :func:`~service.core.plausibility.plausibility`); also returns the body vertices. ``grid``
+    (the scene's by default) picks the vertices near the receptacle, which alone are measured exactly."""
     from service.core.grasp.object import prepare_object
 
     with torch.no_grad():
-        verts = body(**_tensor_params(params)).vertices.double().numpy()
+        posed = body(**_tensor_params(params))
+    verts, joints = posed.vertices.double().numpy(), posed.joints[:, :55].double().numpy()
+    regions = regions_of(body)
     rec_sdf = exact_scene_sdf(bundle, scene)
     gobj, _ = prepare_object(bundle, object_mesh)
     corr = correspondence(bundle.bodies.annotations(body_model), hand)
@@ -301,6 +305,7 @@ def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: 
             "lowest_vertex_z_m": float(v[:, 2].min()),
             "gaze_angle_deg": float(metrics_mod.direction_error_deg(centre - v[back], v[front] - v[back])),
             "touching": bool(contact > 0.0),
+            **plausibility(v, body.faces, joints[i], regions, receptacle_hull),
         })
         report("metrics", i + 1, len(verts))
     return out, verts

@@ -8,11 +8,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
+from scipy.spatial import ConvexHull
 
+from service.core.bodies.mass import vertex_masses
 from service.core.cache import mesh_key, on_disk, once_per
 from service.core.geometry.distance_field import FIELD_VERSION, ReceptacleDistanceField
 from service.core.geometry.scene import ObstacleScene, Region
 from service.core.geometry.sdf import MeshSDF
+from service.core.plausibility import regions_of
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.surface import ObjectSurface
 
@@ -124,6 +127,13 @@ def index_sets(bundle: ModelBundle, body_model: str, side: str) -> BodyIndexSets
         spec = hand_spec(bundle, body_model.split("-smplx-")[0])
         sets.contact = np.flatnonzero(spec.inner)  # palm side
         sets.palm_pair = spec.palm_pair
+        rest = body.model.v_template.detach().double().numpy()
+        sets.mass = vertex_masses(rest, body.faces, sets.simplified)
+        regions = regions_of(body)
+        sets.head = np.flatnonzero(np.isin(sets.simplified, regions.head))
+        support = np.concatenate([sets.soles, sets.simplified])
+        sets.support_leg = np.where(np.isin(support, regions.legs["left"]), 0,
+                                    np.where(np.isin(support, regions.legs["right"]), 1, -1))
         return sets
 
     return bundle.derived.get(f"wholebody-sets:{body_model}:{side}", build)
@@ -136,11 +146,14 @@ def hand_model_id(body_model: str, side: str) -> str:
 
 @dataclass
 class SceneData:
-    """A run's scene: the obstacles (receptacle and others), their distance grid, the object's centre."""
+    """A run's scene: the obstacles (receptacle and others), their distance grid, the object's centre and the
+    receptacle's convex hull (for the head-clearance figure)."""
 
     scene: ObstacleScene
     field: ReceptacleDistanceField | None
     centre: np.ndarray  # object bounding-box centre
+    receptacle_hull: np.ndarray  # [K, 3] vertices of the receptacle's convex hull
+    receptacle_planes: np.ndarray  # [F, 4] its face planes: unit outward normal n and offset d, n·x + d > 0 outside
 
 
 def scene_data(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mesh: trimesh.Trimesh,
@@ -151,4 +164,11 @@ def scene_data(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mes
     obj_v = np.asarray(object_mesh.vertices, dtype=np.float64)
     centre = 0.5 * (obj_v.min(0) + obj_v.max(0))
     region, cell = body_region(centre)
-    return SceneData(scene, scene.distance_field_near(region, cell_key=cell), centre)
+    hull, planes = bundle.derived.get(mesh_key("convex-hull", receptacle_mesh), lambda: convex_hull(receptacle_mesh))
+    return SceneData(scene, scene.distance_field_near(region, cell_key=cell), centre, hull, planes)
+
+
+def convex_hull(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices [K, 3] and face planes [F, 4] (outward unit normal, offset) of a mesh's convex hull."""
+    hull = ConvexHull(np.asarray(mesh.vertices, dtype=np.float64))
+    return hull.points[hull.vertices], hull.equations
