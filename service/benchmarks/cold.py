@@ -197,7 +197,13 @@ def run_job(client: httpx.Client, body: bytes) -> dict:
             raise RuntimeError(f"job {job['job_id']} did not finish in {JOB_TIMEOUT_S:.0f} s")
         time.sleep(POLL_S)
         job = client.get(f"/v1/jobs/{job['job_id']}").json()
-    t_end = time.time()
+    return job_figures(job, t0, t_submit, time.time())
+
+
+def job_figures(job: dict, t0: float, t_submit: float, t_end: float) -> dict:
+    """A finished job's figures (ms) from its document and the client's clock (``t0`` submitted, ``t_submit`` the
+    answer, ``t_end`` seen done): wall time, submission, queue (from the job's own times), the worker's time and its
+    stages, the rest (the way back), and the first sample's metrics."""
     if job["status"] != "succeeded":
         raise RuntimeError(f"job {job['job_id']} {job['status']}: {job.get('error')}")
     timing = job["result"]["timing_ms"]

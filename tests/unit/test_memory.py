@@ -1,5 +1,5 @@
 """service/memory.py: torch's Adam without the compiler's import takes the same steps bit for bit; the allocator
-settings and the release after a job run where the C library is glibc."""
+settings take where the C library is glibc, and the release after a job hands the pages a job freed back."""
 
 from __future__ import annotations
 
@@ -44,5 +44,28 @@ def test_adam_without_the_compiler_takes_the_same_steps():
     assert eager["grad"]
 
 
-def test_release_runs_here():
-    release()  # gc and malloc_trim (configure_process is exercised in the subprocess above)
+RELEASE = """
+import json
+from service.memory import configure_process, release
+def rss():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS"):
+            return int(line.split()[1]) / 1024
+ok = configure_process()
+blocks = [bytes(4000) + bytes([i % 256]) for i in range(50_000)]  # about 200 MiB of malloc'd blocks
+pin = bytes(4000) + b"pin"  # allocated after them: the heap's top stays in use, so free() alone keeps the pages
+before = rss()
+del blocks
+freed = rss()
+release()
+print(json.dumps({"ok": ok, "before": before, "freed": freed, "released": rss()}))
+"""
+
+
+def test_release_hands_the_pages_a_job_freed_back_to_the_system():
+    out = json.loads(subprocess.run([sys.executable, "-c", RELEASE], cwd=ROOT, capture_output=True, text=True,
+                                    check=True).stdout)
+    assert out["ok"]  # glibc took both settings
+    assert out["freed"] > out["before"] - 50  # freed blocks below the heap's top stay resident...
+    assert out["released"] < out["before"] - 150  # ...until release() trims them
+    release()  # and in this process too

@@ -3,6 +3,8 @@ whole-body warm-up that makes its first job find everything loaded."""
 
 from __future__ import annotations
 
+import pytest
+
 from service.core.cache import DiskCache
 from service.runtime import bundle_loader_for, cache_dir, warm_up_wholebody
 from service.settings import Settings
@@ -32,3 +34,22 @@ def test_a_failed_warm_up_is_logged_not_raised(caplog):
 
     assert warm_up_wholebody(Broken()) is None
     assert "warming the whole-body path failed" in caplog.text
+
+
+def test_the_cache_and_warm_up_settings_come_from_the_environment(monkeypatch, tmp_path):
+    import pydantic
+
+    for name in ("GRASP_DISK_CACHE_MB", "GRASP_SCENE_CACHE_MB", "GRASP_WORKER_WARM_UP"):
+        monkeypatch.delenv(name, raising=False)
+    defaults = Settings(data_dir=tmp_path)
+    assert (defaults.disk_cache_mb, defaults.scene_cache_mb, defaults.worker_warm_up) == (2048, 64, True)
+    monkeypatch.setenv("GRASP_DISK_CACHE_MB", "0")
+    monkeypatch.setenv("GRASP_SCENE_CACHE_MB", "5")
+    monkeypatch.setenv("GRASP_WORKER_WARM_UP", "false")
+    settings = Settings(data_dir=tmp_path)
+    assert (settings.disk_cache_mb, settings.scene_cache_mb, settings.worker_warm_up) == (0, 5, False)
+    assert cache_dir(settings) is None  # 0 MiB: no disk cache at all
+    assert bundle_loader_for(settings).args[4:] == (None, 0, False, 5)
+    monkeypatch.setenv("GRASP_SCENE_CACHE_MB", "-1")
+    with pytest.raises(pydantic.ValidationError):
+        Settings(data_dir=tmp_path)

@@ -4,8 +4,11 @@ table. The bench itself starts services and takes minutes; `grasp-service bench 
 from __future__ import annotations
 
 import os
+from datetime import UTC, datetime
 
-from service.benchmarks.cold import cold_scenes, format_table, job_body, proc_memory_mb
+import pytest
+
+from service.benchmarks.cold import cold_scenes, format_table, job_body, job_figures, proc_memory_mb
 from service.core.geometry.distance_field import part_labels
 from service.procedural import scenes
 
@@ -40,3 +43,21 @@ def test_memory_comes_from_proc_and_the_table_has_every_phase():
               "jobs_after_restart": 50, "load_avg": 0.5, "load_avg_end": 1.0, "cpus": 2}
     table = format_table(report)
     assert "| pod_10k | 9608 | no | first | 10 |" in table and "| after jobs | 400 | 410 | 600 | 650 |" in table
+
+
+def test_a_jobs_figures_split_its_wall_time_into_submission_queue_worker_and_the_rest():
+    t0 = datetime(2026, 12, 24, 9, 0, 0, tzinfo=UTC).timestamp()
+    stamp = lambda s: datetime.fromtimestamp(t0 + s, UTC).isoformat(timespec="milliseconds").replace(  # noqa: E731
+        "+00:00", "Z")  # as the job store writes them
+    job = {"job_id": "j1", "status": "succeeded", "created_at": stamp(0.030), "started_at": stamp(0.130),
+           "finished_at": stamp(1.330),
+           "result": {"timing_ms": {"reaching_field": 400.0, "optimisation": 700.0, "total": 1190.0},
+                      "samples": [{"metrics": {"touching": True}}]}}
+    out = job_figures(job, t0, t0 + 0.040, t0 + 1.400)
+    assert out["wall_ms"] == pytest.approx(1400.0, abs=0.01) and out["submit_ms"] == pytest.approx(40.0, abs=0.01)
+    assert out["queued_ms"] == pytest.approx(100.0, abs=0.01) and out["worker_ms"] == pytest.approx(1200.0, abs=0.01)
+    assert out["rest_ms"] == pytest.approx(60.0, abs=0.01)
+    assert out["reaching_field_ms"] == 400.0 and out["grasp_ms"] == 0.0  # a stage the job did not report: 0
+    assert out["metrics"] == {"touching": True}
+    with pytest.raises(RuntimeError, match="j1 failed"):
+        job_figures(job | {"status": "failed", "error": {"code": "unreachable"}}, t0, t0, t0)

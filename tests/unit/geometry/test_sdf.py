@@ -131,3 +131,28 @@ def test_max_distance_skips_far_points_exactly():
     full = sdf.signed_distance(pts)
     capped = sdf.signed_distance(pts, max_distance=0.005)
     np.testing.assert_allclose(capped, np.clip(full, -0.005, 0.005), atol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["closed", "open", "inverted storage pod"])
+def test_the_structure_survives_its_arrays_and_answers_the_same(box, points, case):
+    """What the disk cache stores of a scene's exact distances: loaded back, the same distances, winding numbers and
+    inside tests as the structure that was built (and its report)."""
+    from service.procedural import scenes
+
+    if case == "closed":
+        v, f, pts = box.vertices, box.faces, points
+    elif case == "open":
+        v, f, pts = box.vertices, box.faces[1:], points
+    else:
+        pod = scenes.storage_pod(levels=2, columns=2, rows=2, height=0.7, free=(1, 1)).receptacle
+        v, f = pod.vertices, pod.faces[:, ::-1]  # every part turned inside out: repaired, and reported
+        pts = np.random.default_rng(1).uniform(pod.bounds[0] - 0.05, pod.bounds[1] + 0.05, (3000, 3))
+    built = MeshSDF(v, f)
+    built.drop_mesh_cache()
+    loaded = MeshSDF.from_arrays(built.to_arrays())
+    assert loaded.report == built.report
+    assert np.array_equal(loaded.signed_distance(pts), built.signed_distance(pts))
+    assert np.array_equal(loaded.signed_distance(pts, max_distance=0.01), built.signed_distance(pts, max_distance=0.01))
+    assert np.array_equal(loaded.winding_number(pts), built.winding_number(pts))
+    assert np.array_equal(loaded.contains(pts), built.contains(pts))
+    assert loaded.nbytes() > 0
