@@ -1,10 +1,11 @@
 """Resident memory of a long-running process (the API, a job worker): what it sets once at start and does after a
-job, so that what a job allocated goes back to the system. Figures: ``docs/decisions/process-memory.md``.
+job, so that what a job allocated goes back to the system. Figures: ``docs/decisions/cold-start.md``.
 
-- glibc's allocator: at most two arenas (one per thread by default, each keeping its own free pages), the top of the
-  heap trimmed past 4 MiB, and :func:`release` (a collection, then ``malloc_trim``) after each job, which hands every
-  free page back. (The mmap threshold stays dynamic: fixed low, every large temporary is a fresh mapping whose pages
-  fault in again, and the exact metrics' winding numbers took six times as long.)
+- glibc's allocator: at most two arenas (one per thread by default, each keeping its own free pages), and
+  :func:`release` (a collection, then ``malloc_trim``) after each job, which hands every free page back. The trim
+  threshold and the mmap threshold keep their defaults: setting either (``mallopt``) also fixes the mmap threshold,
+  and then every large temporary is a fresh mapping whose pages fault in again (the exact metrics on a 50k-face
+  receptacle took twice as long; ``docs/decisions/cold-start.md``).
 - torch's optimisers without the compiler: ``torch.optim`` wraps a few methods so that they import ``torch._dynamo``
   (and sympy with it, about 70 MiB) on first call, only to switch the compiler off for them or to mark graph breaks
   around ``step``; eager code never compiles, so those wrappers are resolved to the plain methods beforehand and
@@ -22,8 +23,7 @@ import types
 
 log = logging.getLogger("service.memory")
 
-M_TRIM_THRESHOLD, M_ARENA_MAX = -1, -8  # mallopt parameters (malloc.h)
-TRIM_THRESHOLD = 4 * 1024 * 1024
+M_ARENA_MAX = -8  # mallopt's parameter (malloc.h)
 ARENA_MAX = 2
 
 
@@ -37,14 +37,13 @@ def _libc() -> ctypes.CDLL | None:
 
 
 def configure_process() -> bool:
-    """Set the allocator's trim threshold and arenas (see the module docstring) and resolve torch's optimiser wrappers;
-    False where the C library is not glibc (nothing changed there but the optimisers)."""
+    """Bound the allocator's arenas (see the module docstring) and resolve torch's optimiser wrappers; False where the
+    C library is not glibc (nothing changed there but the optimisers)."""
     eager_optimisers()
     lib = _libc()
     if lib is None:
         return False
-    ok = all(lib.mallopt(param, value) == 1 for param, value in ((M_TRIM_THRESHOLD, TRIM_THRESHOLD),
-                                                                  (M_ARENA_MAX, ARENA_MAX)))
+    ok = lib.mallopt(M_ARENA_MAX, ARENA_MAX) == 1
     if not ok:
         log.warning("mallopt refused a setting; the allocator keeps its defaults")
     return ok

@@ -15,6 +15,7 @@ from service.api.errors import RouteMethods, install_error_handlers
 from service.api.limits import BodySizeLimit, BodyTimeout
 from service.api.metrics import Metrics, MetricsMiddleware
 from service.api.quotas import RateLimiter, rate_limiter, within_rate
+from service.api.release import ReleaseAfterLargeRequests
 from service.api.request_context import RequestContext
 from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, samples, viewer, wholebody
 from service.heap import freeze_startup_heap, thaw
@@ -84,6 +85,7 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
     app.add_middleware(BodyTimeout, timeout_s=settings.body_timeout_s)
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.add_middleware(RequestContext)
+    app.add_middleware(ReleaseAfterLargeRequests)
     app.state.route_methods = RouteMethods()
     for router in (health.router, metrics.router, viewer.router):  # open without a key
         app.include_router(router)

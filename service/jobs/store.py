@@ -229,7 +229,11 @@ class JobStore:
         return self.get(job_id), True
 
     def claim(self, worker: str, kinds: list[str] | None = None) -> JobRecord | None:
-        """Move the oldest queued job (of ``kinds``) to running for ``worker``; None when there is none."""
+        """Move the oldest queued job (of ``kinds``) to running for ``worker``; None when there is none. An idle
+        worker's poll is one indexed read (WAL: it never waits for, nor blocks, a writer); only a queued job takes the
+        write lock."""
+        if self._db().execute("SELECT 1 FROM jobs WHERE status = 'queued' LIMIT 1").fetchone() is None:
+            return None
         with self._tx() as db:
             if kinds is None:
                 row = db.execute("SELECT job_id FROM jobs WHERE status = 'queued' ORDER BY seq LIMIT 1").fetchone()

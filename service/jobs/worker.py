@@ -124,8 +124,9 @@ def run_one(store: JobStore, handlers: dict[str, Handler], bundle: Any, worker: 
 
 
 def run_worker(db_path: str | Path, handler_specs: dict[str, str], *, bundle_factory: Callable[[], Any],
-               stop: Any = None, poll_s: float = 0.1, parent_pid: int = 0) -> None:
-    """Serve jobs until ``stop`` (an Event) is set or, when ``parent_pid`` is given, that parent dies."""
+               stop: Any = None, poll_s: float = 0.02, parent_pid: int = 0) -> None:
+    """Serve jobs until ``stop`` (an Event) is set or, when ``parent_pid`` is given, that parent dies; an idle worker
+    looks for a queued job every ``poll_s`` (a cheap read: :meth:`JobStore.claim`)."""
     store = JobStore(db_path)
     handlers = {kind: load_handler(spec) for kind, spec in handler_specs.items()}
     bundle = bundle_factory()  # models load once per worker process

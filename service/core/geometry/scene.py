@@ -22,7 +22,7 @@ from service.core.geometry.mesh import RepairReport
 from service.core.geometry.raycast import RayCaster
 
 Region = tuple[np.ndarray, np.ndarray]  # (lo, hi) corners, world frame
-EMBREE_BYTES_PER_FACE = 200  # resident bytes of a ray scene, measured (docs/decisions/process-memory.md)
+EMBREE_BYTES_PER_FACE = 200  # resident bytes of a ray scene, measured (docs/decisions/cold-start.md)
 FCL_BYTES_PER_FACE = 550  # and of an fcl collision structure
 
 

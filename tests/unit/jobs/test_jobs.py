@@ -155,3 +155,22 @@ def test_finished_jobs_expire_after_their_ttl(tmp_path):
     assert store.expire(0.01) == 1
     with pytest.raises(JobNotFound):
         store.get(job.job_id)
+
+
+def test_an_idle_workers_poll_never_waits_for_a_writer(tmp_path):
+    """With nothing queued, claim() is a read: it answers at once while another connection holds the write lock
+    (a writer's claim would wait for it, up to the busy timeout); with a job queued it claims it."""
+    import sqlite3
+
+    store = JobStore(tmp_path / "jobs.sqlite3")
+    writer = sqlite3.connect(tmp_path / "jobs.sqlite3", isolation_level=None)
+    writer.execute("BEGIN IMMEDIATE")
+    t0 = time.monotonic()
+    assert store.claim("w1") is None
+    assert time.monotonic() - t0 < 1.0
+    writer.execute("ROLLBACK")
+    job, _ = store.submit("echo", {"x": 1})
+    claimed = store.claim("w1")
+    assert claimed is not None and claimed.job_id == job.job_id and claimed.status is JobStatus.RUNNING
+    assert store.claim("w1") is None
+    writer.close()
