@@ -1,6 +1,7 @@
-"""Memory back after large requests: once a request whose body was large has been answered, the API process hands
-the pages its parsing freed back to the system (:func:`service.memory.release`, in a thread), so that its resident
-size does not keep the high-water mark of the largest meshes it was sent."""
+"""Memory back after large requests: once a request whose body or answer was large (a mesh sent, a job's result
+fetched) has been answered, the API process hands the pages their parsing and encoding freed back to the system
+(:func:`service.memory.release`, in a thread), so that its resident size does not keep the high-water mark of the
+largest meshes and results it handled."""
 
 from __future__ import annotations
 
@@ -11,12 +12,12 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.memory import release
 
-LARGE_BODY_BYTES = 256 * 1024  # a few thousand faces of JSON mesh
+LARGE_BODY_BYTES = 256 * 1024  # a few thousand faces of JSON mesh; a whole-body result is several times more
 
 
 class ReleaseAfterLargeRequests:
-    """ASGI middleware: after a request of more than ``min_bytes`` of body has been answered, ``then`` (by default
-    :func:`release`) in a thread."""
+    """ASGI middleware: after a request whose body or answer held more than ``min_bytes`` has been answered,
+    ``then`` (by default :func:`release`) in a thread."""
 
     def __init__(self, app: ASGIApp, min_bytes: int = LARGE_BODY_BYTES,
                  then: Callable[[], None] = release) -> None:
@@ -37,8 +38,14 @@ class ReleaseAfterLargeRequests:
                 seen += len(message.get("body", b""))
             return message
 
+        async def counting_send(message: Message) -> None:
+            nonlocal seen
+            if message["type"] == "http.response.body":
+                seen += len(message.get("body", b""))
+            await send(message)
+
         try:
-            await self.app(scope, counting_receive, send)
+            await self.app(scope, counting_receive, counting_send)
         finally:
             if seen > self.min_bytes:
                 await asyncio.to_thread(self.then)

@@ -1,5 +1,5 @@
-"""The API hands memory back after large requests (service/api/release.py): once such a request has been answered,
-never before, and not after small ones; the app installs it."""
+"""The API hands memory back after large requests (service/api/release.py): once a request with a large body or a
+large answer has been answered, never before, and not after small ones; the app installs it."""
 
 from __future__ import annotations
 
@@ -22,18 +22,26 @@ def test_memory_goes_back_after_a_large_request_is_answered_and_not_after_small_
         events.append(f"answered {len(body)}")
         return PlainTextResponse(str(len(body)))
 
+    async def result(request):
+        events.append("result")
+        return PlainTextResponse("y" * 5000)
+
     def then():
         events.append("released")
         released.set()
 
-    app = ReleaseAfterLargeRequests(Starlette(routes=[Route("/", echo, methods=["POST"])]), min_bytes=1000,
+    app = ReleaseAfterLargeRequests(Starlette(routes=[Route("/", echo, methods=["POST"]),
+                                                                Route("/result", result)]), min_bytes=1000,
                                     then=then)
     with TestClient(app) as client:
         assert client.post("/", content=b"x" * 10).text == "10"
         assert events == ["answered 10"]
         assert client.post("/", content=b"x" * 5000).text == "5000"
         assert released.wait(5)
-    assert events == ["answered 10", "answered 5000", "released"]
+        released.clear()
+        assert len(client.get("/result").text) == 5000
+        assert released.wait(5)
+    assert events == ["answered 10", "answered 5000", "released", "result", "released"]
 
 
 def test_the_app_releases_after_large_requests():
