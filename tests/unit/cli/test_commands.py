@@ -19,7 +19,7 @@ COMMANDS = {
     "serve", "worker", "openapi", "build-assets", "build-bps", "demo",
     "synth reaches", "synth grasps",
     "train cgrasp", "train refinenet", "train cgrasp-preview", "train creach",
-    "eval cgrasp", "eval creach", "eval wholebody", "eval contact-ceiling",
+    "eval cgrasp", "eval fetch-real", "eval creach", "eval wholebody", "eval contact-ceiling",
     "bench grasp", "bench bodies", "bench reaching-field", "bench reaching-body", "bench load",
     "keys new",
 }

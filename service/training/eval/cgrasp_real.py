@@ -1,0 +1,160 @@
+"""``grasp-service eval cgrasp --set real``: the default grasp request (CGrasp + RefineNet + polish) on the
+real-object set (:mod:`~service.training.eval.real_objects`), per object and overall, beside the procedural held-out
+families under the same protocol, with both hands.
+
+Protocol: every object upright at the origin as shipped; approach directions: the negated centres of a spherical
+k-means (``directions`` of them) of the train grasps' palm directions, as ``eval cgrasp``; one grasp per direction,
+hand and object, seeded. Figures (DESIGN §7): direction error, contact ratio, penetration %, max depth, the share of
+grasps whose hand touches the object (a vertex within the contact threshold), and diversity (per object and hand,
+wrist and palm direction aligned, roll free; averaged).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from service.core import metrics
+from service.core import render as render_mod
+from service.core.grasp.hand import hand_spec
+from service.core.grasp.object import prepare_object
+from service.core.grasp.pipeline import generate_grasps, grasp_metrics
+from service.training.eval.cgrasp import _checkpoints, _wrist_and_rotation, palm_direction_centres, test_objects
+from service.training.eval.real_objects import DEFAULT_DIR, load_real_objects
+
+if TYPE_CHECKING:
+    import trimesh
+
+    from service.core.bundle import ModelBundle
+
+HANDS = ("right", "left")
+FIGURES = ("direction_error_deg", "contact_ratio", "penetration_pct", "max_depth_mm", "touching")
+
+
+@dataclass
+class ObjectResult:
+    """The grasps of one object, both hands."""
+
+    name: str
+    category: str
+    figures: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in FIGURES})
+    diversity_cm: list[float] = field(default_factory=list)
+    preview: tuple | None = None
+
+    def summary(self) -> dict:
+        out = {k: float(np.mean(v)) for k, v in self.figures.items()}
+        out["diversity_cm"] = float(np.mean(self.diversity_cm))
+        out["grasps"] = len(self.figures["contact_ratio"])
+        return {"category": self.category, **out}
+
+
+def overall(results: list[ObjectResult]) -> dict:
+    """Means over every grasp (diversity: over objects and hands), with the direction error's median and p90."""
+    pooled = {k: np.concatenate([r.figures[k] for r in results]) for k in FIGURES}
+    out = {k: float(v.mean()) for k, v in pooled.items()}
+    out["direction_error"] = metrics.summarize(pooled["direction_error_deg"].tolist())
+    out["diversity_cm"] = float(np.mean([d for r in results for d in r.diversity_cm]))
+    out["grasps"] = len(pooled["contact_ratio"])
+    out["objects"] = len(results)
+    return out
+
+
+def evaluate_object(bundle: ModelBundle, name: str, category: str, mesh: trimesh.Trimesh, approach: np.ndarray,
+                    seed: int) -> ObjectResult:
+    """One grasp per approach direction and hand, the default request."""
+    spec = hand_spec(bundle)
+    prepared, _ = prepare_object(bundle, mesh)
+    res = ObjectResult(name, category)
+    for h, hand in enumerate(HANDS):
+        gs = generate_grasps(bundle, mesh, approach, hand, seed=seed + 1000 * h, with_metrics=False)
+        met = grasp_metrics(prepared, gs.vertices, approach)
+        contact = np.array([m["contact_ratio"] for m in met])
+        res.figures["direction_error_deg"] += gs.direction_error_deg.tolist()
+        res.figures["contact_ratio"] += contact.tolist()
+        res.figures["penetration_pct"] += [m["penetration_pct"] for m in met]
+        res.figures["max_depth_mm"] += [m["max_depth_mm"] for m in met]
+        res.figures["touching"] += (contact > 0).astype(float).tolist()
+        wrist, _ = _wrist_and_rotation(spec, gs.mano)
+        frames = metrics.palm_direction_frames(gs.palm_direction)
+        res.diversity_cm.append(metrics.pose_diversity_cm(gs.vertices, wrist, frames))
+        if hand == "right":
+            median = int(np.argsort(contact)[len(contact) // 2])
+            res.preview = (mesh, gs.vertices[median], gs.faces)
+    return res
+
+
+def run_real_eval(bundle: ModelBundle, *, directions: int = 24, seed: int = 0, per_family: int = 2,
+                  real_dir: Path = DEFAULT_DIR, grasp_dir: str | Path = "datasets/grasps",
+                  preview: str | Path | None = None, progress: bool = True) -> dict:
+    """The report: per object and overall on the real set and on the procedural held-out families."""
+    t_start = time.perf_counter()
+    real = load_real_objects(real_dir)
+    approach = -palm_direction_centres(grasp_dir, directions, seed)
+    procedural = test_objects(per_family)
+    jobs: list[tuple[str, str, str, trimesh.Trimesh]] = \
+        [("real", o.name, o.category, o.mesh) for o in real] + \
+        [("procedural", o.spec.object_id, o.spec.family, o.mesh) for o in procedural]
+    sets: dict[str, list[ObjectResult]] = {"real": [], "procedural": []}
+    t_grasps = 0.0
+    for i, (which, name, category, mesh) in enumerate(tqdm(jobs, desc="eval cgrasp --set real",
+                                                           disable=not progress)):
+        t0 = time.perf_counter()
+        sets[which].append(evaluate_object(bundle, name, category, mesh, approach, seed + 100_000 * i))
+        t_grasps += time.perf_counter() - t0
+    report = {
+        "what": "the default grasp request (CGrasp + RefineNet + polish) on the real-object set and the procedural "
+                "held-out families, both hands, one grasp per direction",
+        "directions": len(approach), "hands": list(HANDS), "seed": seed, "checkpoints": _checkpoints(bundle),
+        "real_set": [o.entry for o in real], "torch_threads": torch.get_num_threads(),
+        "sets": {k: {"overall": overall(v), "objects": {r.name: r.summary() for r in v}} for k, v in sets.items()},
+        "wall_s": time.perf_counter() - t_start, "grasp_and_metrics_s": t_grasps,
+    }
+    if preview is not None:
+        write_preview_grid([r.preview for r in sets["real"]], [r.name for r in sets["real"]], preview)
+        report["preview"] = str(preview)
+    return report
+
+
+def write_preview_grid(items: list, names: list[str], path: str | Path, size: int = 200, ncol: int = 6) -> None:
+    """One tile per object: its right-hand grasp of median contact, seen from the front right and from the side."""
+    tiles = [render_mod.render_views(render_mod.scene_items(object=mesh, hands=[(v, f)]), up="z", size=size,
+                                     views=("front_right", "left")) for mesh, v, f in items]
+    while len(tiles) % ncol:
+        tiles.append(np.full_like(tiles[0], 255))
+    grid = np.concatenate([np.concatenate(tiles[i:i + ncol], 1) for i in range(0, len(tiles), ncol)], 0)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_bytes(render_mod.encode_png(grid))
+
+
+def format_real_tables(report: dict, fmt: Callable[[float], str] = "{:.3f}".format) -> str:
+    """The overall table (real beside procedural) and the per-object table."""
+    sets = report["sets"]
+    lines = ["| | real objects | procedural held-out |", "|---|---|---|"]
+    o = {k: v["overall"] for k, v in sets.items()}
+
+    def row(label: str, fn: Callable[[dict], str]) -> None:
+        lines.append(f"| {label} | {fn(o['real'])} | {fn(o['procedural'])} |")
+
+    row("objects / grasps", lambda c: f"{c['objects']} / {c['grasps']}")
+    row("direction error ° mean / median / p90", lambda c: "{:.2f} / {:.2f} / {:.2f}".format(
+        c["direction_error"]["mean"], c["direction_error"]["median"], c["direction_error"]["p90"]))
+    row("contact ratio", lambda c: f"{c['contact_ratio']:.3f}")
+    row("penetration %", lambda c: f"{c['penetration_pct']:.2f}")
+    row("max depth mm", lambda c: f"{c['max_depth_mm']:.2f}")
+    row("grasps touching the object", lambda c: f"{100 * c['touching']:.1f} %")
+    row("diversity cm", lambda c: f"{c['diversity_cm']:.2f}")
+    lines += ["", "| object | category | contact | penetration % | max depth mm | direction ° | touching | "
+                  "diversity cm |", "|---|---|---|---|---|---|---|---|"]
+    for which in ("real", "procedural"):
+        for name, r in sets[which]["objects"].items():
+            lines.append(f"| {name} | {r['category']} | {r['contact_ratio']:.3f} | {r['penetration_pct']:.2f} | "
+                         f"{r['max_depth_mm']:.2f} | {r['direction_error_deg']:.2f} | {100 * r['touching']:.0f} % | "
+                         f"{r['diversity_cm']:.2f} |")
+    return "\n".join(lines)
