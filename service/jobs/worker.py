@@ -2,7 +2,8 @@
 
 Handlers are named ``"module:function"`` so that worker processes (spawned, or `grasp-service worker`) import them
 themselves; each is called as ``handler(request, ctx)`` and returns a JSON-able result, or raises :class:`JobFailed`
-for a failure with a code (any other exception fails the job as ``internal_error``).
+for a failure with a code (any other exception fails the job as ``internal_error``). :func:`execute` is that rule,
+shared by the embedded loop here and the Celery task (:mod:`service.jobs.celery_worker`).
 """
 
 from __future__ import annotations
@@ -18,10 +19,10 @@ import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from service.heap import freeze_startup_heap
-from service.jobs.backend import Progress
+from service.jobs.backend import JobRecord, Progress
 from service.jobs.states import JobStatus
 from service.jobs.store import JobStore, as_json
 
@@ -52,6 +53,15 @@ def load_handler(spec: str) -> Handler:
     return getattr(importlib.import_module(module), name)
 
 
+class ProgressStore(Protocol):
+    """Where a running job's progress goes and its cancellation comes from (the SQLite store, a Redis lease)."""
+
+    def progress(self, job_id: str, progress: Progress, worker: str) -> bool:
+        """Record progress; returns whether the job should stop (cancelled)."""
+
+    def cancel_requested(self, job_id: str) -> bool: ...
+
+
 @dataclass
 class JobContext:
     """What a handler gets besides its request: the process's models, progress reporting, cancellation."""
@@ -60,7 +70,7 @@ class JobContext:
     kind: str
     attempt: int
     bundle: Any
-    store: JobStore
+    store: ProgressStore
     worker: str
     min_interval_s: float = 0.2
     _last_write: float = field(default=0.0, repr=False)
@@ -78,6 +88,29 @@ class JobContext:
             cancelled = self.store.cancel_requested(self.job_id)
         if cancelled:
             raise JobCancelled(self.job_id)
+
+
+@dataclass
+class Outcome:
+    """How a handler ended: the final status and the result or error to store."""
+
+    status: JobStatus
+    result: Any = None
+    error: dict | None = None
+
+
+def execute(handler: Handler, job: JobRecord, ctx: JobContext) -> Outcome:
+    """Run ``handler`` on the job's request: its JSON result, a cancellation, or a failure with a code."""
+    try:
+        return Outcome(JobStatus.SUCCEEDED, result=as_json(handler(job.request, ctx)))
+    except JobCancelled:
+        return Outcome(JobStatus.CANCELLED)
+    except JobFailed as exc:
+        return Outcome(JobStatus.FAILED, error={"code": exc.code, "message": exc.message, "details": exc.details})
+    except Exception as exc:
+        log.exception("job %s (%s) failed", job.job_id, job.kind)
+        return Outcome(JobStatus.FAILED, error={"code": "internal_error", "message": f"{type(exc).__name__}: {exc}",
+                                                "details": {"traceback": traceback.format_exc(limit=5)}})
 
 
 def _heartbeat(store_path: Path, job_id: str, worker: str, done: threading.Event, parent: int,
@@ -103,18 +136,8 @@ def run_one(store: JobStore, handlers: dict[str, Handler], bundle: Any, worker: 
                             daemon=True)
     beat.start()
     try:
-        result = handlers[job.kind](job.request, ctx)
-        store.finish(job.job_id, worker, JobStatus.SUCCEEDED, result=as_json(result))
-    except JobCancelled:
-        store.finish(job.job_id, worker, JobStatus.CANCELLED)
-    except JobFailed as exc:
-        store.finish(job.job_id, worker, JobStatus.FAILED,
-                     error={"code": exc.code, "message": exc.message, "details": exc.details})
-    except Exception as exc:
-        log.exception("job %s (%s) failed", job.job_id, job.kind)
-        store.finish(job.job_id, worker, JobStatus.FAILED,
-                     error={"code": "internal_error", "message": f"{type(exc).__name__}: {exc}",
-                            "details": {"traceback": traceback.format_exc(limit=5)}})
+        outcome = execute(handlers[job.kind], job, ctx)
+        store.finish(job.job_id, worker, outcome.status, result=outcome.result, error=outcome.error)
     finally:
         done.set()
         beat.join(timeout=5)
