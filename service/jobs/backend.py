@@ -1,4 +1,4 @@
-"""What a job backend offers the API; the embedded backend implements it, a distributed one will too."""
+"""What a job backend offers the API; the embedded (SQLite) and the Celery (Redis) backends implement it."""
 
 from __future__ import annotations
 
@@ -35,6 +35,7 @@ class JobRecord:
     started_at: str | None = None
     finished_at: str | None = None
     version: int = 0  # increases on every change; lets event streams see updates
+    owner: str = ""  # the name of the API key that submitted it ('' when keys were off)
 
     def as_dict(self, *, include_result: bool = True) -> dict:
         out = {"job_id": self.job_id, "kind": self.kind, "status": str(self.status),
@@ -57,6 +58,14 @@ class QueueFull(JobError):
     def __init__(self, depth: int, limit: int, retry_after_s: int) -> None:
         super().__init__(f"the queue holds {depth} jobs; the limit is {limit}")
         self.depth, self.limit, self.retry_after_s = depth, limit, retry_after_s
+
+
+class QueueUnavailable(JobError):
+    """The queue's store cannot be reached (Redis down): the API answers 503 ``queue_unavailable``."""
+
+    def __init__(self, message: str, retry_after_s: int = 5) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 class IdempotencyConflict(JobError):
