@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -25,14 +26,26 @@ class Settings(BaseSettings):
         1, ge=0, description="Torch intra-op threads per process (0: torch's default). One thread per process is "
         "fastest on a small CPU shared by the API process and the workers.")
     log_level: str = Field("info", description="Log level of the service and uvicorn.")
-    data_dir: Path = Field(Path("data"), description="Where job records and results live (`jobs.sqlite3`).")
-    workers: int = Field(1, ge=0, description="Worker processes the service starts for jobs (0: only external "
-                         "`grasp-service worker` processes run them).")
+    data_dir: Path = Field(Path("data"), description="Where job records and results live (`jobs.sqlite3`) with the "
+                           "embedded queue.")
+    queue: Literal["embedded", "celery"] = Field(
+        "embedded", description="Job backend: `embedded` (SQLite under `GRASP_DATA_DIR`, worker processes of the "
+        "service; nothing to install) or `celery` (records in Redis at `GRASP_REDIS_URL`, jobs run by "
+        "`grasp-service worker` processes on any machine; any number of API replicas).")
+    redis_url: str = Field("redis://127.0.0.1:6379/0", description="Redis of the `celery` queue: broker, job "
+                           "records, progress, results and Idempotency-Keys.")
+    workers: int = Field(1, ge=0, description="Worker processes the service starts for jobs with the embedded queue "
+                         "(0: only external `grasp-service worker` processes run them); with the celery queue, the "
+                         "pool processes of one `grasp-service worker` (the API then starts none).")
     queue_limit: int = Field(64, ge=1, description="Most jobs queued or running at once; more get HTTP 429.")
     result_ttl_s: float = Field(86400.0, gt=0, description="Finished jobs and their results are kept this long.")
     job_max_attempts: int = Field(3, ge=1, description="Attempts a job gets when its worker dies before it fails.")
     job_heartbeat_timeout_s: float = Field(
         30.0, gt=0, description="A running job whose worker is silent this long is re-queued.")
+    job_visibility_timeout_s: float = Field(
+        300.0, gt=0, description="Celery queue: the message of a job whose worker machine vanished is redelivered "
+        "after this long (the Redis broker's visibility timeout); an API replica re-queues such a job sooner, after "
+        "`GRASP_JOB_HEARTBEAT_TIMEOUT_S`. A job running longer than this gets a harmless duplicate delivery.")
 
     max_request_bytes: int = Field(
         64 * 1024 * 1024, ge=1024, description="Largest accepted request body; larger bodies get HTTP 413."

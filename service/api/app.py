@@ -15,6 +15,7 @@ from service.api.metrics import Metrics, MetricsMiddleware
 from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, wholebody
 from service.heap import freeze_startup_heap, thaw
 from service.jobs.backend import JobBackend
+from service.jobs.celery_backend import CeleryBackend
 from service.jobs.embedded import EmbeddedBackend
 from service.runtime import ModelBundle, bundle_loader, load_bundle, warm_up
 from service.settings import Settings
@@ -34,6 +35,18 @@ def embedded_backend(settings: Settings, handler_specs: dict[str, str] | None = 
         result_ttl_s=settings.result_ttl_s, heartbeat_timeout_s=settings.job_heartbeat_timeout_s,
     )
 
+
+def job_backend(settings: Settings, handler_specs: dict[str, str] | None = None) -> JobBackend:
+    """The job backend the settings choose (``GRASP_QUEUE``): embedded, or Celery on Redis (whose workers run
+    as `grasp-service worker`, so the API only needs the job kinds' names)."""
+    if settings.queue == "celery":
+        return CeleryBackend(
+            settings.redis_url, JOB_KINDS if handler_specs is None else handler_specs,
+            queue_limit=settings.queue_limit, max_attempts=settings.job_max_attempts,
+            result_ttl_s=settings.result_ttl_s, heartbeat_timeout_s=settings.job_heartbeat_timeout_s,
+            visibility_timeout_s=settings.job_visibility_timeout_s)
+    return embedded_backend(settings, handler_specs)
+
 DESCRIPTION = """On-demand 3D whole-body grasp synthesis (CWGrasp, 3DV 2025).
 
 Conventions: world frame z-up, metres, floor at z = 0. The `/v1/` paths are the stable contract; every route is
@@ -52,7 +65,7 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
             app.state.bundle = load_bundle(settings)
         warm_up(app.state.bundle)
         if app.state.jobs is None:
-            app.state.jobs = embedded_backend(settings)
+            app.state.jobs = job_backend(settings)
         app.state.jobs.start()
         thresholds = freeze_startup_heap()  # (service.heap: the collector's cost per large request)
         try:

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.core.errors import CoreError, MeshTooLarge, ModelUnavailable, Unreachable
-from service.jobs.backend import IdempotencyConflict, JobError, JobFinished, JobNotFound, QueueFull
+from service.jobs.backend import IdempotencyConflict, JobError, JobFinished, JobNotFound, QueueFull, QueueUnavailable
 
 log = logging.getLogger("service.api")
 
@@ -79,6 +79,9 @@ async def _job(request: Request, exc: JobError) -> JSONResponse:
         return error_response(429, "queue_full", f"{exc}; retry later",
                               {"depth": exc.depth, "limit": exc.limit, "retry_after_s": exc.retry_after_s},
                               headers={"Retry-After": str(exc.retry_after_s)})
+    if isinstance(exc, QueueUnavailable):
+        return error_response(503, "queue_unavailable", "the job queue cannot be reached; retry later",
+                              {"retry_after_s": exc.retry_after_s}, headers={"Retry-After": str(exc.retry_after_s)})
     return error_response(503, "unavailable", str(exc))
 
 

@@ -28,10 +28,13 @@ class ServiceCollector:
         jobs = GaugeMetricFamily("grasp_jobs", "Jobs by status", labels=["status"])
         backend = getattr(self.app.state, "jobs", None)
         if backend is not None:
-            counts = backend.store.counts() if hasattr(backend, "store") else {}
+            counts = backend.counts() if hasattr(backend, "counts") else {}
             for status in JobStatus:
                 jobs.add_metric([str(status)], counts.get(str(status), 0))
         yield jobs
+        if hasattr(backend, "live_workers"):
+            yield GaugeMetricFamily("grasp_job_workers", "Worker processes seen in the last 10 s, on every machine",
+                                    value=backend.live_workers())
         cache = GaugeMetricFamily("grasp_mesh_cache", "Obstacle-scene cache", labels=["what"])
         bundle = getattr(self.app.state, "bundle", None)
         if bundle is not None:

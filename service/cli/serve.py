@@ -26,20 +26,36 @@ def serve(host: str | None, port: int | None) -> None:
 
 
 @click.command()
-def worker() -> None:
-    """Run one job worker in the foreground against GRASP_DATA_DIR (next to, or instead of, embedded workers)."""
+@click.option("--concurrency", type=int, default=None,
+              help="Celery queue: pool processes, each with its own models (default GRASP_WORKERS, 1).")
+@click.option("--kinds", "kinds_spec", default="service.usecases.jobs:JOB_KINDS", show_default=True, hidden=True,
+              help="module:NAME of the {kind: 'module:function'} registry to serve (the tests' own kinds).")
+def worker(concurrency: int | None, kinds_spec: str) -> None:
+    """Run a job worker in the foreground: with GRASP_QUEUE=celery a Celery worker on GRASP_REDIS_URL (on any
+    machine; SIGTERM lets running jobs finish), else one worker on GRASP_DATA_DIR next to the embedded ones."""
+    import importlib
     import logging
 
-    from service.jobs.worker import run_worker
     from service.runtime import bundle_loader
     from service.settings import Settings
-    from service.usecases.jobs import JOB_KINDS
 
     settings = Settings()
+    module, _, name = kinds_spec.partition(":")
+    kinds = getattr(importlib.import_module(module), name)
+    factory = bundle_loader(settings.device, str(settings.model_dir) if settings.model_dir else None,
+                            settings.mesh_cache_size, settings.torch_threads)
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    run_worker(settings.data_dir / "jobs.sqlite3", JOB_KINDS,
-               bundle_factory=bundle_loader(settings.device, str(settings.model_dir) if settings.model_dir else None,
-                                             settings.mesh_cache_size, settings.torch_threads))
+    if settings.queue == "celery":
+        from service.jobs.celery_worker import WorkerConfig, run_celery_worker
+
+        config = WorkerConfig(settings.redis_url, kinds, factory, max_attempts=settings.job_max_attempts,
+                              result_ttl_s=settings.result_ttl_s, heartbeat_timeout_s=settings.job_heartbeat_timeout_s,
+                              visibility_timeout_s=settings.job_visibility_timeout_s)
+        run_celery_worker(config, concurrency=concurrency or settings.workers or 1, loglevel=settings.log_level)
+        return
+    from service.jobs.worker import run_worker
+
+    run_worker(settings.data_dir / "jobs.sqlite3", kinds, bundle_factory=factory)
 
 
 @click.command()

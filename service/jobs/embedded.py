@@ -183,5 +183,9 @@ class EmbeddedBackend:
             return self.workers == 0 or any(p.is_alive() for p in self._procs)
         return False
 
+    def counts(self) -> dict[str, int]:
+        """Jobs by status (for the metrics)."""
+        return self.store.counts()
+
     def worker_pids(self) -> list[int]:
         return [p.pid for p in self._procs if p.pid is not None]

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse
 from sse_starlette.sse import EventSourceResponse
 
-from service.jobs.backend import JobBackend, JobRecord
+from service.jobs.backend import JobBackend, JobRecord, QueueUnavailable
 from service.jobs.states import JobStatus
 from service.schemas.common import ErrorResponse
 from service.schemas.jobs import JobList, JobOut, JobStatusName
@@ -39,15 +39,18 @@ async def submit_job(request: Request, jobs: JobBackend, kind: str, body: dict, 
     """Queue a job; answer 202 with ``Location``, or 200 with the finished job if it ends within ``wait_s``."""
     job, created = await asyncio.to_thread(jobs.submit, kind, body, idempotency_key=idempotency_key)
     deadline = time.monotonic() + wait_s
-    while not job.status.final and time.monotonic() < deadline:
+    status = job.status
+    while not status.final and time.monotonic() < deadline:
         await asyncio.sleep(min(EVENT_POLL_S, max(0.0, deadline - time.monotonic())))
+        _, status = await asyncio.to_thread(jobs.version, job.job_id)  # a cheap poll; the record once it ended
+    if status.final:
         job = await asyncio.to_thread(jobs.get, job.job_id)
     headers = {"Location": links(request, job.job_id)["self"]}
     if not created:
         headers["Idempotent-Replayed"] = "true"
     if job.status.final:
         return JSONResponse(job_out(request, job), status_code=200, headers=headers)
-    return JSONResponse({"job_id": job.job_id, "status": str(job.status), "links": links(request, job.job_id)},
+    return JSONResponse({"job_id": job.job_id, "status": str(status), "links": links(request, job.job_id)},
                         status_code=202, headers=headers)
 
 
@@ -80,7 +83,15 @@ async def job_events(job_id: str, jobs: JobBackend = Depends(get_jobs)) -> Event
     async def stream():
         seen = -1
         while True:
-            job = await asyncio.to_thread(jobs.get, job_id)
+            try:
+                version, status = await asyncio.to_thread(jobs.version, job_id)
+                job = await asyncio.to_thread(jobs.get, job_id) if version != seen or status.final else None
+            except QueueUnavailable:  # Redis restarting: the stream waits for it (pings keep the connection)
+                await asyncio.sleep(1.0)
+                continue
+            if job is None:
+                await asyncio.sleep(EVENT_POLL_S)
+                continue
             if job.status.final:
                 yield {"event": "status", "id": str(job.version),
                        "data": json.dumps({"job_id": job.job_id, "status": str(job.status), "error": job.error,
