@@ -1,5 +1,6 @@
 """Fixtures shared by every test folder (helpers live in ``tests/helpers``): the shipped model bundle and one with
-random-weight networks, each loaded once per session; an in-process client; one torch thread for the run."""
+random-weight networks, each loaded once per session; an in-process client; one torch thread for the run; a real
+redis-server for the Celery queue's tests (started on first use)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import torch
 from service.core.bundle import ModelBundle
 from tests.helpers.checkpoints import random_checkpoints
 from tests.helpers.clients import bundle_with_checkpoints, make_client
+from tests.helpers.redis_server import RedisServer
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -51,3 +53,10 @@ def random_bundle(tmp_path_factory) -> ModelBundle:
 def client():
     with make_client() as c:
         yield c
+
+
+@pytest.fixture(scope="session")
+def redis_server(tmp_path_factory):
+    """One redis-server (AOF on) for the session; each user takes a database of its own (``fresh_url()``)."""
+    with RedisServer(tmp_path_factory.mktemp("redis")) as server:
+        yield server

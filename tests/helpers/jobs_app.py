@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Body, Depends, Header, Query, Request
 
-from service.api.app import create_app, embedded_backend
+from service.api.app import create_app, job_backend
 from service.api.routers.jobs import get_jobs, submit_job
 from service.jobs.backend import JobBackend
 from service.settings import Settings
@@ -28,7 +28,7 @@ def test_router() -> APIRouter:
 
 
 def make_app(settings: Settings):
-    app = create_app(settings, jobs_backend=embedded_backend(settings, TEST_KINDS))
+    app = create_app(settings, jobs_backend=job_backend(settings, TEST_KINDS))
     app.include_router(test_router())
     return app
 
@@ -36,5 +36,5 @@ def make_app(settings: Settings):
 if __name__ == "__main__":
     import uvicorn
 
-    s = Settings(workers=1, job_heartbeat_timeout_s=5)
+    s = Settings(job_heartbeat_timeout_s=5)  # GRASP_* from the environment (GRASP_QUEUE, GRASP_REDIS_URL, ...)
     uvicorn.run(make_app(s), host="127.0.0.1", port=s.port, log_level="warning")

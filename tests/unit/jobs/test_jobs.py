@@ -1,4 +1,5 @@
-"""The embedded job queue: states, progress, cancellation, idempotency, limits, retries, recovery, retention."""
+"""The job queue on both backends (embedded, and Celery on a real Redis with a real worker process): states,
+progress, cancellation, idempotency, limits, retries; and the embedded backend's recovery and retention."""
 
 from __future__ import annotations
 
@@ -8,13 +9,16 @@ from datetime import datetime
 import pytest
 
 from service.jobs.backend import IdempotencyConflict, JobFinished, JobNotFound, QueueFull
+from service.jobs.celery_backend import CeleryBackend
 from service.jobs.embedded import EmbeddedBackend
 from service.jobs.states import JobStatus, can_move
 from service.jobs.store import JobStore
 from service.runtime import bundle_loader
+from tests.helpers.celery_workers import CeleryWorker
 from tests.helpers.job_kinds import TEST_KINDS
 
 MODELS = bundle_loader("cpu", None, 32)  # what a worker's handlers get as ctx.bundle
+BACKENDS = ["embedded", pytest.param("celery", marks=pytest.mark.slow)]
 
 
 def wait_for(backend, job_id, statuses, timeout=60.0):
@@ -30,10 +34,31 @@ def wait_for(backend, job_id, statuses, timeout=60.0):
 FINAL = {JobStatus.SUCCEEDED, JobStatus.FAILED, JobStatus.CANCELLED}
 
 
-@pytest.fixture(scope="module")
-def backend(tmp_path_factory):
-    b = EmbeddedBackend(tmp_path_factory.mktemp("jobs"), TEST_KINDS, bundle_factory=MODELS, workers=1,
-                        heartbeat_timeout_s=30)
+@pytest.fixture(scope="module", params=BACKENDS)
+def backend(request, tmp_path_factory):
+    """A backend with one worker process: the embedded one's own, or a `grasp-service worker` on Celery."""
+    folder = tmp_path_factory.mktemp("jobs")
+    if request.param == "embedded":
+        b = EmbeddedBackend(folder, TEST_KINDS, bundle_factory=MODELS, workers=1, heartbeat_timeout_s=30)
+        b.start()
+        yield b
+        b.stop()
+        return
+    url = request.getfixturevalue("redis_server").fresh_url()
+    with CeleryWorker(folder, url):
+        b = CeleryBackend(url, TEST_KINDS, heartbeat_timeout_s=30)
+        b.start()
+        yield b
+        b.stop()
+
+
+@pytest.fixture(params=BACKENDS)
+def idle_backend(request, tmp_path):
+    """A backend nobody runs jobs from (queue limit 2), to see queued jobs stay queued."""
+    if request.param == "embedded":
+        b = EmbeddedBackend(tmp_path, TEST_KINDS, bundle_factory=MODELS, workers=0, queue_limit=2)
+    else:
+        b = CeleryBackend(request.getfixturevalue("redis_server").fresh_url(), TEST_KINDS, queue_limit=2)
     b.start()
     yield b
     b.stop()
@@ -100,28 +125,26 @@ def test_worker_death_is_retried_and_then_fails_with_a_reason(backend):
     assert wait_for(backend, ok.job_id, FINAL).status == JobStatus.SUCCEEDED
 
 
-def test_queued_jobs_cancel_at_once_and_limits_and_idempotency(tmp_path):
-    b = EmbeddedBackend(tmp_path, TEST_KINDS, bundle_factory=MODELS, workers=0, queue_limit=2)  # nobody runs jobs
-    b.start()
-    try:
-        a, created = b.submit("count", {"n": 1}, idempotency_key="k1")
-        again, created_again = b.submit("count", {"n": 1}, idempotency_key="k1")
-        assert created and not created_again and again.job_id == a.job_id
-        with pytest.raises(IdempotencyConflict):
-            b.submit("count", {"n": 2}, idempotency_key="k1")
-        b.submit("count", {"n": 3})
-        with pytest.raises(QueueFull) as full:
-            b.submit("count", {"n": 4})
-        assert full.value.retry_after_s >= 1 and full.value.limit == 2
-        cancelled = b.cancel(a.job_id)
-        assert cancelled.status == JobStatus.CANCELLED and cancelled.finished_at
-        b.submit("count", {"n": 5})  # a cancelled job frees its place
-        assert [j.request["n"] for j in b.list()] == [5, 3, 1]
-        assert [j.request["n"] for j in b.list(status=JobStatus.QUEUED)] == [5, 3]
-        with pytest.raises(ValueError):
-            b.submit("no-such-kind", {})
-    finally:
-        b.stop()
+def test_queued_jobs_cancel_at_once_and_limits_and_idempotency(idle_backend):
+    b = idle_backend
+    a, created = b.submit("count", {"n": 1}, idempotency_key="k1")
+    again, created_again = b.submit("count", {"n": 1}, idempotency_key="k1")
+    assert created and not created_again and again.job_id == a.job_id
+    with pytest.raises(IdempotencyConflict):
+        b.submit("count", {"n": 2}, idempotency_key="k1")
+    c, _ = b.submit("count", {"n": 3})
+    with pytest.raises(QueueFull) as full:
+        b.submit("count", {"n": 4})
+    assert full.value.retry_after_s >= 1 and full.value.limit == 2
+    cancelled = b.cancel(a.job_id)
+    assert cancelled.status == JobStatus.CANCELLED and cancelled.finished_at
+    e, _ = b.submit("count", {"n": 5})  # a cancelled job frees its place
+    assert b.get(e.job_id).request == {"n": 5}
+    assert [j.job_id for j in b.list()] == [e.job_id, c.job_id, a.job_id]  # newest first
+    assert [j.job_id for j in b.list(status=JobStatus.QUEUED)] == [e.job_id, c.job_id]
+    assert [j.job_id for j in b.list(limit=1)] == [e.job_id]
+    with pytest.raises(ValueError):
+        b.submit("no-such-kind", {})
 
 
 @pytest.mark.slow
