@@ -103,7 +103,8 @@ class CeleryBackend:
         due = int(1000 * (time.time() + self.publish_grace_s))
         try:
             job, created = self.store.submit(kind, request, idempotency_key=idempotency_key, owner=owner,
-                                             max_depth=self.queue_limit, outbox_due_ms=due)
+                                             max_depth=self.queue_limit, outbox_due_ms=due,
+                                             max_attempts=self.max_attempts)
         except QueueFull as full:
             full.retry_after_s = self._retry_after(kind, full.depth)
             raise

@@ -39,7 +39,7 @@ class WorkerConfig:
     redis_url: str
     handler_specs: dict[str, str]
     bundle_factory: Callable[[], Any]
-    max_attempts: int = 3
+    max_attempts: int = 3  # for jobs stored without their own bound
     result_ttl_s: float = 86400.0
     heartbeat_timeout_s: float = 30.0
     visibility_timeout_s: float = 300.0

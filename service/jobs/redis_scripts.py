@@ -33,9 +33,11 @@ local function finalize(P, id, status, err, progress, now, now_iso, ttl)
 end
 
 -- A job whose worker is gone: cancelled if that was asked, failed once its attempts are spent, else nil.
+-- The job's own bound (fixed when it was submitted) wins over the caller's.
 local function settle_dead(P, id, reason, max_attempts, now, now_iso, ttl)
   local k = P .. 'job:' .. id
   local attempts = tonumber(redis.call('HGET', k, 'attempts'))
+  max_attempts = tonumber(redis.call('HGET', k, 'max_attempts') or max_attempts)
   if redis.call('HGET', k, 'cancel_requested') == '1' then
     finalize(P, id, 'cancelled', '', cjson.encode({stage='cancelled', iteration=0, total=0, fraction=0}),
              now, now_iso, ttl)
@@ -53,10 +55,11 @@ end
 """
 
 # ARGV: prefix, id, kind, request, request_hash, idempotency_key ('' none), owner, progress, now_iso, now,
-# queue_limit, outbox_due_ms. Returns {'created'|'existing'|'conflict'|'full', id or depth}.
+# queue_limit, outbox_due_ms, max_attempts. Returns {'created'|'existing'|'conflict'|'full', id or depth}.
 SUBMIT = """
 local P, id, kind, request, digest, idem, owner = ARGV[1], ARGV[2], ARGV[3], ARGV[4], ARGV[5], ARGV[6], ARGV[7]
 local progress, now_iso, now, limit, due = ARGV[8], ARGV[9], ARGV[10], tonumber(ARGV[11]), ARGV[12]
+local max_attempts = ARGV[13]
 local ik = P .. 'idem:' .. owner .. ':' .. idem
 if idem ~= '' then
   local existing = redis.call('GET', ik)
@@ -74,7 +77,7 @@ if depth >= limit then return {'full', tostring(depth)} end
 local seq = redis.call('INCR', P .. 'seq')
 redis.call('HSET', P .. 'job:' .. id, 'kind', kind, 'status', 'queued', 'request', request, 'request_hash', digest,
            'idempotency_key', idem, 'owner', owner, 'progress', progress, 'attempts', 0, 'cancel_requested', 0,
-           'created_at', now_iso, 'created_ts', now, 'version', 0, 'seq', seq)
+           'created_at', now_iso, 'created_ts', now, 'version', 0, 'seq', seq, 'max_attempts', max_attempts)
 redis.call('SADD', P .. 'queued', id)
 redis.call('ZADD', P .. 'index', seq, id)
 redis.call('ZADD', P .. 'owner:' .. owner, seq, id)

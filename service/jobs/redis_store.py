@@ -62,6 +62,7 @@ class RedisJobStore:
                  connect_timeout_s: float = 2.0) -> None:
         # One quick retry covers a pooled connection that a Redis restart closed; no backoff, so an unreachable
         # Redis is reported at once instead of after seconds of retries.
+        self.url = url
         self.client = redis.Redis.from_url(url, socket_timeout=socket_timeout_s,
                                            socket_connect_timeout=connect_timeout_s, health_check_interval=30,
                                            retry=Retry(NoBackoff(), 1))
@@ -178,15 +179,16 @@ class RedisJobStore:
 
     @_reachable
     def submit(self, kind: str, request: dict, *, idempotency_key: str | None = None, owner: str | None = None,
-               max_depth: int, outbox_due_ms: int) -> tuple[JobRecord, bool]:
+               max_depth: int, outbox_due_ms: int, max_attempts: int = 3) -> tuple[JobRecord, bool]:
         """Store a queued job (or return the owner's earlier one for the same Idempotency-Key and request).
 
         A new job enters the outbox due at ``outbox_due_ms``: its submitter publishes the Celery message and then
-        acknowledges with that value (:meth:`ack_outbox`); if the submitter dies first, a sweeper publishes it."""
+        acknowledges with that value (:meth:`ack_outbox`); if the submitter dies first, a sweeper publishes it.
+        ``max_attempts`` stays with the job, so every worker and replica bounds its retries alike."""
         job_id = uuid.uuid4().hex
         answer, value = self._run("SUBMIT", job_id, kind, json.dumps(request), request_hash(kind, request),
                                   idempotency_key or "", owner or "", json.dumps(Progress().as_dict()), now_iso(),
-                                  repr(time.time()), max_depth, outbox_due_ms)
+                                  repr(time.time()), max_depth, outbox_due_ms, max_attempts)
         answer, value = answer.decode(), value.decode()
         if answer == "conflict":
             raise IdempotencyConflict(idempotency_key)
