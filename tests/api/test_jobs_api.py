@@ -1,4 +1,5 @@
-"""The job endpoints over HTTP: status, events, cancel, idempotency, 429 — and SIGKILL recovery of a real server."""
+"""The job endpoints over HTTP on both backends (embedded; Celery on a real Redis with a real worker process):
+status, events, cancel, idempotency, 429 — and SIGKILL recovery of a real server (embedded)."""
 
 from __future__ import annotations
 
@@ -11,14 +12,20 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.settings import Settings
+from tests.helpers.celery_workers import CeleryWorker
 from tests.helpers.jobs_app import make_app
 from tests.helpers.processes import ServiceProcess
 
 
-@pytest.fixture(scope="module")
-def client(tmp_path_factory):
-    settings = Settings(data_dir=tmp_path_factory.mktemp("jobs-api"), workers=1, queue_limit=6)
-    with TestClient(make_app(settings)) as c:
+@pytest.fixture(scope="module", params=["embedded", pytest.param("celery", marks=pytest.mark.slow)])
+def client(request, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("jobs-api")
+    if request.param == "embedded":
+        with TestClient(make_app(Settings(data_dir=folder, workers=1, queue_limit=6))) as c:
+            yield c
+        return
+    url = request.getfixturevalue("redis_server").fresh_url()
+    with CeleryWorker(folder, url), TestClient(make_app(Settings(queue="celery", redis_url=url, queue_limit=6))) as c:
         yield c
 
 
