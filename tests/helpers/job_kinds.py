@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import socket
 import time
 
 TEST_KINDS = {
@@ -19,7 +20,8 @@ def count(request: dict, ctx) -> dict:
     for i in range(n):
         time.sleep(float(request.get("sleep", 0.01)))
         ctx.progress("counting", i + 1, n)
-    return {"counted": n, "attempt": ctx.attempt, "pid": os.getpid(), "bundle": type(ctx.bundle).__name__}
+    return {"counted": n, "attempt": ctx.attempt, "pid": os.getpid(), "host": socket.gethostname(),
+            "bundle": type(ctx.bundle).__name__}
 
 
 def fail(request: dict, ctx) -> dict:

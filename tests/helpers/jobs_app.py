@@ -37,4 +37,4 @@ if __name__ == "__main__":
     import uvicorn
 
     s = Settings(job_heartbeat_timeout_s=5)  # GRASP_* from the environment (GRASP_QUEUE, GRASP_REDIS_URL, ...)
-    uvicorn.run(make_app(s), host="127.0.0.1", port=s.port, log_level="warning")
+    uvicorn.run(make_app(s), host=s.host, port=s.port, log_level="warning")

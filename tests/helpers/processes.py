@@ -22,16 +22,18 @@ def free_port() -> int:
 
 
 class ServiceProcess:
-    """``grasp-service serve`` (or another command) on 127.0.0.1; start, SIGKILL, restart on the same data dir.
+    """``grasp-service serve`` (or another command) on ``host``; start, SIGKILL, restart on the same data dir.
 
     Output goes to ``data_dir/serve.log`` (a pipe nobody reads would block a chatty server)."""
 
     def __init__(self, data_dir: Path, *, command: list[str] | None = None, port: int | None = None,
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, host: str = "127.0.0.1") -> None:
         self.data_dir = Path(data_dir)
+        self.host = host
         self.port = port or free_port()
         self.command = command or [str(Path(sys.executable).parent / "grasp-service"), "serve"]
-        self.env = {**os.environ, "GRASP_PORT": str(self.port), "GRASP_DATA_DIR": str(self.data_dir),
+        self.env = {**os.environ, "GRASP_HOST": host, "GRASP_PORT": str(self.port),
+                    "GRASP_DATA_DIR": str(self.data_dir),
                     "GRASP_LOG_LEVEL": "warning",
                     "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),
                     **(env or {})}
@@ -40,7 +42,7 @@ class ServiceProcess:
 
     @property
     def base_url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+        return f"http://{self.host}:{self.port}"
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
