@@ -30,16 +30,23 @@ def serve(host: str | None, port: int | None) -> None:
               help="Celery queue: pool processes, each with its own models (default GRASP_WORKERS, 1).")
 @click.option("--kinds", "kinds_spec", default="service.usecases.jobs:JOB_KINDS", show_default=True, hidden=True,
               help="module:NAME of the {kind: 'module:function'} registry to serve (the tests' own kinds).")
-def worker(concurrency: int | None, kinds_spec: str) -> None:
+@click.option("--alive", is_flag=True, help="Celery queue: only check that a worker process of this host beat in "
+              "Redis in the last 15 s (exit 0) or not (exit 1); a container health check.")
+def worker(concurrency: int | None, kinds_spec: str, alive: bool) -> None:
     """Run a job worker in the foreground: with GRASP_QUEUE=celery a Celery worker on GRASP_REDIS_URL (on any
     machine; SIGTERM lets running jobs finish), else one worker on GRASP_DATA_DIR next to the embedded ones."""
     import importlib
     import logging
 
-    from service.runtime import bundle_loader
     from service.settings import Settings
 
     settings = Settings()
+    if alive:
+        from service.jobs.celery_worker import worker_alive_here
+
+        raise SystemExit(0 if settings.queue == "celery" and worker_alive_here(settings.redis_url) else 1)
+    from service.runtime import bundle_loader
+
     module, _, name = kinds_spec.partition(":")
     kinds = getattr(importlib.import_module(module), name)
     factory = bundle_loader(settings.device, str(settings.model_dir) if settings.model_dir else None,

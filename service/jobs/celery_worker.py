@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -200,6 +201,25 @@ def worker_app(config: WorkerConfig) -> Celery:
 
     signals.worker_process_init.connect(lambda **_: process.start(), weak=False)
     return app
+
+
+def worker_alive_here(redis_url: str, within_s: float = 15.0) -> bool:
+    """Whether a pool process of this host (and pid namespace: a container) beat in Redis in the last
+    ``within_s`` seconds: a worker container's health check."""
+    store = RedisJobStore(redis_url)
+    try:
+        names = store.worker_names(within_s)
+    except QueueUnavailable:
+        return False
+    finally:
+        store.close()
+    host = socket.gethostname()
+    for name in names:
+        name_host, _, rest = name.partition(":")
+        pid = rest.partition(":")[0]
+        if name_host == host and pid.isdigit() and pid_alive(int(pid)) and int(pid) != os.getpid():
+            return True
+    return False
 
 
 def run_celery_worker(config: WorkerConfig, *, concurrency: int = 1, loglevel: str = "info") -> None:

@@ -124,7 +124,7 @@ class RedisJobStore:
         """Newest first, without requests and results; with ``owner``, only that owner's jobs."""
         index = self._key("index") if owner is None else self._key("owner", owner)
         out: list[JobRecord] = []
-        start, page = 0, max(limit, 100)
+        start, page = 0, limit if status is None else max(limit, 100)
         while len(out) < limit:
             ids = self.client.zrevrange(index, start, start + page - 1)
             if not ids:
