@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from service.cli.output import path_option, write_json
+from service.cli.output import command_line, path_option, write_json
 
 
 @click.group()
@@ -88,3 +88,30 @@ def bench_load(url: str, clients: int, duration: float, max_jobs: int, json_out:
         write_json(json_out, result.as_dict(), indent=2, announce=False)
     if fail_on_error and not result.ok:
         raise SystemExit(1)
+
+
+@bench.command("jobs")
+@click.option("--url", default="http://127.0.0.1:8000", show_default=True, help="Base URL of a running service.")
+@click.option("--jobs", "n_jobs", default=12, show_default=True, help="Whole-body jobs in each burst.")
+@click.option("--redis-url", default=None, help="The service's Redis (GRASP_REDIS_URL): Redis commands per job, and "
+              "needed to start workers.")
+@click.option("--workers", "worker_counts", default="", help="Worker counts to start and measure in turn, e.g. 1,2 "
+              "(Celery queue; the service itself runs none). Empty: measure the workers already running.")
+@click.option("--rounds", default=1, show_default=True, help="Times each worker count is measured, alternating.")
+@path_option("--json-out", dir_okay=False)
+@path_option("--log-dir", file_okay=False, help="Keep the started workers' logs here.")
+def bench_jobs(url: str, n_jobs: int, redis_url: str | None, worker_counts: str, rounds: int, json_out: Path | None,
+               log_dir: Path | None) -> None:
+    """Whole-body jobs per minute, p50/p95 job latency and queueing delay under a burst (and Redis commands per
+    job), for each number of worker processes."""
+    from service.benchmarks.jobs import format_report, run_jobs_bench
+
+    counts = tuple(int(c) for c in worker_counts.split(",") if c.strip())
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    results = run_jobs_bench(url, jobs=n_jobs, redis_url=redis_url, worker_counts=counts, rounds=rounds,
+                             log_dir=str(log_dir) if log_dir else None)
+    click.echo(format_report(results))
+    if json_out is not None:
+        write_json(json_out, {"command": command_line(), "results": [r.as_dict() for r in results]}, indent=2,
+                   announce=False)
