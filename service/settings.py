@@ -72,10 +72,11 @@ class Settings(BaseSettings):
         "`/healthz` and `/readyz` are always open.")
     rate_limit_per_min: int = Field(
         600, ge=0, description="Requests a key may make per minute (token bucket, bursts up to the same number; "
-        "0: no limit); more get HTTP 429 `rate_limited`. Only with keys on.")
+        "0: no limit); more get HTTP 429 `rate_limited`. Only with keys on; shared by all replicas (in Redis) with the "
+        "celery queue.")
     max_jobs_per_key: int = Field(
         16, ge=0, description="Jobs one key may have queued or running at once (0: no cap); more get HTTP 429 "
-        "`quota_exceeded`. Only with keys on.")
+        "`quota_exceeded`. Only with keys on; counted across all replicas with the celery queue.")
     max_sync_samples: int = Field(
         64, ge=1, description="Most `num_samples` of a synchronous `/v1/grasp` or `/v1/reaching-body` request; "
         "larger ones are a 422 `too_many_sync_samples` that points to their job route (up to `GRASP_MAX_SAMPLES`).")

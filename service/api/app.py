@@ -49,7 +49,7 @@ def job_backend(settings: Settings, handler_specs: dict[str, str] | None = None)
             settings.redis_url, JOB_KINDS if handler_specs is None else handler_specs,
             queue_limit=settings.queue_limit, max_attempts=settings.job_max_attempts,
             result_ttl_s=settings.result_ttl_s, heartbeat_timeout_s=settings.job_heartbeat_timeout_s,
-            visibility_timeout_s=settings.job_visibility_timeout_s)
+            visibility_timeout_s=settings.job_visibility_timeout_s, owner_limit=settings.max_jobs_per_key or None)
     return embedded_backend(settings, handler_specs)
 
 

@@ -1,9 +1,9 @@
 """Per-key quotas: a request rate (token bucket), and the compute cap of synchronous endpoints.
 
-The rate limiter sits behind :class:`RateLimiter`, so that a limiter shared by several API replicas (in Redis, with
-a distributed job backend) can replace the in-process :class:`TokenBuckets`; today's embedded backend runs one API
-process, whose buckets are the whole truth. The cap on a key's queued and running jobs lives with the jobs
-(``JobStore.submit``), where it is checked in the same transaction as the insert.
+The rate limiter sits behind :class:`RateLimiter`: the embedded backend runs one API process, whose in-process
+:class:`TokenBuckets` are the whole truth; with the distributed backend (``GRASP_QUEUE=celery``) every replica
+takes from the same buckets in Redis (:mod:`service.api.shared_quotas`). The cap on a key's queued and running jobs
+lives with the jobs (``JobStore.submit``, the Redis store's submission script), checked atomically with the insert.
 """
 
 from __future__ import annotations
@@ -80,14 +80,26 @@ class TokenBuckets:
             if allowed:
                 tokens -= 1.0
             self._buckets[key] = (tokens, now)
-        retry = 0 if allowed else max(1, math.ceil((1.0 - tokens) / self.per_s))
-        return RateDecision(allowed=allowed, limit=int(self.capacity), remaining=int(tokens),
-                            reset_s=math.ceil((self.capacity - tokens) / self.per_s), retry_after_s=retry)
+        return bucket_decision(allowed, tokens, self.capacity, self.per_s)
+
+
+def bucket_decision(allowed: bool, tokens: float, capacity: float, per_s: float) -> RateDecision:
+    """The verdict and headers of a token bucket left with ``tokens`` after a request."""
+    retry = 0 if allowed else max(1, math.ceil((1.0 - tokens) / per_s))
+    return RateDecision(allowed=allowed, limit=int(capacity), remaining=int(tokens),
+                        reset_s=math.ceil((capacity - tokens) / per_s), retry_after_s=retry)
 
 
 def rate_limiter(settings: Settings) -> RateLimiter | None:
-    """The deployment's limiter (None when ``GRASP_RATE_LIMIT_PER_MIN`` is 0)."""
-    return TokenBuckets(settings.rate_limit_per_min) if settings.rate_limit_per_min > 0 else None
+    """The deployment's limiter (None when ``GRASP_RATE_LIMIT_PER_MIN`` is 0): in Redis with the celery queue, so
+    that all replicas share a key's budget; in this process otherwise."""
+    if settings.rate_limit_per_min <= 0:
+        return None
+    if settings.queue == "celery":
+        from service.api.shared_quotas import RedisTokenBuckets
+
+        return RedisTokenBuckets(settings.redis_url, settings.rate_limit_per_min)
+    return TokenBuckets(settings.rate_limit_per_min)
 
 
 def response_headers(request: Request) -> dict[str, str]:

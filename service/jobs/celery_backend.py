@@ -16,7 +16,7 @@ import threading
 import time
 from collections.abc import Collection
 
-from service.jobs.backend import JobRecord, QueueFull, QueueUnavailable
+from service.jobs.backend import JobRecord, QueueFull, QueueUnavailable, QuotaExceeded
 from service.jobs.celery_app import celery_app, publish
 from service.jobs.redis_store import RedisJobStore
 from service.jobs.states import JobStatus
@@ -29,7 +29,7 @@ class CeleryBackend:
 
     def __init__(self, redis_url: str, job_kinds: Collection[str], *, queue_limit: int = 64, max_attempts: int = 3,
                  result_ttl_s: float = 86400.0, heartbeat_timeout_s: float = 30.0, visibility_timeout_s: float = 300.0,
-                 sweep_every_s: float = 1.0, publish_grace_s: float = 5.0) -> None:
+                 sweep_every_s: float = 1.0, publish_grace_s: float = 5.0, owner_limit: int | None = None) -> None:
         self.redis_url = redis_url
         self.store = RedisJobStore(redis_url)
         self.app = celery_app(redis_url, visibility_timeout_s=visibility_timeout_s)
@@ -40,6 +40,7 @@ class CeleryBackend:
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.sweep_every_s = sweep_every_s
         self.publish_grace_s = publish_grace_s
+        self.owner_limit = owner_limit
         self._halt = threading.Event()
         self._sweeper: threading.Thread | None = None
 
@@ -104,9 +105,10 @@ class CeleryBackend:
         try:
             job, created = self.store.submit(kind, request, idempotency_key=idempotency_key, owner=owner,
                                              max_depth=self.queue_limit, outbox_due_ms=due,
-                                             max_attempts=self.max_attempts)
-        except QueueFull as full:
-            full.retry_after_s = self._retry_after(kind, full.depth)
+                                             max_attempts=self.max_attempts, max_owner_active=self.owner_limit)
+        except (QueueFull, QuotaExceeded) as over:
+            ahead = over.depth if isinstance(over, QueueFull) else 1  # a key's own next job frees a place
+            over.retry_after_s = self._retry_after(kind, ahead)
             raise
         if created and self._publish(job.job_id):
             with contextlib.suppress(QueueUnavailable):  # left in the outbox, a sweeper acknowledges it later

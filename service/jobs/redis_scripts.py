@@ -5,8 +5,9 @@ Keys (``P`` is the prefix, ``grasp:``): ``P job:<id>`` (hash: the record, the re
 ``P queued`` (set), ``P running`` (sorted by last heartbeat), ``P finished:<status>`` (sorted by finish time),
 ``P index`` and ``P owner:<owner>`` (sorted by submission order, for listings), ``P outbox`` (jobs that need a Celery
 message published, sorted by when: a submission whose publisher died, a job taken back from a dead worker),
-``P durations:<kind>`` (recent run times), ``P seq``. Scripts name keys from the prefix, so they need one Redis
-(or a primary with replicas), not Redis Cluster.
+``P durations:<kind>`` (recent run times), ``P active:<owner>`` (an owner's jobs that may still be queued or
+running, for the per-key cap; checked and trimmed on each submission), ``P seq``. Scripts name keys from the
+prefix, so they need one Redis (or a primary with replicas), not Redis Cluster.
 """
 
 from __future__ import annotations
@@ -55,11 +56,13 @@ end
 """
 
 # ARGV: prefix, id, kind, request, request_hash, idempotency_key ('' none), owner, progress, now_iso, now,
-# queue_limit, outbox_due_ms, max_attempts. Returns {'created'|'existing'|'conflict'|'full', id or depth}.
+# queue_limit, outbox_due_ms, max_attempts, owner_limit (0: none). Returns
+# {'created'|'existing'|'conflict'|'full'|'quota', id or depth or the owner's active jobs}.
 SUBMIT = """
 local P, id, kind, request, digest, idem, owner = ARGV[1], ARGV[2], ARGV[3], ARGV[4], ARGV[5], ARGV[6], ARGV[7]
 local progress, now_iso, now, limit, due = ARGV[8], ARGV[9], ARGV[10], tonumber(ARGV[11]), ARGV[12]
-local max_attempts = ARGV[13]
+local max_attempts, owner_limit = ARGV[13], tonumber(ARGV[14])
+local ak = P .. 'active:' .. owner
 local ik = P .. 'idem:' .. owner .. ':' .. idem
 if idem ~= '' then
   local existing = redis.call('GET', ik)
@@ -72,6 +75,14 @@ if idem ~= '' then
     redis.call('DEL', ik)
   end
 end
+if owner_limit > 0 then
+  local active = 0
+  for _, jid in ipairs(redis.call('SMEMBERS', ak)) do
+    local st = redis.call('HGET', P .. 'job:' .. jid, 'status')
+    if st == 'queued' or st == 'running' then active = active + 1 else redis.call('SREM', ak, jid) end
+  end
+  if active >= owner_limit then return {'quota', tostring(active)} end
+end
 local depth = redis.call('SCARD', P .. 'queued') + redis.call('ZCARD', P .. 'running')
 if depth >= limit then return {'full', tostring(depth)} end
 local seq = redis.call('INCR', P .. 'seq')
@@ -82,6 +93,7 @@ redis.call('SADD', P .. 'queued', id)
 redis.call('ZADD', P .. 'index', seq, id)
 redis.call('ZADD', P .. 'owner:' .. owner, seq, id)
 if idem ~= '' then redis.call('SET', ik, id) end
+if owner_limit > 0 then redis.call('SADD', ak, id) end
 redis.call('ZADD', P .. 'outbox', due, id)
 return {'created', id}
 """
@@ -235,6 +247,7 @@ for _, status in ipairs({'succeeded', 'failed', 'cancelled'}) do
     local fields = redis.call('HMGET', k, 'owner', 'idempotency_key')
     if fields[2] and fields[2] ~= '' then redis.call('DEL', P .. 'idem:' .. fields[1] .. ':' .. fields[2]) end
     redis.call('ZREM', P .. 'owner:' .. (fields[1] or ''), id)
+    redis.call('SREM', P .. 'active:' .. (fields[1] or ''), id)
     redis.call('ZREM', P .. 'index', id)
     redis.call('DEL', k, P .. 'result:' .. id)
     redis.call('ZREM', zf, id)

@@ -27,6 +27,7 @@ from service.jobs.backend import (
     Progress,
     QueueFull,
     QueueUnavailable,
+    QuotaExceeded,
 )
 from service.jobs.states import JobStatus
 from service.jobs.store import now_iso, request_hash
@@ -179,19 +180,25 @@ class RedisJobStore:
 
     @_reachable
     def submit(self, kind: str, request: dict, *, idempotency_key: str | None = None, owner: str | None = None,
-               max_depth: int, outbox_due_ms: int, max_attempts: int = 3) -> tuple[JobRecord, bool]:
+               max_depth: int, outbox_due_ms: int, max_attempts: int = 3,
+               max_owner_active: int | None = None) -> tuple[JobRecord, bool]:
         """Store a queued job (or return the owner's earlier one for the same Idempotency-Key and request).
 
         A new job enters the outbox due at ``outbox_due_ms``: its submitter publishes the Celery message and then
         acknowledges with that value (:meth:`ack_outbox`); if the submitter dies first, a sweeper publishes it.
-        ``max_attempts`` stays with the job, so every worker and replica bounds its retries alike."""
+        ``max_attempts`` stays with the job, so every worker and replica bounds its retries alike.
+        ``max_owner_active`` caps ``owner``'s queued and running jobs (:class:`QuotaExceeded`), counted in the same
+        script as the insert, so the cap holds across replicas."""
         job_id = uuid.uuid4().hex
         answer, value = self._run("SUBMIT", job_id, kind, json.dumps(request), request_hash(kind, request),
                                   idempotency_key or "", owner or "", json.dumps(Progress().as_dict()), now_iso(),
-                                  repr(time.time()), max_depth, outbox_due_ms, max_attempts)
+                                  repr(time.time()), max_depth, outbox_due_ms, max_attempts,
+                                  max_owner_active if owner is not None and max_owner_active else 0)
         answer, value = answer.decode(), value.decode()
         if answer == "conflict":
             raise IdempotencyConflict(idempotency_key)
+        if answer == "quota":
+            raise QuotaExceeded(int(value), max_owner_active or 0, 0)
         if answer == "full":
             raise QueueFull(int(value), max_depth, 0)
         return self.get(value), answer == "created"

@@ -1,5 +1,6 @@
 """API keys over HTTP (in-process): 401s, the two ways to send a key, open health routes, /metrics, job ownership,
-Idempotency-Keys per key, the per-key rate (an injected clock) and job quotas, the synchronous compute cap."""
+Idempotency-Keys per key and job quotas (on both job backends), the per-key rate (an injected clock), the synchronous
+compute cap."""
 
 from __future__ import annotations
 
@@ -12,9 +13,11 @@ from fastapi.testclient import TestClient
 from service.api.app import create_app
 from service.api.auth import ApiKeys, KeyFileError, digest, file_line, new_key, parse_key_file
 from service.api.quotas import TokenBuckets
+from service.api.shared_quotas import RedisTokenBuckets
 from service.settings import Settings
 from tests.helpers.clients import error, make_client
 from tests.helpers.jobs_app import make_app
+from tests.helpers.processes import free_port
 
 ALICE, BOB = "gsk_alice-test-key", "gsk_bob-test-key"
 KEYS = f"alice:{ALICE},bob:{BOB}"
@@ -38,10 +41,14 @@ def keyed(bundle):
         yield c
 
 
-@pytest.fixture
-def jobs_client(tmp_path, bundle):
-    """The queue's test job kinds behind keys; no worker, so jobs stay queued."""
+@pytest.fixture(params=["embedded", "celery"])
+def jobs_client(request, tmp_path, bundle):
+    """The queue's test job kinds behind keys, on both backends (Celery: a real Redis, its rate limits there too);
+    no worker, so jobs stay queued."""
     settings = Settings(data_dir=tmp_path, workers=0, api_keys=KEYS, max_jobs_per_key=2, queue_limit=10)
+    if request.param == "celery":
+        settings = settings.model_copy(update={"queue": "celery",
+                                               "redis_url": request.getfixturevalue("redis_server").fresh_url()})
     with TestClient(make_app(settings, bundle=bundle)) as c:
         yield c
 
@@ -178,6 +185,20 @@ def test_token_buckets_refill_continuously_up_to_the_limit():
     assert [buckets.hit("k").allowed for _ in range(3)] == [True, True, False]
     with pytest.raises(ValueError):
         TokenBuckets(0)
+
+
+def test_buckets_in_redis_are_shared_and_fall_back_to_this_process_when_redis_is_away(redis_server):
+    url = redis_server.fresh_url()
+    one, other = RedisTokenBuckets(url, 3), RedisTokenBuckets(url, 3)  # two API replicas
+    assert [one.hit("alice").allowed for _ in range(3)] == [True] * 3
+    spent = other.hit("alice")
+    assert not spent.allowed and spent.remaining == 0 and 1 <= spent.retry_after_s <= 20
+    assert other.hit("bob").allowed
+    assert 0 < one.client.ttl("grasp:rate:alice") <= 61  # a bucket left alone goes once it would be full
+    away = RedisTokenBuckets(f"redis://127.0.0.1:{free_port()}/0", 2)
+    assert [away.hit("alice").allowed for _ in range(3)] == [True, True, False]  # this replica's own buckets
+    for b in (one, other, away):
+        b.close()
 
 
 def test_synchronous_requests_over_the_compute_cap_point_to_their_job_route(keyed):

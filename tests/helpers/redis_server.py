@@ -31,10 +31,10 @@ class RedisServer:
         return f"redis://{self.host}:{self.port}/{db}"
 
     def fresh_url(self) -> str:
-        """A database no test used yet (16 per server)."""
+        """A database no test used yet (64 per server)."""
         db = self._next_db
         self._next_db += 1
-        assert db < 16, "a test server has 16 databases"
+        assert db < 64, "a test server has 64 databases"
         return self.url(db)
 
     def start(self, timeout_s: float = 20.0) -> RedisServer:
@@ -42,7 +42,8 @@ class RedisServer:
         log = open(self.folder / "redis.log", "ab")  # noqa: SIM115 (the server owns it while it runs)
         self.proc = subprocess.Popen(
             [*self.prefix, self.binary, "--port", str(self.port), "--bind", self.host, "--dir", str(self.folder),
-             "--appendonly", "yes", "--appendfsync", "everysec", "--save", "", "--protected-mode", "no"],
+             "--appendonly", "yes", "--appendfsync", "everysec", "--save", "", "--protected-mode", "no",
+             "--databases", "64"],
             stdout=log, stderr=subprocess.STDOUT)
         client = redis.Redis(host=self.host, port=self.port, socket_connect_timeout=1)
         deadline = time.monotonic() + timeout_s

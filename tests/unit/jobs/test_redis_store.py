@@ -8,7 +8,15 @@ import time
 
 import pytest
 
-from service.jobs.backend import IdempotencyConflict, JobFinished, JobNotFound, Progress, QueueFull, QueueUnavailable
+from service.jobs.backend import (
+    IdempotencyConflict,
+    JobFinished,
+    JobNotFound,
+    Progress,
+    QueueFull,
+    QueueUnavailable,
+    QuotaExceeded,
+)
 from service.jobs.redis_store import RedisJobStore
 from service.jobs.states import JobStatus
 from tests.helpers.processes import free_port
@@ -120,6 +128,29 @@ def test_the_queue_limit_holds_across_replicas(store):
     with pytest.raises(QueueFull) as full:
         submit(other, max_depth=2)
     assert full.value.depth == 2
+    other.close()
+
+
+def test_a_keys_cap_on_queued_and_running_jobs_holds_across_replicas(store):
+    other = RedisJobStore(store.url)  # another API replica
+    cap = {"owner": "alice", "max_owner_active": 2}
+    first, _ = submit(store, {"n": 1}, idempotency_key="k", **cap)
+    second, _ = submit(other, {"n": 2}, **cap)
+    claim(store, second.job_id)  # running counts as well as queued
+    with pytest.raises(QuotaExceeded) as over:
+        submit(other, {"n": 3}, **cap)
+    assert over.value.active == 2 and over.value.limit == 2
+    again, created = submit(other, {"n": 1}, idempotency_key="k", **cap)  # a replay is not a new job
+    assert not created and again.job_id == first.job_id
+    submit(other, {"n": 3}, owner="bob", max_owner_active=2)  # bob has his own
+    submit(other, {"n": 3}, **{**cap, "owner": None})  # keys off: no owner, no cap
+    store.finish(second.job_id, "w1", JobStatus.SUCCEEDED, result={}, progress=Progress(), ttl_s=TTL)
+    submit(other, {"n": 3}, **cap)  # a finished job frees its place
+    with pytest.raises(QuotaExceeded):
+        submit(store, {"n": 4}, **cap)
+    store.cancel(first.job_id, ttl_s=TTL)  # and so does a cancelled one
+    submit(store, {"n": 4}, **cap)
+    assert store.client.scard("grasp:active:alice") == 2  # trimmed at each submission: bounded by the cap
     other.close()
 
 
