@@ -16,16 +16,28 @@ from tests.helpers.celery_workers import CeleryWorker
 from tests.helpers.jobs_app import make_app
 from tests.helpers.processes import ServiceProcess
 
+KEY = "gsk_jobs-suite-key"
 
-@pytest.fixture(scope="module", params=["embedded", pytest.param("celery", marks=pytest.mark.slow)])
+
+@pytest.fixture(scope="module", params=["embedded", "embedded+keys", pytest.param("celery", marks=pytest.mark.slow),
+                                        pytest.param("celery+keys", marks=pytest.mark.slow)])
 def client(request, tmp_path_factory):
+    """The suite's client on each backend, with API keys off and on (then every request carries the key, and the
+    jobs are that key's)."""
     folder = tmp_path_factory.mktemp("jobs-api")
-    if request.param == "embedded":
-        with TestClient(make_app(Settings(data_dir=folder, workers=1, queue_limit=6))) as c:
+    backend, _, keys = request.param.partition("+")
+    settings = Settings(data_dir=folder, workers=1, queue_limit=6)
+    headers = {}
+    if keys:
+        settings = settings.model_copy(update={"api_keys": f"suite:{KEY}"})
+        headers = {"Authorization": f"Bearer {KEY}"}
+    if backend == "embedded":
+        with TestClient(make_app(settings), headers=headers) as c:
             yield c
         return
     url = request.getfixturevalue("redis_server").fresh_url()
-    with CeleryWorker(folder, url), TestClient(make_app(Settings(queue="celery", redis_url=url, queue_limit=6))) as c:
+    settings = settings.model_copy(update={"queue": "celery", "redis_url": url})
+    with CeleryWorker(folder, url), TestClient(make_app(settings), headers=headers) as c:
         yield c
 
 

@@ -19,15 +19,18 @@ from service.schemas.jobs import JobList, JobOut, JobStatusName
 router = APIRouter(tags=["jobs"])
 
 EVENT_POLL_S = 0.2
-JOB_ERRORS = {404: {"model": ErrorResponse, "description": "No such job of this key (or its retention expired)"}}
 RETRY_AFTER = {"Retry-After": {"description": "Seconds to wait", "schema": {"type": "integer"}, "required": True}}
+QUEUE_UNAVAILABLE = "`queue_unavailable`: the distributed queue's Redis cannot be reached; see `Retry-After`"
+JOB_ERRORS = {404: {"model": ErrorResponse, "description": "No such job of this key (or its retention expired)"},
+              503: {"model": ErrorResponse, "description": QUEUE_UNAVAILABLE}}
 JOB_SUBMIT_RESPONSES = {
     **ERROR_RESPONSES,
     409: {"model": ErrorResponse, "description": "The Idempotency-Key was used with a different request"},
     429: {"model": ErrorResponse, "headers": RETRY_AFTER,
           "description": "`queue_full` (the queue), `quota_exceeded` (this key's jobs) or `rate_limited`; see "
                          "`Retry-After`"},
-    503: {"model": ErrorResponse, "description": "A network the job needs has no checkpoint here"},
+    503: {"model": ErrorResponse, "description": "`model_unavailable` (a network the job needs has no checkpoint "
+                                                 f"here), or {QUEUE_UNAVAILABLE}"},
 }
 IDEMPOTENCY_KEY = {"max_length": 200, "description": "Same key and request: the same job (per API key)."}
 
@@ -66,7 +69,7 @@ async def submit_job(request: Request, jobs: JobBackend, kind: str, body: dict, 
                         status_code=202, headers=headers)
 
 
-@router.get("/jobs", response_model=JobList, operation_id="listJobs",
+@router.get("/jobs", response_model=JobList, operation_id="listJobs", responses={503: JOB_ERRORS[503]},
             summary="Recent jobs of the caller's key, newest first")
 def list_jobs(request: Request, status: JobStatusName | None = None, limit: int = Query(50, ge=1, le=500),
               jobs: JobBackend = Depends(get_jobs), caller: Caller | None = Depends(authenticate)) -> dict:
