@@ -4,9 +4,9 @@ For each worker count asked for, the benchmark starts that many `grasp-service w
 one pool process each, on the service's Redis), warms them with one job each, submits the burst at once and
 follows every job to its end; it reports jobs per minute (first submission to last finish), p50/p95 latency
 (``created_at`` → ``finished_at``), the queueing delay of the burst (``created_at`` → ``started_at``) and, with the
-Redis URL, the Redis commands per job (INFO commandstats over the burst, idle workers' polling included). Without
-worker counts it measures whatever workers already serve the service. Counts alternate over ``rounds``, so that
-every configuration sees the same machine.
+Redis URL, the Redis commands and Redis CPU time per job (INFO commandstats and cpu over the burst, idle workers'
+polling included). Without worker counts it measures whatever workers already serve the service. Counts alternate
+over ``rounds``, so that every configuration sees the same machine.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ class BurstResult:
     redis_commands_per_job: float | None = None  # all, the benchmark's polling included
     redis_lifecycle_per_job: float | None = None  # without it: submit, delivery, run, outcome, one read
     redis_top: dict[str, float] = field(default_factory=dict)
+    redis_cpu_ms_per_job: float | None = None  # Redis's own CPU time over the burst, per job (polling included)
     load_average: float = 0.0
 
     def as_dict(self) -> dict:
@@ -55,14 +56,17 @@ def _quantiles(values: list[float]) -> dict[str, float]:
     return {"p50": float(q[0]), "p95": float(q[1]), "max": float(max(values)) if values else float("nan")}
 
 
-def _commandstats(redis_url: str | None) -> dict[str, int] | None:
+def _commandstats(redis_url: str | None) -> dict[str, float] | None:
+    """Redis's command counts so far, and its CPU seconds under the key ``cpu_s``."""
     if redis_url is None:
         return None
     import redis
 
     client = redis.Redis.from_url(redis_url)
     try:
-        return {k.removeprefix("cmdstat_"): int(v["calls"]) for k, v in client.info("commandstats").items()}
+        out = {k.removeprefix("cmdstat_"): int(v["calls"]) for k, v in client.info("commandstats").items()}
+        cpu = client.info("cpu")
+        return {**out, "cpu_s": float(cpu["used_cpu_user"]) + float(cpu["used_cpu_sys"])}
     finally:
         client.close()
 
@@ -118,6 +122,7 @@ def measure_burst(url: str, *, jobs: int, body: dict | None = None, redis_url: s
         server_s_p50=float(np.median([r["result"]["timing_ms"]["total"] / 1000.0 for r in ok])) if ok else 0.0,
         load_average=os.getloadavg()[0])
     if before is not None and after is not None:
+        result.redis_cpu_ms_per_job = 1000.0 * (after.pop("cpu_s") - before.pop("cpu_s")) / jobs
         delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
         delta = {k: v for k, v in delta.items() if v > 0 and k != "info"}  # the benchmark's own INFO calls
         result.redis_commands_per_job = sum(delta.values()) / jobs
@@ -203,7 +208,7 @@ def run_jobs_bench(url: str, *, jobs: int, redis_url: str | None = None, worker_
 
 def format_report(results: list[BurstResult]) -> str:
     lines = ["| workers | jobs | statuses | jobs/min | latency p50 / p95 s | queueing p50 / p95 / max s | server s p50 "
-             "| Redis cmds/job (with polling) | load avg |", "|---|---|---|---|---|---|---|---|---|"]
+             "| Redis cmds/job (with polling) | Redis CPU ms/job | load avg |", "|---" * 10 + "|"]
     for r in results:
         cmds = (f"{r.redis_lifecycle_per_job:.0f} ({r.redis_commands_per_job:.0f})"
                 if r.redis_commands_per_job is not None else "–")
@@ -211,6 +216,7 @@ def format_report(results: list[BurstResult]) -> str:
                      f"{', '.join(f'{k}: {v}' for k, v in r.statuses.items())} | {r.jobs_per_min:.1f} | "
                      f"{r.latency_s['p50']:.2f} / {r.latency_s['p95']:.2f} | {r.queueing_s['p50']:.2f} / "
                      f"{r.queueing_s['p95']:.2f} / {r.queueing_s['max']:.2f} | {r.server_s_p50:.2f} | {cmds} | "
+                     f"{r.redis_cpu_ms_per_job if r.redis_cpu_ms_per_job is not None else float('nan'):.2f} | "
                      f"{r.load_average:.1f} |")
     by_count: dict[int, list[float]] = {}
     for r in results:

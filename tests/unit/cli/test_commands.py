@@ -20,7 +20,7 @@ COMMANDS = {
     "synth reaches", "synth grasps",
     "train cgrasp", "train refinenet", "train cgrasp-preview", "train creach",
     "eval cgrasp", "eval creach", "eval wholebody", "eval contact-ceiling",
-    "bench grasp", "bench bodies", "bench reaching-field", "bench reaching-body", "bench load",
+    "bench grasp", "bench bodies", "bench reaching-field", "bench reaching-body", "bench load", "bench jobs",
     "keys new",
 }
 
