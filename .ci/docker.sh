@@ -36,9 +36,11 @@ cleanup() {
     kill "$dockerd_pid" 2> /dev/null || true
     wait "$dockerd_pid" 2> /dev/null || true
     rm -f docker/build-extra/ca.crt docker/build-extra/*.whl
-    [ -n "${GRASP_DOCKER_WORK:-}" ] || rm -rf "$work"
+    # what the daemon leaves mounted under its folders (its network namespace handle), innermost first
+    awk -v w="$work/" 'index($2, w) == 1 {print $2}' /proc/mounts | sort -r | xargs -r umount 2> /dev/null || true
+    [ -n "${GRASP_DOCKER_WORK:-}" ] || rm -rf "$work" || true
 }
-trap cleanup EXIT
+trap 'rc=$?; cleanup; exit $rc' EXIT
 for _ in $(seq 1 60); do docker info > /dev/null 2>&1 && break; sleep 0.5; done
 docker info --format 'dockerd {{.ServerVersion}}, storage {{.Driver}}'
 
