@@ -227,6 +227,14 @@ def scene_items(*, body: MeshLike | None = None, hands: Sequence[MeshLike] = (),
     return items
 
 
+def tile_grid(tiles: Sequence[np.ndarray], cols: int) -> np.ndarray:
+    """Equal-sized RGB tiles [H, W, 3] in rows of ``cols``, the last row padded with white."""
+    tiles = list(tiles)
+    while len(tiles) % cols:
+        tiles.append(np.full_like(tiles[0], 255))
+    return np.concatenate([np.concatenate(tiles[k:k + cols], 1) for k in range(0, len(tiles), cols)], 0)
+
+
 def encode_png(rgb: np.ndarray) -> bytes:
     """Encode an uint8 RGB image [H,W,3] as PNG bytes (zlib, no filtering; deterministic)."""
     rgb = np.ascontiguousarray(rgb, dtype=np.uint8)

@@ -132,7 +132,7 @@ class ConfigResult:
         }
 
 
-def _wrist_and_rotation(spec: HandSpec, mano: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+def wrist_and_rotation(spec: HandSpec, mano: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     """Posed root joint [N,3] and root rotation [N,3,3] of world-frame right/left MANO parameters."""
     from service.core.rotations import axis_angle_to_matrix
 
@@ -215,7 +215,7 @@ def run_eval(bundle: ModelBundle, *, per_family: int = 2, centres: int = 200, sa
                 res.exit_depth_mm.append(metrics.penetration_exit_depth_mm(verts[i], req_dirs[i], prepared))
             for i in range(min(volume_per_object, len(verts))):
                 res.volume_cm3.append(penetration_volume_cm3(prepared, verts[i], spec.faces["right"]))
-            wrist, rot = _wrist_and_rotation(spec, mano_all)
+            wrist, rot = wrist_and_rotation(spec, mano_all)
             pick = np.random.default_rng(seed + oi).permutation(len(verts))[:diversity_grasps]
             palm_frames = metrics.palm_direction_frames(np.concatenate(palm_all)[pick])
             res.diversity_cm.append(metrics.pose_diversity_cm(verts[pick], wrist[pick], palm_frames))
@@ -234,7 +234,7 @@ def run_eval(bundle: ModelBundle, *, per_family: int = 2, centres: int = 200, sa
         "objects": [o.spec.object_id for o in objects],
         "families": list(DEFAULT_TEST_FAMILIES),
         "centres": len(dirs), "samples_per_centre": samples, "batch": batch, "seed": seed,
-        "hand": spec.right_id, "torch_threads": torch.get_num_threads(), "checkpoints": _checkpoints(bundle),
+        "hand": spec.right_id, "torch_threads": torch.get_num_threads(), "checkpoints": checkpoint_shas(bundle),
         "depth_grasps_per_object": depth_per_object, "volume_grasps_per_object": volume_per_object,
         "diversity_grasps_per_object": diversity_grasps,
         "diversity_alignment": "per object, all its grasps (a seeded random subset of diversity_grasps): "
@@ -281,7 +281,7 @@ def penetration_volume_cm3(obj: GraspObject, vertices: np.ndarray, hand_faces: n
     return float(shared.sum() * pitch ** 3 * 1e6)
 
 
-def _checkpoints(bundle) -> dict:
+def checkpoint_shas(bundle: ModelBundle) -> dict:
     """sha256 of the network files the eval ran, so a model card can tell whether the figures are its own."""
     from service.core.bundle import network_path, public_path
     from service.core.checksums import sha256_file
@@ -324,10 +324,7 @@ def write_preview(items: list, path: str | Path, size: int = 180) -> None:
     for mesh, v, f in items:
         rows.append(render_mod.render_views(render_mod.scene_items(object=mesh, hands=[(v, f)]), up="z", size=size,
                                             views=("front", "left", "front_right")))
-    ncol = 2
-    while len(rows) % ncol:
-        rows.append(np.full_like(rows[0], 255))
-    grid = np.concatenate([np.concatenate(rows[i:i + ncol], 1) for i in range(0, len(rows), ncol)], 0)
+    grid = render_mod.tile_grid(rows, 2)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_bytes(render_mod.encode_png(grid))
 

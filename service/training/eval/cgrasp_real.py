@@ -26,7 +26,8 @@ from service.core import render as render_mod
 from service.core.grasp.hand import hand_spec
 from service.core.grasp.object import prepare_object
 from service.core.grasp.pipeline import generate_grasps, grasp_metrics
-from service.training.eval.cgrasp import _checkpoints, _wrist_and_rotation, palm_direction_centres, test_objects
+from service.core.grasp.polish import PolishConfig
+from service.training.eval.cgrasp import checkpoint_shas, palm_direction_centres, test_objects, wrist_and_rotation
 from service.training.eval.real_objects import DEFAULT_DIR, load_real_objects
 
 if TYPE_CHECKING:
@@ -67,13 +68,14 @@ def overall(results: list[ObjectResult]) -> dict:
 
 
 def evaluate_object(bundle: ModelBundle, name: str, category: str, mesh: trimesh.Trimesh, approach: np.ndarray,
-                    seed: int) -> ObjectResult:
-    """One grasp per approach direction and hand, the default request."""
+                    seed: int, polish_config: PolishConfig | None = None) -> ObjectResult:
+    """One grasp per approach direction and hand: the default request, or its polish with ``polish_config``."""
     spec = hand_spec(bundle)
     prepared, _ = prepare_object(bundle, mesh)
     res = ObjectResult(name, category)
     for h, hand in enumerate(HANDS):
-        gs = generate_grasps(bundle, mesh, approach, hand, seed=seed + 1000 * h, with_metrics=False)
+        gs = generate_grasps(bundle, mesh, approach, hand, seed=seed + 1000 * h, with_metrics=False,
+                             polish_config=polish_config)
         met = grasp_metrics(prepared, gs.vertices, approach)
         contact = np.array([m["contact_ratio"] for m in met])
         res.figures["direction_error_deg"] += gs.direction_error_deg.tolist()
@@ -81,7 +83,7 @@ def evaluate_object(bundle: ModelBundle, name: str, category: str, mesh: trimesh
         res.figures["penetration_pct"] += [m["penetration_pct"] for m in met]
         res.figures["max_depth_mm"] += [m["max_depth_mm"] for m in met]
         res.figures["touching"] += (contact > 0).astype(float).tolist()
-        wrist, _ = _wrist_and_rotation(spec, gs.mano)
+        wrist, _ = wrist_and_rotation(spec, gs.mano)
         frames = metrics.palm_direction_frames(gs.palm_direction)
         res.diversity_cm.append(metrics.pose_diversity_cm(gs.vertices, wrist, frames))
         if hand == "right":
@@ -92,31 +94,36 @@ def evaluate_object(bundle: ModelBundle, name: str, category: str, mesh: trimesh
 
 def run_real_eval(bundle: ModelBundle, *, directions: int = 24, seed: int = 0, per_family: int = 2,
                   real_dir: Path = DEFAULT_DIR, grasp_dir: str | Path = "datasets/grasps",
-                  preview: str | Path | None = None, progress: bool = True) -> dict:
-    """The report: per object and overall on the real set and on the procedural held-out families."""
+                  preview: str | Path | None = None, progress: bool = True,
+                  polish_config: PolishConfig | None = None, sets_to_run: tuple[str, ...] = ("real", "procedural")
+                  ) -> dict:
+    """The report: per object and overall on the real set and on the procedural held-out families (``sets_to_run``),
+    with the default polish or ``polish_config``."""
     t_start = time.perf_counter()
-    real = load_real_objects(real_dir)
+    real = load_real_objects(real_dir) if "real" in sets_to_run else []
     approach = -palm_direction_centres(grasp_dir, directions, seed)
-    procedural = test_objects(per_family)
-    jobs: list[tuple[str, str, str, trimesh.Trimesh]] = \
-        [("real", o.name, o.category, o.mesh) for o in real] + \
-        [("procedural", o.spec.object_id, o.spec.family, o.mesh) for o in procedural]
+    procedural = test_objects(per_family) if "procedural" in sets_to_run else []
+    # each object's seed follows its place in its own set, so a run of one set gives that set's figures
+    jobs: list[tuple[str, int, str, str, trimesh.Trimesh]] = \
+        [("real", i, o.name, o.category, o.mesh) for i, o in enumerate(real)] + \
+        [("procedural", 1000 + i, o.spec.object_id, o.spec.family, o.mesh) for i, o in enumerate(procedural)]
     sets: dict[str, list[ObjectResult]] = {"real": [], "procedural": []}
     t_grasps = 0.0
-    for i, (which, name, category, mesh) in enumerate(tqdm(jobs, desc="eval cgrasp --set real",
-                                                           disable=not progress)):
+    for which, place, name, category, mesh in tqdm(jobs, desc="eval cgrasp --set real", disable=not progress):
         t0 = time.perf_counter()
-        sets[which].append(evaluate_object(bundle, name, category, mesh, approach, seed + 100_000 * i))
+        sets[which].append(evaluate_object(bundle, name, category, mesh, approach, seed + 100_000 * place,
+                                           polish_config))
         t_grasps += time.perf_counter() - t0
     report = {
         "what": "the default grasp request (CGrasp + RefineNet + polish) on the real-object set and the procedural "
                 "held-out families, both hands, one grasp per direction",
-        "directions": len(approach), "hands": list(HANDS), "seed": seed, "checkpoints": _checkpoints(bundle),
+        "directions": len(approach), "hands": list(HANDS), "seed": seed, "checkpoints": checkpoint_shas(bundle),
         "real_set": [o.entry for o in real], "torch_threads": torch.get_num_threads(),
-        "sets": {k: {"overall": overall(v), "objects": {r.name: r.summary() for r in v}} for k, v in sets.items()},
+        "sets": {k: {"overall": overall(v), "objects": {r.name: r.summary() for r in v}}
+                 for k, v in sets.items() if v},
         "wall_s": time.perf_counter() - t_start, "grasp_and_metrics_s": t_grasps,
     }
-    if preview is not None:
+    if preview is not None and sets["real"]:
         write_preview_grid([r.preview for r in sets["real"]], [r.name for r in sets["real"]], preview)
         report["preview"] = str(preview)
     return report
@@ -126,9 +133,7 @@ def write_preview_grid(items: list, names: list[str], path: str | Path, size: in
     """One tile per object: its right-hand grasp of median contact, seen from the front right and from the side."""
     tiles = [render_mod.render_views(render_mod.scene_items(object=mesh, hands=[(v, f)]), up="z", size=size,
                                      views=("front_right", "left")) for mesh, v, f in items]
-    while len(tiles) % ncol:
-        tiles.append(np.full_like(tiles[0], 255))
-    grid = np.concatenate([np.concatenate(tiles[i:i + ncol], 1) for i in range(0, len(tiles), ncol)], 0)
+    grid = render_mod.tile_grid(tiles, ncol)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_bytes(render_mod.encode_png(grid))
 

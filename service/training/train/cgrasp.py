@@ -232,7 +232,7 @@ def render_cgrasp_preview(cgrasp_path: str | Path, out_png: str | Path, *, refin
     by RefineNet when given, 3 iterations as at inference); each tile shows two views. Returns per-tile figures."""
     from service.core.nets.bps import encode, load_basis, prepare_object_points
     from service.core.nets.refinenet import hand_to_object_distance
-    from service.core.render import PALETTE, MeshItem, encode_png, render_views
+    from service.core.render import PALETTE, MeshItem, encode_png, render_views, tile_grid
     from service.procedural.objects import generate, list_objects
     from service.training.synth.grasps import load_grasps
 
@@ -291,9 +291,7 @@ def render_cgrasp_preview(cgrasp_path: str | Path, out_png: str | Path, *, refin
             tiles.append(render_views(items, views=views, size=size, up="z"))
             figures.append({"object": entry["object_id"], "sample": s, "direction_error_deg": float(err[s])})
     cols = 2 * max(1, n_samples // 2) if n_samples > 1 else 3
-    while len(tiles) % cols:
-        tiles.append(np.full_like(tiles[0], 255))
-    grid = np.concatenate([np.concatenate(tiles[k:k + cols], 1) for k in range(0, len(tiles), cols)], 0)
+    grid = tile_grid(tiles, cols)
     out_path = Path(out_png)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_bytes(encode_png(grid))

@@ -19,7 +19,7 @@ def render_preview(directory: str | Path, split: str, path: str | Path, n: int =
     from two views at right angles, each about 20° off the plane perpendicular to the approach direction (so the
     contact between hand and object is in sight)."""
     from service.core.bodies.registry import BodyModels
-    from service.core.render import PALETTE, MeshItem, encode_png, render_views
+    from service.core.render import PALETTE, MeshItem, encode_png, render_views, tile_grid
     from service.procedural.objects import generate, list_objects
 
     g, manifest = load_grasps(directory, split)
@@ -56,11 +56,7 @@ def render_preview(directory: str | Path, split: str, path: str | Path, n: int =
         items = [MeshItem(np.asarray(mesh.vertices) @ r.T + t, np.asarray(mesh.faces), PALETTE["object"]),
                  MeshItem(v, hand.faces, PALETTE["hand"])]
         tiles.append(render_views(items, views=views, size=size, up="z"))
-    cols = 3
-    while len(tiles) % cols:
-        tiles.append(np.full_like(tiles[0], 255))
-    rows = [np.concatenate(tiles[k:k + cols], 1) for k in range(0, len(tiles), cols)]
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_bytes(encode_png(np.concatenate(rows, 0)))
+    out.write_bytes(encode_png(tile_grid(tiles, 3)))
     return out
