@@ -1,11 +1,12 @@
-"""The test-time polish of generated grasps: a few compiled Adam steps (:mod:`~service.core.grasp.adam_steps`),
-the palm turned exactly onto the requested direction, then the discrete snap (:mod:`~service.core.grasp.snap`).
+"""The test-time polish of generated grasps: hands sunk into the object backed out along their palm direction, a
+few compiled Adam steps (:mod:`~service.core.grasp.adam_steps`), the palm turned exactly onto the requested
+direction, then the discrete snap (:mod:`~service.core.grasp.snap`).
 
 The Adam steps push penetrating vertices out, pull palmar vertices within reach onto the surface, hold the palm
 direction and stay near the network's output (optionally out of the receptacle); the snap then settles fingers and
 palm on the metric's ±1 mm band, which a balance of forces cannot. Distances are point-to-plane against dense
 surface samples (:class:`~service.core.geometry.plane_grid.PlaneGrid`). Why this schedule:
-``docs/decisions/grasp-polish.md``.
+``docs/decisions/grasp-polish.md`` and ``grasp-polish-real-objects.md``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from service.core.grasp.adam_steps import adam_polish
 from service.core.grasp.hand import HandSpec
 from service.core.grasp.object import GraspObject
 from service.core.grasp.snap import SnapConfig, snap_grasps
+from service.core.metrics import CONTACT_THRESHOLD_M as CONTACT_M
 
 # the snap's rounds: two wide ones that reward vertices up to 10 and 4 mm out (bringing fingers and the
 # palm onto the surface), then three that settle them on the metrics' ±1 mm band
@@ -55,6 +57,9 @@ class PolishConfig:
     w_pose_prior: float = 0.5
     w_transl_prior: float = 100.0
     w_receptacle: float = 5.0
+    backout_depth_m: float | None = 0.005  # first back hands deeper than this out along the approach (None: off)
+    backout_max_m: float = 0.04  # ... by at most this much, in steps of backout_step_m
+    backout_step_m: float = 0.002
     align_direction: bool = True  # turn each hand so that its palm direction is the requested one, then snap
     coarse: tuple[SnapConfig, ...] = GRASP_COARSE_SNAP  # wide snap rounds before ``snap``: far fingers and the palm in
     snap: SnapConfig | None = GRASP_FINE_SNAP  # the discrete settle afterwards (None: off, and no ``coarse`` either)
@@ -81,6 +86,9 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     signed = obj.plane_distance(side)
 
     forbidden = ForbiddenGrid.of(receptacle_sdf, mirror_x=side == "left", origin=obj.origin)
+    if c.backout_depth_m is not None:
+        steps = np.arange(0.0, c.backout_max_m + 1e-9, c.backout_step_m)
+        tr = back_out(hand, go, hp, tr, target_dir, signed, steps, c.backout_depth_m)
     go, hp, tr = adam_polish(hand.skinned, hand.palm_pair, hand.inner, signed, go, hp, tr, target_dir,
                              **c.adam_arguments(), forbidden=forbidden)
     target = target_dir / target_dir.norm(dim=-1, keepdim=True).clamp_min(1e-12)
@@ -90,6 +98,30 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         for snap in (*c.coarse, c.snap):
             go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap, forbidden=forbidden)
     return go, hp, tr
+
+
+def back_out(hand: HandSpec, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, target: torch.Tensor,
+             signed: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]], offsets_m: np.ndarray,
+             depth_m: float) -> torch.Tensor:
+    """Back hands out of the object along their palm direction → translation [B,3]. A hand with no vertex deeper
+    than ``depth_m`` stays; another moves by the smallest of ``offsets_m`` that leaves none deeper while a vertex
+    still touches (within the metrics' 1 mm), else by the touching one that leaves the deepest vertex shallowest,
+    else not at all. A network that misjudges an unfamiliar object's extent can put a hand centimetres inside it,
+    beyond what the polish's small steps recover."""
+    with torch.no_grad():
+        v = hand.skinned(go, hp, tr)
+        t = target / target.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        s = torch.as_tensor(offsets_m, dtype=v.dtype)
+        b, k = v.shape[0], len(s)
+        shifted = v[:, None] - s[None, :, None, None] * t[:, None, None, :]  # [B,K,V,3]
+        sd, _ = signed(shifted.reshape(b * k, -1, 3))
+        sd = sd.reshape(b, k, -1)
+        deepest = (-sd).amax(-1)
+        touching = (sd.abs() <= CONTACT_M).any(-1)
+        ok = (touching | (s == 0)[None]) & (deepest <= depth_m)  # a hand shallow enough where it is stays
+        shallowest = torch.where(touching, deepest, torch.inf).argmin(1)
+        pick = torch.where(ok.any(1), ok.float().argmax(1), torch.where(touching.any(1), shallowest, 0))
+    return tr - s[pick][:, None].to(tr.dtype) * t.to(tr.dtype)
 
 
 def align_palm_direction(hand: HandSpec, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, target: torch.Tensor,

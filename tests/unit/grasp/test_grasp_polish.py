@@ -153,3 +153,41 @@ def test_warm_up_compiles_the_kernels_that_requests_use():
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def _plane_hand(heights: list[float]):
+    """A 'hand' of vertices at these heights over the floor z = 0 (the object is below: signed distance = z), moved
+    only by its translation, and that signed distance."""
+    from types import SimpleNamespace
+
+    base = torch.zeros(1, len(heights), 3, dtype=torch.float64)
+    base[0, :, 2] = torch.tensor(heights, dtype=torch.float64)
+    hand = SimpleNamespace(skinned=lambda go, hp, tr: base + tr[:, None])
+    return hand, lambda v: (v[..., 2], None)
+
+
+def test_back_out_lifts_a_sunk_hand_by_the_least_that_leaves_it_shallow_and_touching():
+    from service.core.grasp.polish import back_out
+
+    hand, signed = _plane_hand([-0.0205, -0.010, 0.015])
+    palm_down = torch.tensor([[0.0, 0.0, -1.0]], dtype=torch.float64)  # the palm faces the object below
+    steps = np.arange(0.0, 0.0401, 0.002)
+    tr = back_out(hand, None, None, torch.zeros(1, 3, dtype=torch.float64), palm_down, signed, steps, 0.003)
+    # 18 mm up leaves the deepest vertex 2.5 mm in but none within 1 mm of the surface; 20 mm leaves it touching
+    np.testing.assert_allclose(tr.numpy(), [[0.0, 0.0, 0.020]], atol=1e-12)
+
+
+def test_back_out_leaves_a_shallow_hand_and_never_lifts_one_off_the_object():
+    from service.core.grasp.polish import back_out
+
+    steps = np.arange(0.0, 0.0401, 0.002)
+    palm_down = torch.tensor([[0.0, 0.0, -1.0]], dtype=torch.float64)
+    hand, signed = _plane_hand([-0.002, 0.004])
+    tr = back_out(hand, None, None, torch.zeros(1, 3, dtype=torch.float64), palm_down, signed, steps, 0.003)
+    assert torch.count_nonzero(tr) == 0
+    # a vertex 60 mm in cannot come within 3 mm while another still touches: the shallowest touching offset wins,
+    # which keeps the nearest vertex within 1 mm of the surface
+    hand, signed = _plane_hand([-0.060, -0.030])
+    tr = back_out(hand, None, None, torch.zeros(1, 3, dtype=torch.float64), palm_down, signed, steps, 0.003)
+    lifted = float(tr[0, 2])
+    assert -0.030 + lifted <= 0.001 and lifted == pytest.approx(0.030, abs=1e-9)
