@@ -13,7 +13,15 @@ from starlette.routing import compile_path
 from service.api.auth import REALM, Unauthenticated
 from service.api.quotas import RateLimited
 from service.core.errors import CoreError, MeshTooLarge, ModelUnavailable, Unreachable
-from service.jobs.backend import IdempotencyConflict, JobError, JobFinished, JobNotFound, QueueFull, QuotaExceeded
+from service.jobs.backend import (
+    IdempotencyConflict,
+    JobError,
+    JobFinished,
+    JobNotFound,
+    QueueFull,
+    QueueUnavailable,
+    QuotaExceeded,
+)
 
 log = logging.getLogger("service.api")
 
@@ -123,6 +131,9 @@ async def _job(request: Request, exc: JobError) -> JSONResponse:
         return error_response(429, "queue_full", f"{exc}; retry later",
                               {"depth": exc.depth, "limit": exc.limit, "retry_after_s": exc.retry_after_s},
                               headers={"Retry-After": str(exc.retry_after_s)})
+    if isinstance(exc, QueueUnavailable):
+        return error_response(503, "queue_unavailable", "the job queue cannot be reached; retry later",
+                              {"retry_after_s": exc.retry_after_s}, headers={"Retry-After": str(exc.retry_after_s)})
     return error_response(503, "unavailable", str(exc))
 
 

@@ -11,7 +11,7 @@ from fastapi.responses import JSONResponse
 from sse_starlette.sse import EventSourceResponse
 
 from service.api.auth import Caller, authenticate, owner_of
-from service.jobs.backend import JobBackend, JobRecord
+from service.jobs.backend import JobBackend, JobRecord, QueueUnavailable
 from service.jobs.states import JobStatus
 from service.schemas.common import ERROR_RESPONSES, ErrorResponse
 from service.schemas.jobs import JobList, JobOut, JobStatusName
@@ -19,15 +19,18 @@ from service.schemas.jobs import JobList, JobOut, JobStatusName
 router = APIRouter(tags=["jobs"])
 
 EVENT_POLL_S = 0.2
-JOB_ERRORS = {404: {"model": ErrorResponse, "description": "No such job of this key (or its retention expired)"}}
 RETRY_AFTER = {"Retry-After": {"description": "Seconds to wait", "schema": {"type": "integer"}, "required": True}}
+QUEUE_UNAVAILABLE = "`queue_unavailable`: the distributed queue's Redis cannot be reached; see `Retry-After`"
+JOB_ERRORS = {404: {"model": ErrorResponse, "description": "No such job of this key (or its retention expired)"},
+              503: {"model": ErrorResponse, "description": QUEUE_UNAVAILABLE}}
 JOB_SUBMIT_RESPONSES = {
     **ERROR_RESPONSES,
     409: {"model": ErrorResponse, "description": "The Idempotency-Key was used with a different request"},
     429: {"model": ErrorResponse, "headers": RETRY_AFTER,
           "description": "`queue_full` (the queue), `quota_exceeded` (this key's jobs) or `rate_limited`; see "
                          "`Retry-After`"},
-    503: {"model": ErrorResponse, "description": "A network the job needs has no checkpoint here"},
+    503: {"model": ErrorResponse, "description": "`model_unavailable` (a network the job needs has no checkpoint "
+                                                 f"here), or {QUEUE_UNAVAILABLE}"},
 }
 IDEMPOTENCY_KEY = {"max_length": 200, "description": "Same key and request: the same job (per API key)."}
 
@@ -51,19 +54,22 @@ async def submit_job(request: Request, jobs: JobBackend, kind: str, body: dict, 
     ``wait_s``."""
     job, created = await asyncio.to_thread(jobs.submit, kind, body, idempotency_key=idempotency_key, owner=owner)
     deadline = time.monotonic() + wait_s
-    while not job.status.final and time.monotonic() < deadline:
+    status = job.status
+    while not status.final and time.monotonic() < deadline:
         await asyncio.sleep(min(EVENT_POLL_S, max(0.0, deadline - time.monotonic())))
+        _, status = await asyncio.to_thread(jobs.version, job.job_id, owner=owner)  # a cheap poll
+    if status.final:  # the record once it ended
         job = await asyncio.to_thread(jobs.get, job.job_id, owner=owner)
     headers = {"Location": links(request, job.job_id)["self"]}
     if not created:
         headers["Idempotent-Replayed"] = "true"
     if job.status.final:
         return JSONResponse(job_out(request, job), status_code=200, headers=headers)
-    return JSONResponse({"job_id": job.job_id, "status": str(job.status), "links": links(request, job.job_id)},
+    return JSONResponse({"job_id": job.job_id, "status": str(status), "links": links(request, job.job_id)},
                         status_code=202, headers=headers)
 
 
-@router.get("/jobs", response_model=JobList, operation_id="listJobs",
+@router.get("/jobs", response_model=JobList, operation_id="listJobs", responses={503: JOB_ERRORS[503]},
             summary="Recent jobs of the caller's key, newest first")
 def list_jobs(request: Request, status: JobStatusName | None = None, limit: int = Query(50, ge=1, le=500),
               jobs: JobBackend = Depends(get_jobs), caller: Caller | None = Depends(authenticate)) -> dict:
@@ -98,7 +104,16 @@ async def job_events(job_id: str, jobs: JobBackend = Depends(get_jobs),
     async def stream():
         seen = -1
         while True:
-            job = await asyncio.to_thread(jobs.get, job_id, owner=owner)
+            try:
+                version, status = await asyncio.to_thread(jobs.version, job_id, owner=owner)
+                job = (await asyncio.to_thread(jobs.get, job_id, owner=owner)
+                       if version != seen or status.final else None)
+            except QueueUnavailable:  # Redis restarting: the stream waits for it (pings keep the connection)
+                await asyncio.sleep(1.0)
+                continue
+            if job is None:
+                await asyncio.sleep(EVENT_POLL_S)
+                continue
             if job.status.final:
                 yield {"event": "status", "id": str(job.version),
                        "data": json.dumps({"job_id": job.job_id, "status": str(job.status), "error": job.error,

@@ -20,7 +20,8 @@ COMMANDS = {
     "synth reaches", "synth grasps",
     "train cgrasp", "train refinenet", "train cgrasp-preview", "train creach",
     "eval cgrasp", "eval fetch-real", "eval creach", "eval wholebody", "eval contact-ceiling",
-    "bench grasp", "bench bodies", "bench reaching-field", "bench reaching-body", "bench load", "bench cold",
+    "bench grasp", "bench bodies", "bench reaching-field", "bench reaching-body", "bench load", "bench jobs",
+    "bench cold",
     "keys new",
 }
 
