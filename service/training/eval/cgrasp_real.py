@@ -138,7 +138,7 @@ def write_preview_grid(items: list, names: list[str], path: str | Path, size: in
     Path(path).write_bytes(render_mod.encode_png(grid))
 
 
-def format_real_tables(report: dict, fmt: Callable[[float], str] = "{:.3f}".format) -> str:
+def format_real_tables(report: dict) -> str:
     """The overall table (real beside procedural) and the per-object table."""
     sets = report["sets"]
     lines = ["| | real objects | procedural held-out |", "|---|---|---|"]
