@@ -10,6 +10,7 @@ else into the test's temporary folder."""
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from pathlib import Path
@@ -128,9 +129,11 @@ def test_the_reach_plays_and_ends_in_the_grasp(page, finished):
     grasp = page.evaluate(wrist)
     page.click("#play")
     page.wait_for_function("window.graspViewer.view.playing")
-    page.wait_for_timeout(300)
-    during = page.evaluate(wrist)
-    assert max(abs(a - b) for a, b in zip(during, grasp, strict=True)) > 0.01  # the hand is elsewhere mid-clip
+    # the hand is elsewhere mid-clip: waited for by frames, not by a fixed time (a loaded machine renders slowly)
+    away = ("(() => { const p = window.graspViewer.view.wrist(); const g = " + json.dumps(grasp) + "; "
+            "return window.graspViewer.view.playing && "
+            "Math.max(Math.abs(p.x - g[0]), Math.abs(p.y - g[1]), Math.abs(p.z - g[2])) > 0.01; })()")
+    page.wait_for_function(away, timeout=15_000)
     page.wait_for_function("!window.graspViewer.view.playing", timeout=30_000)
     page.wait_for_timeout(300)
     end = page.evaluate(wrist)
