@@ -4,6 +4,8 @@ import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
 import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
 
+const MAX_FRAME_S = 0.1; // the most animation time one frame advances
+
 export const PARTS = ["body", "guide_hand", "object", "receptacle"];
 export const BACKGROUND = 0xf4f5f7;
 
@@ -45,7 +47,7 @@ export class SceneView {
 
   frame() {
     this.timer.update();
-    const dt = this.timer.getDelta();
+    const dt = Math.min(this.timer.getDelta(), MAX_FRAME_S); // a stalled page resumes the clip, not skips it
     if (this.mixer) this.mixer.update(dt);
     this.controls.update();
     this.renderer.render(this.scene, this.camera);
