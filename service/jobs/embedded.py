@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from service.jobs.backend import JobRecord, QueueFull, QuotaExceeded
+from service.jobs.identity import pid_alive
 from service.jobs.states import JobStatus
 from service.jobs.store import JobStore
 
@@ -32,16 +33,6 @@ def _worker_process(db_path: str, handler_specs: dict[str, str], bundle_factory:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     run_worker(db_path, handler_specs, bundle_factory=bundle_factory, stop=stop, parent_pid=parent_pid)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class EmbeddedBackend:
@@ -136,7 +127,7 @@ class EmbeddedBackend:
         """Why a running job has no live worker, or None if it may still be running."""
         host = worker.split(":")[0] if worker else None
         pid = self._pid_of(worker)
-        if host == self._host and pid is not None and not _pid_alive(pid):
+        if host == self._host and pid is not None and not pid_alive(pid):
             return f"worker {worker} died"
         if heartbeat is None or time.time() - heartbeat > self.heartbeat_timeout_s:
             return f"worker {worker} sent no heartbeat for {self.heartbeat_timeout_s:.0f} s"
