@@ -13,8 +13,9 @@ def main() -> None:
     """Whole-body grasp synthesis service (CWGrasp)."""
 
 
-for command in (serve.serve, serve.worker, serve.openapi, assets.build_assets, assets.build_bps, synth.synth,
-                train.train, evaluate.evaluate, demo.demo, bench.bench, keys.keys):
+for command in (serve.serve, serve.worker, serve.openapi, assets.build_assets, assets.build_bps,
+                assets.build_reach_envelope, synth.synth, train.train, evaluate.evaluate, demo.demo, bench.bench,
+                keys.keys):
     main.add_command(command)
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from service.cli.output import path_option
-from service.core.paths import BPS_BASIS_PATH, STANDIN_DIR
+from service.core.paths import BPS_BASIS_PATH, REACH_ENVELOPE_PATH, REACHES_DIR, STANDIN_DIR
 
 
 @click.command("build-assets")
@@ -41,3 +41,18 @@ def build_bps(out: Path, seed: int | None) -> None:
 
     card = bps.build_basis_file(out, bps.BASIS_SEED if seed is None else seed)
     click.echo(f"wrote {out} (sha256 {card['sha256']})" if "sha256" in card else f"wrote {out}")
+
+
+@click.command("build-reach-envelope")
+@path_option("--data", default=REACHES_DIR, file_okay=False, help="The reach data set (grasp-service synth reaches).")
+@path_option("--out", default=REACH_ENVELOPE_PATH, dir_okay=False,
+             help="Envelope file to write; its model card goes beside it.")
+@click.option("--records", default=6000, show_default=True, help="Reaches kept in the envelope.")
+@click.option("--seed", default=0, show_default=True)
+def build_reach_envelope(data: Path, out: Path, records: int, seed: int) -> None:
+    """Build the reach envelope the ReachingField's standing-place stage reads: where balanced bodies of the reach
+    data set stand, by wrist height and arm elevation, in units of their height."""
+    from service.training.reach_envelope import build_envelope
+
+    card = build_envelope(data, out, records=records, seed=seed, log=click.echo)
+    click.echo(f"sha256 {card['sha256']}")

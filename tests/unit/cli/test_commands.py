@@ -16,7 +16,7 @@ from service.cli import main
 from service.core.paths import REPO_ROOT
 
 COMMANDS = {
-    "serve", "worker", "openapi", "build-assets", "build-bps", "demo",
+    "serve", "worker", "openapi", "build-assets", "build-bps", "build-reach-envelope", "demo",
     "synth reaches", "synth grasps",
     "train cgrasp", "train refinenet", "train cgrasp-preview", "train creach",
     "eval cgrasp", "eval fetch-real", "eval creach", "eval wholebody", "eval contact-ceiling",
