@@ -43,9 +43,31 @@ def disk_cache(folder: str | None, max_mb: int) -> DiskCache | None:
 
 
 def warm_up(bundle: ModelBundle) -> float | None:
-    """Compile the grasp kernels (or load them from numba's cache) before the first request; the seconds, or None
-    when it failed (logged)."""
-    return warm_up_kernels(bundle)
+    """Compile the grasp kernels and the standing-place stage's (or load them from numba's cache) before the first
+    request, with the default body's model and the reach envelope loaded; the seconds, or None when the grasp
+    kernels failed (logged)."""
+    seconds = warm_up_kernels(bundle)
+    warm_up_standing(bundle)
+    return seconds
+
+
+def warm_up_standing(bundle: ModelBundle) -> float | None:
+    """One ReachingField with the default body's standing places (a cup on a stool); the seconds, or None when it
+    failed (logged: then the first request pays for it)."""
+    from service.core.geometry.scene import ObstacleScene
+    from service.core.standing.body_reach import reaching_field_for_body
+    from service.core.standing.body_size import requested_size
+    from service.procedural import scenes
+
+    t0 = time.perf_counter()
+    try:
+        cup = scenes.place(scenes.cup(), 0.0, 0.0, 0.25)
+        reaching_field_for_body(bundle, cup.vertices, ObstacleScene.from_meshes([scenes.stool()]), "right",
+                                requested_size(bundle))
+    except Exception:
+        log.exception("warming the standing-place stage failed")
+        return None
+    return time.perf_counter() - t0
 
 
 def bundle_loader(device: str, model_dir: str | None, cache_size: int, torch_threads: int = 0,

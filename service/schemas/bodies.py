@@ -2,13 +2,33 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.schemas.common import Hand, Vec3
 
 Gender = Literal["neutral", "female", "male"]
+BETAS = 10
+BETA_LIMIT = 5.0  # shape coefficients are standard deviations; beyond ±5 bodies are not human
+
+
+def betas_field() -> Any:
+    """The optional ``betas`` field of a request that names a body."""
+    return Field(None, description=f"{BETAS} SMPL-X shape coefficients (default: zeros).",
+                 json_schema_extra={"minItems": BETAS, "maxItems": BETAS, "items": {
+                     "type": "number", "minimum": -BETA_LIMIT, "maximum": BETA_LIMIT}})
+
+
+def check_betas(v: list[float] | None) -> list[float] | None:
+    """``betas``, or ValueError unless it has ``BETAS`` finite values within ±``BETA_LIMIT``."""
+    if v is None:
+        return v
+    if len(v) != BETAS:
+        raise ValueError(f"betas needs exactly {BETAS} values, got {len(v)}")
+    if not all(abs(b) <= BETA_LIMIT for b in v):  # also rejects NaN
+        raise ValueError(f"betas must be finite and within ±{BETA_LIMIT}")
+    return v
 
 
 class SmplxOut(BaseModel):

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, field_validator, model_validator
 
+from service.schemas.bodies import Gender, betas_field, check_betas
 from service.schemas.common import REQUEST, Hand, Integer, MeshIn, ObjectIn, ReceptacleIn, Seed, TimingMs, Vec3
+
+BODY_HEIGHT_M = (0.8, 2.5)
 
 
 class ReachingFieldRequest(BaseModel):
@@ -25,6 +28,26 @@ class ReachingFieldRequest(BaseModel):
     grid: Literal["sphere", "fibonacci"] = Field(
         "sphere", description="`sphere`: the reference's 762-ray UV sphere. `fibonacci`: a uniform grid.")
     grid_size: Integer = Field(762, ge=16, le=20000, description="Number of Fibonacci directions.")
+    body_reach: bool = Field(
+        True, description="Keep only the directions from whose standing place a balanced body of the given size can "
+                          "reach the object, weighted by how many ways it can (`stats.dropped` counts the others by "
+                          "reason); `false` gives the paper's field.")
+    gender: Gender = Field("neutral", description="The body the standing places are for, as in a whole-body job.")
+    betas: list[float] | None = betas_field()
+    body_height_m: float | None = Field(
+        None, ge=BODY_HEIGHT_M[0], le=BODY_HEIGHT_M[1],
+        description="The body's height instead of `betas`: the default shape scaled to it.")
+
+    @field_validator("betas")
+    @classmethod
+    def _betas(cls, v: list[float] | None) -> list[float] | None:
+        return check_betas(v)
+
+    @model_validator(mode="after")
+    def _one_size(self) -> ReachingFieldRequest:
+        if self.betas is not None and self.body_height_m is not None:
+            raise ValueError("give betas or body_height_m, not both")
+        return self
 
 
 class DirectionSample(BaseModel):
@@ -41,5 +64,9 @@ class FieldOut(BaseModel):
 class ReachingFieldResponse(BaseModel):
     samples: list[DirectionSample]
     field: FieldOut | None = None
-    stats: dict = Field(description="Per-filter counts, rays cast, mesh repairs, cache use and the seed used.")
+    stats: dict = Field(description="Per-filter counts (`counts.body_reach`: directions left by the standing-place "
+                                    "stage), directions dropped per reason (`dropped`: `too_high_for_body`, "
+                                    "`too_low_balanced`, `too_far_for_body`), the body they were for (`body`), "
+                                    "whether every direction would have gone (`body_reach_fallback`), rays cast, mesh "
+                                    "repairs, cache use and the seed used.")
     timing_ms: TimingMs

@@ -6,12 +6,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
-from service.schemas.bodies import Gender, ManoOut, SmplxOut
+from service.schemas.bodies import Gender, ManoOut, SmplxOut, betas_field, check_betas
 from service.schemas.common import REQUEST, Hand, Integer, MeshIn, ObjectIn, ReceptacleIn, Seed, Vec3, whole_number
 from service.schemas.jobs import JobOut
-
-BETAS = 10
-BETA_LIMIT = 5.0  # shape coefficients are standard deviations; beyond ±5 bodies are not human
 
 
 class OptimizationIn(BaseModel):
@@ -39,9 +36,7 @@ class WholeBodyRequest(BaseModel):
     seed: Seed | None = Field(None,
                              description="Makes the job reproducible; without it the job id picks one (reported).")
     gender: Gender = "neutral"
-    betas: list[float] | None = Field(None, description=f"{BETAS} SMPL-X shape coefficients (default: zeros).",
-                                      json_schema_extra={"minItems": BETAS, "maxItems": BETAS, "items": {
-                                          "type": "number", "minimum": -BETA_LIMIT, "maximum": BETA_LIMIT}})
+    betas: list[float] | None = betas_field()
     optimization: OptimizationIn = Field(default_factory=OptimizationIn)
     wait_s: float = Field(0.0, ge=0.0, le=60.0,
                           description="Wait up to this long for the job to finish; a finished job is answered "
@@ -50,13 +45,7 @@ class WholeBodyRequest(BaseModel):
     @field_validator("betas")
     @classmethod
     def _betas(cls, v: list[float] | None) -> list[float] | None:
-        if v is None:
-            return v
-        if len(v) != BETAS:
-            raise ValueError(f"betas needs exactly {BETAS} values, got {len(v)}")
-        if not all(abs(b) <= BETA_LIMIT for b in v):  # also rejects NaN
-            raise ValueError(f"betas must be finite and within ±{BETA_LIMIT}")
-        return v
+        return check_betas(v)
 
     def job_request(self) -> dict:
         """What the job stores (and Idempotency-Key compares): the request as sent, without ``wait_s``."""

@@ -6,7 +6,9 @@ import time
 
 from service.core.bundle import ModelBundle
 from service.core.geometry.mesh import MeshLimits
-from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
+from service.core.reaching_field import ReachingFieldConfig
+from service.core.standing.body_reach import reaching_field_for_body
+from service.core.standing.body_size import requested_size
 from service.schemas.reaching_field import (
     DirectionSample,
     FieldOut,
@@ -19,7 +21,8 @@ from service.usecases.scene_input import object_from_request, obstacles_from_req
 
 def reaching_field(req: ReachingFieldRequest, bundle: ModelBundle, *, limits: MeshLimits,
                    max_samples: int) -> ReachingFieldResponse:
-    """The object's ReachingField among the receptacle and obstacles, and directions sampled from it."""
+    """The object's ReachingField among the receptacle and obstacles (with the standing places the request's body can
+    use, unless ``body_reach`` is off), and directions sampled from it."""
     t0 = time.perf_counter()
     check_num_samples(req.num_samples, max_samples)
     obj = object_from_request(req.object, limits=limits, cache=bundle.derived)
@@ -27,7 +30,8 @@ def reaching_field(req: ReachingFieldRequest, bundle: ModelBundle, *, limits: Me
     scene, cache_hit = obstacles_from_request(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
     t2 = time.perf_counter()
     config = ReachingFieldConfig(grid=req.grid, grid_size=req.grid_size, checks=req.checks)
-    field = compute_reaching_field(obj.mesh.vertices, scene, req.hand, config)
+    size = requested_size(bundle, req.gender, req.betas, req.body_height_m) if req.body_reach else None
+    field = reaching_field_for_body(bundle, obj.mesh.vertices, scene, req.hand, size, config)
     t3 = time.perf_counter()
     idx, seed = field.sample(req.num_samples, request_seed(req.seed))
     samples = [DirectionSample(direction=field.directions[i].tolist(),

@@ -53,8 +53,25 @@ def test_same_seed_same_answer_and_field_returned(client):
     c = client.post("/v1/reaching-field", json={**body, "seed": 43}).json()
     assert c["samples"] != a["samples"]
     f = a["field"]
-    assert len(f["directions"]) == 106 and sum(f["probabilities"]) == pytest.approx(1.0)
+    assert len(f["directions"]) == a["stats"]["counts"]["body_reach"] and sum(f["probabilities"]) == pytest.approx(1.0)
     assert b["stats"]["scene_cache"] == "hit"
+
+
+def test_standing_places_for_the_requested_body_and_the_papers_field(client):
+    paper = client.post("/v1/reaching-field", json={**EXAMPLE, "return_field": True, "body_reach": False}).json()
+    assert len(paper["field"]["directions"]) == 106 and "dropped" not in paper["stats"]
+    default = client.post("/v1/reaching-field", json={**EXAMPLE, "return_field": True}).json()["stats"]
+    kept = default["counts"]["body_reach"]
+    assert default["counts"]["wiggle_room"] == 106 and 0 < kept < 106
+    assert set(default["dropped"]) == {"too_high_for_body", "too_low_balanced", "too_far_for_body"}
+    assert sum(default["dropped"].values()) == 106 - kept and default["body_reach_fallback"] is False
+    assert default["body"]["source"] == "default" and default["body"]["height_m"] == pytest.approx(1.69, abs=0.02)
+    short = client.post("/v1/reaching-field", json={**EXAMPLE, "body_height_m": 1.2}).json()["stats"]
+    assert short["body"]["source"] == "height" and short["body"]["height_m"] == 1.2
+    tall = client.post("/v1/reaching-field", json={**EXAMPLE, "gender": "male", "betas": [2.0] + [0.0] * 9}).json()
+    assert tall["stats"]["body"]["source"] == "betas" and tall["stats"]["body"]["height_m"] > 1.85
+    both = client.post("/v1/reaching-field", json={**EXAMPLE, "betas": [0.0] * 10, "body_height_m": 1.7})
+    error(both, 422, "invalid_request")
 
 
 def test_receptacle_cache_hit_skips_the_build():
@@ -185,6 +202,8 @@ BAD_INPUTS = [
     ("zero samples", set_field("num_samples", 0), 422, "invalid_request", "num_samples"),
     ("too many samples", set_field("num_samples", 100000), 422, "too_many_samples", "num_samples"),
     ("negative seed", set_field("seed", -1), 422, "invalid_request", "seed"),
+    ("betas too short", set_field("betas", [0.0] * 3), 422, "invalid_request", "betas"),
+    ("body height of a giant", set_field("body_height_m", 3.5), 422, "invalid_request", "body_height_m"),
     ("not a rotation", set_field("object.pose.rotation", [[2, 0, 0], [0, 1, 0], [0, 0, 1]]), 422, "invalid_pose",
      "object.pose.rotation"),
     ("rotation wrong shape", set_field("object.pose.rotation", [[1, 0], [0, 1]]), 422, "invalid_request",

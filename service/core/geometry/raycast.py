@@ -39,6 +39,19 @@ class RayCaster:
             origins = np.broadcast_to(origins, directions.shape)
         return np.asarray(self._intersector.intersects_any(origins.reshape(-1, 3), directions), dtype=bool)
 
+    def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """Distance along each unit ``direction`` from its origin to the nearest triangle (inf where none), with
+        origins as for :meth:`any_hit`."""
+        directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        out = np.full(len(directions), np.inf)
+        if not len(directions) or self._intersector is None:
+            return out
+        origins = np.broadcast_to(np.asarray(origins, dtype=np.float64), directions.shape).reshape(-1, 3)
+        _, rays, points = self._intersector.intersects_id(origins, directions, multiple_hits=False,
+                                                          return_locations=True)
+        out[rays] = ((points - origins[rays]) * directions[rays]).sum(1)
+        return out
+
     def free(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """True where the ray hits nothing (the complement of :meth:`any_hit`)."""
         return ~self.any_hit(origins, directions)

@@ -27,7 +27,8 @@ from service.core.errors import CoreError
 from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.scene import ObstacleScene
 from service.core.plausibility import plausibility, regions_of
-from service.core.reaching_field import compute_reaching_field
+from service.core.standing.body_reach import reaching_field_for_body
+from service.core.standing.body_size import requested_size
 from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, Guides, candidate_grasps, choose_guides
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.optimise import OptimisationInput, OptimisationResult, optimise
@@ -125,7 +126,7 @@ def synthesize_wholebody(bundle: ModelBundle, object_mesh: trimesh.Trimesh, rece
     check_request(hand, num_samples)
     prof = get_profile(profile).capped(max_iterations)
     run = WholeBodyRun(bundle, object_mesh, hand, progress)
-    dirs, hor, rf_stats = run.reaching_field(receptacle_mesh, obstacles, num_samples, seed)
+    dirs, hor, rf_stats = run.reaching_field(receptacle_mesh, obstacles, num_samples, seed, gender=gender, betas=betas)
     guides = run.ranked_guides(dirs, hor, seed, candidates, refine)
     bodies = run.reach_and_optimise(guides, gender, betas, prof, seed)
     return run.result(bodies, prof.name, seed, rf_stats)
@@ -149,17 +150,22 @@ class WholeBodyRun:
         return self.scene
 
     def reaching_field(self, receptacle_mesh: trimesh.Trimesh, obstacles: Sequence[trimesh.Trimesh],
-                       num_samples: int, seed: int) -> tuple[np.ndarray, np.ndarray, dict]:
-        """Load the scene and draw ``num_samples`` reaching directions from the object's ReachingField: the
+                       num_samples: int, seed: int, *, gender: str = "neutral", betas: ArrayLike | None = None,
+                       body_reach: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
+        """Load the scene and draw ``num_samples`` reaching directions from the object's ReachingField, with the
+        standing places a body of ``gender`` and ``betas`` can use (``body_reach``; else the paper's field): the
         directions [n, 3], their horizontal parts [n, 3] and the field's stats."""
         self.report("reaching_field", 0, 1)
         t0 = time.perf_counter()
         sc = self.load_scene(receptacle_mesh, obstacles)
-        rf = compute_reaching_field(np.asarray(self.object_mesh.vertices, dtype=np.float64), sc.scene, self.hand)
+        size = requested_size(self.bundle, gender, betas) if body_reach else None
+        rf = reaching_field_for_body(self.bundle, np.asarray(self.object_mesh.vertices, dtype=np.float64), sc.scene,
+                                     self.hand, size)
         idx, _ = rf.sample(num_samples, seed)
         dirs, hor = rf.directions[idx], rf.horizontal_directions[idx]
         rf_stats = {"counts": rf.stats.get("counts", {}), "height_band": rf.stats.get("height_band"),
                     "directions": len(rf.directions)}
+        rf_stats.update({k: rf.stats[k] for k in ("dropped", "body", "body_reach_fallback") if k in rf.stats})
         self.timings["reaching_field"] = time.perf_counter() - t0
         self.report("reaching_field", 1, 1)
         return dirs, hor, rf_stats

@@ -1,0 +1,93 @@
+"""Where the receptacle and obstacles stand around an object, in the envelope's cells: for each floor direction u
+from the object, each height slab and lateral bin (:mod:`~service.core.standing.envelope`, scaled to the body's
+height), which distances along u are occupied.
+
+Two vertical rays at each sample point (up from just below the floor, down from the top slab) give the lowest and
+highest surface above it; everything between counts as occupied. That is exact for a table top (the space under it
+stays free, so feet and knees may go there) and conservative for stacked parts."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from service.core.geometry.scene import ObstacleScene
+from service.core.standing.envelope import LATERAL_LINES, SLAB, SLABS, line_bins
+
+BELOW_FLOOR_M = 0.01
+
+
+@dataclass(frozen=True)
+class Occupancy:
+    """Occupied samples along each floor direction: ``counts`` [A, SLABS, 3, R + 1] is the running count of occupied
+    samples at distances ``start_m + i·step_m`` (i < R) from the object's vertical axis, per slab and lateral bin."""
+
+    counts: np.ndarray
+    start_m: float
+    step_m: float
+
+    @property
+    def samples(self) -> int:
+        return self.counts.shape[-1] - 1
+
+    def colliding_cells(self, azimuth: np.ndarray, shift_m: np.ndarray, owner: np.ndarray, cell: np.ndarray,
+                        lo_m: np.ndarray, hi_m: np.ndarray, owners: int) -> np.ndarray:
+        """For bodies standing along directions ``azimuth`` [Q] (indices into ``counts``) moved out by ``shift_m``
+        [Q], how many of each owner's cells hold an occupied sample: the parts [P] of ``owners`` bodies, each its
+        owner's, cell (slab·3 + lateral bin) and extent [lo, hi] along the direction (metres); → [Q, owners]."""
+        return _colliding_cells(np.ascontiguousarray(azimuth, np.int64), np.ascontiguousarray(shift_m, np.float64),
+                                np.ascontiguousarray(owner, np.int64), np.ascontiguousarray(cell, np.int64),
+                                np.ascontiguousarray(lo_m, np.float64), np.ascontiguousarray(hi_m, np.float64),
+                                self.counts.reshape(-1), self.samples, self.start_m, self.step_m, owners)
+
+
+@numba.njit(cache=True)
+def _colliding_cells(azimuth, shift, owner, cell, lo, hi, counts, samples, start, step, owners):  # pragma: no cover
+    out = np.zeros((len(azimuth), owners), np.int64)
+    cells = SLABS * 3
+    for q in range(len(azimuth)):
+        for p in range(len(owner)):
+            base = (azimuth[q] * cells + cell[p]) * (samples + 1)
+            if counts[base + samples] == 0:
+                continue
+            first = min(max(math.ceil((lo[p] + shift[q] - start) / step), 0), samples)
+            last = min(max(math.floor((hi[p] + shift[q] - start) / step) + 1, 0), samples)
+            if last > first and counts[base + last] > counts[base + first]:
+                out[q, owner[p]] += 1
+    return out
+
+
+def occupancy(scene: ObstacleScene, centre: np.ndarray, horizontals: np.ndarray, body_height_m: float, hand: str,
+              start_m: float = -0.4, stop_m: float = 1.6, step_m: float = 0.04) -> Occupancy:
+    """The receptacle's occupancy along unit floor directions ``horizontals`` [A, 3] from ``centre``'s vertical axis,
+    in the envelope's cells for a body of ``body_height_m`` reaching with ``hand`` (a left arm mirrors the lateral
+    bins)."""
+    r = np.arange(start_m, stop_m + 1e-9, step_m)
+    u = np.asarray(horizontals, dtype=np.float64)[:, :2]
+    side = np.stack([-u[:, 1], u[:, 0]], 1)  # z × u
+    mirror = 1.0 if hand == "right" else -1.0
+    lat = mirror * np.asarray(LATERAL_LINES) * body_height_m
+    xy = (np.asarray(centre, dtype=np.float64)[None, None, None, :2] + r[None, None, :, None] * u[:, None, None]
+          + lat[None, :, None, None] * side[:, None, None])  # [A, L, R, 2]
+    top = SLABS * SLAB * body_height_m
+    pts = xy.reshape(-1, 2)
+    n = len(pts)
+    up_o = np.column_stack([pts, np.full(n, -BELOW_FLOOR_M)])
+    down_o = np.column_stack([pts, np.full(n, top)])
+    t = scene.caster.first_hit(np.vstack([up_o, down_o]),
+                               np.vstack([np.tile([0.0, 0.0, 1.0], (n, 1)), np.tile([0.0, 0.0, -1.0], (n, 1))]))
+    bottom = -BELOW_FLOOR_M + t[:n]
+    upper = np.where(np.isfinite(t[n:]), top - t[n:], top)
+    hit = bottom <= top
+    edges = np.arange(SLABS + 1) * SLAB * body_height_m
+    slab_occ = hit[:, None] & (bottom[:, None] < edges[None, 1:]) & (upper[:, None] > edges[None, :-1])  # [n, S]
+    slab_occ = slab_occ.reshape(len(u), len(lat), len(r), SLABS)
+    occ = np.zeros((len(u), SLABS, 3, len(r)), dtype=bool)
+    for line, bins in enumerate(line_bins()):
+        for b in bins:
+            occ[:, :, b] |= slab_occ[:, line].transpose(0, 2, 1)
+    counts = np.concatenate([np.zeros((*occ.shape[:3], 1), np.int32), np.cumsum(occ, axis=-1, dtype=np.int32)], -1)
+    return Occupancy(counts=counts, start_m=start_m, step_m=step_m)
