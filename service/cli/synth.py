@@ -68,3 +68,37 @@ def synth_grasps(n_objects: int, per_object: int, out: Path, split: str, seed: i
     click.echo(f"wrote {manifest['count']} grasps ({split}) from {manifest['n_objects']} objects to {out}; "
                f"acceptance {manifest['acceptance_rate']:.3f}, {manifest['timings']['accepted_per_minute']:.1f} "
                f"grasps/min")
+
+
+@synth.command("objects")
+@click.option("--catalogue", default="v2", show_default=True, help="Object catalogue (v1: the 16 first families).")
+@click.option("--per-family", default=6, show_default=True, help="Instances per family in the preview grid.")
+@path_option("--preview", default=None, dir_okay=False, help="Write the preview grid here (two families a row).")
+@click.option("--survey", "n_survey", default=0, show_default=True,
+              help="Build this many instances per family and report time, validity and sizes (0: no survey).")
+@path_option("--survey-out", default=None, dir_okay=False, help="Write the survey as JSON here.")
+@click.option("--seed", default=0, show_default=True, help="Seed of the object list.")
+def synth_objects(catalogue: str, per_family: int, preview: Path | None, n_survey: int, survey_out: Path | None,
+                  seed: int) -> None:
+    """The procedural object families: a preview grid and a per-family survey (generation time, validity)."""
+    import json
+
+    from service.procedural.objects import CATALOGUES
+    from service.procedural.survey import render_preview, survey_families
+
+    if catalogue not in CATALOGUES:
+        raise click.BadParameter(f"one of {sorted(CATALOGUES)}", param_hint="--catalogue")
+    if preview is not None:
+        click.echo(f"wrote {render_preview(preview, per_family=per_family, catalogue=catalogue, seed=seed)}")
+    if n_survey:
+        report = survey_families(n_survey, seed=seed, catalogue=catalogue)
+        report["command"] = command_line()
+        for fam, r in report["families"].items():
+            click.echo(f"{fam:15s} valid {r['valid']}/{r['instances']} (first draw {r['valid_first_draw']}), "
+                       f"{r['ms']['p50']:.0f} ms p50 / {r['ms']['p90']:.0f} p90 / {r['ms']['max']:.0f} max, "
+                       f"{r['vertices'].get('p50', 0)} vertices, {r['extent_cm'].get('min', 0)}–"
+                       f"{r['extent_cm'].get('max', 0)} cm")
+        if survey_out is not None:
+            survey_out.parent.mkdir(parents=True, exist_ok=True)
+            survey_out.write_text(json.dumps(report, indent=1) + "\n")
+            click.echo(f"wrote {survey_out}")

@@ -1,8 +1,10 @@
-"""Procedural graspable objects: seeded, parameterised families of watertight meshes 3–30 cm across.
+"""Procedural graspable objects: seeded, parameterised families of meshes 3–30 cm across, watertight but for the
+single-sided surfaces of :data:`SURFACE_FAMILIES`.
 
 Each family is a function ``rng → (manifold3d.Manifold | trimesh.Trimesh, params)``; composite shapes (mugs with
 handles, pans, hammers, toys) are built with manifold3d's booleans, which always return closed 2-manifolds, and
-every result is checked to be watertight, consistently wound and of positive volume. Meshes are in metres, z-up in
+every solid is checked to be watertight, consistently wound and of positive volume (a surface: consistently wound,
+at most two faces an edge, one piece, with a boundary; ``ObjectSpec.solid`` says which). Meshes are in metres, z-up in
 the family's natural resting pose, centred at their bounding-box centre (the frame CGrasp's BPS expects), and
 refined to at least :data:`MIN_VERTICES` vertices by flat edge splitting, so the BPS sampler never has to
 Loop-subdivide (which would round off edges).
@@ -11,6 +13,12 @@ Splits are by instance and deterministic: an instance's seed and split depend on
 never on how many instances are listed. Whole families (:data:`DEFAULT_TEST_FAMILIES`, after GRAB's held-out mug,
 wine glass and frying pan) are reserved for testing; the other families' instances go 80/10/10 to
 train/val/test.
+
+Catalogues name the families a listing covers: ``v1`` the 16 families the shipped grasp set was made from (defined
+here), ``v2`` those plus the ten of :mod:`service.procedural.families` (superellipsoids, turned, swept, handles,
+slabs, handled boxes, tools, figurines, convex unions, open shells). A family keeps its instances' ids, seeds and
+splits in every catalogue, so adding families never moves an existing instance; :mod:`service.procedural.catalogue`
+draws weighted mixes across them. The families, their sizes and their figures: ``docs/decisions/object-families.md``.
 """
 
 from __future__ import annotations
@@ -27,27 +35,41 @@ import manifold3d as mf
 import numpy as np
 import trimesh
 
+from service.procedural.blocks import (
+    arc,
+    box,
+    cylinder,
+    random_rotation_degrees,
+    revolve,
+    sphere,
+    torus,
+    uniform,
+)
+from service.procedural.families import NEW_FAMILIES, SURFACE_FAMILIES
+
 MIN_EXTENT_M = 0.03
 MAX_EXTENT_M = 0.30
 MIN_VERTICES = 2500
 TARGET_VERTICES = 6000
 MAX_VERTICES = 60_000
-SEGMENTS = 48
+DEGENERATE_M2 = 1e-18  # a face with less area has no reliable normal (booleans leave slivers above this)
+ATTEMPTS = 4
 SPLITS = ("train", "val", "test")
 DEFAULT_TEST_FAMILIES = ("mug", "wine_glass", "pan")
 DEFAULT_FRACTIONS = (0.8, 0.1, 0.1)
 
 Shape = mf.Manifold | trimesh.Trimesh
-FamilyFn = Callable[[np.random.Generator], tuple[Shape, dict[str, float]]]
+FamilyFn = Callable[[np.random.Generator], tuple[Shape, dict[str, Any]]]
 
 
 class ObjectGenerationError(RuntimeError):
-    """A family produced a mesh that is not a valid graspable solid (should never happen; reported loudly)."""
+    """A family produced a mesh that is not a valid graspable object (should never happen; reported loudly)."""
 
 
 @dataclass(frozen=True)
 class ObjectSpec:
-    """One instance: id ``<family>-<index:04d>``, its seed and its split."""
+    """One instance: id ``<family>-<index:04d>``, its seed and its split; ``solid`` False for a single-sided open
+    surface (no inside, no volume: a consumer must not take signed distances or inside tests on it)."""
 
     object_id: str
     family: str
@@ -55,15 +77,17 @@ class ObjectSpec:
     seed: int
     split: str
     held_out_family: bool
+    solid: bool = True
 
 
 @dataclass
 class ProceduralObject:
-    """A generated instance: the bbox-centred watertight mesh, the sampled parameters and a content hash."""
+    """A generated instance: the bbox-centred mesh (watertight when ``spec.solid``), the sampled parameters and a
+    content hash."""
 
     spec: ObjectSpec
     mesh: trimesh.Trimesh
-    params: dict[str, float] = field(default_factory=dict)
+    params: dict[str, Any] = field(default_factory=dict)
 
     @property
     def extent(self) -> float:
@@ -77,122 +101,79 @@ class ProceduralObject:
 
 
 # ------------------------------------------------------------------------------------------------------------------
-# Building blocks
-# ------------------------------------------------------------------------------------------------------------------
-
-def _u(rng: np.random.Generator, lo: float, hi: float) -> float:
-    return float(rng.uniform(lo, hi))
-
-
-def _revolve(profile: Sequence[tuple[float, float]], segments: int = SEGMENTS) -> mf.Manifold:
-    """Revolve a closed (r, z) profile (counter-clockwise, r ≥ 0) about the z axis."""
-    pts = np.asarray(profile, dtype=np.float64)
-    area = 0.5 * np.sum(pts[:, 0] * np.roll(pts[:, 1], -1) - np.roll(pts[:, 0], -1) * pts[:, 1])
-    if area < 0:
-        pts = pts[::-1]
-    return mf.Manifold.revolve(mf.CrossSection([pts]), segments)
-
-
-def _arc(cx: float, cy: float, rx: float, ry: float, a0: float, a1: float, n: int = 16) -> list[tuple[float, float]]:
-    t = np.linspace(a0, a1, n)
-    return [(cx + rx * np.cos(a), cy + ry * np.sin(a)) for a in t]
-
-
-def _cylinder(h: float, r: float, r_top: float | None = None) -> mf.Manifold:
-    return mf.Manifold.cylinder(h, r, r if r_top is None else r_top, SEGMENTS, True)
-
-
-def _box(x: float, y: float, z: float) -> mf.Manifold:
-    return mf.Manifold.cube([x, y, z], True)
-
-
-def _sphere(r: float) -> mf.Manifold:
-    return mf.Manifold.sphere(r, SEGMENTS)
-
-
-def _torus(major: float, minor: float, degrees: float = 360.0) -> mf.Manifold:
-    circle = mf.CrossSection.circle(minor, 24).translate([major, 0.0])
-    return mf.Manifold.revolve(circle, SEGMENTS, degrees)
-
-
-def _random_rotation_degrees(rng: np.random.Generator) -> list[float]:
-    return [float(a) for a in rng.uniform(0, 360, 3)]
-
-
-# ------------------------------------------------------------------------------------------------------------------
 # Families
 # ------------------------------------------------------------------------------------------------------------------
 
 def _box_family(rng):
-    x, y, z = _u(rng, 0.03, 0.22), _u(rng, 0.03, 0.15), _u(rng, 0.02, 0.2)
-    return _box(x, y, z), {"x": x, "y": y, "z": z}
+    x, y, z = uniform(rng, 0.03, 0.22), uniform(rng, 0.03, 0.15), uniform(rng, 0.02, 0.2)
+    return box(x, y, z), {"x": x, "y": y, "z": z}
 
 
 def _cylinder_family(rng):
-    r, h = _u(rng, 0.015, 0.06), _u(rng, 0.03, 0.25)
-    return _cylinder(h, r), {"radius": r, "height": h}
+    r, h = uniform(rng, 0.015, 0.06), uniform(rng, 0.03, 0.25)
+    return cylinder(h, r), {"radius": r, "height": h}
 
 
 def _sphere_family(rng):
-    r = _u(rng, 0.015, 0.07)
-    return _sphere(r), {"radius": r}
+    r = uniform(rng, 0.015, 0.07)
+    return sphere(r), {"radius": r}
 
 
 def _capsule_family(rng):
-    r, length = _u(rng, 0.01, 0.04), _u(rng, 0.03, 0.2)
-    a = _sphere(r).translate([0, 0, -length / 2])
-    b = _sphere(r).translate([0, 0, length / 2])
+    r, length = uniform(rng, 0.01, 0.04), uniform(rng, 0.03, 0.2)
+    a = sphere(r).translate([0, 0, -length / 2])
+    b = sphere(r).translate([0, 0, length / 2])
     return mf.Manifold.batch_hull([a, b]), {"radius": r, "length": length}
 
 
 def _cone_family(rng):
-    r = _u(rng, 0.02, 0.07)
-    r_top = r * _u(rng, 0.0, 0.5)
-    h = _u(rng, 0.04, 0.2)
-    return _cylinder(h, r, r_top), {"radius_low": r, "radius_high": r_top, "height": h}
+    r = uniform(rng, 0.02, 0.07)
+    r_top = r * uniform(rng, 0.0, 0.5)
+    h = uniform(rng, 0.04, 0.2)
+    return cylinder(h, r, r_top), {"radius_low": r, "radius_high": r_top, "height": h}
 
 
 def _torus_family(rng):
-    major = _u(rng, 0.025, 0.1)
-    minor = _u(rng, 0.007, min(0.03, 0.5 * major))
-    return _torus(major, minor), {"major_radius": major, "minor_radius": minor}
+    major = uniform(rng, 0.025, 0.1)
+    minor = uniform(rng, 0.007, min(0.03, 0.5 * major))
+    return torus(major, minor), {"major_radius": major, "minor_radius": minor}
 
 
 def _mug_family(rng):
-    r, h = _u(rng, 0.03, 0.05), _u(rng, 0.07, 0.12)
-    wall, bottom = _u(rng, 0.003, 0.006), _u(rng, 0.005, 0.01)
-    body = _cylinder(h, r) - _cylinder(h, r - wall).translate([0, 0, bottom])
-    grip_h = _u(rng, 0.5, 0.8) * h
-    handle_minor = _u(rng, 0.005, 0.008)
+    r, h = uniform(rng, 0.03, 0.05), uniform(rng, 0.07, 0.12)
+    wall, bottom = uniform(rng, 0.003, 0.006), uniform(rng, 0.005, 0.01)
+    body = cylinder(h, r) - cylinder(h, r - wall).translate([0, 0, bottom])
+    grip_h = uniform(rng, 0.5, 0.8) * h
+    handle_minor = uniform(rng, 0.005, 0.008)
     # a half torus in the xz plane, its ends buried in the wall
-    handle = _torus(grip_h / 2, handle_minor, 180.0).rotate([90.0, 0.0, 0.0]).rotate([0.0, 90.0, 0.0])
-    handle = handle.translate([r - wall / 2, 0.0, _u(rng, -0.05, 0.05) * h])
+    handle = torus(grip_h / 2, handle_minor, 180.0).rotate([90.0, 0.0, 0.0]).rotate([0.0, 90.0, 0.0])
+    handle = handle.translate([r - wall / 2, 0.0, uniform(rng, -0.05, 0.05) * h])
     return body + handle, {"radius": r, "height": h, "wall": wall, "handle_span": grip_h,
                            "handle_radius": handle_minor}
 
 
 def _bottle_family(rng):
-    rb, hb = _u(rng, 0.025, 0.045), _u(rng, 0.08, 0.17)
-    rn, hn = _u(rng, 0.009, 0.016), _u(rng, 0.025, 0.06)
-    shoulder = _u(rng, 0.02, 0.05)
+    rb, hb = uniform(rng, 0.025, 0.045), uniform(rng, 0.08, 0.17)
+    rn, hn = uniform(rng, 0.009, 0.016), uniform(rng, 0.025, 0.06)
+    shoulder = uniform(rng, 0.02, 0.05)
     rc = rn + 0.002
     z0 = -(hb + shoulder + hn) / 2
     fillet = min(0.005, rb / 4)
-    profile = [(0.0, z0), (rb - fillet, z0), *_arc(rb - fillet, z0 + fillet, fillet, fillet, -np.pi / 2, 0, 6)[1:],
+    profile = [(0.0, z0), (rb - fillet, z0), *arc(rb - fillet, z0 + fillet, fillet, fillet, -np.pi / 2, 0, 6)[1:],
                (rb, z0 + hb)]
     t = np.linspace(0, 1, 12)[1:]
     profile += [(rn + (rb - rn) * (1 + np.cos(np.pi * s)) / 2, z0 + hb + shoulder * s) for s in t]
     profile += [(rn, z0 + hb + shoulder + hn - 0.012), (rc, z0 + hb + shoulder + hn - 0.012),
                 (rc, z0 + hb + shoulder + hn), (0.0, z0 + hb + shoulder + hn)]
-    return _revolve(profile), {"body_radius": rb, "body_height": hb, "neck_radius": rn, "neck_height": hn,
+    return revolve(profile), {"body_radius": rb, "body_height": hb, "neck_radius": rn, "neck_height": hn,
                                "shoulder": shoulder}
 
 
 def _wine_glass_family(rng):
-    rf, tf = _u(rng, 0.03, 0.045), _u(rng, 0.003, 0.005)
-    rs, hs = _u(rng, 0.003, 0.005), _u(rng, 0.05, 0.09)
-    rb, hb = _u(rng, 0.035, 0.05), _u(rng, 0.07, 0.11)
-    wall = _u(rng, 0.002, 0.003)
+    rf, tf = uniform(rng, 0.03, 0.045), uniform(rng, 0.003, 0.005)
+    rs, hs = uniform(rng, 0.003, 0.005), uniform(rng, 0.05, 0.09)
+    rb, hb = uniform(rng, 0.035, 0.05), uniform(rng, 0.07, 0.11)
+    wall = uniform(rng, 0.002, 0.003)
     z_bowl = tf + hs
     outer = [(rb * np.sin(np.pi / 2 * s) ** 0.7, z_bowl + hb * (1 - np.cos(np.pi / 2 * s)) ** 0.9)
              for s in np.linspace(0.15, 1, 14)]
@@ -202,42 +183,42 @@ def _wine_glass_family(rng):
     inner = [p for p in inner if p[0] > 0.0 and p[1] < top]
     profile = [(0.0, 0.0), (rf, 0.0), (rf, tf), (rs, tf + 0.004), (rs, z_bowl), *outer, (rb - wall, top), *inner,
                (0.0, z_bowl + 2 * wall)]
-    return _revolve(profile), {"foot_radius": rf, "stem_radius": rs, "stem_height": hs, "bowl_radius": rb,
+    return revolve(profile), {"foot_radius": rf, "stem_radius": rs, "stem_height": hs, "bowl_radius": rb,
                                "bowl_height": hb, "wall": wall}
 
 
 def _bowl_family(rng):
-    r, h = _u(rng, 0.05, 0.12), 0.0
-    h = r * _u(rng, 0.4, 0.8)
-    wall, base = _u(rng, 0.003, 0.006), r * _u(rng, 0.3, 0.5)
+    r, h = uniform(rng, 0.05, 0.12), 0.0
+    h = r * uniform(rng, 0.4, 0.8)
+    wall, base = uniform(rng, 0.003, 0.006), r * uniform(rng, 0.3, 0.5)
     s = np.linspace(0, 1, 16)
     outer = [(base + (r - base) * np.sin(np.pi / 2 * t), h * (1 - np.cos(np.pi / 2 * t))) for t in s]
     inner = [(max(x - wall, 0.0), min(max(z + wall, wall), h)) for x, z in outer[::-1]]
     profile = [(0.0, 0.0), *outer, *inner[1:], (0.0, wall)]
-    return _revolve(profile), {"radius": r, "height": h, "wall": wall, "base_radius": base}
+    return revolve(profile), {"radius": r, "height": h, "wall": wall, "base_radius": base}
 
 
 def _plate_family(rng):
-    r = _u(rng, 0.08, 0.14)
-    rc, h, t = r * _u(rng, 0.55, 0.75), _u(rng, 0.012, 0.025), _u(rng, 0.003, 0.005)
+    r = uniform(rng, 0.08, 0.14)
+    rc, h, t = r * uniform(rng, 0.55, 0.75), uniform(rng, 0.012, 0.025), uniform(rng, 0.003, 0.005)
     profile = [(0.0, 0.0), (rc, 0.0), (r, h - t), (r, h), (r - t, h), (rc - t * 0.5, t), (0.0, t)]
-    return _revolve(profile, 64), {"radius": r, "centre_radius": rc, "height": h, "thickness": t}
+    return revolve(profile, 64), {"radius": r, "centre_radius": rc, "height": h, "thickness": t}
 
 
 def _hammer_family(rng):
-    rh, length = _u(rng, 0.01, 0.017), _u(rng, 0.18, 0.27)
-    hl, hw = _u(rng, 0.07, 0.12), _u(rng, 0.02, 0.035)
-    handle = _cylinder(length, rh)
-    head = _box(hl, hw, hw).translate([hl * _u(rng, -0.2, 0.2), 0.0, length / 2 - hw / 2])
+    rh, length = uniform(rng, 0.01, 0.017), uniform(rng, 0.18, 0.27)
+    hl, hw = uniform(rng, 0.07, 0.12), uniform(rng, 0.02, 0.035)
+    handle = cylinder(length, rh)
+    head = box(hl, hw, hw).translate([hl * uniform(rng, -0.2, 0.2), 0.0, length / 2 - hw / 2])
     return handle + head, {"handle_radius": rh, "handle_length": length, "head_length": hl, "head_width": hw}
 
 
 def _pan_family(rng):
-    r, h, wall = _u(rng, 0.06, 0.1), _u(rng, 0.02, 0.045), _u(rng, 0.003, 0.005)
-    pan = _cylinder(h, r, r * 1.08) - _cylinder(h, r - wall, r * 1.08 - wall).translate([0, 0, wall])
-    hl = _u(rng, 0.06, max(0.07, 0.28 - 2 * r * 1.08))
-    hw, ht = _u(rng, 0.018, 0.028), _u(rng, 0.006, 0.012)
-    handle = _box(hl + wall * 2, hw, ht).translate([r * 1.04 + hl / 2, 0.0, h / 2 - ht])
+    r, h, wall = uniform(rng, 0.06, 0.1), uniform(rng, 0.02, 0.045), uniform(rng, 0.003, 0.005)
+    pan = cylinder(h, r, r * 1.08) - cylinder(h, r - wall, r * 1.08 - wall).translate([0, 0, wall])
+    hl = uniform(rng, 0.06, max(0.07, 0.28 - 2 * r * 1.08))
+    hw, ht = uniform(rng, 0.018, 0.028), uniform(rng, 0.006, 0.012)
+    handle = box(hl + wall * 2, hw, ht).translate([r * 1.04 + hl / 2, 0.0, h / 2 - ht])
     return pan + handle, {"radius": r, "height": h, "wall": wall, "handle_length": hl, "handle_width": hw}
 
 
@@ -252,7 +233,7 @@ def _convex_hull_family(rng):
 
 def _superquadric_family(rng):
     a, b, c = (float(x) for x in rng.uniform(0.015, 0.08, 3))
-    e1, e2 = _u(rng, 0.3, 1.6), _u(rng, 0.3, 1.6)
+    e1, e2 = uniform(rng, 0.3, 1.6), uniform(rng, 0.3, 1.6)
     sphere = trimesh.creation.icosphere(subdivisions=5)
     u = np.asarray(sphere.vertices)
 
@@ -267,7 +248,7 @@ def _superquadric_family(rng):
 
 def _toy_family(rng):
     parts = int(rng.integers(3, 7))
-    scale = _u(rng, 0.02, 0.05)
+    scale = uniform(rng, 0.02, 0.05)
     shape = None
     kinds = []
     for _ in range(parts):
@@ -275,15 +256,15 @@ def _toy_family(rng):
         kinds.append(kind)
         s = scale * rng.uniform(0.5, 1.2, 3)
         if kind == "box":
-            p = _box(*s)
+            p = box(*s)
         elif kind == "sphere":
-            p = _sphere(float(s[0]) / 2)
+            p = sphere(float(s[0]) / 2)
         elif kind == "cylinder":
-            p = _cylinder(float(s[2]), float(s[0]) / 2)
+            p = cylinder(float(s[2]), float(s[0]) / 2)
         else:
-            p = mf.Manifold.batch_hull([_sphere(float(s[0]) / 3).translate([0, 0, -float(s[2]) / 2]),
-                                        _sphere(float(s[0]) / 3).translate([0, 0, float(s[2]) / 2])])
-        p = p.rotate(_random_rotation_degrees(rng))
+            p = mf.Manifold.batch_hull([sphere(float(s[0]) / 3).translate([0, 0, -float(s[2]) / 2]),
+                                        sphere(float(s[0]) / 3).translate([0, 0, float(s[2]) / 2])])
+        p = p.rotate(random_rotation_degrees(rng))
         if shape is None:
             shape = p
             continue
@@ -314,13 +295,17 @@ FAMILIES: dict[str, FamilyFn] = {
     "superquadric": _superquadric_family,
     "toy": _toy_family,
 }
+CATALOGUES: dict[str, tuple[str, ...]] = {"v1": tuple(FAMILIES)}
+FAMILIES.update(NEW_FAMILIES)
+CATALOGUES["v2"] = tuple(FAMILIES)
+LATEST_CATALOGUE = "v2"
 
 
 # ------------------------------------------------------------------------------------------------------------------
 # Generation, checks and splits
 # ------------------------------------------------------------------------------------------------------------------
 
-def _to_trimesh(shape: Shape) -> trimesh.Trimesh:
+def _to_trimesh(shape: Shape, merge: bool = True) -> trimesh.Trimesh:
     if isinstance(shape, trimesh.Trimesh):
         return shape
     if shape.is_empty():
@@ -331,7 +316,9 @@ def _to_trimesh(shape: Shape) -> trimesh.Trimesh:
     while shape.num_vert() < MIN_VERTICES:
         shape = shape.refine(2)
     m = shape.to_mesh64()
-    return trimesh.Trimesh(np.asarray(m.vert_properties)[:, :3], np.asarray(m.tri_verts), process=True)
+    # merge=False keeps manifold3d's own vertex sharing: merging by distance can pinch a boolean's near-coincident
+    # (but distinct) vertices into a non-manifold mesh
+    return trimesh.Trimesh(np.asarray(m.vert_properties)[:, :3], np.asarray(m.tri_verts), process=merge)
 
 
 def _refine_trimesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -340,15 +327,26 @@ def _refine_trimesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return mesh
 
 
-def check_object(mesh: trimesh.Trimesh) -> list[str]:
-    """Problems that disqualify a mesh as a procedural object (empty list = fine)."""
+def check_object(mesh: trimesh.Trimesh, solid: bool = True, strict: bool = False) -> list[str]:
+    """Problems that disqualify a mesh as a procedural object (empty list = fine): a solid must be watertight with
+    positive volume; a surface (``solid`` False) must have at most two faces an edge and a boundary; either must be
+    one consistently wound piece 3–30 cm across, and (surfaces, or ``strict``) have no degenerate faces."""
     problems = []
-    if not mesh.is_watertight:
-        problems.append("not watertight")
+    if (strict or not solid) and np.any(mesh.area_faces <= DEGENERATE_M2):
+        problems.append("degenerate faces")
+    if solid:
+        if not mesh.is_watertight:
+            problems.append("not watertight")
+        if not mesh.volume > 0:
+            problems.append(f"non-positive volume {mesh.volume}")
+    else:
+        _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+        if counts.max() > 2:
+            problems.append("an edge with more than two faces")
+        if not np.any(counts == 1):
+            problems.append("a surface without a boundary")
     if not mesh.is_winding_consistent:
         problems.append("inconsistent winding")
-    if not mesh.volume > 0:
-        problems.append(f"non-positive volume {mesh.volume}")
     ext = float(mesh.extents.max())
     if not (MIN_EXTENT_M - 1e-9 <= ext <= MAX_EXTENT_M + 1e-9):
         problems.append(f"extent {ext:.4f} m outside [{MIN_EXTENT_M}, {MAX_EXTENT_M}]")
@@ -357,13 +355,9 @@ def check_object(mesh: trimesh.Trimesh) -> list[str]:
     return problems
 
 
-def make_object(family: str, seed: int, spec: ObjectSpec | None = None) -> ProceduralObject:
-    """Generate one instance of ``family`` from ``seed``: bbox-centred, metres, scaled into 3–30 cm, checked."""
-    if family not in FAMILIES:
-        raise KeyError(f"unknown object family {family!r}; known: {sorted(FAMILIES)}")
-    rng = np.random.Generator(np.random.PCG64(seed))
-    shape, params = FAMILIES[family](rng)
-    mesh = _refine_trimesh(_to_trimesh(shape))
+def _finish(shape: Shape, merge: bool) -> tuple[trimesh.Trimesh, float]:
+    """Refine, scale into [MIN_EXTENT_M, MAX_EXTENT_M] (returns the scale) and centre a family's shape."""
+    mesh = _refine_trimesh(_to_trimesh(shape, merge))
     ext = float(mesh.extents.max())
     scale = 1.0
     if ext > MAX_EXTENT_M:
@@ -372,17 +366,37 @@ def make_object(family: str, seed: int, spec: ObjectSpec | None = None) -> Proce
         scale = MIN_EXTENT_M / ext * 1.001
     if scale != 1.0:
         mesh.apply_scale(scale)
-    params = {**params, "scale": scale}
     lo, hi = mesh.bounds
     mesh.apply_translation(-(lo + hi) / 2)
-    if len(mesh.vertices) > MAX_VERTICES:
-        raise ObjectGenerationError(f"{family} seed {seed}: {len(mesh.vertices)} vertices")
-    problems = check_object(mesh)
+    return mesh, scale
+
+
+def make_object(family: str, seed: int, spec: ObjectSpec | None = None) -> ProceduralObject:
+    """Generate one instance of ``family`` from ``seed``: bbox-centred, metres, scaled into 3–30 cm, checked. A
+    ``v2`` family whose draw fails the checks draws again from the same generator (deterministic; at most
+    :data:`ATTEMPTS` draws, ``params['attempt']`` says which one was kept); a ``v1`` family gets one draw."""
+    if family not in FAMILIES:
+        raise KeyError(f"unknown object family {family!r}; known: {sorted(FAMILIES)}")
+    legacy = family in CATALOGUES["v1"]
+    solid = family not in SURFACE_FAMILIES
+    rng = np.random.Generator(np.random.PCG64(seed))
+    attempt = 0
+    while True:
+        shape, params = FAMILIES[family](rng)
+        mesh, scale = _finish(shape, merge=legacy)
+        if len(mesh.vertices) > MAX_VERTICES:
+            problems = [f"{len(mesh.vertices)} vertices"]
+        else:
+            problems = check_object(mesh, solid, strict=not legacy)
+        if not problems or attempt + 1 >= (1 if legacy else ATTEMPTS):
+            break
+        attempt += 1
     if problems:
         raise ObjectGenerationError(f"{family} seed {seed}: " + "; ".join(problems))
+    params = {**params, "scale": scale} if legacy else {**params, "scale": scale, "attempt": attempt}
     if spec is None:
         spec = ObjectSpec(object_id=f"{family}-seed{seed}", family=family, index=-1, seed=seed, split="",
-                          held_out_family=False)
+                          held_out_family=False, solid=solid)
     return ProceduralObject(spec=spec, mesh=mesh, params=params)
 
 
@@ -391,28 +405,42 @@ def _instance_seed(base_seed: int, family: str, index: int, salt: int = 0) -> in
     return int(ss.generate_state(1, dtype=np.uint32)[0])
 
 
-def list_objects(n_per_family: int = 50, *, seed: int = 0, families: Sequence[str] | None = None,
-                 test_families: Sequence[str] = DEFAULT_TEST_FAMILIES,
-                 fractions: tuple[float, float, float] = DEFAULT_FRACTIONS) -> list[ObjectSpec]:
-    """Deterministic list of instances (no meshes built): seeds and splits depend only on (seed, family, index)."""
-    fams = list(FAMILIES) if families is None else list(families)
-    unknown = sorted(set(fams) - set(FAMILIES)) + sorted(set(test_families) - set(FAMILIES))
+def instance_spec(family: str, index: int, seed: int = 0, test_families: Sequence[str] = DEFAULT_TEST_FAMILIES,
+                  fractions: tuple[float, float, float] = DEFAULT_FRACTIONS) -> ObjectSpec:
+    """The spec of one instance, from (base seed, family, index) alone: what every listing holds for it."""
+    held = family in test_families
+    if held:
+        split = "test"
+    else:
+        u = _instance_seed(seed, family, index, salt=1) / 2**32
+        split = "train" if u < fractions[0] else ("val" if u < fractions[0] + fractions[1] else "test")
+    return ObjectSpec(object_id=f"{family}-{index:04d}", family=family, index=index,
+                      seed=_instance_seed(seed, family, index), split=split, held_out_family=held,
+                      solid=family not in SURFACE_FAMILIES)
+
+
+def check_families(families: Sequence[str], test_families: Sequence[str] = (),
+                   fractions: tuple[float, float, float] = DEFAULT_FRACTIONS) -> None:
+    """Raise KeyError for unknown families and ValueError for split fractions that do not sum to 1."""
+    unknown = sorted(set(families) - set(FAMILIES)) + sorted(set(test_families) - set(FAMILIES))
     if unknown:
         raise KeyError(f"unknown object families: {unknown}")
     if abs(sum(fractions) - 1.0) > 1e-9:
         raise ValueError("split fractions must sum to 1")
-    specs = []
-    for fam in fams:
-        held = fam in test_families
-        for i in range(n_per_family):
-            if held:
-                split = "test"
-            else:
-                u = _instance_seed(seed, fam, i, salt=1) / 2**32
-                split = "train" if u < fractions[0] else ("val" if u < fractions[0] + fractions[1] else "test")
-            specs.append(ObjectSpec(object_id=f"{fam}-{i:04d}", family=fam, index=i,
-                                    seed=_instance_seed(seed, fam, i), split=split, held_out_family=held))
-    return specs
+
+
+def list_objects(n_per_family: int = 50, *, seed: int = 0, families: Sequence[str] | None = None,
+                 test_families: Sequence[str] = DEFAULT_TEST_FAMILIES,
+                 fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
+                 catalogue: str = LATEST_CATALOGUE) -> list[ObjectSpec]:
+    """Deterministic list of instances (no meshes built), family by family: ``families``, else the catalogue's
+    (each later catalogue's listing begins with the earlier one's); seeds and splits depend only on
+    (seed, family, index)."""
+    if catalogue not in CATALOGUES:
+        raise KeyError(f"unknown catalogue {catalogue!r}; known: {sorted(CATALOGUES)}")
+    fams = list(CATALOGUES[catalogue]) if families is None else list(families)
+    check_families(fams, test_families, fractions)
+    return [instance_spec(fam, i, seed, test_families, fractions) for fam in fams for i in range(n_per_family)]
 
 
 def split_objects(specs: Sequence[ObjectSpec]) -> dict[str, list[ObjectSpec]]:

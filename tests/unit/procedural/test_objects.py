@@ -1,4 +1,5 @@
-"""Procedural objects: every family watertight and 3–30 cm, shapes that are what they are named, stable splits."""
+"""Procedural objects: every family valid (watertight where solid) and 3–30 cm, shapes that are what they are named,
+stable splits."""
 
 from __future__ import annotations
 
@@ -27,15 +28,20 @@ def test_at_least_twelve_families_including_the_named_ones():
 
 @pytest.mark.parametrize("family", list(O.FAMILIES))
 def test_every_family_is_watertight_sized_and_centred(built, family):
+    solid = family not in O.SURFACE_FAMILIES
     for s in SEEDS:
         obj = built[(family, s)]
         m = obj.mesh
-        assert m.is_watertight and m.is_winding_consistent and m.volume > 0, (family, s)
+        assert obj.spec.solid is solid
+        if solid:
+            assert m.is_watertight and m.is_winding_consistent and m.volume > 0, (family, s)
+        else:  # a single-sided open surface: consistently wound, with a boundary, flagged as not a solid
+            assert not m.is_watertight and m.is_winding_consistent and m.area > 0, (family, s)
         assert O.MIN_EXTENT_M <= m.extents.max() <= O.MAX_EXTENT_M, (family, s, m.extents)
         lo, hi = m.bounds
         np.testing.assert_allclose((lo + hi) / 2, 0.0, atol=1e-9)
         assert len(m.vertices) >= O.MIN_VERTICES
-        assert O.check_object(m) == []
+        assert O.check_object(m, solid) == []
 
 
 def test_instances_of_a_family_differ(built):
