@@ -35,6 +35,7 @@ class SkinnedHand(torch.nn.Module):
             raise ValueError("the kinematic tree has joints not reachable from the root")
         pos = {k: i for lvl in levels for i, k in enumerate(lvl)}
         self.register_buffer("order", torch.tensor(order, dtype=torch.long))
+        self.register_buffer("joint_rows", torch.argsort(self.order))  # level order → MANO's joint order
         # per level: its slice of ``order`` and the positions of its parents in the level above (None where a
         # slice or a broadcast of the level above gives them)
         self.slices: list[tuple[int, int]] = []
@@ -77,6 +78,11 @@ class SkinnedHand(torch.nn.Module):
         """Vertices [B,V,3] of the posed hand (axis-angle root and finger rotations, translation); differentiable."""
         return self._posed(self._local(go, hp), tr)
 
+    def posed(self, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Vertices [B,V,3] and joints [B,J,3] (MANO's joint order) of the posed hand; differentiable."""
+        vertices, g = self._skinned(self._local(go, hp), tr)
+        return vertices, g[:, self.joint_rows, 3]
+
     def from_rotations(self, rot: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Vertices [B,V,3] from the joints' local rotation matrices [B,J,3,3] (MANO's joint order: root, then
         the fingers) and the translation: no axis-angle round trip for callers that hold matrices."""
@@ -85,6 +91,10 @@ class SkinnedHand(torch.nn.Module):
 
     def _posed(self, local_t: torch.Tensor, tr: torch.Tensor) -> torch.Tensor:
         """Transposed local transforms [B,J,4,4] (level order) and translation → vertices [B,V,3]."""
+        return self._skinned(local_t, tr)[0]
+
+    def _skinned(self, local_t: torch.Tensor, tr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Vertices [B,V,3] and the global transforms [B,J,4,3] (level order; row 3 is the posed joint)."""
         b, nj = local_t.shape[0], self.n_joints
         g = self._chain(local_t, tr)
         out = self._skin(g)
@@ -93,7 +103,7 @@ class SkinnedHand(torch.nn.Module):
             dv = (feat @ self.posedirs).reshape(b, -1, 3)  # pose corrective of each vertex
             blend = (self.w_ordered @ g[:, :, :3].reshape(b, nj, 9)).reshape(b, -1, 3, 3)  # Σ_k w_ik G_kᵀ
             out = out + (dv[..., None] * blend).sum(2)
-        return out
+        return out, g
 
     def _local(self, go: torch.Tensor, hp: torch.Tensor) -> torch.Tensor:
         """Axis-angle root and finger rotations → the transposed local transforms [B,J,4,4] in level order."""

@@ -112,3 +112,14 @@ def test_forward_from_rotation_matrices_is_the_axis_angle_forward(hands, correct
     rot = rotations.axis_angle_to_matrix(torch.cat([go, hp], 1).reshape(3, 16, 3))
     with torch.no_grad():
         torch.testing.assert_close(lean.from_rotations(rot, tr), lean(go, hp, tr), atol=2e-6, rtol=0)
+
+
+@pytest.mark.parametrize("correctives", [False, True])
+def test_posed_gives_the_smplx_vertices_and_joints(hands, correctives):
+    model, lean = lean_hand(hands["right"].model, correctives=correctives, seed=5)
+    go, hp, tr = _params(3, seed=9)
+    with torch.no_grad():
+        ref = model(global_orient=go, hand_pose=hp, transl=tr, betas=torch.zeros(3, 10))
+        vertices, joints = lean.posed(go, hp, tr)
+    torch.testing.assert_close(vertices, ref.vertices, atol=2e-6, rtol=0)
+    torch.testing.assert_close(joints, ref.joints[:, :16], atol=2e-6, rtol=0)

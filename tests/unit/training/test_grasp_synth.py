@@ -52,6 +52,32 @@ def _object_mesh(manifest: dict, index: int):
     return obj.mesh
 
 
+# -- the object's distance grid --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("family", ["box", "torus"])
+def test_sdf_grid_is_near_exact_by_the_surface_and_signs_inside(family):
+    """Within 3 mm of the surface the grid (exact at its nodes there) is within 0.3 mm of the exact signed
+    distance but next to edges (where trilinear interpolation rounds the kink off); points 6 mm out read
+    positive, normals point outwards."""
+    spec = next(s for s in list_objects(2) if s.family == family)
+    mesh = generate(spec).mesh
+    exact = MeshSDF(mesh.vertices, mesh.faces)
+    grid = gs.SDFGrid(mesh, exact=exact)
+    rng = np.random.default_rng(0)
+    pts, fid = __import__("trimesh").sample.sample_surface(mesh, 3000, seed=1)
+    offsets = rng.uniform(-0.003, 0.003, size=len(pts))
+    q = pts + offsets[:, None] * mesh.face_normals[fid]
+    d = grid(_t(q)).numpy()
+    err = np.abs(d - exact.signed_distance(q))
+    assert np.quantile(err, 0.95) < 3e-4 and err.max() < 2e-3
+    deep = pts + 0.006 * mesh.face_normals[fid]
+    assert np.mean(grid(_t(deep)).numpy() > 0.004) > 0.99
+    n = grid.normal(_t(pts)).numpy()
+    cos = (n * mesh.face_normals[fid]).sum(1)
+    assert np.mean(cos > 0.9) > 0.9 and np.mean(cos > 0.5) > 0.99
+
+
 # -- force closure ----------------------------------------------------------------------------------------------
 
 def test_force_closure_accepts_two_antipodal_pairs_on_a_box():
@@ -234,7 +260,7 @@ def test_transform_mano_moves_the_hand_rigidly(hands):
 
 # -- live synthesis: determinism, the writer, the CLI ------------------------------------------------------------
 
-TINY = gs.GraspSynthConfig(candidates=6, max_rounds=1, iterations=25, close_steps=12, grid_cells=36)
+TINY = gs.GraspSynthConfig(candidates=16, max_rounds=1, iterations=45, close_steps=12, grid_cells=36)
 
 
 def test_same_seed_same_output(tmp_path):

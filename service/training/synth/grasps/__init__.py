@@ -23,9 +23,11 @@ Recipe (DESIGN §10), batched in torch on the CPU, one object at a time (:mod:`.
    (a vertex of the finger within 1 mm of the surface, DESIGN §7's contact threshold), and force closure
    (friction 0.5, :mod:`.force_closure`) on one contact per touching link.
 
-Speed: the signed distance used during optimisation is a grid around the object, sampled trilinearly
-(:mod:`.object_fields`), unsigned distance from a kd-tree of dense surface samples (point-to-plane near the surface),
-sign from Embree ray parity; the exact one is only evaluated on finished candidates.
+Speed: the hands are posed by the core's lean MANO forward (:class:`service.core.bodies.lean_mano.SkinnedHand`, with
+its joints); the signed distance used during optimisation is a grid around the object, sampled trilinearly
+(:mod:`.object_fields`), built by the core's compiled distance grid with exact values at the nodes next to the
+surface; the exact distance is evaluated only on finished candidates, where the grid puts a point within a few
+millimetres of the surface.
 
 Finger pose: 20 parameters (per long finger: MCP flexion and spread, PIP and DIP flexion; thumb: CMC flexion and
 opposition, MCP and IP flexion) mapped linearly to the 45 MANO axis-angle numbers, with axes computed from the hand

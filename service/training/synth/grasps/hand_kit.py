@@ -8,6 +8,7 @@ import numpy as np
 import torch
 import trimesh
 
+from service.core.bodies.lean_mano import SkinnedHand
 from service.core.bodies.palm import palm_direction, palmar_vertices
 from service.training.synth.grasps.fingers import FINGER_JOINTS, FINGERS, FingerModel
 
@@ -29,6 +30,7 @@ class HandKit:
             hand = hand if hand is not None else bm.get(HAND_ASSET)
             annotations = annotations if annotations is not None else bm.annotations(HAND_ASSET)
         self.hand = hand
+        self.skinned = SkinnedHand(hand.model)
         self.faces = np.asarray(hand.faces, dtype=np.int64)
         ann = annotations["mano"]
         self.palm_pair = tuple(int(i) for i in ann["palm_direction_vertices"])
@@ -61,8 +63,7 @@ class HandKit:
     def forward(self, global_orient: torch.Tensor, transl: torch.Tensor, params: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Vertices [B,V,3] and joints [B,16,3] of right hands with finger parameters ``params``."""
-        out = self.hand(global_orient=global_orient, hand_pose=self.fingers.pose(params), transl=transl)
-        return out.vertices, out.joints[:, :16]
+        return self.skinned.posed(global_orient, self.fingers.pose(params), transl)
 
     def palm_direction(self, vertices: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
         """Unit palm directions of posed hands [..., V, 3]."""

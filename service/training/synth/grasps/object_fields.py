@@ -1,10 +1,8 @@
 """What the synthesiser knows of an object: a signed-distance grid for the optimisation (trilinear, differentiable;
-unsigned distance from dense surface samples, sign from ray parity) and the closest surface points with smooth
-normals for the contacts of finished grasps."""
+the core's compiled distance grid), surface samples where approaches start, and the closest surface points with
+smooth normals for the contacts of finished grasps."""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import torch
@@ -12,33 +10,41 @@ import torch.nn.functional as F
 import trimesh
 from scipy.spatial import cKDTree
 
+from service.core.geometry.distance_field import closed_faces
+from service.core.geometry.distance_grid import build_grid
+from service.core.geometry.sdf import MeshSDF
 from service.core.geometry.triangles import closest_points
 from service.core.vectors import unit
 
 
 class SDFGrid:
-    """Signed distance (negative inside) and outward normals on a regular grid around a watertight mesh, sampled
-    trilinearly in torch (differentiable in the query points). Outside the grid: the border value plus the
-    distance to the grid box."""
+    """Signed distance (negative inside) and outward normals on a regular grid around a mesh, sampled trilinearly
+    in torch (differentiable in the query points). Built by the core's compiled distance grid, so open sheets (a
+    non-watertight object) are thin shells rather than sign errors; with ``exact`` (a watertight mesh's exact SDF)
+    the nodes within ``exact_band`` voxels of the surface take its values, as the build's nearest-sample
+    distances can be millimetres off next to edges. Outside the grid: the border value plus the distance to the
+    grid box."""
 
     def __init__(self, mesh: trimesh.Trimesh, margin: float = 0.04, max_cells: int = 60, min_voxel: float = 0.002,
-                 n_samples: int = 80_000, seed: int = 0) -> None:
+                 n_samples: int = 20_000, seed: int = 0, shell_half_thickness: float = 0.001,
+                 exact: MeshSDF | None = None, exact_band: float = 2.0) -> None:
         lo, hi = mesh.bounds[0] - margin, mesh.bounds[1] + margin
         voxel = max(min_voxel, float((hi - lo).max()) / max_cells)
         shape = np.ceil((hi - lo) / voxel).astype(int) + 1
         hi = lo + (shape - 1) * voxel
         self.lo, self.hi, self.voxel, self.shape = lo, hi, voxel, tuple(int(s) for s in shape)
         self.surface = SurfaceSamples(mesh, n_samples, seed)
-        axes = [lo[i] + voxel * np.arange(shape[i]) for i in range(3)]
-        pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        dist, _, _ = self.surface.nearest(pts)
-        inside = np.asarray(mesh.ray.contains_points(pts), dtype=bool)
-        sdf = np.where(inside, -dist, dist).reshape(shape)
-        g = np.stack(np.gradient(sdf, voxel), -1)
-        g /= np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9)
-        # grid_sample wants [N, C, D, H, W] with (x, y, z) ↔ (W, H, D): store as [z, y, x]
-        self._sdf = torch.as_tensor(sdf.transpose(2, 1, 0).copy(), dtype=torch.float32)[None, None]
-        self._normal = torch.as_tensor(g.transpose(3, 2, 1, 0).copy(), dtype=torch.float32)[None]
+        band = float(np.linalg.norm(hi - lo))  # no clamping inside the box
+        sdf_zyx = build_grid(mesh, closed_faces(mesh, max_thickness=band), lo, shape, voxel, band,
+                             shell_half_thickness).values_zyx
+        if exact is not None:
+            k, j, i = np.nonzero(np.abs(sdf_zyx) < exact_band * voxel)
+            sdf_zyx[k, j, i] = exact.signed_distance(lo + voxel * np.stack([i, j, k], 1))
+        g = np.stack(np.gradient(sdf_zyx.astype(np.float64), voxel), 0)[::-1]  # d/dx, d/dy, d/dz over [z, y, x]
+        g /= np.maximum(np.linalg.norm(g, axis=0, keepdims=True), 1e-9)
+        # grid_sample wants [N, C, D, H, W] with (x, y, z) ↔ (W, H, D): the grid is already [z, y, x]
+        self._sdf = torch.from_numpy(np.ascontiguousarray(sdf_zyx, dtype=np.float32))[None, None]
+        self._normal = torch.as_tensor(np.ascontiguousarray(g), dtype=torch.float32)[None]
         self._lo = torch.as_tensor(lo, dtype=torch.float32)
         self._hi = torch.as_tensor(hi, dtype=torch.float32)
 
@@ -63,28 +69,13 @@ class SDFGrid:
 
 
 class SurfaceSamples:
-    """Dense area-weighted surface samples with their face normals; nearest surface point by kd-tree, refined
-    point-to-plane near the surface (exact on flat faces, within the sample spacing elsewhere)."""
+    """Area-weighted surface samples (with the mesh's vertices) and their normals: where approaches start."""
 
     def __init__(self, mesh: trimesh.Trimesh, n: int, seed: int = 0) -> None:
         pts, fid = trimesh.sample.sample_surface(mesh, n, seed=seed)
         self.points = np.concatenate([np.asarray(mesh.vertices), pts])
         vn = np.asarray(mesh.vertex_normals)
         self.normals = np.concatenate([vn, np.asarray(mesh.face_normals)[fid]])
-        self.spacing = math.sqrt(float(mesh.area) / n)
-        self.tree = cKDTree(self.points)
-
-    def nearest(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Unsigned distance [N], nearest surface point [N,3] and its outward normal [N,3]."""
-        d, i = self.tree.query(p, k=1, workers=1)
-        s, n = self.points[i], self.normals[i]
-        off = p - s
-        along = (off * n).sum(1)
-        q = p - along[:, None] * n  # foot point on the sample's tangent plane
-        near = np.linalg.norm(q - s, axis=1) < self.spacing
-        dist = np.where(near, np.abs(along), d)
-        foot = np.where(near[:, None], q, s)
-        return dist, foot, n
 
 
 class MeshNormals:

@@ -31,6 +31,8 @@ from service.training.synth.grasps.object_fields import MeshNormals, SDFGrid, Su
 from service.training.synth.grasps.records import GraspRecord, ObjectResult
 from service.training.synth.grasps.shapes import APERTURE, SHAPES
 
+EXACT_BEYOND_M = 0.004  # grid distance past which a point of a finished hand is not re-checked exactly
+
 
 class GraspSynthesizer:
     """Synthesises and checks grasps for one object at a time (the recipe: :mod:`service.training.synth.grasps`)."""
@@ -292,7 +294,8 @@ class GraspSynthesizer:
               approx: np.ndarray | None = None) -> dict:
         """Acceptance check of one right hand [V,3] against the exact SDF (:mod:`service.training.synth.grasps`, step
         4), on the vertices and the face centroids. ``approx``: approximate signed distances of those points (the
-        grid's); points farther than 1 cm by it are not evaluated exactly (they can neither touch nor penetrate)."""
+        grid's); points farther than ``EXACT_BEYOND_M`` by it are not evaluated exactly (they can neither touch nor
+        penetrate: the grid holds exact values near the surface)."""
         k, cfg = self.kit, self.cfg
         cent = vertices[k.faces].mean(1)
         pts = np.concatenate([vertices, cent])
@@ -300,7 +303,7 @@ class GraspSynthesizer:
             sd_all = exact.signed_distance(pts)
         else:
             sd_all = np.asarray(approx, dtype=np.float64).copy()
-            near = sd_all < 0.01
+            near = sd_all < EXACT_BEYOND_M
             sd_all[near] = exact.signed_distance(pts[near])
         sd = sd_all[:len(vertices)]
         max_pen = float(max(0.0, -sd_all.min()))
@@ -338,8 +341,9 @@ class GraspSynthesizer:
         t0 = time.perf_counter()
         cfg, k = self.cfg, self.kit
         rng = np.random.Generator(np.random.PCG64(seed))
-        grid = SDFGrid(mesh, max_cells=cfg.grid_cells, seed=int(rng.integers(2**31)))
         exact = MeshSDF(mesh.vertices, mesh.faces)
+        grid = SDFGrid(mesh, max_cells=cfg.grid_cells, seed=int(rng.integers(2**31)),
+                       exact=exact if mesh.is_watertight else None)
         normals = MeshNormals(mesh)
         accepted: list[GraspRecord] = []
         rejected = {"penetration": 0, "contact": 0, "force_closure": 0, "prefilter": 0}
