@@ -68,3 +68,57 @@ def synth_grasps(n_objects: int, per_object: int, out: Path, split: str, seed: i
     click.echo(f"wrote {manifest['count']} grasps ({split}) from {manifest['n_objects']} objects to {out}; "
                f"acceptance {manifest['acceptance_rate']:.3f}, {manifest['timings']['accepted_per_minute']:.1f} "
                f"grasps/min")
+
+
+def _shard_range(value: str) -> range:
+    """``A:B`` or ``A:B:S`` (Python's slice notation, B excluded) → the shard numbers."""
+    try:
+        parts = [int(x) for x in value.split(":")]
+        if len(parts) not in (2, 3) or parts[0] < 0 or parts[1] <= parts[0] or (len(parts) == 3 and parts[2] < 1):
+            raise ValueError
+    except ValueError:
+        raise click.BadParameter(f"expected A:B or A:B:S with 0 <= A < B and S >= 1, got {value!r}") from None
+    return range(*parts)
+
+
+@synth.command("grasp-shards")
+@path_option("--out", file_okay=False, required=True, help="Dataset folder (shards go to its shards/ folder).")
+@click.option("--shards", "shard_range", required=True, help="Shard numbers A:B or A:B:S (B excluded).")
+@click.option("--per-family", default=2, show_default=True, help="Instances of every family per shard.")
+@click.option("--per-object", default=16, show_default=True, help="Accepted grasps wanted per object (at most).")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="train", show_default=True)
+@click.option("--seed", default=0, show_default=True, help="Seed; a shard depends only on it, its number and the "
+              "arguments.")
+@click.option("--object-seed", default=0, show_default=True, help="Seed of the procedural object list.")
+@click.option("--time-limit", default=None, type=float, help="Start no new shard after this many minutes.")
+def synth_grasp_shards(out: Path, shard_range: str, per_family: int, per_object: int, split: str, seed: int,
+                       object_seed: int, time_limit: float | None) -> None:
+    """Resumable grasp synthesis in seeded shards: finished shards are skipped, others (re)made; then run
+    `synth grasp-index` to gather them into the split's manifest."""
+    from tqdm import tqdm
+
+    from service.training.synth.grasps.shards import synthesize_shards
+
+    shards = _shard_range(shard_range)
+    set_torch_threads(1)
+    with tqdm(total=len(shards), unit="shard", desc=f"grasp shards {split}") as bar:
+        def on_shard(k: int, manifest: dict, skipped: bool) -> None:
+            bar.set_postfix_str(f"shard {k}: {manifest['count']} grasps" + (" (already made)" if skipped else ""))
+            bar.update(1)
+
+        made = synthesize_shards(out, shards, per_family, per_object, split=split, seed=seed,
+                                 object_seed=object_seed, command=command_line(), on_shard=on_shard,
+                                 time_budget_s=None if time_limit is None else time_limit * 60.0)
+    click.echo(f"made {len(made)} shard(s) under {out}; run `grasp-service synth grasp-index --out {out}`")
+
+
+@synth.command("grasp-index")
+@path_option("--out", file_okay=False, required=True, help="Dataset folder holding shards/.")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), default="train", show_default=True)
+def synth_grasp_index(out: Path, split: str) -> None:
+    """Write manifest_<split>.json over the finished shards (what training and `load_grasps` read)."""
+    from service.training.synth.grasps.shards import index_shards
+
+    m = index_shards(out, split, command=command_line())
+    click.echo(f"{out}/manifest_{split}.json: {m['count']} grasps on {m['n_objects']} objects from "
+               f"{len(m['shards'])} shards (unfinished: {m['made_in_shards']['unfinished'] or 'none'})")

@@ -301,3 +301,31 @@ def test_committed_datasets_load_and_match_their_manifests():
         assert all(o["split"] == split for o in manifest["objects"])
         assert g["max_penetration_m"].max() <= gs.MAX_PENETRATION_M + 1e-6 and g["contact_fingers"][:, 4].all()
         assert all((root / s["path"]).stat().st_size < 20_000_000 for s in manifest["shards"])
+
+
+def test_shards_are_disjoint_resumable_and_indexed(tmp_path):
+    """Shards never share an object; a finished shard is skipped on a rerun, a damaged one made again; the index
+    gathers them into a manifest that load_grasps reads with each grasp pointing at its own object."""
+    from service.training.synth.grasps import shards as sh
+
+    fams = ["torus", "box"]
+    a, b = (sh.shard_specs(k, 3, families=fams) for k in (0, 1))
+    assert a and b and not {s.object_id for s in a} & {s.object_id for s in b}
+    assert all(s.split == "train" and s.family in fams for s in a + b)
+    made = sh.synthesize_shards(tmp_path, range(2), 3, 2, config=TINY, families=fams)
+    assert made == [0, 1]
+    first = sh.finished_shard(tmp_path, "train", 0)
+    assert first is not None and [o["object_id"] for o in first["objects"]] == [s.object_id for s in a]
+    assert sh.synthesize_shards(tmp_path, range(2), 3, 2, config=TINY, families=fams) == []
+    full = [k for k in range(2) if sh.finished_shard(tmp_path, "train", k)["count"]]
+    assert full, "the tiny configuration should accept grasps on these objects"
+    npz, _ = sh.shard_paths(tmp_path, "train", full[-1])
+    npz.write_bytes(npz.read_bytes()[:-10])
+    assert sh.finished_shard(tmp_path, "train", full[-1]) is None
+    assert sh.synthesize_shards(tmp_path, range(2), 3, 2, config=TINY, families=fams) == [full[-1]]
+    manifest = sh.index_shards(tmp_path)
+    assert manifest["count"] == sum(sh.finished_shard(tmp_path, "train", k)["count"] for k in range(2)) > 0
+    g, m = gs.load_grasps(tmp_path, "train")
+    assert len(g["global_orient"]) == m["count"] and m["n_objects"] == len(a) + len(b)
+    counts = np.bincount(g["object_index"], minlength=m["n_objects"])
+    assert counts.tolist() == [o["accepted"] for o in m["objects"]]

@@ -7,6 +7,7 @@ import json
 import time
 import zlib
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -51,88 +52,71 @@ def _object_seed(seed: int, object_id: str) -> int:
     return int(ss.generate_state(1, dtype=np.uint32)[0])
 
 
-def synthesize_dataset(out_dir: str | Path, n_objects: int, per_object: int, split: str = "train", seed: int = 0,
-                       object_seed: int = 0, shard_size: int = 4000, config: GraspSynthConfig | None = None,
-                       command: str = "", progress: Callable[[int], None] | None = None,
+@dataclass
+class SynthesisRun:
+    """What a run over a list of objects produced: the accepted records (``object_index`` into ``objects``), the
+    manifest entries of the objects, the candidate and rejection counts, and the time spent."""
+
+    records: list[GraspRecord] = field(default_factory=list)
+    object_index: list[int] = field(default_factory=list)
+    objects: list[dict] = field(default_factory=list)
+    candidates: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    per_family: dict[str, int] = field(default_factory=dict)
+    synthesis_s: float = 0.0
+    stopped_early: bool = False
+
+
+def synthesize_objects(synth: GraspSynthesizer, specs: Sequence, per_object: int, seed: int,
+                       progress: Callable[[int], None] | None = None,
                        on_object: Callable[[str, ObjectResult], None] | None = None,
-                       time_budget_s: float | None = None, families: Sequence[str] | None = None) -> dict:
-    """Synthesise grasps for ``n_objects`` objects of ``split`` and write ``grasps_<split>_<k>.npz`` shards plus
-    ``manifest_<split>.json``; returns the manifest dict. With ``time_budget_s``, stops after the object during
-    which the budget ran out (the manifest says so: ``complete`` false, ``n_objects`` the objects done)."""
+                       time_budget_s: float | None = None,
+                       on_records: Callable[[SynthesisRun], None] | None = None) -> SynthesisRun:
+    """Synthesise grasps for each object spec in turn; with ``time_budget_s``, stops after the object during which
+    the budget ran out. ``on_records`` is called after each object (a writer may take the records away)."""
     from service.procedural.objects import generate
 
     t0 = time.perf_counter()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = config or GraspSynthConfig()
-    synth = GraspSynthesizer(config=cfg)
-    specs = select_objects(n_objects, split, object_seed, families)
-    records: list[GraspRecord] = []
-    obj_index: list[int] = []
-    objects = []
-    shards = []
-    n_cand = 0
-    rejected: dict[str, int] = {}
-    t_objects = 0.0
-    per_family: dict[str, int] = {}
-
-    def flush() -> None:
-        if not records:
-            return
-        arrays = stack_records(records)
-        arrays["object_index"] = np.asarray(obj_index, dtype=np.int32)
-        path = out / f"grasps_{split}_{len(shards):03d}.npz"
-        np.savez_compressed(path, **arrays)
-        shards.append({"path": path.name, "count": len(records), "sha256": sha256_file(path)})
-        records.clear()
-        obj_index.clear()
-
-    stopped_early = False
+    run = SynthesisRun()
     for oi, spec in enumerate(specs):
         if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
-            stopped_early = True
+            run.stopped_early = True
             break
         obj = generate(spec)
         t1 = time.perf_counter()
         res = synth.synthesize(obj.mesh, per_object, _object_seed(seed, spec.object_id), progress)
-        t_objects += time.perf_counter() - t1
-        n_cand += res.candidates
+        run.synthesis_s += time.perf_counter() - t1
+        run.candidates += res.candidates
         for key, val in res.rejected.items():
-            rejected[key] = rejected.get(key, 0) + val
-        objects.append({"object_id": spec.object_id, "family": spec.family, "index": spec.index, "seed": spec.seed,
-                        "split": spec.split, "held_out_family": spec.held_out_family, "accepted": len(res.grasps),
-                        "candidates": res.candidates, "seconds": round(res.seconds, 3),
-                        "content_sha256": obj.content_hash()})
-        per_family[spec.family] = per_family.get(spec.family, 0) + len(res.grasps)
-        records.extend(res.grasps)
-        obj_index.extend([oi] * len(res.grasps))
+            run.rejected[key] = run.rejected.get(key, 0) + val
+        run.objects.append({"object_id": spec.object_id, "family": spec.family, "index": spec.index,
+                            "seed": spec.seed, "split": spec.split, "held_out_family": spec.held_out_family,
+                            "accepted": len(res.grasps), "candidates": res.candidates,
+                            "seconds": round(res.seconds, 3), "content_sha256": obj.content_hash()})
+        run.per_family[spec.family] = run.per_family.get(spec.family, 0) + len(res.grasps)
+        run.records.extend(res.grasps)
+        run.object_index.extend([oi] * len(res.grasps))
         if on_object is not None:
             on_object(spec.object_id, res)
-        if len(records) >= shard_size:
-            flush()
-    flush()
-    total = sum(s["count"] for s in shards)
-    k = synth.kit
-    elapsed = time.perf_counter() - t0
-    manifest = {
-        "format": "grasp-synth-v1",
-        "split": split,
-        "command": command,
-        "seed": seed,
-        "object_seed": object_seed,
-        "n_objects": len(objects),
-        "n_objects_requested": n_objects,
-        "complete": not stopped_early,
-        "per_object": per_object,
-        "count": total,
-        "candidates": n_cand,
-        "acceptance_rate": total / max(n_cand, 1),
-        "rejected": rejected,
-        "per_family": per_family,
-        "timings": {"total_s": round(elapsed, 2), "synthesis_s": round(t_objects, 2),
-                    "accepted_per_minute": round(60 * total / max(elapsed, 1e-9), 2)},
-        "shards": shards,
-        "objects": objects,
+        if on_records is not None:
+            on_records(run)
+    return run
+
+
+def write_shard(path: Path, records: Sequence[GraspRecord], object_index: Sequence[int]) -> dict:
+    """One ``.npz`` of records (written to a temporary name, then renamed); its manifest entry."""
+    arrays = stack_records(records)
+    arrays["object_index"] = np.asarray(object_index, dtype=np.int32)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+    return {"path": path.name, "count": len(records), "sha256": sha256_file(path)}
+
+
+def dataset_fields(synth: GraspSynthesizer) -> dict:
+    """The manifest fields that describe how grasps were made (the same in every shard of a dataset)."""
+    cfg, k = synth.cfg, synth.kit
+    return {
         "hand": {"asset": HAND_ASSET, "side": "right", "betas": "zeros", "flat_hand_mean": True, "use_pca": False,
                  "palm_direction_vertices": list(k.palm_pair), "interaction_vertices": k.interaction_ids.tolist()},
         "criteria": {"max_penetration_m": cfg.max_penetration, "contact_m": cfg.contact, "friction": cfg.friction,
@@ -143,6 +127,54 @@ def synthesize_dataset(out_dir: str | Path, n_objects: int, per_object: int, spl
                   "object_rotation R (a random yaw), object_translation t; MANO parameters, palm/approach "
                   "directions and the interaction field are in that world frame"),
         "config": {key: (list(val) if isinstance(val, tuple) else val) for key, val in cfg.__dict__.items()},
+    }
+
+
+def synthesize_dataset(out_dir: str | Path, n_objects: int, per_object: int, split: str = "train", seed: int = 0,
+                       object_seed: int = 0, shard_size: int = 4000, config: GraspSynthConfig | None = None,
+                       command: str = "", progress: Callable[[int], None] | None = None,
+                       on_object: Callable[[str, ObjectResult], None] | None = None,
+                       time_budget_s: float | None = None, families: Sequence[str] | None = None) -> dict:
+    """Synthesise grasps for ``n_objects`` objects of ``split`` and write ``grasps_<split>_<k>.npz`` shards plus
+    ``manifest_<split>.json``; returns the manifest dict. With ``time_budget_s``, stops after the object during
+    which the budget ran out (the manifest says so: ``complete`` false, ``n_objects`` the objects done)."""
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    synth = GraspSynthesizer(config=config or GraspSynthConfig())
+    specs = select_objects(n_objects, split, object_seed, families)
+    shards: list[dict] = []
+
+    def flush(run: SynthesisRun, final: bool = False) -> None:
+        if run.records and (final or len(run.records) >= shard_size):
+            shards.append(write_shard(out / f"grasps_{split}_{len(shards):03d}.npz", run.records, run.object_index))
+            run.records.clear()
+            run.object_index.clear()
+
+    run = synthesize_objects(synth, specs, per_object, seed, progress, on_object, time_budget_s, on_records=flush)
+    flush(run, final=True)
+    total = sum(s["count"] for s in shards)
+    elapsed = time.perf_counter() - t0
+    manifest = {
+        "format": "grasp-synth-v1",
+        "split": split,
+        "command": command,
+        "seed": seed,
+        "object_seed": object_seed,
+        "n_objects": len(run.objects),
+        "n_objects_requested": n_objects,
+        "complete": not run.stopped_early,
+        "per_object": per_object,
+        "count": total,
+        "candidates": run.candidates,
+        "acceptance_rate": total / max(run.candidates, 1),
+        "rejected": run.rejected,
+        "per_family": run.per_family,
+        "timings": {"total_s": round(elapsed, 2), "synthesis_s": round(run.synthesis_s, 2),
+                    "accepted_per_minute": round(60 * total / max(elapsed, 1e-9), 2)},
+        "shards": shards,
+        "objects": run.objects,
+        **dataset_fields(synth),
     }
     (out / f"manifest_{split}.json").write_text(json.dumps(manifest, indent=1) + "\n")
     return manifest
@@ -162,6 +194,7 @@ def load_grasps(directory: str | Path, split: str) -> tuple[dict[str, np.ndarray
             arrays = {key: z[key] for key in z.files}
         if len(arrays["global_orient"]) != shard["count"]:
             raise ValueError(f"{path}: {len(arrays['global_orient'])} grasps, manifest says {shard['count']}")
+        arrays["object_index"] = arrays["object_index"] + shard.get("object_offset", 0)
         parts.append(arrays)
     if not parts:
         return {}, manifest
