@@ -65,6 +65,7 @@ class SynthesisRun:
     per_family: dict[str, int] = field(default_factory=dict)
     synthesis_s: float = 0.0
     stopped_early: bool = False
+    skipped: list[str] = field(default_factory=list)  # objects not synthesised: not watertight
 
 
 def synthesize_objects(synth: GraspSynthesizer, specs: Sequence, per_object: int, seed: int,
@@ -72,17 +73,21 @@ def synthesize_objects(synth: GraspSynthesizer, specs: Sequence, per_object: int
                        on_object: Callable[[str, ObjectResult], None] | None = None,
                        time_budget_s: float | None = None,
                        on_records: Callable[[SynthesisRun], None] | None = None) -> SynthesisRun:
-    """Synthesise grasps for each object spec in turn; with ``time_budget_s``, stops after the object during which
-    the budget ran out. ``on_records`` is called after each object (a writer may take the records away)."""
+    """Synthesise grasps for each object spec in turn, skipping objects that are not watertight; with
+    ``time_budget_s``, stops after the object during which the budget ran out. ``on_records`` is called after
+    each object (a writer may take the records away)."""
     from service.procedural.objects import generate
 
     t0 = time.perf_counter()
     run = SynthesisRun()
-    for oi, spec in enumerate(specs):
+    for spec in specs:
         if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
             run.stopped_early = True
             break
         obj = generate(spec)
+        if not obj.mesh.is_watertight:  # an open sheet: the grid and the exact check assume a solid
+            run.skipped.append(spec.object_id)
+            continue
         t1 = time.perf_counter()
         res = synth.synthesize(obj.mesh, per_object, _object_seed(seed, spec.object_id), progress)
         run.synthesis_s += time.perf_counter() - t1
@@ -95,7 +100,7 @@ def synthesize_objects(synth: GraspSynthesizer, specs: Sequence, per_object: int
                             "seconds": round(res.seconds, 3), "content_sha256": obj.content_hash()})
         run.per_family[spec.family] = run.per_family.get(spec.family, 0) + len(res.grasps)
         run.records.extend(res.grasps)
-        run.object_index.extend([oi] * len(res.grasps))
+        run.object_index.extend([len(run.objects) - 1] * len(res.grasps))
         if on_object is not None:
             on_object(spec.object_id, res)
         if on_records is not None:
@@ -174,6 +179,7 @@ def synthesize_dataset(out_dir: str | Path, n_objects: int, per_object: int, spl
                     "accepted_per_minute": round(60 * total / max(elapsed, 1e-9), 2)},
         "shards": shards,
         "objects": run.objects,
+        "skipped_not_watertight": run.skipped,
         **dataset_fields(synth),
     }
     (out / f"manifest_{split}.json").write_text(json.dumps(manifest, indent=1) + "\n")

@@ -87,6 +87,7 @@ def synthesize_shard(out: str | Path, shard: int, per_family: int, per_object: i
         "seconds": round(time.perf_counter() - t0, 2),
         "synthesis_s": round(run.synthesis_s, 2),
         "objects": run.objects,
+        "skipped_not_watertight": run.skipped,
         **dataset_fields(synth),
     }
     tmp = meta.with_name(meta.name + ".partial")
@@ -130,7 +131,7 @@ def index_shards(out: str | Path, split: str = "train", command: str = "") -> di
     found = sorted(int(p.stem.rsplit("_", 1)[1]) for p in (out / SHARD_DIR).glob(f"{split}_*.json")
                     if p.stem.rsplit("_", 1)[1].isdigit())
     shards, objects, rejected, per_family = [], [], {}, {}
-    first, candidates, seconds, unfinished, commands = None, 0, 0.0, [], set()
+    first, candidates, seconds, unfinished, commands, skipped = None, 0, 0.0, [], set(), []
     for k in found:
         m = finished_shard(out, split, k)
         if m is None:
@@ -146,6 +147,7 @@ def index_shards(out: str | Path, split: str = "train", command: str = "") -> di
                            "object_offset": len(objects), "shard": k})
         objects.extend(m["objects"])
         commands.add(m["command"])
+        skipped.extend(m.get("skipped_not_watertight", []))
         candidates += m["candidates"]
         seconds += m["seconds"]
         for key, val in m["rejected"].items():
@@ -174,6 +176,7 @@ def index_shards(out: str | Path, split: str = "train", command: str = "") -> di
         "timings": {"synthesis_s": round(seconds, 2), "accepted_per_minute": round(60 * total / max(seconds, 1e-9), 2)},
         "shards": shards,
         "objects": objects,
+        "skipped_not_watertight": skipped,
         **{key: first[key] for key in ("hand", "criteria", "shapes", "fingers", "frame", "config")},
     }
     (out / f"manifest_{split}.json").write_text(json.dumps(manifest, indent=1) + "\n")
