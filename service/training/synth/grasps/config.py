@@ -25,7 +25,7 @@ class GraspSynthConfig:
     lr_params: float = 0.04
     w_pen: float = 3e4
     w_contact: float = 3e3
-    w_inner: float = 30.0
+    w_inner: float = 150.0
     w_opposition: float = 1.0
     w_balance: float = 1.0
     w_self: float = 3e3
