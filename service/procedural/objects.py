@@ -15,10 +15,11 @@ wine glass and frying pan) are reserved for testing; the other families' instanc
 train/val/test.
 
 Catalogues name the families a listing covers: ``v1`` the 16 families the shipped grasp set was made from (defined
-here), ``v2`` those plus the ten of :mod:`service.procedural.families` (superellipsoids, turned, swept, handles,
-slabs, handled boxes, tools, figurines, convex unions, open shells). A family keeps its instances' ids, seeds and
-splits in every catalogue, so adding families never moves an existing instance; :mod:`service.procedural.catalogue`
-draws weighted mixes across them. The families, their sizes and their figures: ``docs/decisions/object-families.md``.
+here; what :func:`list_objects` lists unless asked, so existing commands list what they did), ``v2`` those plus the
+ten of :mod:`service.procedural.families` (superellipsoids, turned, swept, handles, slabs, handled boxes, tools,
+figurines, convex unions, open shells). A family keeps its instances' ids, seeds and splits in every catalogue, so
+adding families never moves an existing instance; :mod:`service.procedural.catalogue` draws weighted mixes across
+them and resolves any family's ids. The families, their sizes and their figures: ``docs/decisions/object-families.md``.
 """
 
 from __future__ import annotations
@@ -299,6 +300,7 @@ CATALOGUES: dict[str, tuple[str, ...]] = {"v1": tuple(FAMILIES)}
 FAMILIES.update(NEW_FAMILIES)
 CATALOGUES["v2"] = tuple(FAMILIES)
 LATEST_CATALOGUE = "v2"
+LISTING_CATALOGUE = "v1"  # what list_objects lists by default: the listing the shipped sets and their commands use
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -432,10 +434,10 @@ def check_families(families: Sequence[str], test_families: Sequence[str] = (),
 def list_objects(n_per_family: int = 50, *, seed: int = 0, families: Sequence[str] | None = None,
                  test_families: Sequence[str] = DEFAULT_TEST_FAMILIES,
                  fractions: tuple[float, float, float] = DEFAULT_FRACTIONS,
-                 catalogue: str = LATEST_CATALOGUE) -> list[ObjectSpec]:
+                 catalogue: str = LISTING_CATALOGUE) -> list[ObjectSpec]:
     """Deterministic list of instances (no meshes built), family by family: ``families``, else the catalogue's
-    (each later catalogue's listing begins with the earlier one's); seeds and splits depend only on
-    (seed, family, index)."""
+    (``v1`` unless asked: ``catalogue="v2"`` adds the new families after v1's, whose listing it begins with);
+    seeds and splits depend only on (seed, family, index)."""
     if catalogue not in CATALOGUES:
         raise KeyError(f"unknown catalogue {catalogue!r}; known: {sorted(CATALOGUES)}")
     fams = list(CATALOGUES[catalogue]) if families is None else list(families)

@@ -208,7 +208,8 @@ def build_grasp_tensors(directory: str | Path, split: str, hand_layer: HandLayer
                         progress: Callable[[int], object] | None = None) -> GraspTensors:
     """Load ``split`` of a grasp set (checked against its manifest), rebuild its objects and compute (or read from
     the cache) the canonical-frame tensors and the BPS under ``n_rotations`` seeded rotations per object."""
-    from service.procedural.objects import generate, list_objects
+    from service.procedural.catalogue import resolve_spec
+    from service.procedural.objects import generate
     from service.training.synth.grasps import load_grasps
 
     d = Path(directory)
@@ -225,12 +226,10 @@ def build_grasp_tensors(directory: str | Path, split: str, hand_layer: HandLayer
     used = sorted(set(int(i) for i in g["object_index"]))
     entries = [manifest["objects"][i] for i in used]
     row = {oi: r for r, oi in enumerate(used)}
-    top = max(e["index"] for e in entries)
-    specs = {s.object_id: s for s in list_objects(top + 1, seed=manifest["object_seed"])}
     rng = torch.Generator().manual_seed(seed)
     pts, nrm, rots, codes = [], [], [], []
     for e in entries:
-        obj = generate(specs[e["object_id"]])
+        obj = generate(resolve_spec(e["object_id"], manifest["object_seed"]))
         if obj.content_hash() != e["content_sha256"]:
             raise ValueError(f"{e['object_id']}: rebuilt mesh does not match the manifest's content hash")
         mesh = obj.mesh

@@ -17,7 +17,7 @@ from service.core.paths import REPO_ROOT
 
 COMMANDS = {
     "serve", "worker", "openapi", "build-assets", "build-bps", "demo",
-    "synth reaches", "synth grasps", "synth grasp-shards", "synth grasp-index",
+    "synth reaches", "synth grasps", "synth grasp-shards", "synth grasp-index", "synth objects",
     "train cgrasp", "train refinenet", "train cgrasp-preview", "train creach",
     "eval cgrasp", "eval fetch-real", "eval creach", "eval wholebody", "eval contact-ceiling",
     "bench grasp", "bench bodies", "bench reaching-field", "bench reaching-body", "bench load", "bench jobs",

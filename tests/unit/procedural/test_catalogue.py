@@ -66,7 +66,7 @@ def test_draw_options_and_errors():
 
 def test_resolve_spec_is_what_the_listing_holds():
     for seed in (0, 7):
-        for spec in O.list_objects(3, seed=seed):
+        for spec in O.list_objects(3, seed=seed, catalogue="v2"):
             assert C.resolve_spec(spec.object_id, seed) == spec
     for bad in ("teapot-0001", "box", "box-x1"):
         with pytest.raises(KeyError):
@@ -83,9 +83,12 @@ def test_the_shipped_grasp_sets_objects_resolve_unchanged():
         entries = manifest["objects"]
         listed = {s.object_id: s for s in O.list_objects(max(e["index"] for e in entries) + 1,
                                                           seed=manifest["object_seed"])}
+        listed_v2 = {s.object_id: s for s in O.list_objects(max(e["index"] for e in entries) + 1,
+                                                             seed=manifest["object_seed"], catalogue="v2")}
         seen = set()
         for e in entries:
             spec = listed[e["object_id"]]
+            assert listed_v2[e["object_id"]] == spec
             assert C.resolve_spec(e["object_id"], manifest["object_seed"]) == spec
             assert (spec.family, spec.index, spec.seed, spec.split) == (e["family"], e["index"], e["seed"],
                                                                         e["split"])

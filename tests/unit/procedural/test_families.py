@@ -86,7 +86,8 @@ def test_shapes_are_what_they_are_named(many):
 
 def test_adding_families_changes_no_v1_instance():
     v1 = O.list_objects(6, seed=5, catalogue="v1")
-    v2 = O.list_objects(6, seed=5)
+    v2 = O.list_objects(6, seed=5, catalogue="v2")
+    assert O.list_objects(6, seed=5) == v1  # listing lists v1 unless asked, as the shipped sets' commands expect
     assert v2[:len(v1)] == v1  # the v2 listing begins with the v1 listing, instance for instance
     assert {s.family for s in v1} == set(O.CATALOGUES["v1"])
     old = O.list_objects(6, seed=5, families=list(O.CATALOGUES["v1"]))

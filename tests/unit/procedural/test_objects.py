@@ -93,7 +93,7 @@ def test_listing_is_deterministic_and_stable_under_growth():
 
 
 def test_splits_hold_out_whole_families():
-    specs = O.list_objects(200)
+    specs = O.list_objects(200, catalogue="v2")
     parts = O.split_objects(specs)
     assert set(parts) == {"train", "val", "test"}
     train_fams = {s.family for s in parts["train"]} | {s.family for s in parts["val"]}
