@@ -29,7 +29,7 @@ from typing import Literal
 import numpy as np
 
 from service.core.errors import Unreachable
-from service.core.geometry.scene import ObstacleScene
+from service.core.geometry.scene import REGION_CELL_M, ObstacleScene
 
 Hand = Literal["right", "left"]
 GridKind = Literal["sphere", "fibonacci"]
@@ -130,9 +130,6 @@ def height_weights(directions: np.ndarray, centre_z: float, config: ReachingFiel
     log_w = -1.0 / (s * a)
     w = np.exp(log_w - log_w.max())
     return w / w.sum()
-
-
-REGION_CELL_M = 0.5  # objects in one cell of this lattice share the collision structure of a large scene
 
 
 def volumetric_region(centre: np.ndarray, config: ReachingFieldConfig) -> tuple[tuple[np.ndarray, np.ndarray], str]:

@@ -22,6 +22,7 @@ from service.core.geometry.mesh import RepairReport
 from service.core.geometry.raycast import RayCaster
 
 Region = tuple[np.ndarray, np.ndarray]  # (lo, hi) corners, world frame
+REGION_CELL_M = 0.5  # objects in one cell of this lattice share the structures of a scene larger than a region
 EMBREE_BYTES_PER_FACE = 200  # resident bytes of a ray scene, measured (docs/decisions/cold-start.md)
 FCL_BYTES_PER_FACE = 550  # and of an fcl collision structure
 

@@ -13,7 +13,7 @@ from scipy.spatial import ConvexHull
 from service.core.bodies.mass import vertex_masses
 from service.core.cache import mesh_key, on_disk, once_per
 from service.core.geometry.distance_field import FIELD_VERSION, ReceptacleDistanceField
-from service.core.geometry.scene import ObstacleScene, Region
+from service.core.geometry.scene import REGION_CELL_M, ObstacleScene, Region
 from service.core.geometry.sdf import MeshSDF
 from service.core.plausibility import regions_of
 from service.core.wholebody.index_sets import BodyIndexSets
@@ -29,7 +29,6 @@ OBJECT_GRID_BAND_M = 0.04
 
 BODY_REACH_M = 3.5  # horizontally from the object: standing places up to 2 m, the translate-back's 1 m, half a body
 BODY_FLOOR_M, BODY_TOP_M = -1.0, 3.0  # heights a body's vertices stay between
-REGION_CELL_M = 0.5  # objects in one cell of this lattice share the grid of a scene larger than the region
 
 
 def obstacle_scene(bundle: ModelBundle, receptacle: trimesh.Trimesh,
