@@ -12,14 +12,9 @@ of the API and the worker come from ``/proc``.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import signal
-import socket
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -33,6 +28,7 @@ import trimesh
 
 from service.core.paths import REPO_ROOT
 from service.procedural import scenes
+from service.service_process import ServiceProcess
 
 POLL_S = 0.02
 JOB_TIMEOUT_S = 300.0
@@ -91,95 +87,6 @@ def job_body(scene: ColdScene, seed: int) -> dict:
             "num_samples": 1, "seed": seed, "optimization": {"profile": "fast"}}
 
 
-# --- the service under test -------------------------------------------------------------------------------------
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def proc_memory_mb(pid: int) -> dict[str, float]:
-    """VmRSS and VmHWM (peak) of a process, MiB."""
-    out = {}
-    with contextlib.suppress(OSError):
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key in ("VmRSS", "VmHWM"):
-                out[key] = int(value.split()[0]) / 1024.0
-    return {"rss_mb": out.get("VmRSS", float("nan")), "peak_rss_mb": out.get("VmHWM", float("nan"))}
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            with contextlib.suppress(OSError):
-                stat = (entry / "stat").read_text()
-                if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                    out.append(int(entry.name))
-    return out
-
-
-class BenchService:
-    """``python -m service.cli serve`` from ``tree`` with one worker and one torch thread, on ``data_dir``."""
-
-    def __init__(self, tree: Path, data_dir: Path, env: dict[str, str] | None = None) -> None:
-        self.tree, self.data_dir = Path(tree), Path(data_dir)
-        self.port = _free_port()
-        self.env = {**os.environ, "PYTHONPATH": str(self.tree), "GRASP_PORT": str(self.port),
-                    "GRASP_DATA_DIR": str(self.data_dir), "GRASP_WORKERS": "1", "GRASP_TORCH_THREADS": "1",
-                    "GRASP_LOG_LEVEL": "warning", **(env or {})}
-        self.proc: subprocess.Popen | None = None
-        self.log_path = self.data_dir / "serve.log"
-        self.url = f"http://127.0.0.1:{self.port}"
-
-    def start(self, timeout_s: float = 300.0) -> float:
-        """Start and wait until the API answers ``/readyz`` and its worker logged that it serves; → seconds."""
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        served_before = self._log().count(" serving ")
-        t0 = time.perf_counter()
-        with open(self.log_path, "ab") as log:
-            self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=self.tree, env=self.env,
-                                         stdout=log, stderr=subprocess.STDOUT)
-        while time.perf_counter() - t0 < timeout_s:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"the service exited with {self.proc.returncode}:\n{self._log()[-3000:]}")
-            with contextlib.suppress(httpx.HTTPError):
-                if (self._log().count(" serving ") > served_before
-                        and httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200):
-                    return time.perf_counter() - t0
-            time.sleep(0.2)
-        self.stop()
-        raise RuntimeError(f"the service was not ready in {timeout_s:.0f} s:\n{self._log()[-3000:]}")
-
-    def _log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-    def stop(self, timeout_s: float = 60.0) -> None:
-        if self.proc is None or self.proc.poll() is not None:
-            return
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(timeout=10)
-
-    def worker_pid(self) -> int | None:
-        """The worker process (the API's spawned child that is not multiprocessing's resource tracker)."""
-        for pid in _children(self.proc.pid):
-            with contextlib.suppress(OSError):
-                if b"resource_tracker" not in Path(f"/proc/{pid}/cmdline").read_bytes():
-                    return pid
-        return None
-
-    def memory(self) -> dict[str, dict[str, float]]:
-        worker = self.worker_pid()
-        return {"api": proc_memory_mb(self.proc.pid),
-                "worker": proc_memory_mb(worker) if worker else {"rss_mb": float("nan"), "peak_rss_mb": float("nan")}}
-
-
 def _ts(iso: str) -> float:
     return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
 
@@ -232,11 +139,11 @@ def run(tree: Path = REPO_ROOT, *, repeats: int = 2, jobs: int = 50, names: tupl
     report: dict = {"tree": str(tree), "load_avg": os.getloadavg()[0], "cpus": os.cpu_count(), "scenes": {}}
     with tempfile.TemporaryDirectory(prefix="bench-cold-") as tmp:
         folder = Path(data_dir) if data_dir else Path(tmp)
-        service = BenchService(tree, folder)
-        report["start_s"] = service.start()
+        service = ServiceProcess(folder, tree=tree, env={"GRASP_WORKERS": "1", "GRASP_TORCH_THREADS": "1"})
+        report["start_s"] = service.start(300.0, wait_for_worker=True).start_s
         report["memory_after_start"] = service.memory()
         try:
-            with httpx.Client(base_url=service.url, timeout=120.0) as client:
+            with httpx.Client(base_url=service.base_url, timeout=120.0) as client:
                 report["warm_up_job"] = run_job(client, warm_body)
                 report["memory_after_warm_up"] = service.memory()
                 for s in bench_scenes:
@@ -247,10 +154,10 @@ def run(tree: Path = REPO_ROOT, *, repeats: int = 2, jobs: int = 50, names: tupl
                     log(f"{s.name}: first {first['wall_ms']:.0f} ms, "
                         f"again {report['scenes'][s.name]['again']['wall_ms']:.0f} ms")
                 report["memory_before_restart"] = service.memory()
-            service.stop()
-            report["restart_s"] = service.start()
+            service.stop(60.0)
+            report["restart_s"] = service.start(300.0, wait_for_worker=True).start_s
             report["memory_after_restart"] = service.memory()
-            with httpx.Client(base_url=service.url, timeout=120.0) as client:
+            with httpx.Client(base_url=service.base_url, timeout=120.0) as client:
                 done = 0
                 for s in bench_scenes:
                     report["scenes"][s.name]["after_restart"] = run_job(client, bodies[s.name])
@@ -265,7 +172,7 @@ def run(tree: Path = REPO_ROOT, *, repeats: int = 2, jobs: int = 50, names: tupl
                 report["cycled_jobs"] = _median_job(more) if more else None
                 report["memory_after_jobs"] = service.memory()
         finally:
-            service.stop()
+            service.stop(60.0)
     report["load_avg_end"] = os.getloadavg()[0]
     return report
 
