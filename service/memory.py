@@ -36,10 +36,12 @@ def _libc() -> ctypes.CDLL | None:
     return None
 
 
-def configure_process() -> bool:
-    """Bound the allocator's arenas (see the module docstring) and resolve torch's optimiser wrappers; False where the
-    C library is not glibc (nothing changed there but the optimisers)."""
-    eager_optimisers()
+def configure_process(*, optimisers: bool = True) -> bool:
+    """Bound the allocator's arenas (see the module docstring) and, with ``optimisers``, resolve torch's optimiser
+    wrappers (a process that may never need torch leaves :func:`eager_optimisers` to whoever brings it in); False
+    where the C library is not glibc (nothing changed there but the optimisers)."""
+    if optimisers:
+        eager_optimisers()
     lib = _libc()
     if lib is None:
         return False

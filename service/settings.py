@@ -67,6 +67,11 @@ class Settings(BaseSettings):
     worker_warm_up: bool = Field(
         True, description="Worker processes run one small whole-body job before they take jobs, so that the first "
         "job finds networks, body models and compiled kernels ready.")
+    api_preload: bool = Field(
+        False, description="The API process loads what its synchronous inference needs (torch, the hand model, the "
+        "grasp polish's compiled kernels) before it answers `/readyz`, instead of on the first request that needs it "
+        "(`/v1/grasp`, `/v1/reaching-body`, a job's scene files, `/v1/models`): that request is then not slower than "
+        "the next, at the price of the resident memory torch takes in a process that may only ever serve jobs.")
     disk_cache_mb: int = Field(
         2048, ge=0, description="Most MiB of built receptacle grids and prepared objects kept under "
         "`GRASP_DATA_DIR/cache` for restarts and other workers (least recently used go first; 0: none kept).")

@@ -20,9 +20,8 @@ from service.api.request_context import RequestContext
 from service.api.routers import grasp, health, jobs, reaching_body, reaching_field, samples, viewer, wholebody
 from service.heap import freeze_startup_heap, thaw
 from service.jobs.backend import JobBackend
-from service.jobs.celery_backend import CeleryBackend
 from service.jobs.embedded import EmbeddedBackend
-from service.runtime import ModelBundle, bundle_loader_for, load_bundle, warm_up
+from service.runtime import ModelBundle, bundle_loader_for, load_bundle
 from service.settings import Settings
 from service.usecases.jobs import JOB_KINDS
 
@@ -45,6 +44,8 @@ def job_backend(settings: Settings, handler_specs: dict[str, str] | None = None)
     """The job backend the settings choose (``GRASP_QUEUE``): embedded, or Celery on Redis (whose workers run
     as `grasp-service worker`, so the API only needs the job kinds' names)."""
     if settings.queue == "celery":
+        from service.jobs.celery_backend import CeleryBackend  # (celery and kombu only where the queue is theirs)
+
         return CeleryBackend(
             settings.redis_url, JOB_KINDS if handler_specs is None else handler_specs,
             queue_limit=settings.queue_limit, max_attempts=settings.job_max_attempts,
@@ -75,7 +76,6 @@ def create_app(settings: Settings | None = None, bundle: ModelBundle | None = No
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if app.state.bundle is None:
             app.state.bundle = load_bundle(settings)
-        warm_up(app.state.bundle)
         if app.state.jobs is None:
             app.state.jobs = job_backend(settings)
         app.state.jobs.start()

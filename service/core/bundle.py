@@ -14,7 +14,6 @@ from service.core.bodies import registry as body_registry
 from service.core.bodies.registry import BodyModels
 from service.core.cache import DiskCache, LRUCache
 from service.core.checksums import sha256_file
-from service.core.device import resolve_device
 from service.core.errors import ModelUnavailable
 from service.core.geometry.raycast import RayCaster
 from service.core.paths import CHECKPOINT_DIR, REPO_ROOT
@@ -90,9 +89,12 @@ class AssetInfo:
 
 @dataclass
 class ModelBundle:
-    """Loaded once per process (API server or worker)."""
+    """Loaded once per process (API server or worker).
 
-    device: str = "cpu"
+    Torch comes in with the first use of :attr:`device` (a network, a body model): a process that only validates
+    meshes and casts rays, as an API serving jobs does, never imports it."""
+
+    device_setting: str = "cpu"  # GRASP_DEVICE as given; :attr:`device` resolves it
     model_dir: Path | None = None
     scene_cache: LRUCache = field(default_factory=LRUCache)
     assets: list[AssetInfo] = field(default_factory=list)
@@ -104,26 +106,26 @@ class ModelBundle:
     # grids and prepared objects kept across processes and restarts (GRASP_DATA_DIR/cache), None: not kept
     disk_cache: DiskCache | None = field(default=None, repr=False)
     inference_only: bool = False  # networks without their training-only modules (a service process's bundle)
+    torch_threads: int = 0  # positive: this process's torch intra-op threads, set when torch comes in
+    _device: str | None = field(default=None, repr=False)
     _networks: dict = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _device_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @classmethod
     def load(cls, *, device: str = "auto", model_dir: Path | None = None, cache_size: int = 32,
              torch_threads: int = 0, disk_cache: DiskCache | None = None,
-             inference_only: bool = False, scene_cache_mb: int = 0) -> ModelBundle:
-        """Load every shipped asset (and the official ones in ``model_dir``) for use on ``device``; a positive
-        ``torch_threads`` sets this process's torch intra-op threads (``GRASP_TORCH_THREADS``); ``disk_cache``
-        keeps built grids and prepared objects across processes; ``inference_only`` drops the networks' training-only
-        modules (:data:`TRAINING_ONLY`) once loaded; a positive ``scene_cache_mb`` bounds the scenes kept in memory
-        by their resident size too (the disk cache keeps the rest)."""
-        if torch_threads > 0:
-            import torch
-
-            torch.set_num_threads(torch_threads)
+             inference_only: bool = False, scene_cache_mb: int = 0, defer_torch: bool = False) -> ModelBundle:
+        """Find and hash every shipped asset (and the official ones in ``model_dir``) for use on ``device``; a
+        positive ``torch_threads`` sets this process's torch intra-op threads (``GRASP_TORCH_THREADS``);
+        ``disk_cache`` keeps built grids and prepared objects across processes; ``inference_only`` drops the networks'
+        training-only modules (:data:`TRAINING_ONLY`) once loaded; a positive ``scene_cache_mb`` bounds the scenes
+        kept in memory by their resident size too (the disk cache keeps the rest). ``defer_torch`` leaves torch (the
+        device, the threads) to the first use of :attr:`device`; else they are set here."""
         scenes = LRUCache(cache_size, max_bytes=scene_cache_mb << 20, sizeof=lambda scene: scene.nbytes())
-        bundle = cls(device=str(resolve_device(device)), model_dir=model_dir, scene_cache=scenes,
-                     loaded=True, disk_cache=disk_cache, inference_only=inference_only)
-        bundle.bodies = BodyModels(model_dir=model_dir, device=bundle.device)
+        bundle = cls(device_setting=device, model_dir=model_dir, scene_cache=scenes, loaded=True,
+                     disk_cache=disk_cache, inference_only=inference_only, torch_threads=torch_threads)
+        bundle.bodies = BodyModels(model_dir=model_dir, device=lambda: bundle.device)
         for asset in bundle.bodies.assets.values():  # cheap: files are hashed, no torch model is built here
             d = body_registry.describe(asset)
             bundle.assets.append(AssetInfo(d["id"], d["kind"], d["provenance"], public_path(d["path"], model_dir),
@@ -133,7 +135,30 @@ class ModelBundle:
             if path.is_file():
                 bundle.assets.append(AssetInfo(f"{provenance}-{name.replace('_', '-')}", "network", provenance,
                                                public_path(path, model_dir), {path.name: sha256_file(path)}))
+        if not defer_torch:
+            bundle.device  # noqa: B018 (resolves it, with torch and its threads)
         return bundle
+
+    @property
+    def device(self) -> str:
+        """The torch device, resolved from :attr:`device_setting` on first use (``auto``: a CUDA GPU when torch sees
+        one); that first use imports torch and sets the process's torch threads."""
+        if self._device is None:
+            with self._device_lock:
+                if self._device is None:
+                    from service.core.device import resolve_device
+
+                    if self.torch_threads > 0:
+                        import torch
+
+                        torch.set_num_threads(self.torch_threads)
+                    self._device = str(resolve_device(self.device_setting))
+        return self._device
+
+    @property
+    def torch_loaded(self) -> bool:
+        """Whether :attr:`device` was resolved (torch is in the process)."""
+        return self._device is not None
 
     def network(self, name: str) -> torch.nn.Module:
         """The network ``name`` (see ``NETWORKS``), loaded strictly on first use and kept; eval mode, on the

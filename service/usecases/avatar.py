@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from service import __version__
-from service.core.avatar.export import AvatarFile, avatar_glb
 from service.core.bundle import ModelBundle
 from service.schemas.wholebody import WholeBodyRequest
 from service.usecases.wholebody import sample_meshes
+
+if TYPE_CHECKING:
+    from service.core.avatar.export import AvatarFile
 
 SMPLX_KEYS = ("betas", "global_orient", "body_pose", "left_hand_pose", "right_hand_pose", "jaw_pose", "leye_pose",
               "reye_pose", "expression", "transl")
@@ -16,6 +20,8 @@ def sample_avatar(bundle: ModelBundle, request: dict, sample: dict, *, influence
                   guide_hand: bool = False) -> AvatarFile:
     """The skinned, animated body of ``sample`` with the object and receptacle (and, with ``guide_hand``, the
     guiding hand) as static nodes."""
+    from service.core.avatar.export import avatar_glb  # (torch: imported on first use, see service.runtime)
+
     parts = [(name, mesh) for name, mesh in sample_meshes(bundle, request, sample)
              if name != "body" and (guide_hand or name != "guide_hand")]
     smplx = sample["smplx"]

@@ -11,7 +11,6 @@ from service.core.bundle import ModelBundle
 from service.core.errors import CoreError
 from service.core.geometry import mesh as meshes
 from service.core.geometry.mesh import MeshLimits
-from service.core.grasp import generate_grasps
 from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
 from service.jobs.worker import JobContext, JobFailed
 from service.schemas.bodies import ManoOut
@@ -68,6 +67,8 @@ def grasp(req: GraspRequest, bundle: ModelBundle, *, limits: MeshLimits, max_sam
     else:
         directions, source = uniform_directions(req.num_samples, seed), "uniform"
     t2 = time.perf_counter()
+    from service.core.grasp import generate_grasps  # (torch: imported on first use, as :mod:`service.runtime` says)
+
     receptacle_sdf = scene.distance_field if (scene is not None and req.polish) else None
     gs = generate_grasps(bundle, obj.mesh, directions, req.hand, seed=seed, refine=req.refine,
                                   polish=req.polish, network=req.network, receptacle_sdf=receptacle_sdf,

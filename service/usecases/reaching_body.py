@@ -10,7 +10,6 @@ import numpy as np
 
 from service.core.bundle import ModelBundle, network_path
 from service.core.errors import CoreError, ModelUnavailable
-from service.core.reach.pipeline import reaching_bodies
 from service.jobs.worker import JobContext, JobFailed
 from service.schemas.reaching_body import (
     REACH_HEIGHT_M,
@@ -49,6 +48,8 @@ def validate(req: ReachingBodyRequest, max_samples: int) -> tuple[np.ndarray, np
 
 def reaching_body(req: ReachingBodyRequest, bundle: ModelBundle, *, max_samples: int) -> ReachingBodyResponse:
     """CReach bodies for the target and approach direction, corrected unless the request says not to."""
+    from service.core.reach.pipeline import reaching_bodies  # (torch: imported on first use, see service.runtime)
+
     t0 = time.perf_counter()
     target, approach = validate(req, max_samples)
     seed = request_seed(req.seed)

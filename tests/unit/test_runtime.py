@@ -3,10 +3,13 @@ whole-body warm-up that makes its first job find everything loaded."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import pytest
 
+from service.core.bundle import ModelBundle
 from service.core.cache import DiskCache
-from service.runtime import bundle_loader_for, cache_dir, warm_up_wholebody
+from service.runtime import bundle_loader_for, cache_dir, prepare_inference, warm_up_wholebody
 from service.settings import Settings
 
 
@@ -20,6 +23,16 @@ def test_the_worker_factory_carries_the_caches_and_the_warm_up_choice(tmp_path):
     bundle = factory()
     assert isinstance(bundle.disk_cache, DiskCache) and bundle.disk_cache.max_bytes == 8 << 20
     assert bundle.inference_only and bundle.scene_cache.max_bytes == 16 << 20
+
+
+def test_the_inference_side_is_prepared_once_whoever_asks_first():
+    bundle = ModelBundle.load(device="cpu", torch_threads=1, defer_torch=True)
+    assert not bundle.torch_loaded and bundle.device_setting == "cpu"
+    with ThreadPoolExecutor(4) as pool:
+        seconds = list(pool.map(lambda _: prepare_inference(bundle), range(4)))
+    assert bundle.torch_loaded and bundle.device == "cpu"
+    assert len(set(seconds)) == 1 and seconds[0] > 0  # one preparation; the others waited for it
+    assert prepare_inference(bundle) == seconds[0]
 
 
 def test_the_whole_body_warm_up_runs_the_pipeline_once(bundle):

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, Header, Request
 from fastapi.responses import Response
 
 from service.api.auth import Caller, authenticate, owner_of
-from service.api.deps import get_bundle, get_settings
+from service.api.deps import get_bundle, get_inference_bundle, get_settings
 from service.api.quotas import check_sync_samples
 from service.api.routers.jobs import IDEMPOTENCY_KEY, JOB_SUBMIT_RESPONSES, get_jobs, submit_job
 from service.jobs.backend import JobBackend
@@ -29,7 +29,7 @@ RESPONSES = {**ERROR_RESPONSES, 503: {"model": ErrorResponse, "description": "A 
 
 @router.post("/grasp", response_model=GraspResponse, responses=RESPONSES, operation_id="grasp",
              summary="Generate MANO grasps of an object from a requested approach direction")
-def grasp(req: GraspRequest, bundle: ModelBundle = Depends(get_bundle),
+def grasp(req: GraspRequest, bundle: ModelBundle = Depends(get_inference_bundle),
           settings: Settings = Depends(get_settings)) -> GraspResponse:
     check_sync_samples(req.num_samples, settings, JOB_PATH)
     return use_case.grasp(req, bundle, limits=mesh_limits(settings), max_samples=settings.max_samples)

@@ -30,4 +30,4 @@ def readyz(request: Request, bundle: ModelBundle = Depends(get_bundle)) -> JSONR
 
 @models_router.get("/models", summary="Loaded assets with ids, provenance and checksums", operation_id="models")
 def models(bundle: ModelBundle = Depends(get_bundle)) -> dict:
-    return {"models": bundle.describe(), "device": bundle.device}
+    return {"models": bundle.describe(), "device": bundle.device}  # (the device: torch comes in if it was not yet)

@@ -7,7 +7,7 @@ from fastapi import APIRouter, Depends, Header, Request
 from fastapi.responses import Response
 
 from service.api.auth import Caller, authenticate, owner_of
-from service.api.deps import get_bundle, get_settings
+from service.api.deps import get_bundle, get_inference_bundle, get_settings
 from service.api.quotas import check_sync_samples
 from service.api.routers.jobs import IDEMPOTENCY_KEY, JOB_SUBMIT_RESPONSES, get_jobs, submit_job
 from service.jobs.backend import JobBackend
@@ -31,7 +31,7 @@ RESPONSES = {**ERROR_RESPONSES, 503: {"model": ErrorResponse, "description": "No
 
 @router.post("/reaching-body", response_model=ReachingBodyResponse, responses=RESPONSES, operation_id="reachingBody",
              summary="Sample SMPL-X bodies reaching a point with a given arm direction")
-def reaching_body(req: ReachingBodyRequest, bundle: ModelBundle = Depends(get_bundle),
+def reaching_body(req: ReachingBodyRequest, bundle: ModelBundle = Depends(get_inference_bundle),
                   settings: Settings = Depends(get_settings)) -> ReachingBodyResponse:
     check_sync_samples(req.num_samples, settings, JOB_PATH)
     return use_case.reaching_body(req, bundle, max_samples=settings.max_samples)

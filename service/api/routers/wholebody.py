@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import Response
 
 from service.api.auth import Caller, authenticate, owner_of
-from service.api.deps import get_bundle, get_settings
+from service.api.deps import get_bundle, get_settings, ready_for_inference
 from service.api.errors import error_response
 from service.api.routers.jobs import IDEMPOTENCY_KEY, JOB_SUBMIT_RESPONSES, get_jobs, submit_job
 from service.jobs.backend import JobBackend, JobRecord
@@ -110,6 +110,7 @@ async def job_scene_glb(job_id: str, sample: int = SAMPLE,
     found = await asyncio.to_thread(_finished_sample, job_id, sample, jobs, owner_of(caller))
     if isinstance(found, Response):
         return found
+    await ready_for_inference(bundle)
     if rigged:
         avatar = await asyncio.to_thread(avatar_use_case.sample_avatar, bundle, *found, influences=int(influences),
                                          guide_hand=True)
@@ -133,6 +134,7 @@ async def job_avatar_glb(job_id: str, sample: int = SAMPLE, influences: Influenc
     found = await asyncio.to_thread(_finished_sample, job_id, sample, jobs, owner_of(caller))
     if isinstance(found, Response):
         return found
+    await ready_for_inference(bundle)
     avatar = await asyncio.to_thread(avatar_use_case.sample_avatar, bundle, *found, influences=int(influences))
     return _glb(avatar.data, job_id, sample, "_avatar", avatar_use_case.report_headers(avatar.report))
 
@@ -148,6 +150,7 @@ async def job_preview_png(job_id: str, sample: int = Query(0, ge=0, description=
     found = await asyncio.to_thread(_finished_sample, job_id, sample, jobs, owner_of(caller))
     if isinstance(found, Response):
         return found
+    await ready_for_inference(bundle)
     data = await asyncio.to_thread(use_case.sample_png, bundle, *found, size=size)
     return Response(data, media_type="image/png")
 

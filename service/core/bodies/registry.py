@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -27,16 +28,21 @@ def describe(asset: BodyAsset) -> dict:
 
 
 class BodyModels:
-    """Asset id -> SmplxBody / ManoHand, each constructed once (thread-safe), on first use."""
+    """Asset id -> SmplxBody / ManoHand, each constructed once (thread-safe), on first use, on ``device`` (or the
+    device a callable names then: a bundle's, resolved with torch when the first model is built)."""
 
-    def __init__(self, model_dir: Path | None = None, device: str = "cpu",
+    def __init__(self, model_dir: Path | None = None, device: str | Callable[[], str] = "cpu",
                  standin_dir: Path = body_assets.STANDIN_DIR) -> None:
         self.model_dir = model_dir
-        self.device = device
+        self._device = device
         self.standin_dir = standin_dir
         self.assets = {a.id: a for a in body_assets.discover(model_dir, standin_dir)}
         self._models: dict[str, object] = {}
         self._lock = threading.Lock()
+
+    @property
+    def device(self) -> str:
+        return self._device() if callable(self._device) else self._device
 
     def ids(self) -> list[str]:
         return list(self.assets)

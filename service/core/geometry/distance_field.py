@@ -29,6 +29,7 @@ import torch
 import trimesh
 
 from service.core.geometry.distance_grid import build_grid
+from service.core.geometry.mesh import part_labels
 
 
 @dataclass(frozen=True)
@@ -72,11 +73,6 @@ def surface_points(mesh: trimesh.Trimesh, spacing: float) -> tuple[np.ndarray, n
             points.append((tris[idx, None, 1] + w[None, :, None] * bc[idx, None]).reshape(-1, 3))
             faces.append(np.repeat(idx, len(w)))
     return np.vstack(points), np.concatenate(faces)
-
-
-def part_labels(mesh: trimesh.Trimesh) -> np.ndarray:
-    """Connected-part label of every face."""
-    return trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
 
 
 def closed_faces(mesh: trimesh.Trimesh, max_thickness: float = 1.0, labels: np.ndarray | None = None) -> np.ndarray:

@@ -207,3 +207,8 @@ def pose_mesh(mesh: trimesh.Trimesh, rotation: np.ndarray | None, translation: n
     if translation is not None:
         v = v + np.asarray(translation, dtype=np.float64)
     return trimesh.Trimesh(v, mesh.faces.copy(), process=False, validate=False)
+
+
+def part_labels(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Connected-part label of every face."""
+    return trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))

@@ -11,15 +11,18 @@ from __future__ import annotations
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
 
 from service.core.cache import DiskCache, array_bytes, mesh_key, on_disk
 from service.core.geometry.collision import Collider
-from service.core.geometry.distance_field import FIELD_VERSION, ReceptacleDistanceField, part_labels
-from service.core.geometry.mesh import RepairReport
+from service.core.geometry.mesh import RepairReport, part_labels
 from service.core.geometry.raycast import RayCaster
+
+if TYPE_CHECKING:
+    from service.core.geometry.distance_field import ReceptacleDistanceField
 
 Region = tuple[np.ndarray, np.ndarray]  # (lo, hi) corners, world frame
 REGION_CELL_M = 0.5  # objects in one cell of this lattice share the structures of a scene larger than a region
@@ -77,6 +80,9 @@ class ObstacleScene:
         name = "all" if faces is None else f"near:{cell_key}"
         with self._lock:
             if name not in self._fields:
+                # (torch and numba come in here, with the first grid: ray casts and collisions need neither)
+                from service.core.geometry.distance_field import FIELD_VERSION, ReceptacleDistanceField
+
                 mesh = self.mesh if faces is None else self.mesh.submesh([faces], append=True)
                 key = f"receptacle-field:v{FIELD_VERSION}:{mesh_key('mesh', mesh)}"
                 self._fields[name] = on_disk(self.store, "receptacle-field", key,

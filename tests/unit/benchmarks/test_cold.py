@@ -9,7 +9,7 @@ from datetime import UTC, datetime
 import pytest
 
 from service.benchmarks.cold import cold_scenes, format_table, job_body, job_figures
-from service.core.geometry.distance_field import part_labels
+from service.core.geometry.mesh import part_labels
 from service.procedural import scenes
 from service.service_process import proc_memory_mb
 

@@ -11,8 +11,9 @@ import trimesh
 from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
-from service.core.geometry.distance_field import ReceptacleDistanceField, closed_faces, part_labels, surface_points
+from service.core.geometry.distance_field import ReceptacleDistanceField, closed_faces, surface_points
 from service.core.geometry.distance_grid import triangle_distance_squared
+from service.core.geometry.mesh import part_labels
 from service.core.geometry.triangles import distance_to_triangles
 from service.procedural import scenes
 
