@@ -104,7 +104,7 @@ class JobBackend(Protocol):
 
     def list(self, *, status: JobStatus | None = None, limit: int = 50,
              owner: str | None = None) -> list[JobRecord]:
-        """Newest first."""
+        """Newest first, without their requests (``request`` is ``{}``)."""
 
     def cancel(self, job_id: str, *, owner: str | None = None) -> JobRecord:
         """Cancel at once when queued, at the next iteration when running; :class:`JobFinished` when final."""

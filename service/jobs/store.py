@@ -59,6 +59,9 @@ CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, seq);
 CREATE INDEX IF NOT EXISTS jobs_by_owner ON jobs (owner, status, seq);
 CREATE UNIQUE INDEX IF NOT EXISTS jobs_idempotency ON jobs (owner, idempotency_key);
 """
+# What a job list reads: every column but the request (a whole-body request holds its meshes), as Redis lists do.
+LIST_COLUMNS = ("job_id, kind, status, progress, result, error, attempts, created_at, started_at, finished_at, "
+                "version, owner")
 # Columns of the first schema (before owners), copied over when an older file is opened.
 V1_COLUMNS = ("job_id, kind, status, request, request_hash, idempotency_key, progress, result, error, attempts, "
               "cancel_requested, worker, heartbeat, created_at, started_at, finished_at, finished_ts, version, seq")
@@ -129,10 +132,12 @@ class JobStore:
     # --- reading -------------------------------------------------------------------------------------------
 
     @staticmethod
-    def _record(row: sqlite3.Row) -> JobRecord:
+    def _record(row: sqlite3.Row, *, with_request: bool = True) -> JobRecord:
+        """The record of a row (read without its request: ``with_request=False``, ``request`` is ``{}``)."""
         return JobRecord(
             job_id=row["job_id"], kind=row["kind"], status=JobStatus(row["status"]),
-            request=json.loads(row["request"]), progress=Progress(**json.loads(row["progress"])),
+            request=json.loads(row["request"]) if with_request else {},
+            progress=Progress(**json.loads(row["progress"])),
             result=json.loads(row["result"]) if row["result"] is not None else None,
             error=json.loads(row["error"]) if row["error"] is not None else None,
             attempts=row["attempts"], created_at=row["created_at"], started_at=row["started_at"],
@@ -156,11 +161,12 @@ class JobStore:
         return row["version"], JobStatus(row["status"])
 
     def list(self, *, status: JobStatus | None = None, limit: int = 50, owner: str | None = None) -> list[JobRecord]:
-        """Newest first; with ``owner``, only that owner's jobs."""
+        """Newest first, without their requests; with ``owner``, only that owner's jobs."""
         rows = self._db().execute(
-            "SELECT * FROM jobs WHERE (? IS NULL OR status = ?) AND (? IS NULL OR owner = ?) ORDER BY seq DESC "
-            "LIMIT ?", (status and str(status), status and str(status), owner, owner, limit)).fetchall()
-        return [self._record(r) for r in rows]
+            f"SELECT {LIST_COLUMNS} FROM jobs WHERE (? IS NULL OR status = ?) AND (? IS NULL OR owner = ?) "
+            "ORDER BY seq DESC LIMIT ?",
+            (status and str(status), status and str(status), owner, owner, limit)).fetchall()
+        return [self._record(r, with_request=False) for r in rows]
 
     def counts(self) -> dict[str, int]:
         """Number of jobs in each status."""

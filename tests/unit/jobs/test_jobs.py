@@ -141,6 +141,7 @@ def test_queued_jobs_cancel_at_once_and_limits_and_idempotency(idle_backend):
     e, _ = b.submit("count", {"n": 5})  # a cancelled job frees its place
     assert b.get(e.job_id).request == {"n": 5}
     assert [j.job_id for j in b.list()] == [e.job_id, c.job_id, a.job_id]  # newest first
+    assert all(j.request == {} for j in b.list())  # lists leave the (possibly large) requests unread
     assert [j.job_id for j in b.list(status=JobStatus.QUEUED)] == [e.job_id, c.job_id]
     assert [j.job_id for j in b.list(limit=1)] == [e.job_id]
     with pytest.raises(ValueError):
