@@ -58,10 +58,6 @@ class WholeBodyRequest(BaseModel):
             raise ValueError(f"betas must be finite and within ±{BETA_LIMIT}")
         return v
 
-    def job_request(self) -> dict:
-        """What the job stores (and Idempotency-Key compares): the request as sent, without ``wait_s``."""
-        return self.model_dump(mode="json", exclude={"wait_s"}, exclude_none=True)
-
 
 class WholeBodySample(BaseModel):
     model_config = ConfigDict(extra="allow")

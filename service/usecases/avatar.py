@@ -6,7 +6,6 @@ from typing import TYPE_CHECKING
 
 from service import __version__
 from service.core.bundle import ModelBundle
-from service.schemas.wholebody import WholeBodyRequest
 from service.usecases.wholebody import sample_meshes
 
 if TYPE_CHECKING:
@@ -26,7 +25,7 @@ def sample_avatar(bundle: ModelBundle, request: dict, sample: dict, *, influence
              if name != "body" and (guide_hand or name != "guide_hand")]
     smplx = sample["smplx"]
     body = bundle.bodies.get(smplx["body_model"])
-    side = WholeBodyRequest.model_validate(request).hand
+    side = request.get("hand", "right")  # (the stored request's, validated at submission; "right" its default)
     return avatar_glb(body, {k: smplx[k] for k in SMPLX_KEYS if k in smplx}, side, sample["approach_direction"],
                       parts, num_influences=influences, generator=f"grasp-service {__version__}")
 

@@ -43,57 +43,95 @@ def mesh_arrays(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[np.ndarra
 
 
 def object_from_request(obj: ObjectIn, *, limits: MeshLimits, field: str = "object",
-                   cache: LRUCache | None = None) -> PreparedObject:
-    """The validated, repaired and posed object mesh; with ``cache``, the repair of a mesh sent before is reused
-    (validation always runs; a failed repair is never cached). Callers must not modify the returned mesh."""
-    v, f = mesh_arrays(obj.mesh, field=f"{field}.mesh", limits=limits)
+                        cache: LRUCache | None = None,
+                        arrays: tuple[np.ndarray, np.ndarray] | None = None) -> PreparedObject:
+    """The validated, repaired and posed object mesh (its validated ``arrays`` when known already); with ``cache``,
+    the repair of a mesh sent before is reused (validation always runs; a failed repair is never cached). Callers
+    must not modify the returned mesh."""
+    v, f = arrays if arrays is not None else mesh_arrays(obj.mesh, field=f"{field}.mesh", limits=limits)
+    pose = None if obj.pose is None else (obj.pose.rotation, obj.pose.translation)
+    return prepared_object(v, f, pose, field=field, cache=cache)
+
+
+def prepared_object(v: np.ndarray, f: np.ndarray, pose: tuple[object, object] | None, *, field: str = "object",
+                    cache: LRUCache | None = None) -> PreparedObject:
+    """The object of validated arrays repaired, checked for a plausible scale and posed by ``pose`` (rotation rows,
+    translation) into the world frame; ``cache`` as for :func:`object_from_request`."""
     if cache is None:
         mesh, report = meshes.repair(v, f, field=f"{field}.mesh")
     else:
         (mesh, report), _ = cache.get_or_build(f"repaired-mesh:{meshes.content_hash(v, f)}",
                                                lambda: meshes.repair(v, f, field=f"{field}.mesh"))
     meshes.check_scale(mesh, field=f"{field}.mesh", extent_range=meshes.OBJECT_EXTENT_M)
-    if obj.pose is not None:
-        t = np.asarray(obj.pose.translation, dtype=np.float64)
+    if pose is not None:
+        rotation, translation = pose
+        t = np.asarray(translation, dtype=np.float64)
         if not np.isfinite(t).all():
             raise meshes.MeshError(f"{field}.pose.translation must be finite", field=f"{field}.pose.translation",
                                    code="invalid_pose")
-        r = meshes.validate_rotation(obj.pose.rotation, field=f"{field}.pose.rotation")
+        r = meshes.validate_rotation(rotation, field=f"{field}.pose.rotation")
         mesh = meshes.pose_mesh(mesh, r, t)
     return PreparedObject(mesh=mesh, repairs=report)
 
 
 def scene_mesh_from_request(m: MeshIn, *, field: str, limits: MeshLimits,
-                       arrays: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[trimesh.Trimesh, RepairReport]:
-    """A receptacle or obstacle mesh, validated, repaired and checked for a plausible scale."""
+                            arrays: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[trimesh.Trimesh,
+                                                                                          RepairReport]:
+    """A receptacle or obstacle mesh, validated (unless its validated ``arrays`` are given), repaired and checked
+    for a plausible scale."""
     v, f = arrays if arrays is not None else mesh_arrays(m, field=field, limits=limits)
+    return prepared_scene_mesh(v, f, field=field)
+
+
+def prepared_scene_mesh(v: np.ndarray, f: np.ndarray, *, field: str) -> tuple[trimesh.Trimesh, RepairReport]:
+    """The receptacle or obstacle of validated arrays, repaired and checked for a plausible scale."""
     mesh, report = meshes.repair(v, f, field=field)
     meshes.check_scale(mesh, field=field, extent_range=meshes.SCENE_EXTENT_M)
     return mesh, report
 
 
-def _mesh_key(m: MeshIn, *, field: str, limits: MeshLimits) -> tuple[str, tuple[np.ndarray, np.ndarray] | None]:
-    """Content key of a mesh as sent; encoded files are keyed by their bytes, so a cache hit skips decoding."""
-    if m.data is not None:
-        digest = hashlib.blake2b(f"{m.format}:".encode() + m.data.encode(), digest_size=16).hexdigest()
-        return f"file:{digest}", None
-    arrays = mesh_arrays(m, field=field, limits=limits)
-    return f"arrays:{meshes.content_hash(*arrays)}", arrays
+@dataclass
+class SceneMesh:
+    """A receptacle or obstacle mesh as sent, with its content key and, when it came inline, its validated arrays."""
+
+    field: str
+    mesh: MeshIn
+    key: str
+    arrays: tuple[np.ndarray, np.ndarray] | None
 
 
-def obstacles_from_request(cache: LRUCache, receptacle: ReceptacleIn | None, obstacles: Sequence[MeshIn], *,
-                      limits: MeshLimits) -> tuple[ObstacleScene, bool]:
-    """The obstacle scene of receptacle + obstacles, from the cache when the same meshes were sent before."""
+def scene_meshes(receptacle: ReceptacleIn | None, obstacles: Sequence[MeshIn], *,
+                 limits: MeshLimits) -> list[SceneMesh]:
+    """The receptacle's and obstacles' meshes keyed by content: inline ones validated into arrays, encoded files
+    keyed by their bytes (so that a cache hit skips decoding them)."""
     named: list[tuple[str, MeshIn]] = []
     if receptacle is not None:
         named.append(("receptacle.mesh", receptacle.mesh))
     named += [(f"obstacles[{i}]", m) for i, m in enumerate(obstacles)]
-    keyed = [(name, m, *_mesh_key(m, field=name, limits=limits)) for name, m in named]
-    key = hashlib.blake2b("|".join(f"{name}={k}" for name, _, k, _ in keyed).encode(), digest_size=16).hexdigest()
+    out = []
+    for name, m in named:
+        if m.data is not None:
+            digest = hashlib.blake2b(f"{m.format}:".encode() + m.data.encode(), digest_size=16).hexdigest()
+            out.append(SceneMesh(name, m, f"file:{digest}", None))
+        else:
+            arrays = mesh_arrays(m, field=name, limits=limits)
+            out.append(SceneMesh(name, m, f"arrays:{meshes.content_hash(*arrays)}", arrays))
+    return out
+
+
+def obstacles_from_request(cache: LRUCache, receptacle: ReceptacleIn | None, obstacles: Sequence[MeshIn], *,
+                           limits: MeshLimits) -> tuple[ObstacleScene, bool]:
+    """The obstacle scene of receptacle + obstacles, from the cache when the same meshes were sent before."""
+    return obstacle_scene_of(cache, scene_meshes(receptacle, obstacles, limits=limits), limits=limits)
+
+
+def obstacle_scene_of(cache: LRUCache, keyed: Sequence[SceneMesh], *,
+                      limits: MeshLimits) -> tuple[ObstacleScene, bool]:
+    """The obstacle scene of :func:`scene_meshes`' meshes, from the cache when the same meshes were sent before."""
+    key = hashlib.blake2b("|".join(f"{m.field}={m.key}" for m in keyed).encode(), digest_size=16).hexdigest()
 
     def build() -> ObstacleScene:
-        prepared = [scene_mesh_from_request(m, field=name, limits=limits, arrays=arrays)
-                    for name, m, _, arrays in keyed]
+        prepared = [scene_mesh_from_request(m.mesh, field=m.field, limits=limits, arrays=m.arrays) for m in keyed]
         return ObstacleScene.from_meshes([p[0] for p in prepared], [p[1] for p in prepared], key=key)
 
     return cache.get_or_build(key, build)

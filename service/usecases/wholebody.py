@@ -2,7 +2,9 @@
 scene files of a finished job's sample.
 
 The job runs in a worker process with that process's ModelBundle (:func:`wholebody_job`, registered in
-:mod:`service.usecases.jobs`): stored request JSON in, JSON result out.
+:mod:`service.usecases.jobs`): stored request JSON in, JSON result out. The request is parsed and validated once, in
+the API: what the job stores (:func:`stored_request`) carries its inline meshes as the validated arrays, packed
+(:mod:`service.usecases.packed_mesh`), which the worker reads back without a second validation.
 """
 
 from __future__ import annotations
@@ -11,54 +13,111 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import trimesh
 
 from service.core.bundle import ModelBundle, network_path
 from service.core.errors import CoreError, ModelUnavailable
 from service.core.export import scene_glb, scene_png
+from service.core.geometry import mesh as meshes
 from service.core.geometry.mesh import MeshLimits
 from service.core.reaching_field import compute_reaching_field
 from service.jobs.worker import JobContext, JobFailed
+from service.schemas.common import MeshIn
 from service.schemas.wholebody import WholeBodyRequest
 from service.usecases.common import STORED_LIMITS, check_num_samples, job_seed, models_used
-from service.usecases.scene_input import object_from_request, obstacles_from_request, scene_mesh_from_request
+from service.usecases.packed_mesh import is_packed, pack_mesh, unpack_mesh
+from service.usecases.scene_input import (
+    mesh_arrays,
+    object_from_request,
+    obstacle_scene_of,
+    prepared_object,
+    prepared_scene_mesh,
+    scene_meshes,
+)
 
 KIND = "wholebody"
 STORED = STORED_LIMITS
 NETWORKS_USED = ("cgrasp", "refinenet", "creach")
+STORED_FORMAT = 2  # the layout of stored_request's dicts ("stored_format"); 1: the request as sent (still read)
+MESHES_APART = {"wait_s": True, "object": {"mesh": True}, "receptacle": True, "obstacles": True}
+Arrays = tuple[np.ndarray, np.ndarray]
 
 
 @dataclass
 class WholeBodyScene:
-    """The meshes of a whole-body request, repaired and posed into the world frame."""
+    """A stored whole-body request read back: its meshes repaired and posed into the world frame, and the rest of
+    the request (hand, num_samples, seed, gender, betas, optimization) as the API validated it."""
 
-    request: WholeBodyRequest
+    request: dict
     object: trimesh.Trimesh
     receptacle: trimesh.Trimesh
     obstacles: list[trimesh.Trimesh]
 
 
-def check_submission(req: WholeBodyRequest, bundle: ModelBundle, *, limits: MeshLimits, max_samples: int) -> None:
-    """Everything that can be known wrong before the job runs: sizes, meshes, reachability, checkpoints."""
+def check_submission(req: WholeBodyRequest, bundle: ModelBundle, *, limits: MeshLimits, max_samples: int) -> dict:
+    """Everything that can be known wrong before the job runs (sizes, meshes, reachability, checkpoints); then the
+    request as the job stores it (:func:`stored_request`)."""
     check_num_samples(req.num_samples, max_samples, "whole-body jobs take at most")
-    obj = object_from_request(req.object, limits=limits, cache=bundle.derived)
-    scene, _ = obstacles_from_request(bundle.scene_cache, req.receptacle, req.obstacles, limits=limits)
+    object_arrays = None if req.object.mesh.data is not None else mesh_arrays(req.object.mesh, field="object.mesh",
+                                                                              limits=limits)
+    obj = object_from_request(req.object, limits=limits, cache=bundle.derived, arrays=object_arrays)
+    keyed = scene_meshes(req.receptacle, req.obstacles, limits=limits)
+    scene, _ = obstacle_scene_of(bundle.scene_cache, keyed, limits=limits)
     compute_reaching_field(obj.mesh.vertices, scene, req.hand)  # raises Unreachable (422) with the filter
     for name in NETWORKS_USED:
         path, _ = network_path(name, bundle.model_dir, bundle.checkpoint_dir)
         if not path.is_file():
             raise ModelUnavailable(f"no checkpoint for the {name} network (looked for {path.name})",
                                    details={"network": name})
+    return stored_request(req, {"object.mesh": object_arrays, **{m.field: m.arrays for m in keyed}})
+
+
+def stored_request(req: WholeBodyRequest, arrays: dict[str, Arrays | None]) -> dict:
+    """What the job stores (and Idempotency-Key compares): the request as validated, defaults filled, without
+    ``wait_s``; each inline mesh as its validated ``arrays`` (by field: ``object.mesh``, ``receptacle.mesh``,
+    ``obstacles[i]``) packed, encoded files as sent."""
+    def stored(m: MeshIn, field: str) -> dict:
+        packed = arrays.get(field)
+        return pack_mesh(*packed) if packed is not None else m.model_dump(mode="json", exclude_none=True)
+
+    out = req.model_dump(mode="json", exclude=MESHES_APART, exclude_none=True)
+    out["object"]["mesh"] = stored(req.object.mesh, "object.mesh")
+    out["receptacle"] = {"mesh": stored(req.receptacle.mesh, "receptacle.mesh")}
+    out["obstacles"] = [stored(m, f"obstacles[{i}]") for i, m in enumerate(req.obstacles)]
+    out["stored_format"] = STORED_FORMAT
+    return out
+
+
+def _as_stored(request: dict, limits: MeshLimits) -> dict:
+    """A request stored as sent (format 1: by a service before :func:`stored_request`, or a caller's own dict),
+    validated and packed as the API does now."""
+    req = WholeBodyRequest.model_validate(request)
+    named = [("object.mesh", req.object.mesh), ("receptacle.mesh", req.receptacle.mesh),
+             *((f"obstacles[{i}]", m) for i, m in enumerate(req.obstacles))]
+    return stored_request(req, {f: None if m.data is not None else mesh_arrays(m, field=f, limits=limits)
+                                for f, m in named})
+
+
+def _arrays(mesh: dict, field: str, limits: MeshLimits) -> Arrays:
+    """The arrays of a stored mesh: packed (validated at submission), or an encoded file decoded again."""
+    if is_packed(mesh):
+        return unpack_mesh(mesh)
+    return meshes.decode_mesh_bytes(mesh["data"], mesh["format"], field=field, limits=limits)
 
 
 def wholebody_scene(request: dict, limits: MeshLimits = STORED) -> WholeBodyScene:
     """Rebuild the meshes of a stored whole-body request (in the worker, and for its scene files)."""
-    req = WholeBodyRequest.model_validate(request)
-    obj = object_from_request(req.object, limits=limits)
-    receptacle, _ = scene_mesh_from_request(req.receptacle.mesh, field="receptacle.mesh", limits=limits)
-    obstacles = [scene_mesh_from_request(m, field=f"obstacles[{i}]", limits=limits)[0]
-                 for i, m in enumerate(req.obstacles)]
-    return WholeBodyScene(req, obj.mesh, receptacle, obstacles)
+    if request.get("stored_format") != STORED_FORMAT:
+        request = _as_stored(request, limits)
+    obj = request["object"]
+    pose = (obj["pose"]["rotation"], obj["pose"]["translation"]) if obj.get("pose") else None
+    prepared = prepared_object(*_arrays(obj["mesh"], "object.mesh", limits), pose)
+    receptacle, _ = prepared_scene_mesh(*_arrays(request["receptacle"]["mesh"], "receptacle.mesh", limits),
+                                        field="receptacle.mesh")
+    obstacles = [prepared_scene_mesh(*_arrays(m, f"obstacles[{i}]", limits), field=f"obstacles[{i}]")[0]
+                 for i, m in enumerate(request["obstacles"])]
+    return WholeBodyScene(request, prepared.mesh, receptacle, obstacles)
 
 
 def wholebody(request: dict, bundle: ModelBundle, *, job_id: str,
@@ -71,12 +130,12 @@ def wholebody(request: dict, bundle: ModelBundle, *, job_id: str,
     progress("preparing", 0, 1)
     scene = wholebody_scene(request)
     req = scene.request
-    seed = job_seed(req.seed, job_id)
+    seed = job_seed(req.get("seed"), job_id)
     t1 = time.perf_counter()
     result = synthesize_wholebody(
-        bundle, scene.object, scene.receptacle, req.hand, num_samples=req.num_samples, seed=seed,
-        gender=req.gender, betas=req.betas, profile=req.optimization.profile,
-        max_iterations=req.optimization.max_iterations, obstacles=scene.obstacles, progress=progress)
+        bundle, scene.object, scene.receptacle, req["hand"], num_samples=req["num_samples"], seed=seed,
+        gender=req["gender"], betas=req.get("betas"), profile=req["optimization"]["profile"],
+        max_iterations=req["optimization"].get("max_iterations"), obstacles=scene.obstacles, progress=progress)
     t2 = time.perf_counter()
     samples = [s.as_dict() for s in result.samples]
     bodies = {s.get(k, {}).get("body_model") for s in samples for k in ("smplx", "mano")} - {None}

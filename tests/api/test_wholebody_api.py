@@ -9,9 +9,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from service.procedural import scenes
+from service.schemas.wholebody import WholeBodyRequest
+from service.usecases.packed_mesh import unpack_mesh
+from service.usecases.wholebody import STORED_FORMAT, wholebody_scene
 from tests.helpers.checkpoints import random_checkpoints
 from tests.helpers.clients import error, make_client, mesh_json, set_field
 from tests.helpers.paths import ROOT
@@ -126,6 +130,42 @@ def test_idempotency_key_same_request_same_job_other_request_409(client):
     assert other.json()["job_id"] != a.json()["job_id"]
     for job_id in (a.json()["job_id"], other.json()["job_id"]):
         client.delete(f"/v1/jobs/{job_id}")
+
+
+def test_an_idempotent_replay_compares_the_request_not_its_json_text(client):
+    h = {"Idempotency-Key": "shelf-order-3"}
+    a = client.post("/v1/wholebody", json=REQUEST, headers=h)
+    spelled_out = {"optimization": REQUEST["optimization"], "gender": "neutral", "obstacles": [],
+                   **{k: v for k, v in reversed(REQUEST.items()) if k != "optimization"}}
+    text = json.dumps(spelled_out, indent=2).replace(": 3,", ": 3.0,", 1)  # the seed as 3.0, keys reordered
+    b = client.post("/v1/wholebody", content=text, headers={**h, "content-type": "application/json"})
+    assert b.status_code == 202 and b.json()["job_id"] == a.json()["job_id"], b.text
+    moved = json.loads(json.dumps(REQUEST))
+    moved["receptacle"]["mesh"]["vertices"][0][0] += 1e-9  # one coordinate: another receptacle
+    error(client.post("/v1/wholebody", json=moved, headers=h), 409, "idempotency_conflict")
+    client.delete(f"/v1/jobs/{a.json()['job_id']}")
+
+
+def test_the_job_stores_the_validated_meshes_and_the_worker_reads_them_without_validating(client, monkeypatch):
+    r = client.post("/v1/wholebody", json={**REQUEST, "seed": 21, "wait_s": 0.0})
+    stored = client.app.state.jobs.get(r.json()["job_id"]).request
+    client.delete(r.headers["location"])
+    assert stored["stored_format"] == STORED_FORMAT and "wait_s" not in stored and stored["seed"] == 21
+    for field in ("object", "receptacle"):
+        v, f = unpack_mesh(stored[field]["mesh"])  # the parsed values themselves
+        assert np.array_equal(v, np.asarray(REQUEST[field]["mesh"]["vertices"], dtype=np.float64))
+        assert np.array_equal(f, np.asarray(REQUEST[field]["mesh"]["faces"]))
+    as_sent = dict(REQUEST)  # what a service before the packed layout stored
+    again = wholebody_scene(as_sent)  # (validated, as it was then)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the stored request was validated again")
+
+    monkeypatch.setattr(WholeBodyRequest, "model_validate", refuse)
+    scene = wholebody_scene(stored)
+    for a, b in ((scene.object, again.object), (scene.receptacle, again.receptacle)):
+        assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+    assert scene.request["hand"] == "right" and scene.request["optimization"]["max_iterations"] == 40
 
 
 def test_wait_s_on_a_job_that_cannot_finish_returns_202_after_waiting(client):

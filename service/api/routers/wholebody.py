@@ -45,10 +45,10 @@ async def submit_wholebody(req: WholeBodyRequest, request: Request,
                            bundle: ModelBundle = Depends(get_bundle), settings: Settings = Depends(get_settings),
                            jobs: JobBackend = Depends(get_jobs),
                            caller: Caller | None = Depends(authenticate)) -> Response:
-    await asyncio.to_thread(use_case.check_submission, req, bundle, limits=mesh_limits(settings),
-                            max_samples=settings.max_wholebody_samples)
-    return await submit_job(request, jobs, KIND, req.job_request(), idempotency_key=idempotency_key,
-                            wait_s=req.wait_s, owner=owner_of(caller))
+    stored = await asyncio.to_thread(use_case.check_submission, req, bundle, limits=mesh_limits(settings),
+                                     max_samples=settings.max_wholebody_samples)
+    return await submit_job(request, jobs, KIND, stored, idempotency_key=idempotency_key, wait_s=req.wait_s,
+                            owner=owner_of(caller))
 
 
 def _finished_sample(job_id: str, sample: int, jobs: JobBackend, owner: str | None) -> tuple[dict, dict] | Response:

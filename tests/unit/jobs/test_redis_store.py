@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 
 from service.jobs.backend import (
@@ -19,6 +20,7 @@ from service.jobs.backend import (
 )
 from service.jobs.redis_store import RedisJobStore
 from service.jobs.states import JobStatus
+from service.usecases.packed_mesh import pack_mesh, unpack_mesh
 from tests.helpers.processes import free_port
 
 TTL = 3600.0
@@ -102,6 +104,19 @@ def test_cancel_queued_running_final_and_unknown(store):
         store.cancel(running.job_id, ttl_s=TTL)
     with pytest.raises(JobNotFound):
         store.cancel("no-such-job", ttl_s=TTL)
+
+
+def test_a_stored_request_with_packed_meshes_comes_back_as_stored_and_keys_replays_by_content(store):
+    v, f = np.random.default_rng(1).standard_normal((300, 3)), np.arange(900).reshape(300, 3) % 300
+    request = {"receptacle": {"mesh": pack_mesh(v, f)}, "hand": "right", "stored_format": 2}
+    job, _ = submit(store, request, idempotency_key="scene-1")
+    back = store.get(job.job_id).request
+    assert back == request and np.array_equal(unpack_mesh(back["receptacle"]["mesh"])[0], v)
+    same = {"stored_format": 2, "hand": "right", "receptacle": {"mesh": pack_mesh(v.copy(), f.copy())}}
+    assert submit(store, same, idempotency_key="scene-1") == (store.get(job.job_id), False)
+    v[0, 0] += 1e-12
+    with pytest.raises(IdempotencyConflict):
+        submit(store, {**request, "receptacle": {"mesh": pack_mesh(v, f)}}, idempotency_key="scene-1")
 
 
 def test_owners_see_their_own_jobs_and_idempotency_keys_are_per_owner(store):
