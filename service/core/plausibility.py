@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import ConvexHull, Delaunay, QhullError
+from scipy.spatial import ConvexHull, QhullError
 
 from service.core.cache import once_per
 
@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 
 SUPPORT_M = 0.02  # vertices this close to the floor (above or below it) make the base of support
 LEG_SUPPORT_M = 0.03  # a leg whose lowest vertex is this close to the floor (above or below it) is supported
+ON_HULL_M = 1e-12  # a point this close outside a convex hull's facet is on it (and counts as inside)
 COP_DECAY_PER_M = 100.0  # IPMAN's pressure exp(−k·h) of a vertex h above the floor ...
 COP_CONTACT_M = 0.1  # ... for vertices up to this high
 PELVIS, NECK = 0, 12
@@ -103,12 +104,14 @@ def trunk_lean_deg(joints: np.ndarray) -> float:
 
 
 def inside_share(points: np.ndarray, hull_of: np.ndarray) -> float:
-    """The share of 3-D points inside the convex hull of the points ``hull_of`` (0 for a hull without volume)."""
+    """The share of 3-D points inside the convex hull of the points ``hull_of`` (0 for a hull without volume):
+    behind every facet plane, points on the boundary counted in (within :data:`ON_HULL_M`)."""
     try:
-        tri = Delaunay(np.asarray(hull_of, dtype=np.float64))
+        planes = ConvexHull(np.asarray(hull_of, dtype=np.float64)).equations  # outward unit normals, offsets
     except QhullError:
         return 0.0
-    return float((tri.find_simplex(np.asarray(points, dtype=np.float64)) >= 0).mean())
+    p = np.asarray(points, dtype=np.float64)
+    return float(((p @ planes[:, :3].T + planes[:, 3]) <= ON_HULL_M).all(axis=1).mean())
 
 
 def plausibility(vertices: np.ndarray, faces: np.ndarray, joints: np.ndarray, regions: BodyRegions,

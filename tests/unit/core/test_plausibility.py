@@ -79,3 +79,16 @@ def test_a_lifted_body_has_no_support_and_a_head_in_a_box_is_inside(bundle):
     box = trimesh.creation.box(np.ptp(head, 0) + 0.02).apply_translation((head.min(0) + head.max(0)) / 2)
     around_head = box.vertices
     assert P.plausibility(v, f, j, regions, receptacle_hull=around_head)["head_in_receptacle_share"] == 1.0
+
+
+def test_inside_a_convex_hull_agrees_with_a_delaunay_point_location_boundary_included():
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(0)
+    hull_of = trimesh.creation.icosphere(2).vertices * [0.8, 0.5, 1.2] + [0.3, -0.2, 0.9]
+    points = rng.uniform(hull_of.min(0) - 0.2, hull_of.max(0) + 0.2, (5000, 3))
+    points[:40] = hull_of[:40]  # on the boundary
+    oracle = (Delaunay(hull_of).find_simplex(points) >= 0).mean()
+    assert P.inside_share(points, hull_of) == oracle
+    flat = np.c_[hull_of[:, :2], np.zeros(len(hull_of))]
+    assert P.inside_share(points, flat) == 0.0  # a hull without volume holds nothing
