@@ -29,14 +29,22 @@ def free_port() -> int:
 
 
 def proc_memory_mb(pid: int) -> dict[str, float]:
-    """VmRSS and VmHWM (peak) of a process, MiB (NaN when it is gone)."""
+    """VmRSS and VmHWM (peak) of a process, and from ``smaps_rollup`` its proportional share (Pss: shared pages
+    divided among the processes that map them) and its private pages, MiB (NaN when it is gone)."""
     out = {}
     with contextlib.suppress(OSError):
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             key, _, value = line.partition(":")
             if key in ("VmRSS", "VmHWM"):
                 out[key] = int(value.split()[0]) / 1024.0
-    return {"rss_mb": out.get("VmRSS", float("nan")), "peak_rss_mb": out.get("VmHWM", float("nan"))}
+    with contextlib.suppress(OSError):
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()[1:]:
+            key, _, value = line.partition(":")
+            if key in ("Pss", "Private_Clean", "Private_Dirty"):
+                out[key] = int(value.split()[0]) / 1024.0
+    nan = float("nan")
+    return {"rss_mb": out.get("VmRSS", nan), "peak_rss_mb": out.get("VmHWM", nan), "pss_mb": out.get("Pss", nan),
+            "private_mb": out.get("Private_Clean", nan) + out.get("Private_Dirty", nan)}
 
 
 def children(pid: int) -> list[int]:
@@ -126,7 +134,7 @@ class ServiceProcess:
         """Resident memory of the API process and of its worker (:func:`proc_memory_mb`)."""
         worker = self.worker_pid()
         return {"api": proc_memory_mb(self.proc.pid),
-                "worker": proc_memory_mb(worker) if worker else {"rss_mb": float("nan"), "peak_rss_mb": float("nan")}}
+                "worker": proc_memory_mb(worker if worker else -1)}
 
     def __enter__(self) -> ServiceProcess:
         return self.start()

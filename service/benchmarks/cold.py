@@ -12,6 +12,7 @@ of the API and the worker come from ``/proc``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import statistics
@@ -87,6 +88,32 @@ def job_body(scene: ColdScene, seed: int) -> dict:
             "num_samples": 1, "seed": seed, "optimization": {"profile": "fast"}}
 
 
+MAPPING_GROUPS = (("torch", "/torch/"), ("numba and llvmlite", "llvmlite"), ("numba and llvmlite", "/numba/"))
+
+
+def mapped_rss_mb(pid: int) -> dict[str, float]:
+    """A process's resident MiB by what is mapped (``/proc/PID/smaps``): torch's libraries, numba's and llvmlite's,
+    other shared libraries, and the heap with the anonymous mappings (Python objects, arrays, tensors)."""
+    out: dict[str, float] = {}
+    group = "other"
+    with contextlib.suppress(OSError):
+        for line in Path(f"/proc/{pid}/smaps").read_text().splitlines():
+            head = line.split(maxsplit=5)
+            if len(head) >= 5 and "-" in head[0] and ":" not in head[0]:  # a mapping's header line
+                path = head[5].strip() if len(head) > 5 else ""
+                group = next((name for name, marker in MAPPING_GROUPS if marker in path), None) or (
+                    "heap and anonymous" if path in ("", "[heap]") else
+                    "other shared libraries" if ".so" in path else "other")
+            elif line.startswith("Rss:"):
+                out[group] = out.get(group, 0.0) + int(line.split()[1]) / 1024.0
+    return out
+
+
+def _mappings(service: ServiceProcess) -> dict[str, dict[str, float]]:
+    worker = service.worker_pid()
+    return {"api": mapped_rss_mb(service.proc.pid), "worker": mapped_rss_mb(worker) if worker else {}}
+
+
 def _ts(iso: str) -> float:
     return datetime.fromisoformat(iso.replace("Z", "+00:00")).timestamp()
 
@@ -142,6 +169,7 @@ def run(tree: Path = REPO_ROOT, *, repeats: int = 2, jobs: int = 50, names: tupl
         service = ServiceProcess(folder, tree=tree, env={"GRASP_WORKERS": "1", "GRASP_TORCH_THREADS": "1"})
         report["start_s"] = service.start(300.0, wait_for_worker=True).start_s
         report["memory_after_start"] = service.memory()
+        report["mappings_after_start"] = _mappings(service)
         try:
             with httpx.Client(base_url=service.base_url, timeout=120.0) as client:
                 report["warm_up_job"] = run_job(client, warm_body)
@@ -171,6 +199,7 @@ def run(tree: Path = REPO_ROOT, *, repeats: int = 2, jobs: int = 50, names: tupl
                 report["jobs_after_restart"] = done
                 report["cycled_jobs"] = _median_job(more) if more else None
                 report["memory_after_jobs"] = service.memory()
+                report["mappings_after_jobs"] = _mappings(service)
         finally:
             service.stop(60.0)
     report["load_avg_end"] = os.getloadavg()[0]
@@ -202,6 +231,12 @@ def format_table(report: dict) -> str:
             lines.append(f"| {key.removeprefix('memory_').replace('_', ' ')} | {m['api']['rss_mb']:.0f} | "
                          f"{m['api']['peak_rss_mb']:.0f} | {m['worker']['rss_mb']:.0f} | "
                          f"{m['worker']['peak_rss_mb']:.0f} |")
+    for key in ("mappings_after_start", "mappings_after_jobs"):
+        for proc, groups in report.get(key, {}).items():
+            if groups:
+                cells = ", ".join(f"{name} {mb:.0f}" for name, mb in sorted(groups.items(), key=lambda g: -g[1])
+                                  if mb >= 0.5)
+                lines.append(f"- {proc} {key.removeprefix('mappings_').replace('_', ' ')} (MiB resident): {cells}")
     lines.append("")
     lines.append(f"service start {report['start_s']:.1f} s, restart {report['restart_s']:.1f} s; "
                  f"{report['jobs_after_restart']} jobs after the restart; load average {report['load_avg']:.2f} → "

@@ -8,7 +8,7 @@ from datetime import UTC, datetime
 
 import pytest
 
-from service.benchmarks.cold import cold_scenes, format_table, job_body, job_figures
+from service.benchmarks.cold import cold_scenes, format_table, job_body, job_figures, mapped_rss_mb
 from service.core.geometry.mesh import part_labels
 from service.procedural import scenes
 from service.service_process import proc_memory_mb
@@ -42,8 +42,13 @@ def test_memory_comes_from_proc_and_the_table_has_every_phase():
                                      "after_restart": job}},
               "memory_after_start": memory, "memory_after_jobs": memory, "start_s": 5.0, "restart_s": 4.0,
               "jobs_after_restart": 50, "load_avg": 0.5, "load_avg_end": 1.0, "cpus": 2}
+    report["mappings_after_jobs"] = {"api": {"heap and anonymous": 120.0, "torch": 0.2}, "worker": {}}
     table = format_table(report)
     assert "| pod_10k | 9608 | no | first | 10 |" in table and "| after jobs | 400 | 410 | 600 | 650 |" in table
+    assert "- api after jobs (MiB resident): heap and anonymous 120" in table and "torch" not in table
+    mapped = mapped_rss_mb(os.getpid())
+    assert mapped["heap and anonymous"] > 0 and mapped["other shared libraries"] > 0  # numpy's, at least
+    assert sum(mapped.values()) == pytest.approx(mem["rss_mb"], rel=0.2)
 
 
 def test_a_jobs_figures_split_its_wall_time_into_submission_queue_worker_and_the_rest():
