@@ -109,6 +109,23 @@ def bench_cold(tree: Path | None, repeats: int, jobs: int, names: tuple[str, ...
         write_json(json_out, report, indent=2, announce=False)
 
 
+@bench.command("api-start")
+@click.option("--tree", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
+              help="Benchmark the service of this checkout (default: this one).")
+@click.option("--rounds", default=2, show_default=True, help="Starts in each mode (alternating).")
+@path_option("--json-out", dir_okay=False, help="Also write the results as JSON.")
+def bench_api_start(tree: Path | None, rounds: int, json_out: Path | None) -> None:
+    """A fresh API process (no workers): its start and memory, and its first synchronous /v1/grasp and
+    /v1/reaching-body requests, with the inference side loaded on first use and with GRASP_API_PRELOAD=true."""
+    from service.benchmarks.api_start import format_table, run
+    from service.core.paths import REPO_ROOT
+
+    report = run(tree or REPO_ROOT, rounds=rounds, log=click.echo)
+    click.echo(format_table(report))
+    if json_out is not None:
+        write_json(json_out, report, indent=2, announce=False)
+
+
 @bench.command("jobs")
 @click.option("--url", default="http://127.0.0.1:8000", show_default=True, help="Base URL of a running service.")
 @click.option("--jobs", "n_jobs", default=12, show_default=True, help="Whole-body jobs in each burst.")

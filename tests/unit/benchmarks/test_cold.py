@@ -67,3 +67,14 @@ def test_a_jobs_figures_split_its_wall_time_into_submission_queue_worker_and_the
     assert out["metrics"] == {"touching": True}
     with pytest.raises(RuntimeError, match="j1 failed"):
         job_figures(job | {"status": "failed", "error": {"code": "unreachable"}}, t0, t0, t0)
+
+
+def test_the_api_start_table_has_each_mode_and_round():
+    from service.benchmarks.api_start import MODES, format_table as api_table
+
+    memory = {"rss_mb": 145.0, "peak_rss_mb": 150.0}
+    result = {"start_s": 2.0, "memory_ready": memory, "memory_after": {"rss_mb": 600.0}, "grasp_first_ms": 1900.0,
+              "grasp_second_ms": 35.0, "reaching_body_first_ms": 800.0, "reaching_body_second_ms": 50.0}
+    table = api_table({"rounds": {mode: [result] for mode in MODES}})
+    assert "| lazy | 2.0 | 145 | 1900 / 35 | 800 / 50 | 600 |" in table and "| preload |" in table
+    assert MODES["preload"] == {"GRASP_API_PRELOAD": "true"}

@@ -21,7 +21,7 @@ COMMANDS = {
     "train cgrasp", "train refinenet", "train cgrasp-preview", "train creach",
     "eval cgrasp", "eval fetch-real", "eval creach", "eval wholebody", "eval contact-ceiling",
     "bench grasp", "bench bodies", "bench reaching-field", "bench reaching-body", "bench load", "bench jobs",
-    "bench cold",
+    "bench cold", "bench api-start",
     "keys new",
 }
 
