@@ -96,8 +96,9 @@ class JobBackend(Protocol):
         """Queue a job; returns it and whether it was created (False: an idempotent resubmission).
         :class:`QueueFull` or :class:`QuotaExceeded` (the owner's cap on queued and running jobs) when over."""
 
-    def get(self, job_id: str, *, owner: str | None = None) -> JobRecord:
-        """The job, or :class:`JobNotFound`."""
+    def get(self, job_id: str, *, owner: str | None = None, with_request: bool = True) -> JobRecord:
+        """The job, or :class:`JobNotFound`; ``with_request=False`` leaves its request unread (``{}``), for the
+        polls of a job whose request holds meshes."""
 
     def version(self, job_id: str, *, owner: str | None = None) -> tuple[int, JobStatus]:
         """The job's version and status (a cheap poll), or :class:`JobNotFound`."""

@@ -122,8 +122,8 @@ class CeleryBackend:
             return max(1, math.ceil(per_job * depth / workers))
         return 5
 
-    def get(self, job_id: str, *, owner: str | None = None) -> JobRecord:
-        return self.store.get(job_id, owner=owner)
+    def get(self, job_id: str, *, owner: str | None = None, with_request: bool = True) -> JobRecord:
+        return self.store.get(job_id, owner=owner, with_request=with_request)
 
     def version(self, job_id: str, *, owner: str | None = None) -> tuple[int, JobStatus]:
         return self.store.version(job_id, owner=owner)

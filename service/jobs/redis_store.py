@@ -102,12 +102,18 @@ class RedisJobStore:
         )
 
     @_reachable
-    def get(self, job_id: str, *, owner: str | None = None) -> JobRecord:
-        """The job with its request and result; with ``owner``, only that owner's (else :class:`JobNotFound`)."""
+    def get(self, job_id: str, *, owner: str | None = None, with_request: bool = True) -> JobRecord:
+        """The job with its result and (unless ``with_request=False``) its request; with ``owner``, only that
+        owner's (else :class:`JobNotFound`)."""
         pipe = self.client.pipeline(transaction=False)
-        pipe.hgetall(self._key("job", job_id))
+        if with_request:
+            pipe.hgetall(self._key("job", job_id))
+        else:
+            pipe.hmget(self._key("job", job_id), *LIST_FIELDS)
         pipe.get(self._key("result", job_id))
         h, result = pipe.execute()
+        if not with_request:
+            h = {k.encode(): v for k, v in zip(LIST_FIELDS, h, strict=True) if v is not None}
         if not h or (owner is not None and h.get(b"owner", b"").decode() != owner):
             raise JobNotFound(job_id)
         return self._record(job_id, h, result)

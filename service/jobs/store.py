@@ -59,7 +59,7 @@ CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, seq);
 CREATE INDEX IF NOT EXISTS jobs_by_owner ON jobs (owner, status, seq);
 CREATE UNIQUE INDEX IF NOT EXISTS jobs_idempotency ON jobs (owner, idempotency_key);
 """
-# What a job list reads: every column but the request (a whole-body request holds its meshes), as Redis lists do.
+# What a job list or a poll reads: every column but the request (a whole-body request holds its meshes).
 LIST_COLUMNS = ("job_id, kind, status, progress, result, error, attempts, created_at, started_at, finished_at, "
                 "version, owner")
 # Columns of the first schema (before owners), copied over when an older file is opened.
@@ -144,13 +144,15 @@ class JobStore:
             finished_at=row["finished_at"], version=row["version"], owner=row["owner"],
         )
 
-    def get(self, job_id: str, *, owner: str | None = None) -> JobRecord:
-        """The job; with ``owner``, only if that owner submitted it (else :class:`JobNotFound`, as if absent)."""
-        row = self._db().execute("SELECT * FROM jobs WHERE job_id = ? AND (? IS NULL OR owner = ?)",
+    def get(self, job_id: str, *, owner: str | None = None, with_request: bool = True) -> JobRecord:
+        """The job (without its request: ``with_request=False``); with ``owner``, only if that owner submitted it
+        (else :class:`JobNotFound`, as if absent)."""
+        columns = "*" if with_request else LIST_COLUMNS
+        row = self._db().execute(f"SELECT {columns} FROM jobs WHERE job_id = ? AND (? IS NULL OR owner = ?)",
                                  (job_id, owner, owner)).fetchone()
         if row is None:
             raise JobNotFound(job_id)
-        return self._record(row)
+        return self._record(row, with_request=with_request)
 
     def version(self, job_id: str, *, owner: str | None = None) -> tuple[int, JobStatus]:
         """Cheap poll for event streams: the record's version and status."""

@@ -59,7 +59,7 @@ async def submit_job(request: Request, jobs: JobBackend, kind: str, body: dict, 
         await asyncio.sleep(min(EVENT_POLL_S, max(0.0, deadline - time.monotonic())))
         _, status = await asyncio.to_thread(jobs.version, job.job_id, owner=owner)  # a cheap poll
     if status.final:  # the record once it ended
-        job = await asyncio.to_thread(jobs.get, job.job_id, owner=owner)
+        job = await asyncio.to_thread(jobs.get, job.job_id, owner=owner, with_request=False)
     headers = {"Location": links(request, job.job_id)["self"]}
     if not created:
         headers["Idempotent-Replayed"] = "true"
@@ -81,7 +81,7 @@ def list_jobs(request: Request, status: JobStatusName | None = None, limit: int 
             summary="A job, with its result")
 def get_job(job_id: str, request: Request, jobs: JobBackend = Depends(get_jobs),
             caller: Caller | None = Depends(authenticate)) -> dict:
-    return job_out(request, jobs.get(job_id, owner=owner_of(caller)))
+    return job_out(request, jobs.get(job_id, owner=owner_of(caller), with_request=False))
 
 
 @router.delete("/jobs/{job_id}", response_model=JobOut, operation_id="cancelJob",
@@ -106,7 +106,7 @@ async def job_events(job_id: str, jobs: JobBackend = Depends(get_jobs),
         while True:
             try:
                 version, status = await asyncio.to_thread(jobs.version, job_id, owner=owner)
-                job = (await asyncio.to_thread(jobs.get, job_id, owner=owner)
+                job = (await asyncio.to_thread(jobs.get, job_id, owner=owner, with_request=False)
                        if version != seen or status.final else None)
             except QueueUnavailable:  # Redis restarting: the stream waits for it (pings keep the connection)
                 await asyncio.sleep(1.0)

@@ -70,7 +70,8 @@ def test_a_jobs_figures_split_its_wall_time_into_submission_queue_worker_and_the
 
 
 def test_the_api_start_table_has_each_mode_and_round():
-    from service.benchmarks.api_start import MODES, format_table as api_table
+    from service.benchmarks.api_start import MODES
+    from service.benchmarks.api_start import format_table as api_table
 
     memory = {"rss_mb": 145.0, "peak_rss_mb": 150.0}
     result = {"start_s": 2.0, "memory_ready": memory, "memory_after": {"rss_mb": 600.0}, "grasp_first_ms": 1900.0,

@@ -3,6 +3,7 @@ progress, cancellation, idempotency, limits, retries; and the embedded backend's
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from datetime import datetime
 
@@ -140,6 +141,7 @@ def test_queued_jobs_cancel_at_once_and_limits_and_idempotency(idle_backend):
     assert cancelled.status == JobStatus.CANCELLED and cancelled.finished_at
     e, _ = b.submit("count", {"n": 5})  # a cancelled job frees its place
     assert b.get(e.job_id).request == {"n": 5}
+    assert b.get(e.job_id, with_request=False) == dataclasses.replace(b.get(e.job_id), request={})
     assert [j.job_id for j in b.list()] == [e.job_id, c.job_id, a.job_id]  # newest first
     assert all(j.request == {} for j in b.list())  # lists leave the (possibly large) requests unread
     assert [j.job_id for j in b.list(status=JobStatus.QUEUED)] == [e.job_id, c.job_id]

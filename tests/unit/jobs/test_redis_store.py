@@ -4,6 +4,7 @@ across replicas, the sweeper's steps (silent workers, the outbox, pruning) and a
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -112,6 +113,8 @@ def test_a_stored_request_with_packed_meshes_comes_back_as_stored_and_keys_repla
     job, _ = submit(store, request, idempotency_key="scene-1")
     back = store.get(job.job_id).request
     assert back == request and np.array_equal(unpack_mesh(back["receptacle"]["mesh"])[0], v)
+    poll = store.get(job.job_id, with_request=False)  # what the API's polls read: all but the request
+    assert poll.request == {} and poll == dataclasses.replace(store.get(job.job_id), request={})
     same = {"stored_format": 2, "hand": "right", "receptacle": {"mesh": pack_mesh(v.copy(), f.copy())}}
     assert submit(store, same, idempotency_key="scene-1") == (store.get(job.job_id), False)
     v[0, 0] += 1e-12
