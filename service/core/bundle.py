@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -105,6 +106,9 @@ class ModelBundle:
     derived: LRUCache = field(default_factory=lambda: LRUCache(64), repr=False)
     # grids and prepared objects kept across processes and restarts (GRASP_DATA_DIR/cache), None: not kept
     disk_cache: DiskCache | None = field(default=None, repr=False)
+    # repaired receptacle meshes by the content of the arrays they came from, for as long as a cached scene holds
+    # them: a worker's job on a scene it has seen skips the repair (and the memory stays the scene cache's)
+    scene_meshes: weakref.WeakValueDictionary = field(default_factory=weakref.WeakValueDictionary, repr=False)
     inference_only: bool = False  # networks without their training-only modules (a service process's bundle)
     torch_threads: int = 0  # positive: this process's torch intra-op threads, set when torch comes in
     _device: str | None = field(default=None, repr=False)

@@ -10,7 +10,7 @@ the API: what the job stores (:func:`stored_request`) carries its inline meshes 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, MutableMapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,17 +106,30 @@ def _arrays(mesh: dict, field: str, limits: MeshLimits) -> Arrays:
     return meshes.decode_mesh_bytes(mesh["data"], mesh["format"], field=field, limits=limits)
 
 
-def wholebody_scene(request: dict, limits: MeshLimits = STORED) -> WholeBodyScene:
-    """Rebuild the meshes of a stored whole-body request (in the worker, and for its scene files)."""
+def _scene_mesh(mesh: dict, field: str, limits: MeshLimits,
+                repaired: MutableMapping[str, trimesh.Trimesh] | None) -> trimesh.Trimesh:
+    """A stored receptacle or obstacle mesh repaired, or as ``repaired`` (by content) kept it."""
+    v, f = _arrays(mesh, field, limits)
+    key = meshes.content_hash(v, f) if repaired is not None else ""
+    found = repaired.get(key) if repaired is not None else None
+    if found is None:
+        found, _ = prepared_scene_mesh(v, f, field=field)
+        if repaired is not None:
+            repaired[key] = found
+    return found
+
+
+def wholebody_scene(request: dict, limits: MeshLimits = STORED,
+                    repaired: MutableMapping[str, trimesh.Trimesh] | None = None) -> WholeBodyScene:
+    """Rebuild the meshes of a stored whole-body request (in the worker, and for its scene files); ``repaired``
+    (a bundle's ``scene_meshes``) gives back receptacle meshes repaired before, and keeps the new ones."""
     if request.get("stored_format") != STORED_FORMAT:
         request = _as_stored(request, limits)
     obj = request["object"]
     pose = (obj["pose"]["rotation"], obj["pose"]["translation"]) if obj.get("pose") else None
     prepared = prepared_object(*_arrays(obj["mesh"], "object.mesh", limits), pose)
-    receptacle, _ = prepared_scene_mesh(*_arrays(request["receptacle"]["mesh"], "receptacle.mesh", limits),
-                                        field="receptacle.mesh")
-    obstacles = [prepared_scene_mesh(*_arrays(m, f"obstacles[{i}]", limits), field=f"obstacles[{i}]")[0]
-                 for i, m in enumerate(request["obstacles"])]
+    receptacle = _scene_mesh(request["receptacle"]["mesh"], "receptacle.mesh", limits, repaired)
+    obstacles = [_scene_mesh(m, f"obstacles[{i}]", limits, repaired) for i, m in enumerate(request["obstacles"])]
     return WholeBodyScene(request, prepared.mesh, receptacle, obstacles)
 
 
@@ -128,7 +141,7 @@ def wholebody(request: dict, bundle: ModelBundle, *, job_id: str,
 
     t0 = time.perf_counter()
     progress("preparing", 0, 1)
-    scene = wholebody_scene(request)
+    scene = wholebody_scene(request, repaired=bundle.scene_meshes)
     req = scene.request
     seed = job_seed(req.get("seed"), job_id)
     t1 = time.perf_counter()

@@ -6,7 +6,9 @@ No worker runs here (``workers=0``), so every accepted job stays queued; running
 
 from __future__ import annotations
 
+import gc
 import json
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +168,23 @@ def test_the_job_stores_the_validated_meshes_and_the_worker_reads_them_without_v
     for a, b in ((scene.object, again.object), (scene.receptacle, again.receptacle)):
         assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
     assert scene.request["hand"] == "right" and scene.request["optimization"]["max_iterations"] == 40
+
+
+def test_a_worker_repairs_a_receptacle_once_while_something_holds_it(client):
+    r = client.post("/v1/wholebody", json={**REQUEST, "seed": 22})
+    stored = client.app.state.jobs.get(r.json()["job_id"]).request
+    client.delete(r.headers["location"])
+    kept = weakref.WeakValueDictionary()  # as a worker's bundle.scene_meshes: its cached scenes hold the meshes
+    first = wholebody_scene(stored, repaired=kept)
+    again = wholebody_scene(stored, repaired=kept)
+    assert again.receptacle is first.receptacle and len(kept) == 1
+    fresh = wholebody_scene(stored).receptacle
+    assert fresh is not first.receptacle
+    assert np.array_equal(fresh.vertices, first.receptacle.vertices) and np.array_equal(fresh.faces,
+                                                                                        first.receptacle.faces)
+    del first, again
+    gc.collect()
+    assert len(kept) == 0  # nothing holds it any more: it went
 
 
 def test_wait_s_on_a_job_that_cannot_finish_returns_202_after_waiting(client):
