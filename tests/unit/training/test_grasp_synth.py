@@ -52,6 +52,32 @@ def _object_mesh(manifest: dict, index: int):
     return obj.mesh
 
 
+# -- the object's distance grid --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("family", ["box", "torus"])
+def test_sdf_grid_is_near_exact_by_the_surface_and_signs_inside(family):
+    """Within 3 mm of the surface the grid (exact at its nodes there) is within 0.3 mm of the exact signed
+    distance but next to edges (where trilinear interpolation rounds the kink off); points 6 mm out read
+    positive, normals point outwards."""
+    spec = next(s for s in list_objects(2) if s.family == family)
+    mesh = generate(spec).mesh
+    exact = MeshSDF(mesh.vertices, mesh.faces)
+    grid = gs.SDFGrid(mesh, exact=exact)
+    rng = np.random.default_rng(0)
+    pts, fid = __import__("trimesh").sample.sample_surface(mesh, 3000, seed=1)
+    offsets = rng.uniform(-0.003, 0.003, size=len(pts))
+    q = pts + offsets[:, None] * mesh.face_normals[fid]
+    d = grid(_t(q)).numpy()
+    err = np.abs(d - exact.signed_distance(q))
+    assert np.quantile(err, 0.95) < 3e-4 and err.max() < 2e-3
+    deep = pts + 0.006 * mesh.face_normals[fid]
+    assert np.mean(grid(_t(deep)).numpy() > 0.004) > 0.99
+    n = grid.normal(_t(pts)).numpy()
+    cos = (n * mesh.face_normals[fid]).sum(1)
+    assert np.mean(cos > 0.9) > 0.9 and np.mean(cos > 0.5) > 0.99
+
+
 # -- force closure ----------------------------------------------------------------------------------------------
 
 def test_force_closure_accepts_two_antipodal_pairs_on_a_box():
@@ -234,7 +260,7 @@ def test_transform_mano_moves_the_hand_rigidly(hands):
 
 # -- live synthesis: determinism, the writer, the CLI ------------------------------------------------------------
 
-TINY = gs.GraspSynthConfig(candidates=6, max_rounds=1, iterations=25, close_steps=12, grid_cells=36)
+TINY = gs.GraspSynthConfig(candidates=16, max_rounds=1, iterations=45, close_steps=12, grid_cells=36)
 
 
 def test_same_seed_same_output(tmp_path):
@@ -275,3 +301,31 @@ def test_committed_datasets_load_and_match_their_manifests():
         assert all(o["split"] == split for o in manifest["objects"])
         assert g["max_penetration_m"].max() <= gs.MAX_PENETRATION_M + 1e-6 and g["contact_fingers"][:, 4].all()
         assert all((root / s["path"]).stat().st_size < 20_000_000 for s in manifest["shards"])
+
+
+def test_shards_are_disjoint_resumable_and_indexed(tmp_path):
+    """Shards never share an object; a finished shard is skipped on a rerun, a damaged one made again; the index
+    gathers them into a manifest that load_grasps reads with each grasp pointing at its own object."""
+    from service.training.synth.grasps import shards as sh
+
+    fams = ["torus", "box"]
+    a, b = (sh.shard_specs(k, 3, families=fams) for k in (0, 1))
+    assert a and b and not {s.object_id for s in a} & {s.object_id for s in b}
+    assert all(s.split == "train" and s.family in fams for s in a + b)
+    made = sh.synthesize_shards(tmp_path, range(2), 3, 2, config=TINY, families=fams)
+    assert made == [0, 1]
+    first = sh.finished_shard(tmp_path, "train", 0)
+    assert first is not None and [o["object_id"] for o in first["objects"]] == [s.object_id for s in a]
+    assert sh.synthesize_shards(tmp_path, range(2), 3, 2, config=TINY, families=fams) == []
+    full = [k for k in range(2) if sh.finished_shard(tmp_path, "train", k)["count"]]
+    assert full, "the tiny configuration should accept grasps on these objects"
+    npz, _ = sh.shard_paths(tmp_path, "train", full[-1])
+    npz.write_bytes(npz.read_bytes()[:-10])
+    assert sh.finished_shard(tmp_path, "train", full[-1]) is None
+    assert sh.synthesize_shards(tmp_path, range(2), 3, 2, config=TINY, families=fams) == [full[-1]]
+    manifest = sh.index_shards(tmp_path)
+    assert manifest["count"] == sum(sh.finished_shard(tmp_path, "train", k)["count"] for k in range(2)) > 0
+    g, m = gs.load_grasps(tmp_path, "train")
+    assert len(g["global_orient"]) == m["count"] and m["n_objects"] == len(a) + len(b)
+    counts = np.bincount(g["object_index"], minlength=m["n_objects"])
+    assert counts.tolist() == [o["accepted"] for o in m["objects"]]
