@@ -39,7 +39,7 @@ from service.usecases.scene_input import (
 KIND = "wholebody"
 STORED = STORED_LIMITS
 NETWORKS_USED = ("cgrasp", "refinenet", "creach")
-STORED_FORMAT = 2  # the layout of stored_request's dicts ("stored_format"); 1: the request as sent (still read)
+STORED_FORMAT = 2  # stored_request's layout, its "stored_format" (none: the request as sent, still read)
 MESHES_APART = {"wait_s": True, "object": {"mesh": True}, "receptacle": True, "obstacles": True}
 Arrays = tuple[np.ndarray, np.ndarray]
 
