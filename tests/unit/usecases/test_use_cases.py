@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from service.core.bundle import ModelBundle
 from service.core.errors import CoreError
 from service.jobs.worker import JobFailed, load_handler
 from service.schemas.common import SEED_MAX
@@ -27,7 +28,7 @@ def test_a_core_error_in_a_job_fails_it_with_its_code():
     stages = []
 
     class Ctx:
-        job_id, bundle = "0123abcd" * 4, None
+        job_id, bundle = "0123abcd" * 4, ModelBundle()  # (nothing loaded: the job fails before it needs a model)
 
         @staticmethod
         def progress(stage: str, iteration: int, total: int) -> None:
