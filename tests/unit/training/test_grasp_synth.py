@@ -329,3 +329,21 @@ def test_shards_are_disjoint_resumable_and_indexed(tmp_path):
     assert len(g["global_orient"]) == m["count"] and m["n_objects"] == len(a) + len(b)
     counts = np.bincount(g["object_index"], minlength=m["n_objects"])
     assert counts.tolist() == [o["accepted"] for o in m["objects"]]
+
+
+def test_committed_shard_set_loads_and_its_objects_resolve():
+    """The large set made in shards (datasets/grasps_v2): every shard matches the index, every grasp meets the
+    acceptance criteria, and sampled objects rebuild to the content they were synthesised on."""
+    root = ROOT / "datasets" / "grasps_v2"
+    if not (root / "manifest_train.json").is_file():
+        pytest.skip("no committed shard set")
+    g, manifest = gs.load_grasps(root, "train")  # checks every shard's sha256 and count
+    assert len(g["global_orient"]) == manifest["count"] > 0 and manifest["complete"]
+    assert g["max_penetration_m"].max() <= gs.MAX_PENETRATION_M + 1e-6 and g["contact_fingers"][:, 4].all()
+    counts = np.bincount(g["object_index"], minlength=manifest["n_objects"])
+    assert counts.tolist() == [o["accepted"] for o in manifest["objects"]]
+    ids = [o["object_id"] for o in manifest["objects"]]
+    assert len(set(ids)) == len(ids) and all(o["split"] == "train" for o in manifest["objects"])
+    for i in np.random.default_rng(0).choice(len(ids), size=3, replace=False):
+        _object_mesh(manifest, int(i))  # asserts the content hash
+    assert all((root / s["path"]).stat().st_size < 20_000_000 for s in manifest["shards"])
