@@ -96,15 +96,16 @@ class JobBackend(Protocol):
         """Queue a job; returns it and whether it was created (False: an idempotent resubmission).
         :class:`QueueFull` or :class:`QuotaExceeded` (the owner's cap on queued and running jobs) when over."""
 
-    def get(self, job_id: str, *, owner: str | None = None) -> JobRecord:
-        """The job, or :class:`JobNotFound`."""
+    def get(self, job_id: str, *, owner: str | None = None, with_request: bool = True) -> JobRecord:
+        """The job, or :class:`JobNotFound`; ``with_request=False`` leaves its request unread (``{}``), for the
+        polls of a job whose request holds meshes."""
 
     def version(self, job_id: str, *, owner: str | None = None) -> tuple[int, JobStatus]:
         """The job's version and status (a cheap poll), or :class:`JobNotFound`."""
 
     def list(self, *, status: JobStatus | None = None, limit: int = 50,
              owner: str | None = None) -> list[JobRecord]:
-        """Newest first."""
+        """Newest first, without their requests (``request`` is ``{}``)."""
 
     def cancel(self, job_id: str, *, owner: str | None = None) -> JobRecord:
         """Cancel at once when queued, at the next iteration when running; :class:`JobFinished` when final."""

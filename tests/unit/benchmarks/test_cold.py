@@ -8,9 +8,10 @@ from datetime import UTC, datetime
 
 import pytest
 
-from service.benchmarks.cold import cold_scenes, format_table, job_body, job_figures, proc_memory_mb
-from service.core.geometry.distance_field import part_labels
+from service.benchmarks.cold import cold_scenes, format_table, job_body, job_figures, mapped_rss_mb
+from service.core.geometry.mesh import part_labels
 from service.procedural import scenes
+from service.service_process import proc_memory_mb
 
 
 def test_the_scenes_span_sizes_and_watertightness():
@@ -41,8 +42,13 @@ def test_memory_comes_from_proc_and_the_table_has_every_phase():
                                      "after_restart": job}},
               "memory_after_start": memory, "memory_after_jobs": memory, "start_s": 5.0, "restart_s": 4.0,
               "jobs_after_restart": 50, "load_avg": 0.5, "load_avg_end": 1.0, "cpus": 2}
+    report["mappings_after_jobs"] = {"api": {"heap and anonymous": 120.0, "torch": 0.2}, "worker": {}}
     table = format_table(report)
     assert "| pod_10k | 9608 | no | first | 10 |" in table and "| after jobs | 400 | 410 | 600 | 650 |" in table
+    assert "- api after jobs (MiB resident): heap and anonymous 120" in table and "torch" not in table
+    mapped = mapped_rss_mb(os.getpid())
+    assert mapped["heap and anonymous"] > 0 and mapped["other shared libraries"] > 0  # numpy's, at least
+    assert sum(mapped.values()) == pytest.approx(mem["rss_mb"], rel=0.2)
 
 
 def test_a_jobs_figures_split_its_wall_time_into_submission_queue_worker_and_the_rest():
@@ -61,3 +67,15 @@ def test_a_jobs_figures_split_its_wall_time_into_submission_queue_worker_and_the
     assert out["metrics"] == {"touching": True}
     with pytest.raises(RuntimeError, match="j1 failed"):
         job_figures(job | {"status": "failed", "error": {"code": "unreachable"}}, t0, t0, t0)
+
+
+def test_the_api_start_table_has_each_mode_and_round():
+    from service.benchmarks.api_start import MODES
+    from service.benchmarks.api_start import format_table as api_table
+
+    memory = {"rss_mb": 145.0, "peak_rss_mb": 150.0}
+    result = {"start_s": 2.0, "memory_ready": memory, "memory_after": {"rss_mb": 600.0}, "grasp_first_ms": 1900.0,
+              "grasp_second_ms": 35.0, "reaching_body_first_ms": 800.0, "reaching_body_second_ms": 50.0}
+    table = api_table({"rounds": {mode: [result] for mode in MODES}})
+    assert "| lazy | 2.0 | 145 | 1900 / 35 | 800 / 50 | 600 |" in table and "| preload |" in table
+    assert MODES["preload"] == {"GRASP_API_PRELOAD": "true"}
