@@ -73,29 +73,30 @@ def test_resolve_spec_is_what_the_listing_holds():
             C.resolve_spec(bad)
 
 
+MANIFESTS = sorted((REPO_ROOT / "datasets").glob("grasps*/manifest_*.json"))
+
+
 @pytest.mark.skipif(not (GRASPS / "manifest_train.json").is_file(), reason="datasets/grasps not present")
-def test_the_shipped_grasp_sets_objects_resolve_unchanged():
-    """The shipped grasp set was made before catalogue v2: its objects are found the way the trainers find them
-    (``list_objects(index + 1, seed=object_seed)``, by id) and by :func:`resolve_spec`, with the same seed and
-    split, and their rebuilt meshes have the manifest's content hashes (one object per family of each split)."""
-    for split in ("train", "val", "test"):
-        manifest = json.loads((GRASPS / f"manifest_{split}.json").read_text())
-        entries = manifest["objects"]
-        listed = {s.object_id: s for s in O.list_objects(max(e["index"] for e in entries) + 1,
-                                                          seed=manifest["object_seed"])}
-        listed_v2 = {s.object_id: s for s in O.list_objects(max(e["index"] for e in entries) + 1,
-                                                             seed=manifest["object_seed"], catalogue="v2")}
-        seen = set()
-        for e in entries:
-            spec = listed[e["object_id"]]
-            assert listed_v2[e["object_id"]] == spec
-            assert C.resolve_spec(e["object_id"], manifest["object_seed"]) == spec
-            assert (spec.family, spec.index, spec.seed, spec.split) == (e["family"], e["index"], e["seed"],
-                                                                        e["split"])
-            assert spec.family in O.CATALOGUES["v1"]
-            if spec.family not in seen:
-                seen.add(spec.family)
-                assert O.generate(spec).content_hash() == e["content_sha256"], e["object_id"]
+@pytest.mark.parametrize("path", MANIFESTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_the_shipped_grasp_sets_objects_resolve_unchanged(path: Path):
+    """The committed grasp sets were made from catalogue v1: their objects are found the way the trainers found
+    them (``list_objects(index + 1, seed=object_seed)``, by id), in the v2 listing and by :func:`resolve_spec`,
+    with the same seed and split, and their rebuilt meshes have the manifest's content hashes (one object per
+    family)."""
+    manifest = json.loads(path.read_text())
+    entries = manifest["objects"]
+    top = max(e["index"] for e in entries) + 1
+    listed = {s.object_id: s for s in O.list_objects(top, seed=manifest["object_seed"])}
+    listed_v2 = {s.object_id: s for s in O.list_objects(top, seed=manifest["object_seed"], catalogue="v2")}
+    seen = set()
+    for e in entries:
+        spec = listed[e["object_id"]]
+        assert listed_v2[e["object_id"]] == spec == C.resolve_spec(e["object_id"], manifest["object_seed"])
+        assert (spec.family, spec.index, spec.seed, spec.split) == (e["family"], e["index"], e["seed"], e["split"])
+        assert spec.family in O.CATALOGUES["v1"]
+        if spec.family not in seen:
+            seen.add(spec.family)
+            assert O.generate(spec).content_hash() == e["content_sha256"], e["object_id"]
 
 
 def test_survey_and_preview(tmp_path: Path):
