@@ -90,9 +90,11 @@ def _shard_range(value: str) -> range:
 @click.option("--seed", default=0, show_default=True, help="Seed; a shard depends only on it, its number and the "
               "arguments.")
 @click.option("--object-seed", default=0, show_default=True, help="Seed of the procedural object list.")
+@click.option("--catalogue", type=click.Choice(["v1", "v2"]), default="v2", show_default=True,
+              help="Object catalogue whose solid families the shards draw from (v1: the first 16 families).")
 @click.option("--time-limit", default=None, type=float, help="Start no new shard after this many minutes.")
 def synth_grasp_shards(out: Path, shard_range: str, per_family: int, per_object: int, split: str, seed: int,
-                       object_seed: int, time_limit: float | None) -> None:
+                       object_seed: int, catalogue: str, time_limit: float | None) -> None:
     """Resumable grasp synthesis in seeded shards: finished shards are skipped, others (re)made; then run
     `synth grasp-index` to gather them into the split's manifest."""
     from tqdm import tqdm
@@ -108,6 +110,7 @@ def synth_grasp_shards(out: Path, shard_range: str, per_family: int, per_object:
 
         made = synthesize_shards(out, shards, per_family, per_object, split=split, seed=seed,
                                  object_seed=object_seed, command=command_line(), on_shard=on_shard,
+                                 catalogue=catalogue,
                                  time_budget_s=None if time_limit is None else time_limit * 60.0)
     click.echo(f"made {len(made)} shard(s) under {out}; run `grasp-service synth grasp-index --out {out}`")
 

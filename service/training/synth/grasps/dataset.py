@@ -23,14 +23,14 @@ from service.training.synth.grasps.synthesizer import GraspSynthesizer
 
 
 def select_objects(n: int, split: str, object_seed: int = 0, families: Sequence[str] | None = None) -> list:
-    """The first ``n`` object specs of a split, round-robin over the families (all, or ``families``;
+    """The first ``n`` object specs of a split, round-robin over the families (catalogue v1's, or ``families``;
     deterministic)."""
-    from service.procedural.objects import FAMILIES, list_objects
+    from service.procedural.objects import CATALOGUES, list_objects
 
-    per_family: dict[str, list] = {f: [] for f in (FAMILIES if families is None else families)}
+    per_family: dict[str, list] = {f: [] for f in (CATALOGUES["v1"] if families is None else families)}
     n_per = 8
     while True:
-        specs = [s for s in list_objects(n_per, seed=object_seed) if s.split == split]
+        specs = [s for s in list_objects(n_per, seed=object_seed, families=list(per_family)) if s.split == split]
         for f in per_family:
             per_family[f] = [s for s in specs if s.family == f]
         avail = sum(len(v) for v in per_family.values())

@@ -20,7 +20,8 @@ def render_preview(directory: str | Path, split: str, path: str | Path, n: int =
     contact between hand and object is in sight)."""
     from service.core.bodies.registry import BodyModels
     from service.core.render import PALETTE, MeshItem, encode_png, render_views, tile_grid
-    from service.procedural.objects import generate, list_objects
+    from service.procedural.catalogue import resolve_spec
+    from service.procedural.objects import generate
 
     g, manifest = load_grasps(directory, split)
     hand = BodyModels().get(HAND_ASSET)
@@ -40,9 +41,7 @@ def render_preview(directory: str | Path, split: str, path: str | Path, n: int =
         oi = int(g["object_index"][i])
         if oi not in meshes:
             entry = manifest["objects"][oi]
-            spec = next(s for s in list_objects(entry["index"] + 1, seed=manifest["object_seed"])
-                        if s.object_id == entry["object_id"])
-            meshes[oi] = generate(spec).mesh
+            meshes[oi] = generate(resolve_spec(entry["object_id"], manifest["object_seed"])).mesh
         mesh = meshes[oi]
         r, t = g["object_rotation"][i], g["object_translation"][i]
         with torch.no_grad():

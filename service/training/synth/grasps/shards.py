@@ -1,9 +1,10 @@
 """A large grasp dataset made in resumable, seeded shards, and the split manifest that gathers them.
 
-Shard K of a split holds that split's instances K·m … (K+1)·m − 1 of every family (m = ``per_family``), so two
-shards never share an object, whichever families a later run adds. Each shard is written as
-``shards/<split>_<K>.npz`` and then ``shards/<split>_<K>.json`` (its manifest, with the npz's sha256); a shard
-whose manifest is there and matches is done and skipped on a rerun, anything else is made again. Runs in several
+Shard K of a split holds that split's instances K·m … (K+1)·m − 1 of every solid family of the chosen object
+catalogue (m = ``per_family``), so two shards never share an object, whichever families a later shard adds.
+Each shard is written as ``shards/<split>_<K>.npz`` and then ``shards/<split>_<K>.json`` (its manifest, with the
+npz's sha256); a shard whose manifest is there and matches is done and skipped on a rerun, anything else is made
+again. Runs in several
 processes take disjoint shard ranges. :func:`index_shards` writes ``manifest_<split>.json`` over the finished
 shards, which :func:`~service.training.synth.grasps.dataset.load_grasps` reads like any other.
 """
@@ -26,13 +27,14 @@ SHARD_FORMAT = "grasp-shard-v1"
 
 
 def shard_specs(shard: int, per_family: int, split: str = "train", object_seed: int = 0,
-                families: Sequence[str] | None = None) -> list:
-    """The object specs of one shard: the split's instances ``shard·per_family`` … of every family, family by
-    family."""
-    from service.procedural.objects import list_objects
+                families: Sequence[str] | None = None, catalogue: str = "v1") -> list:
+    """The object specs of one shard: the split's instances ``shard·per_family`` … of every solid family of
+    ``catalogue`` (or of ``families``), family by family."""
+    from service.procedural.objects import CATALOGUES, SURFACE_FAMILIES, list_objects
 
+    fams = [f for f in (CATALOGUES[catalogue] if families is None else families) if f not in SURFACE_FAMILIES]
     lo = shard * per_family
-    return [s for s in list_objects(lo + per_family, seed=object_seed, families=families)
+    return [s for s in list_objects(lo + per_family, seed=object_seed, families=fams)
             if s.index >= lo and s.split == split]
 
 
@@ -58,13 +60,13 @@ def finished_shard(out: Path, split: str, shard: int) -> dict | None:
 
 def synthesize_shard(out: str | Path, shard: int, per_family: int, per_object: int, split: str = "train",
                      seed: int = 0, object_seed: int = 0, config: GraspSynthConfig | None = None,
-                     families: Sequence[str] | None = None, command: str = "",
+                     families: Sequence[str] | None = None, command: str = "", catalogue: str = "v1",
                      synth: GraspSynthesizer | None = None, progress: Callable[[int], None] | None = None,
                      on_object: Callable[[str, ObjectResult], None] | None = None) -> dict:
     """Make one shard (its objects, then arrays and manifest, each written atomically); returns its manifest."""
     t0 = time.perf_counter()
     synth = synth or GraspSynthesizer(config=config or GraspSynthConfig())
-    specs = shard_specs(shard, per_family, split, object_seed, families)
+    specs = shard_specs(shard, per_family, split, object_seed, families, catalogue)
     run = synthesize_objects(synth, specs, per_object, seed, progress, on_object)
     npz, meta = shard_paths(Path(out), split, shard)
     npz.parent.mkdir(parents=True, exist_ok=True)
@@ -77,6 +79,7 @@ def synthesize_shard(out: str | Path, shard: int, per_family: int, per_object: i
         "per_object": per_object,
         "seed": seed,
         "object_seed": object_seed,
+        "catalogue": catalogue,
         "families": sorted({s.family for s in specs}),
         "command": command,
         "count": entry["count"],
@@ -99,7 +102,7 @@ def synthesize_shard(out: str | Path, shard: int, per_family: int, per_object: i
 def synthesize_shards(out: str | Path, shards: Iterable[int], per_family: int, per_object: int,
                       split: str = "train", seed: int = 0, object_seed: int = 0,
                       config: GraspSynthConfig | None = None, families: Sequence[str] | None = None,
-                      command: str = "", time_budget_s: float | None = None,
+                      command: str = "", catalogue: str = "v1", time_budget_s: float | None = None,
                       on_shard: Callable[[int, dict, bool], None] | None = None,
                       progress: Callable[[int], None] | None = None) -> list[int]:
     """Make the shards not yet finished, in order, until ``time_budget_s`` runs out (checked between shards);
@@ -113,7 +116,7 @@ def synthesize_shards(out: str | Path, shards: Iterable[int], per_family: int, p
             if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
                 break
             done = synthesize_shard(out, k, per_family, per_object, split, seed, object_seed, families=families,
-                                    command=command, synth=synth, progress=progress)
+                                    command=command, catalogue=catalogue, synth=synth, progress=progress)
             made.append(k)
         if on_shard is not None:
             on_shard(k, done, k not in made)
