@@ -47,10 +47,6 @@ class WholeBodyRequest(BaseModel):
     def _betas(cls, v: list[float] | None) -> list[float] | None:
         return check_betas(v)
 
-    def job_request(self) -> dict:
-        """What the job stores (and Idempotency-Key compares): the request as sent, without ``wait_s``."""
-        return self.model_dump(mode="json", exclude={"wait_s"}, exclude_none=True)
-
 
 class WholeBodySample(BaseModel):
     model_config = ConfigDict(extra="allow")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -27,16 +28,21 @@ def describe(asset: BodyAsset) -> dict:
 
 
 class BodyModels:
-    """Asset id -> SmplxBody / ManoHand, each constructed once (thread-safe), on first use."""
+    """Asset id -> SmplxBody / ManoHand, each constructed once (thread-safe), on first use, on ``device`` (or the
+    device a callable names then: a bundle's, resolved with torch when the first model is built)."""
 
-    def __init__(self, model_dir: Path | None = None, device: str = "cpu",
+    def __init__(self, model_dir: Path | None = None, device: str | Callable[[], str] = "cpu",
                  standin_dir: Path = body_assets.STANDIN_DIR) -> None:
         self.model_dir = model_dir
-        self.device = device
+        self._device = device
         self.standin_dir = standin_dir
         self.assets = {a.id: a for a in body_assets.discover(model_dir, standin_dir)}
         self._models: dict[str, object] = {}
         self._lock = threading.Lock()
+
+    @property
+    def device(self) -> str:
+        return self._device() if callable(self._device) else self._device
 
     def ids(self) -> list[str]:
         return list(self.assets)
@@ -61,3 +67,17 @@ class BodyModels:
 
     def annotations(self, asset_id: str) -> dict:
         return body_assets.load_annotations(self.asset(asset_id))
+
+
+def body_model_id(bodies: BodyModels, gender: str) -> str:
+    """The SMPL-X asset of ``gender``: the official one when the deployment has it, else the stand-in."""
+    from service.core.errors import CoreError
+
+    if gender not in body_assets.GENDERS:
+        raise CoreError(f"gender must be one of {', '.join(body_assets.GENDERS)}", field="gender",
+                        code="invalid_gender")
+    for prefix in ("official", "standin"):
+        if f"{prefix}-smplx-{gender}" in bodies.assets:
+            return f"{prefix}-smplx-{gender}"
+    raise CoreError(f"no SMPL-X body of gender {gender!r} in this deployment", field="gender",
+                    code="invalid_gender")

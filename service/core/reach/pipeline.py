@@ -15,6 +15,7 @@ from numpy.typing import ArrayLike
 from service.core.bodies.joints import ELBOW, WRIST
 from service.core.bodies.kinematics import SubsetSkinner
 from service.core.bodies.mass import vertex_masses
+from service.core.bodies.registry import body_model_id
 from service.core.cache import once_per
 from service.core.errors import CoreError
 from service.core.nets import creach
@@ -25,7 +26,6 @@ from service.core.reach.stance import STANCE, StanceConfig, steady
 
 if TYPE_CHECKING:
     from service.core.bodies.models import SmplxBody
-    from service.core.bodies.registry import BodyModels
     from service.core.bundle import ModelBundle
 
 
@@ -39,7 +39,6 @@ def measure_reach(body: SmplxBody, params: dict[str, np.ndarray], targets: np.nd
     return arm, np.linalg.norm(wrist - np.asarray(targets, dtype=np.float64), axis=1)
 
 
-GENDERS = ("neutral", "female", "male")
 
 
 @dataclass
@@ -85,17 +84,6 @@ def vertex_masses_of(body: SmplxBody) -> torch.Tensor:
         return torch.as_tensor(vertex_masses(rest, body.faces), dtype=torch.float32)
 
     return once_per(body, "vertex-masses", build)
-
-
-def body_model_id(bodies: BodyModels, gender: str) -> str:
-    """The SMPL-X asset of ``gender``: the official one when the deployment has it, else the stand-in."""
-    if gender not in GENDERS:
-        raise CoreError(f"gender must be one of {', '.join(GENDERS)}", field="gender", code="invalid_gender")
-    for prefix in ("official", "standin"):
-        if f"{prefix}-smplx-{gender}" in bodies.assets:
-            return f"{prefix}-smplx-{gender}"
-    raise CoreError(f"no SMPL-X body of gender {gender!r} in this deployment", field="gender",
-                    code="invalid_gender")
 
 
 def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike, hand: str, *, gender: str = "neutral",

@@ -8,10 +8,8 @@ stays free, so feet and knees may go there) and conservative for stacked parts."
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from service.core.geometry.scene import ObstacleScene
@@ -23,11 +21,14 @@ BELOW_FLOOR_M = 0.01
 @dataclass(frozen=True)
 class Occupancy:
     """Occupied samples along each floor direction: ``counts`` [A, SLABS, 3, R + 1] is the running count of occupied
-    samples at distances ``start_m + i·step_m`` (i < R) from the object's vertical axis, per slab and lateral bin."""
+    samples at distances ``start_m + i·step_m`` (i < R) from the object's vertical axis, per slab and lateral bin;
+    ``first_m`` and ``last_m`` [A, SLABS, 3] the nearest and farthest occupied one (±inf where none)."""
 
     counts: np.ndarray
     start_m: float
     step_m: float
+    first_m: np.ndarray
+    last_m: np.ndarray
 
     @property
     def samples(self) -> int:
@@ -38,26 +39,20 @@ class Occupancy:
         """For bodies standing along directions ``azimuth`` [Q] (indices into ``counts``) moved out by ``shift_m``
         [Q], how many of each owner's cells hold an occupied sample: the parts [P] of ``owners`` bodies, each its
         owner's, cell (slab·3 + lateral bin) and extent [lo, hi] along the direction (metres); → [Q, owners]."""
-        return _colliding_cells(np.ascontiguousarray(azimuth, np.int64), np.ascontiguousarray(shift_m, np.float64),
-                                np.ascontiguousarray(owner, np.int64), np.ascontiguousarray(cell, np.int64),
-                                np.ascontiguousarray(lo_m, np.float64), np.ascontiguousarray(hi_m, np.float64),
-                                self.counts.reshape(-1), self.samples, self.start_m, self.step_m, owners)
-
-
-@numba.njit(cache=True)
-def _colliding_cells(azimuth, shift, owner, cell, lo, hi, counts, samples, start, step, owners):  # pragma: no cover
-    out = np.zeros((len(azimuth), owners), np.int64)
-    cells = SLABS * 3
-    for q in range(len(azimuth)):
-        for p in range(len(owner)):
-            base = (azimuth[q] * cells + cell[p]) * (samples + 1)
-            if counts[base + samples] == 0:
-                continue
-            first = min(max(math.ceil((lo[p] + shift[q] - start) / step), 0), samples)
-            last = min(max(math.floor((hi[p] + shift[q] - start) / step) + 1, 0), samples)
-            if last > first and counts[base + last] > counts[base + first]:
-                out[q, owner[p]] += 1
-    return out
+        q = len(azimuth)
+        lo = lo_m[None] + shift_m[:, None]  # [Q, P]
+        hi = hi_m[None] + shift_m[:, None]
+        first = self.first_m.reshape(len(self.first_m), -1)[azimuth][:, cell]
+        last = self.last_m.reshape(len(self.last_m), -1)[azimuth][:, cell]
+        rows, parts = np.nonzero((hi >= first) & (lo <= last))  # only these can hold an occupied sample
+        n = self.samples
+        a = np.asarray(azimuth)[rows] * (SLABS * 3) + cell[parts]
+        i0 = np.clip(np.ceil((lo[rows, parts] - self.start_m) / self.step_m), 0, n).astype(np.intp)
+        i1 = np.clip(np.floor((hi[rows, parts] - self.start_m) / self.step_m) + 1, 0, n).astype(np.intp)
+        flat = self.counts.reshape(-1, n + 1)
+        hit = (i1 > i0) & (flat[a, np.maximum(i1, i0)] > flat[a, i0])
+        out = np.bincount(rows[hit] * owners + owner[parts[hit]], minlength=q * owners)
+        return out.reshape(q, owners)
 
 
 def occupancy(scene: ObstacleScene, centre: np.ndarray, horizontals: np.ndarray, body_height_m: float, hand: str,
@@ -90,4 +85,7 @@ def occupancy(scene: ObstacleScene, centre: np.ndarray, horizontals: np.ndarray,
         for b in bins:
             occ[:, :, b] |= slab_occ[:, line].transpose(0, 2, 1)
     counts = np.concatenate([np.zeros((*occ.shape[:3], 1), np.int32), np.cumsum(occ, axis=-1, dtype=np.int32)], -1)
-    return Occupancy(counts=counts, start_m=start_m, step_m=step_m)
+    anywhere = occ.any(axis=-1)
+    first = np.where(anywhere, r[np.argmax(occ, axis=-1)], np.inf)
+    last = np.where(anywhere, r[len(r) - 1 - np.argmax(occ[..., ::-1], axis=-1)], -np.inf)
+    return Occupancy(counts=counts, start_m=start_m, step_m=step_m, first_m=first, last_m=last)
