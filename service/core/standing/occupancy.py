@@ -40,13 +40,16 @@ class Occupancy:
         [Q], how many of each owner's cells hold an occupied sample: the parts [P] of ``owners`` bodies, each its
         owner's, cell (slab·3 + lateral bin) and extent [lo, hi] along the direction (metres); → [Q, owners]."""
         q = len(azimuth)
+        azimuth = np.asarray(azimuth)
+        cells = SLABS * 3
+        first_all = self.first_m.reshape(-1, cells)[azimuth]  # [Q, cells]
+        used = np.isfinite(first_all).any(axis=0)[cell]  # parts in cells no direction here has anything in
+        owner, cell, lo_m, hi_m = owner[used], cell[used], lo_m[used], hi_m[used]
         lo = lo_m[None] + shift_m[:, None]  # [Q, P]
         hi = hi_m[None] + shift_m[:, None]
-        first = self.first_m.reshape(len(self.first_m), -1)[azimuth][:, cell]
-        last = self.last_m.reshape(len(self.last_m), -1)[azimuth][:, cell]
-        rows, parts = np.nonzero((hi >= first) & (lo <= last))  # only these can hold an occupied sample
+        rows, parts = np.nonzero((hi >= first_all[:, cell]) & (lo <= self.last_m.reshape(-1, cells)[azimuth][:, cell]))
         n = self.samples
-        a = np.asarray(azimuth)[rows] * (SLABS * 3) + cell[parts]
+        a = azimuth[rows] * cells + cell[parts]
         i0 = np.clip(np.ceil((lo[rows, parts] - self.start_m) / self.step_m), 0, n).astype(np.intp)
         i1 = np.clip(np.floor((hi[rows, parts] - self.start_m) / self.step_m) + 1, 0, n).astype(np.intp)
         flat = self.counts.reshape(-1, n + 1)
