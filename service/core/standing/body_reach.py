@@ -8,8 +8,9 @@ the floor than balanced bodies bring it ``too_low_balanced``. Otherwise the bala
 (:mod:`~service.core.standing.envelope`) nearest in wrist height and arm elevation (the arm along the direction, as
 CReach is asked for it), scaled to the body, are stood there one by one: the share whose parts stay clear of the
 receptacle (:mod:`~service.core.standing.occupancy`) is the direction's reach share; below ``min_share`` the body
-would have to stand farther off than it can reach from: ``too_far_for_body``. The kept directions' probabilities are
-the paper's height weights times their reach share.
+would have to stand farther off than it can reach from: ``too_far_for_body``. Where the envelope holds no body near
+the direction it gives no verdict: the direction keeps the share of a typical kept one. The kept directions'
+probabilities are the paper's height weights times their reach share.
 When every direction would go, the best ones are kept and ``stats["body_reach_fallback"]`` says so."""
 
 from __future__ import annotations
@@ -45,18 +46,20 @@ class BodyReachConfig:
     elbow_floor: float = 0.10  # the lowest elbow of a balanced body, times its height
     palm_to_wrist_m: float = 0.07  # the wrist lies this far beyond the object's extent along the direction
     wrist_slack_deg: float = 30.0  # the forearm may leave the approach by this much towards a reachable elbow
+    coverage: float = 2.0  # the neighbours' mean distance (envelope units) beyond which the envelope gives no verdict
     fallback_share: float = 0.1  # share of the directions kept when every one would be dropped
 
 
 @dataclass
 class DirectionReach:
-    """Per direction of a field: its reach share [K] (0–1), the reason it goes (index into ``REASONS``, ``KEPT``)
-    [K], the mean number of colliding cells of its neighbours [K] and the elbow's excess (these two rank directions
-    no body reaches)."""
+    """Per direction of a field: its reach share [K] (0–1; 0 where the arm cannot get there), the reason it goes
+    (index into ``REASONS``, ``KEPT``) [K], the mean number of colliding cells of its neighbours [K] and the elbow's
+    excess (these two rank directions no body reaches)."""
 
     share: np.ndarray
     reason: np.ndarray
     collisions: np.ndarray
+    judged: np.ndarray  # [K] whether the envelope holds balanced bodies near the direction (else a neutral share)
     excess_m: np.ndarray  # [K] how far the elbow lies above or below what the body's arm reaches (0 within)
 
 
@@ -87,29 +90,39 @@ def direction_reach(field: ReachingField, scene: ObstacleScene, object_vertices:
     reason[above > 0] = REASONS.index("too_high_for_body")
     reason[below > 0] = REASONS.index("too_low_balanced")
 
-    uniq, inverse = np.unique(np.round(field.horizontal_directions, 9), axis=0, return_inverse=True)
-    uniq = uniq / np.linalg.norm(uniq, axis=1, keepdims=True)
-    inverse = inverse.reshape(-1)
-    occ = occupancy(scene, field.centre, uniq, big_h, field.hand)
     share = np.zeros(k)
     collisions = np.zeros(k)
-    # Directions of one elevation (a ring of the grid) share their neighbours: the envelope bodies nearest to the
-    # ring's median wrist height, with the arm along the direction (as CReach is asked for it).
-    rings, ring_of = np.unique(np.round(elevation, 3), return_inverse=True)
-    ring_of = ring_of.reshape(-1)
-    for g in range(len(rings)):
-        members = np.flatnonzero(ring_of == g)
-        idx, _ = envelope.neighbours(np.median(wrist_z[members])[None] / big_h, rings[g:g + 1], config.neighbours)
-        near = envelope.near[idx[0]].reshape(len(idx[0]), -1)  # [n, cells] /H, NaN where no body part
-        far = envelope.far[idx[0]].reshape(len(idx[0]), -1)
-        body, cell = np.nonzero(np.isfinite(near))  # the (neighbour, cell) pairs with a body part, by neighbour
-        lo = near[body, cell] * big_h - config.clearance_m
-        hi = far[body, cell] * big_h + config.clearance_m
-        colliding = occ.colliding_cells(inverse[members], out_along[members], body, cell, lo, hi, len(idx[0]))
-        share[members] = (colliding == 0).mean(axis=1)
-        collisions[members] = colliding.mean(axis=1)
-    reason[(reason == KEPT) & (share < config.min_share)] = REASONS.index("too_far_for_body")
-    return DirectionReach(share=share, reason=reason, collisions=collisions,
+    judged = np.ones(k, bool)
+    reachable = np.flatnonzero(reason == KEPT)  # only these need standing places (the others rank by the excess)
+    if len(reachable):
+        uniq, inverse = np.unique(np.round(field.horizontal_directions[reachable], 9), axis=0, return_inverse=True)
+        uniq = uniq / np.linalg.norm(uniq, axis=1, keepdims=True)
+        azimuth = np.zeros(k, np.intp)
+        azimuth[reachable] = inverse.reshape(-1)
+        occ = occupancy(scene, field.centre, uniq, big_h, field.hand)
+        # Directions of one elevation (a ring of the grid) share their neighbours: the envelope bodies nearest to
+        # the ring's median wrist height, with the arm along the direction (as CReach is asked for it).
+        rings, ring_of = np.unique(np.round(elevation[reachable], 3), return_inverse=True)
+        ring_of = ring_of.reshape(-1)
+        for g in range(len(rings)):
+            members = reachable[ring_of == g]
+            idx, dist = envelope.neighbours(np.median(wrist_z[members])[None] / big_h, rings[g:g + 1],
+                                            config.neighbours)
+            near = envelope.near[idx[0]].reshape(len(idx[0]), -1)  # [n, cells] /H, NaN where no body part
+            far = envelope.far[idx[0]].reshape(len(idx[0]), -1)
+            body, cell = np.nonzero(np.isfinite(near))  # the (neighbour, cell) pairs with a body part
+            lo = near[body, cell] * big_h - config.clearance_m
+            hi = far[body, cell] * big_h + config.clearance_m
+            colliding = occ.colliding_cells(azimuth[members], out_along[members], body, cell, lo, hi, len(idx[0]))
+            share[members] = (colliding == 0).mean(axis=1)
+            collisions[members] = colliding.mean(axis=1)
+            judged[members] = dist.mean() <= config.coverage
+    reason[(reason == KEPT) & judged & (share < config.min_share)] = REASONS.index("too_far_for_body")
+    known = judged & (reason == KEPT)
+    # No balanced body of the envelope near the direction (the reach data samples arm elevations in a band per wrist
+    # height): no verdict, and the share of a typical kept direction.
+    share = np.where(judged, share, float(np.median(share[known])) if known.any() else 0.5)
+    return DirectionReach(share=share, reason=reason, collisions=collisions, judged=judged,
                           excess_m=np.maximum(np.maximum(above, below), 0.0))
 
 
@@ -129,7 +142,7 @@ def for_body(field: ReachingField, scene: ObstacleScene, object_vertices: np.nda
     dropped = {name: int((reach.reason == i).sum()) for i, name in enumerate(REASONS)}
     counts = {**field.stats.get("counts", {}), "body_reach": int(keep.sum())}
     stats = {**field.stats, "counts": counts, "dropped": dropped, "body": size.as_dict(),
-             "body_reach_fallback": fallback,
+             "body_reach_fallback": fallback, "body_reach_unjudged": int((~reach.judged & keep).sum()),
              "reach_share_mean": float(reach.share[keep].mean())}
     if fallback:
         stats["body_reach_note"] = (f"no direction lets a balanced {size.height_m:.2f} m body reach the object; kept "
