@@ -67,6 +67,7 @@ class ReachingFieldResponse(BaseModel):
     stats: dict = Field(description="Per-filter counts (`counts.body_reach`: directions left by the standing-place "
                                     "stage), directions dropped per reason (`dropped`: `too_high_for_body`, "
                                     "`too_low_balanced`, `too_far_for_body`), the body they were for (`body`), "
-                                    "whether every direction would have gone (`body_reach_fallback`), rays cast, mesh "
-                                    "repairs, cache use and the seed used.")
+                                    "whether every direction would have gone (`body_reach_fallback`), how many kept "
+                                    "directions the reach data had no verdict on (`body_reach_unjudged`), rays cast, "
+                                    "mesh repairs, cache use and the seed used.")
     timing_ms: TimingMs

@@ -65,6 +65,7 @@ def test_standing_places_for_the_requested_body_and_the_papers_field(client):
     assert default["counts"]["wiggle_room"] == 106 and 0 < kept < 106
     assert set(default["dropped"]) == {"too_high_for_body", "too_low_balanced", "too_far_for_body"}
     assert sum(default["dropped"].values()) == 106 - kept and default["body_reach_fallback"] is False
+    assert 0 <= default["body_reach_unjudged"] <= kept
     assert default["body"]["source"] == "default" and default["body"]["height_m"] == pytest.approx(1.69, abs=0.02)
     short = client.post("/v1/reaching-field", json={**EXAMPLE, "body_height_m": 1.2}).json()["stats"]
     assert short["body"]["source"] == "height" and short["body"]["height_m"] == 1.2
