@@ -3,7 +3,9 @@
 Configurations, measured side by side in one run:
 - ``cached``: the service's path — one Embree scene per receptacle (from the cache), rays batched into two casts;
 - ``naive``: the reference's structure — the ray scene rebuilt for each of its 13 casts, as Open3D's code does;
-- ``volumetric``: fcl body cylinders and arm capsules against the cached collision structure.
+- ``volumetric``: fcl body cylinders and arm capsules against the cached collision structure;
+- ``body reach``: ``cached`` and the standing-place stage for the default body (``service/core/standing``), as the
+  endpoint answers by default.
 """
 
 from __future__ import annotations
@@ -19,9 +21,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import trimesh
 
+from service.core.bundle import ModelBundle
 from service.core.geometry.raycast import RayCaster
 from service.core.geometry.scene import ObstacleScene
 from service.core.reaching_field import ReachingFieldConfig, compute_reaching_field
+from service.core.standing.body_reach import envelope_of, for_body
+from service.core.standing.body_size import requested_size
 from service.procedural import scenes
 
 if TYPE_CHECKING:
@@ -70,6 +75,8 @@ def shelf_meshes() -> dict[str, trimesh.Trimesh]:
 def run(repeats: int = 30) -> dict:
     """Measure every configuration on both meshes and both cup placements; returns a JSON-able dict."""
     rows = []
+    bundle = ModelBundle.load()
+    size, envelope = requested_size(bundle), envelope_of(bundle)
     for faces, mesh in shelf_meshes().items():
         t = time.perf_counter()
         scene = ObstacleScene.from_meshes([mesh])
@@ -88,9 +95,15 @@ def run(repeats: int = 30) -> dict:
             if not np.array_equal(field.directions, ref.directions):
                 raise AssertionError("cached and naive configurations disagree")
             vfield = compute_reaching_field(obj, scene, "right", vol)
+
+            def with_body(obj=obj, scene=scene, rays=rays):
+                return for_body(compute_reaching_field(obj, scene, "right", rays), scene, obj, size, envelope)
+
             rows.append({
                 "faces": int(faces), "scene": f"cup_{on}",
                 "final_rays": len(field.directions), "final_volumetric": len(vfield.directions),
+                "final_body_reach": len(with_body().directions),
+                "body_reach_ms": _median_ms(with_body, repeats),
                 "rays_cast": field.stats["rays_cast"], "rays_cast_naive": ref.stats["rays_cast"],
                 "cached_ms": time_field(obj, scene, rays, repeats),
                 "naive_ms": time_field(obj, naive_scene, naive, max(3, repeats // 5)),
@@ -146,20 +159,22 @@ def _api_row(client, body: dict, faces: int, form: str, repeats: int) -> dict:
 
 
 def format_table(results: dict) -> str:
-    head = ("| faces | scene | final dirs (rays / vol.) | rays cast (ours / naive) | cached ms | naive ms | "
-            "speed-up | volumetric ms | Embree build ms | fcl build ms |")
-    lines = [head, "|" + "---|" * 10]
+    head = ("| faces | scene | final dirs (rays / vol. / body reach) | rays cast (ours / naive) | cached ms | "
+            "+ body reach ms | naive ms | speed-up | volumetric ms | Embree build ms | fcl build ms |")
+    lines = [head, "|" + "---|" * 11]
     for r in results["rows"]:
         lines.append(
-            f"| {r['faces']} | {r['scene']} | {r['final_rays']} / {r['final_volumetric']} | "
-            f"{r['rays_cast']} / {r['rays_cast_naive']} | {r['cached_ms']:.2f} | {r['naive_ms']:.1f} | "
+            f"| {r['faces']} | {r['scene']} | {r['final_rays']} / {r['final_volumetric']} / "
+            f"{r.get('final_body_reach', '–')} | {r['rays_cast']} / {r['rays_cast_naive']} | {r['cached_ms']:.2f} | "
+            f"{r.get('body_reach_ms', float('nan')):.2f} | {r['naive_ms']:.1f} | "
             f"{r['speedup_vs_naive']:.0f}x | {r['volumetric_ms']:.1f} | {r['embree_build_ms']:.1f} | "
             f"{r['fcl_build_ms']:.1f} |"
         )
     lines.append(f"(median of {results['repeats']} fields per configuration; naive and volumetric fewer; "
-                 "times are per field with the receptacle's structures built and cached)")
+                 "times are per field with the receptacle's structures built and cached; body reach: the field and "
+                 "the default body's standing places)")
     if results.get("api"):
-        lines += ["", "POST /v1/reaching-field in-process (cup_mid, rays):", "",
+        lines += ["", "POST /v1/reaching-field in-process (cup_mid, rays, the default body's standing places):", "",
                   "| faces | receptacle sent as | JSON bytes | first call total ms | server total ms | "
                   "of which field ms | round trip ms (incl. JSON parsing, validation) |", "|" + "---|" * 7]
         for a in results["api"]:
