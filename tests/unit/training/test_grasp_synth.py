@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from service.core.geometry.sdf import MeshSDF
 from service.core.rotations import axis_angle_to_matrix
+from service.procedural.catalogue import resolve_spec
 from service.procedural.objects import generate, list_objects
 from service.training.synth import grasps as gs
 from tests.helpers.paths import DATA, ROOT
@@ -45,9 +46,7 @@ def _pose(hand, g: dict, i=slice(None)) -> np.ndarray:
 
 def _object_mesh(manifest: dict, index: int):
     entry = manifest["objects"][index]
-    spec = next(s for s in list_objects(entry["index"] + 1, seed=manifest["object_seed"])
-                if s.object_id == entry["object_id"])
-    obj = generate(spec)
+    obj = generate(resolve_spec(entry["object_id"], manifest["object_seed"]))
     assert obj.content_hash() == entry["content_sha256"]
     return obj.mesh
 
