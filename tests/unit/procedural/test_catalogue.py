@@ -79,10 +79,10 @@ MANIFESTS = sorted((REPO_ROOT / "datasets").glob("grasps*/manifest_*.json"))
 @pytest.mark.skipif(not (GRASPS / "manifest_train.json").is_file(), reason="datasets/grasps not present")
 @pytest.mark.parametrize("path", MANIFESTS, ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_the_shipped_grasp_sets_objects_resolve_unchanged(path: Path):
-    """The committed grasp sets were made from catalogue v1: their objects are found the way the trainers found
-    them (``list_objects(index + 1, seed=object_seed)``, by id), in the v2 listing and by :func:`resolve_spec`,
-    with the same seed and split, and their rebuilt meshes have the manifest's content hashes (one object per
-    family)."""
+    """The committed grasp sets' objects are found by :func:`resolve_spec` and in the v2 listing; those of catalogue
+    v1's families also the way the first trainers found them (``list_objects(index + 1, seed=object_seed)``, by
+    id); all with the same seed and split, and their rebuilt meshes have the manifest's content hashes (one object
+    per family). ``datasets/grasps`` was made from catalogue v1 alone."""
     manifest = json.loads(path.read_text())
     entries = manifest["objects"]
     top = max(e["index"] for e in entries) + 1
@@ -90,10 +90,13 @@ def test_the_shipped_grasp_sets_objects_resolve_unchanged(path: Path):
     listed_v2 = {s.object_id: s for s in O.list_objects(top, seed=manifest["object_seed"], catalogue="v2")}
     seen = set()
     for e in entries:
-        spec = listed[e["object_id"]]
-        assert listed_v2[e["object_id"]] == spec == C.resolve_spec(e["object_id"], manifest["object_seed"])
+        spec = listed_v2[e["object_id"]]
+        assert spec == C.resolve_spec(e["object_id"], manifest["object_seed"])
+        if spec.family in O.CATALOGUES["v1"]:
+            assert listed[e["object_id"]] == spec
+        else:
+            assert path.parent.name != "grasps", "datasets/grasps was made from catalogue v1"
         assert (spec.family, spec.index, spec.seed, spec.split) == (e["family"], e["index"], e["seed"], e["split"])
-        assert spec.family in O.CATALOGUES["v1"]
         if spec.family not in seen:
             seen.add(spec.family)
             assert O.generate(spec).content_hash() == e["content_sha256"], e["object_id"]
