@@ -67,3 +67,17 @@ class BodyModels:
 
     def annotations(self, asset_id: str) -> dict:
         return body_assets.load_annotations(self.asset(asset_id))
+
+
+def body_model_id(bodies: BodyModels, gender: str) -> str:
+    """The SMPL-X asset of ``gender``: the official one when the deployment has it, else the stand-in."""
+    from service.core.errors import CoreError
+
+    if gender not in body_assets.GENDERS:
+        raise CoreError(f"gender must be one of {', '.join(body_assets.GENDERS)}", field="gender",
+                        code="invalid_gender")
+    for prefix in ("official", "standin"):
+        if f"{prefix}-smplx-{gender}" in bodies.assets:
+            return f"{prefix}-smplx-{gender}"
+    raise CoreError(f"no SMPL-X body of gender {gender!r} in this deployment", field="gender",
+                    code="invalid_gender")
