@@ -56,9 +56,12 @@ class WholeBodySample(BaseModel):
     approach_direction: Vec3 = Field(description="Unit vector from the object centre towards where the hand comes "
                                                  "from (the sampled ReachingField ray).")
     metrics: dict[str, Any] = Field(description="Body–receptacle and hand–object penetration %, contact ratio, hand "
-                                                "match error, |lowest vertex z|, gaze angle, whether it touches, and "
-                                                "the body's plausibility: the fields of `PlausibilityOut` (balance, "
-                                                "support, trunk lean, head clearance).")
+                                                "match error, |lowest vertex z|, gaze angle, whether it touches, "
+                                                "whether the grasping and the free arm's bones pass through the "
+                                                "receptacle (`grasping_arm_through_receptacle`, "
+                                                "`free_arm_through_receptacle`), and the body's plausibility: the "
+                                                "fields of `PlausibilityOut` (balance, support, trunk lean, head "
+                                                "clearance).")
     timings: dict[str, float] = Field(description="Milliseconds per stage (a batch's stages shared by its samples).")
     objective: float = Field(description="Final value of the optimisation objective.")
     translated_back: bool = Field(description="Whether the body was restarted 1 m back from the receptacle.")

@@ -29,6 +29,7 @@ from service.core.geometry.scene import ObstacleScene
 from service.core.plausibility import plausibility, regions_of
 from service.core.standing.body_reach import reaching_field_for_body
 from service.core.standing.body_size import requested_size
+from service.core.wholebody.arm_crossing import arms_through
 from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, Guides, candidate_grasps, choose_guides
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.optimise import OptimisationInput, OptimisationResult, optimise
@@ -279,7 +280,8 @@ def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: 
                    hand: str, report: Progress, receptacle_hull: np.ndarray | None = None,
                    grid: ReceptacleDistanceField | None = None) -> tuple[list[dict], np.ndarray]:
     """DESIGN §7 figures of each body, from exact signed distances, with its plausibility (balance, support, trunk
-    lean, head clearance: :func:`~service.core.plausibility.plausibility`); also returns the body vertices. ``grid``
+    lean, head clearance: :func:`~service.core.plausibility.plausibility`) and whether each arm passes through
+    the receptacle (:func:`~service.core.wholebody.arm_crossing.arms_through`); also returns the body vertices. ``grid``
     (the scene's by default) picks the vertices near the receptacle, which alone are measured exactly."""
     from service.core.grasp.object import prepare_object
 
@@ -293,6 +295,8 @@ def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: 
     back, front = sets.gaze
     out = []
     grid = scene.distance_field if grid is None else grid
+    near_grid = None if grid is None else grid.signed_distance
+    through = {side: arms_through(joints, side, rec_sdf.contains, near_grid) for side in ("right", "left")}
     for i, v in enumerate(verts):
         # exact distances where the grid says the surface is near; farther vertices are outside for certain
         sd_rec = np.ones(len(v))
@@ -311,6 +315,8 @@ def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: 
             "lowest_vertex_z_m": float(v[:, 2].min()),
             "gaze_angle_deg": float(metrics_mod.direction_error_deg(centre - v[back], v[front] - v[back])),
             "touching": bool(contact > 0.0),
+            "grasping_arm_through_receptacle": bool(through[hand][i]),
+            "free_arm_through_receptacle": bool(through["left" if hand == "right" else "right"][i]),
             **plausibility(v, body.faces, joints[i], regions, receptacle_hull),
         })
         report("metrics", i + 1, len(verts))

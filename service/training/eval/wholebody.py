@@ -280,6 +280,9 @@ def summarise(records: list[dict], per_spot: list[dict], profiles: Sequence[str]
             "hand_match_error_mm": mean("hand_match_error_mm"),
             "abs_lowest_z_cm": float(np.mean([abs(r["lowest_vertex_z_m"]) * 100 for r in rs])),
             "touching_pct": 100.0 * mean("touching"),
+            "grasping_arm_through_pct": 100.0 * float(np.mean([bool(r.get("grasping_arm_through_receptacle"))
+                                                               for r in rs])),
+            "free_arm_through_pct": 100.0 * float(np.mean([bool(r.get("free_arm_through_receptacle")) for r in rs])),
             "failed_spots": sum(1 for p in per_spot if p["profile"] == src and "error" in p),
             **plausibility_summary(rs),
             "trunk_lean_deg_0.6_1.2": plausibility_summary(
@@ -338,9 +341,10 @@ def format_table(results: dict) -> str:
             ("body_diversity_cm", "{:.1f}"), ("time_s_median", "{:.2f}"), ("cpu_s_median", "{:.2f}"),
             ("time_ratio_vs_fast", "{:.1f}x"),
             ("hand_match_error_mm", "{:.2f}"), ("abs_lowest_z_cm", "{:.2f}"), ("touching_pct", "{:.0f}"),
-            ("failed_spots", "{}")]
+            ("grasping_arm_through_pct", "{:.0f}"), ("free_arm_through_pct", "{:.0f}"), ("failed_spots", "{}")]
     heads = ["profile", "samples", "body-rec pen %", "hand-obj pen %", "contact", "body div cm", "time s (median)",
-             "CPU s (median)", "vs fast", "hand match mm", "|lowest z| cm", "touching %", "failed spots"]
+             "CPU s (median)", "vs fast", "hand match mm", "|lowest z| cm", "touching %",
+             "grasping arm through %", "free arm through %", "failed spots"]
     lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for r in results["summary"]:
         lines.append("| " + " | ".join(fmt.format(r.get(k, float("nan"))) for k, fmt in cols) + " |")

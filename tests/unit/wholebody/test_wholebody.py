@@ -554,6 +554,7 @@ def test_fast_profile_stands_and_touches(bundle, side):
     assert abs(s.metrics["lowest_vertex_z_m"]) < 0.01
     assert s.metrics["touching"]
     assert s.metrics["body_receptacle_penetration_pct"] < 2.0
+    assert s.metrics["grasping_arm_through_receptacle"] is False and s.metrics["free_arm_through_receptacle"] is False
     d = s.as_dict()
     assert d["smplx"]["body_model"] == BODY and d["mano"]["side"] == side
     # the returned parameters, posed again with the smplx library, give the same body
