@@ -36,6 +36,9 @@ GridKind = Literal["sphere", "fibonacci"]
 Checks = Literal["rays", "volumetric"]
 
 DOWN = np.array([0.0, 0.0, -1.0])
+# of the filters' behaviour: part of the keys of stored reachability verdicts (a submission check a restarted API
+# finds on disk), so bump it when a change can turn a reachable scene unreachable
+REACHING_FIELD_VERSION = 1
 
 
 @dataclass(frozen=True)

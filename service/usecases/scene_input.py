@@ -125,10 +125,15 @@ def obstacles_from_request(cache: LRUCache, receptacle: ReceptacleIn | None, obs
     return obstacle_scene_of(cache, scene_meshes(receptacle, obstacles, limits=limits), limits=limits)
 
 
+def scene_key(keyed: Sequence[SceneMesh]) -> str:
+    """The content key of :func:`scene_meshes`' meshes together (the obstacle scene's cache key)."""
+    return hashlib.blake2b("|".join(f"{m.field}={m.key}" for m in keyed).encode(), digest_size=16).hexdigest()
+
+
 def obstacle_scene_of(cache: LRUCache, keyed: Sequence[SceneMesh], *,
                       limits: MeshLimits) -> tuple[ObstacleScene, bool]:
     """The obstacle scene of :func:`scene_meshes`' meshes, from the cache when the same meshes were sent before."""
-    key = hashlib.blake2b("|".join(f"{m.field}={m.key}" for m in keyed).encode(), digest_size=16).hexdigest()
+    key = scene_key(keyed)
 
     def build() -> ObstacleScene:
         prepared = [scene_mesh_from_request(m.mesh, field=m.field, limits=limits, arrays=m.arrays) for m in keyed]

@@ -21,7 +21,7 @@ from service.core.errors import CoreError, ModelUnavailable
 from service.core.export import scene_glb, scene_png
 from service.core.geometry import mesh as meshes
 from service.core.geometry.mesh import MeshLimits
-from service.core.reaching_field import compute_reaching_field
+from service.core.reaching_field import REACHING_FIELD_VERSION, compute_reaching_field
 from service.jobs.worker import JobContext, JobFailed
 from service.schemas.common import MeshIn
 from service.schemas.wholebody import WholeBodyRequest
@@ -33,6 +33,7 @@ from service.usecases.scene_input import (
     obstacle_scene_of,
     prepared_object,
     prepared_scene_mesh,
+    scene_key,
     scene_meshes,
 )
 
@@ -40,6 +41,7 @@ KIND = "wholebody"
 STORED = STORED_LIMITS
 NETWORKS_USED = ("cgrasp", "refinenet", "creach")
 STORED_FORMAT = 2  # stored_request's layout, its "stored_format" (none: the request as sent, still read)
+REACHABLE_KIND = "reachable"  # the disk cache's folder of reachability verdicts
 MESHES_APART = {"wait_s": True, "object": {"mesh": True}, "receptacle": True, "obstacles": True}
 Arrays = tuple[np.ndarray, np.ndarray]
 
@@ -63,14 +65,27 @@ def check_submission(req: WholeBodyRequest, bundle: ModelBundle, *, limits: Mesh
                                                                               limits=limits)
     obj = object_from_request(req.object, limits=limits, cache=bundle.derived, arrays=object_arrays)
     keyed = scene_meshes(req.receptacle, req.obstacles, limits=limits)
-    scene, _ = obstacle_scene_of(bundle.scene_cache, keyed, limits=limits)
-    compute_reaching_field(obj.mesh.vertices, scene, req.hand)  # raises Unreachable (422) with the filter
+    verdict = reachable_key(obj.mesh, keyed, req.hand)
+    store = bundle.disk_cache
+    if store is None or store.load(REACHABLE_KIND, verdict) is None:
+        scene, _ = obstacle_scene_of(bundle.scene_cache, keyed, limits=limits)
+        compute_reaching_field(obj.mesh.vertices, scene, req.hand)  # raises Unreachable (422) with the filter
+        if store is not None:
+            store.store(REACHABLE_KIND, verdict, {"reachable": np.array(True)})
     for name in NETWORKS_USED:
         path, _ = network_path(name, bundle.model_dir, bundle.checkpoint_dir)
         if not path.is_file():
             raise ModelUnavailable(f"no checkpoint for the {name} network (looked for {path.name})",
                                    details={"network": name})
     return stored_request(req, {"object.mesh": object_arrays, **{m.field: m.arrays for m in keyed}})
+
+
+def reachable_key(object_mesh: trimesh.Trimesh, keyed: list, hand: str) -> str:
+    """The key of a stored verdict that the object (posed) among these scene meshes is reachable with ``hand``: a
+    restarted API finds it on disk instead of building the scene's ray structure again to check (the worker still
+    computes the reaching field, and fails the job should a scene be unreachable after all)."""
+    obj = meshes.content_hash(object_mesh.vertices, object_mesh.faces)
+    return f"reachable:v{REACHING_FIELD_VERSION}:{hand}:{obj}:{scene_key(keyed)}"
 
 
 def stored_request(req: WholeBodyRequest, arrays: dict[str, Arrays | None]) -> dict:

@@ -64,3 +64,34 @@ def test_models_used_lists_the_named_networks_and_body_assets_in_the_bundle_orde
     ids = [m["id"] for m in common.models_used(Bundle(), ("creach", "cgrasp"), {"smplx-neutral"})]
     assert ids == ["smplx-neutral", "standin-cgrasp", "official-creach"]
     assert set(common.models_used(Bundle(), ("creach",), ())[0]) == {"id", "kind", "provenance", "sha256"}
+
+
+def test_a_restarted_api_finds_the_reachability_verdict_on_disk_and_builds_no_scene(tmp_path):
+    """The submission check stores that a scene was reachable; another bundle on the same disk cache (a restarted
+    API) accepts the same request without building its obstacle scene, and stores the same job; an unreachable
+    scene is still refused and leaves no verdict."""
+    from service.core.cache import DiskCache
+    from service.core.errors import Unreachable
+    from service.procedural import scenes
+    from service.schemas.wholebody import WholeBodyRequest
+    from service.usecases.common import STORED_LIMITS
+
+    def mesh(m) -> dict:
+        return {"vertices": m.vertices.tolist(), "faces": m.faces.tolist()}
+
+    body = {"object": {"mesh": mesh(scenes.place(scenes.cup(), 0.0, -0.2, 0.75))},
+            "receptacle": {"mesh": mesh(scenes.table())}, "hand": "right", "seed": 1}
+    req = WholeBodyRequest.model_validate(body)
+    stored = []
+    for _ in range(2):
+        bundle = ModelBundle.load(disk_cache=DiskCache(tmp_path), defer_torch=True)
+        stored.append(wholebody.check_submission(req, bundle, limits=STORED_LIMITS, max_samples=4))
+        built = len(bundle.scene_cache)
+    assert built == 0 and stored[0] == stored[1]
+    assert len(list((tmp_path).rglob(f"{wholebody.REACHABLE_KIND}/*.npz"))) == 1
+
+    boxed = WholeBodyRequest.model_validate({**body, "obstacles": [mesh(scenes.box((0.4, 0.4, 0.4), (0, -0.2, 0.8)))]})
+    bundle = ModelBundle.load(disk_cache=DiskCache(tmp_path), defer_torch=True)
+    with pytest.raises(Unreachable):
+        wholebody.check_submission(boxed, bundle, limits=STORED_LIMITS, max_samples=4)
+    assert len(list((tmp_path).rglob(f"{wholebody.REACHABLE_KIND}/*.npz"))) == 1
