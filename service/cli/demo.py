@@ -20,6 +20,8 @@ METRIC_LABELS = (
     ("lowest_vertex_z_m", "lowest vertex z", "m"),
     ("gaze_angle_deg", "gaze angle", "°"),
     ("touching", "hand touches the object", ""),
+    ("grasping_arm_through_receptacle", "grasping arm through it", ""),
+    ("free_arm_through_receptacle", "free arm through it", ""),
     ("balanced", "balanced", ""),
     ("balance_margin_cm", "balance margin", "cm"),
     ("left_leg_supported", "left leg supported", ""),
