@@ -3,7 +3,7 @@
 Penetration is measured at vertices, so a forearm that crosses a thin panel between two of them can score none.
 Points every few millimetres along the arm's bones (shoulder → elbow → wrist → middle knuckle), tested against the
 receptacle's exact inside test, show such a crossing whatever the vertex spacing. The receptacle's distance grid,
-when given, clears the arms far from it without that test.
+when given, decides every point it puts well away from the surface, so that only a thin band is tested exactly.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ PointTest = Callable[[np.ndarray], np.ndarray]  # points [P, 3] -> [P] (bool ins
 # shoulder, elbow, wrist and middle-finger knuckle (SMPL-X joint indices)
 ARM_BONES: dict[str, tuple[int, int, int, int]] = {"left": (16, 18, 20, 28), "right": (17, 19, 21, 43)}
 BONE_STEP_M = 0.004  # spacing of the points tested on each bone: thinner panels than this can be missed
-GRID_CLEAR_M = 0.03  # points this far outside by the grid need no exact test
+GRID_SURE_M = 0.015  # points the grid puts farther than this from the surface take its sign (its cells are 1 cm)
 
 
 def bone_points(joints: np.ndarray, side: str, step: float = BONE_STEP_M) -> np.ndarray:
@@ -32,11 +32,15 @@ def bone_points(joints: np.ndarray, side: str, step: float = BONE_STEP_M) -> np.
 def arms_through(joints: np.ndarray, side: str, inside: PointTest, field: PointTest | None = None) -> np.ndarray:
     """[N] bool: the ``side`` arm's bones of each posed skeleton (joints [N, J, 3], SMPL-X order) pass inside the
     receptacle (``inside``: exact, points [P, 3] -> bool [P]); ``field`` (approximate signed distances to the same
-    receptacle) spares the exact test where it puts points well outside."""
+    receptacle) decides the points it puts more than ``GRID_SURE_M`` from the surface."""
     pts = bone_points(joints, side)
     flat = pts.reshape(-1, 3)
-    near = np.ones(len(flat), dtype=bool) if field is None else np.asarray(field(flat)) < GRID_CLEAR_M
-    hit = np.zeros(len(flat), dtype=bool)
-    if near.any():
-        hit[near] = np.asarray(inside(flat[near]), dtype=bool)
+    if field is None:
+        hit = np.asarray(inside(flat), dtype=bool)
+    else:
+        g = np.asarray(field(flat))
+        hit = g < -GRID_SURE_M
+        band = np.abs(g) <= GRID_SURE_M
+        if band.any():
+            hit[band] = np.asarray(inside(flat[band]), dtype=bool)
     return hit.reshape(pts.shape[:2]).any(axis=1)

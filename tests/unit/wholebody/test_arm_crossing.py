@@ -38,7 +38,7 @@ def test_an_arm_through_a_thin_panel_is_found(bundle):
     assert arms_through(_joints(bundle, moved), "left", inside).tolist() == [False]
 
 
-def test_the_grid_spares_the_exact_test_far_from_the_receptacle(bundle):
+def test_the_grid_decides_the_points_away_from_the_surface(bundle):
     sdf = MeshSDF(*_panel_across_left_forearm(bundle))
     far = standing(bundle)
     far["transl"][:, 1] += 1.0
@@ -53,3 +53,10 @@ def test_the_grid_spares_the_exact_test_far_from_the_receptacle(bundle):
     near = _joints(bundle, standing(bundle))
     assert arms_through(near, "left", inside, sdf.signed_distance).tolist() == [True]
     assert 0 < asked[0] < len(bone_points(near, "left")[0])  # only the points near the panel tested exactly
+    def thick(points: np.ndarray) -> np.ndarray:  # a slab 20 cm thick around the panel: the grid alone says inside
+        return np.abs(points[:, 0] - float(near[0, ARM_BONES["left"][1:3], 0].mean())) - 0.10
+
+    def never_inside(points: np.ndarray) -> np.ndarray:
+        return np.zeros(len(points), dtype=bool)
+
+    assert arms_through(near, "left", never_inside, thick).tolist() == [True]  # the grid's deep points decide
