@@ -10,7 +10,7 @@ the API: what the job stores (:func:`stored_request`) carries its inline meshes 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, MutableMapping
+from collections.abc import Callable, MutableMapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +28,7 @@ from service.schemas.wholebody import WholeBodyRequest
 from service.usecases.common import STORED_LIMITS, check_num_samples, job_seed, models_used
 from service.usecases.packed_mesh import is_packed, pack_mesh, unpack_mesh
 from service.usecases.scene_input import (
+    SceneMesh,
     mesh_arrays,
     object_from_request,
     obstacle_scene_of,
@@ -80,7 +81,7 @@ def check_submission(req: WholeBodyRequest, bundle: ModelBundle, *, limits: Mesh
     return stored_request(req, {"object.mesh": object_arrays, **{m.field: m.arrays for m in keyed}})
 
 
-def reachable_key(object_mesh: trimesh.Trimesh, keyed: list, hand: str) -> str:
+def reachable_key(object_mesh: trimesh.Trimesh, keyed: Sequence[SceneMesh], hand: str) -> str:
     """The key of a stored verdict that the object (posed) among these scene meshes is reachable with ``hand``: a
     restarted API finds it on disk instead of building the scene's ray structure again to check (the worker still
     computes the reaching field, and fails the job should a scene be unreachable after all)."""

@@ -53,6 +53,7 @@ def test_the_grid_decides_the_points_away_from_the_surface(bundle):
     near = _joints(bundle, standing(bundle))
     assert arms_through(near, "left", inside, sdf.signed_distance).tolist() == [True]
     assert 0 < asked[0] < len(bone_points(near, "left")[0])  # only the points near the panel tested exactly
+
     def thick(points: np.ndarray) -> np.ndarray:  # a slab 20 cm thick around the panel: the grid alone says inside
         return np.abs(points[:, 0] - float(near[0, ARM_BONES["left"][1:3], 0].mean())) - 0.10
 
