@@ -67,8 +67,9 @@ class OptimisationResult:
     stage2_params: dict[str, np.ndarray] | None = None  # the stage-2 bodies, with ``keep_stage2`` (for evals)
 
 
-def _stopper(profile: Profile):
-    """Returns check(iteration, per-sample loss) -> True when every sample has converged."""
+def stopper(profile: Profile):
+    """Returns check(iteration, per-sample loss) -> True when every sample has converged: its loss moved by less
+    than ``rel_tol`` (either way) over the last ``check_every`` steps. A loss that rose is still moving."""
     state = {"last": None}
 
     def check(it: int, loss: torch.Tensor) -> bool:
@@ -79,7 +80,7 @@ def _stopper(profile: Profile):
         if last is None or it + 1 < profile.min_iterations:
             return False
         rel = (last - cur) / last.abs().clamp_min(1e-6)
-        return bool((rel < profile.rel_tol).all())
+        return bool((rel.abs() < profile.rel_tol).all())
 
     return check
 
@@ -153,7 +154,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
     for k in free1:
         params[k].requires_grad_(True)
     opt = torch.optim.Adam([params[k] for k in free1], lr=profile.lr)
-    stop = _stopper(profile)
+    stop = stopper(profile)
     total = profile.stage1_iterations
     it = 0
     for it in range(total):
@@ -183,7 +184,7 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
     arm = {j: bp[:, j - 1].clone().requires_grad_(True) for j in (sh, el, wr)}
     fingers = params[hand_key].clone().requires_grad_(True)
     opt = torch.optim.Adam([*arm.values(), fingers], lr=profile.lr)
-    stop = _stopper(profile)
+    stop = stopper(profile)
     total = profile.stage2_iterations
     loss = torch.zeros(n)
 

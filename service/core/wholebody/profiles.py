@@ -20,7 +20,7 @@ class Profile:
     early_stop: bool = False
     min_iterations: int = 40
     check_every: int = 10
-    rel_tol: float = 1e-3  # stop when every sample improved by less than this fraction over check_every steps
+    rel_tol: float = 1e-3  # stop when every sample's loss moved by less than this fraction over check_every steps
     subset: bool = False
     contact_iterations: int = 0
     floored: bool = False  # stage 1 holds the lowest vertex on z = 0 instead of weighing |lowest z| by 1

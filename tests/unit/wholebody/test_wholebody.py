@@ -23,7 +23,7 @@ from service.core.wholebody.hand_chain import HandChain
 from service.core.wholebody.hand_snap import CONTACT_FINAL_SNAP, CONTACT_PRE_SNAP, snap_hand
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.objective import _graph, penetration_terms
-from service.core.wholebody.optimise import OptimisationInput, optimise
+from service.core.wholebody.optimise import OptimisationInput, optimise, stopper
 from service.core.wholebody.pipeline import scene_meshes, synthesize_wholebody
 from service.core.wholebody.poser import Poser
 from service.core.wholebody.profiles import PROFILES, get_profile
@@ -561,3 +561,22 @@ def test_fast_profile_stands_and_touches(bundle, side):
     parts = dict(scene_meshes(bundle, d, scene.object, scene.receptacle))
     assert isinstance(parts["body"], trimesh.Trimesh)
     assert np.abs(np.asarray(parts["body"].vertices) - s.body_vertices).max() < 1e-4
+
+
+def test_stopper_stops_on_a_plateau_not_on_a_rise():
+    """A loss that rose between checks is still moving (the demo's stage 1 stopped mid-swing at 50 iterations)."""
+    prof = get_profile("fast")
+    every, start = prof.check_every, prof.min_iterations
+
+    def first_stop(losses: list[float]) -> int | None:
+        check = stopper(prof)
+        for k, value in enumerate(losses):
+            it = (k + 1) * every - 1
+            if check(it, torch.tensor([value])):
+                return it + 1
+        return None
+
+    checks_before = start // every
+    assert first_stop([10.0] * (checks_before - 1) + [1.2, 1.2325, 0.5, 0.5]) == (checks_before + 3) * every
+    assert first_stop([10.0] * (checks_before - 1) + [1.0, 1.0 - 5e-4]) == (checks_before + 1) * every
+    assert first_stop([10.0] * (checks_before - 1) + [1.0, 0.9, 0.8]) is None
