@@ -20,6 +20,9 @@ def train() -> None:
 @click.option("--no-direction", is_flag=True, help="Train the non-controllable baseline (zero direction input, no "
               "direction loss) → cgrasp_baseline.pt.")
 @path_option("--data", "data_dir", default=GRASPS_DIR, path_type=str, help="Synthesised grasp set.")
+@path_option("--val-data", "val_data_dir", path_type=str, file_okay=False, exists=True,
+             help="Take the validation split from this set (default: the --data set's own; a set made in shards, "
+             "such as datasets/grasps_v2, has none).")
 @click.option("--epochs", default=400, show_default=True, help="At most this many epochs (early stopping decides).")
 @click.option("--time-limit", default=20.0, show_default=True, help="Stop after the epoch that passes this (minutes).")
 @click.option("--seed", default=4815, show_default=True)
@@ -30,13 +33,13 @@ def train() -> None:
              help="Continue from this checkpoint (an earlier run's); the KL warm-up is skipped.")
 @path_option("--out", dir_okay=False,
              help="Checkpoint path (default models/checkpoints/cgrasp.pt or cgrasp_baseline.pt); card beside it.")
-def train_cgrasp_cmd(no_direction: bool, data_dir: str, epochs: int, time_limit: float, seed: int, lr: float,
+def train_cgrasp_cmd(no_direction: bool, data_dir: str, val_data_dir: str | None, epochs: int, time_limit: float, seed: int, lr: float,
                      pen_weight: float, init_from: str | None, out: Path | None) -> None:
     """CGrasp (or its baseline) on the synthetic grasps, rotation-augmented; float16 checkpoint + model card."""
     from service.training.train.cgrasp import CGraspTrainConfig, train_cgrasp
 
     set_torch_threads()
-    cfg = CGraspTrainConfig(data_dir=data_dir, direction=not no_direction, epochs=epochs, time_limit_min=time_limit,
+    cfg = CGraspTrainConfig(data_dir=data_dir, val_data_dir=val_data_dir, direction=not no_direction, epochs=epochs, time_limit_min=time_limit,
                             seed=seed, lr=lr, pen_weight=pen_weight, init_from=init_from)
     out = out or CHECKPOINT_DIR / ("cgrasp_baseline.pt" if no_direction else "cgrasp.pt")
     res = train_cgrasp(cfg, out, command=command_line())
@@ -47,6 +50,9 @@ def train_cgrasp_cmd(no_direction: bool, data_dir: str, epochs: int, time_limit:
 
 @train.command("refinenet")
 @path_option("--data", "data_dir", default=GRASPS_DIR, path_type=str, help="Synthesised grasp set.")
+@path_option("--val-data", "val_data_dir", path_type=str, file_okay=False, exists=True,
+             help="Take the validation split from this set (default: the --data set's own; a set made in shards, "
+             "such as datasets/grasps_v2, has none).")
 @click.option("--epochs", default=300, show_default=True, help="At most this many epochs (early stopping decides).")
 @click.option("--time-limit", default=12.0, show_default=True, help="Stop after the epoch that passes this (minutes).")
 @click.option("--seed", default=4815, show_default=True)
@@ -54,13 +60,13 @@ def train_cgrasp_cmd(no_direction: bool, data_dir: str, epochs: int, time_limit:
              help="Continue from this checkpoint (an earlier run's).")
 @path_option("--out", default=CHECKPOINT_DIR / "refinenet.pt", dir_okay=False,
              help="Checkpoint path; the model card goes beside it.")
-def train_refinenet_cmd(data_dir: str, epochs: int, time_limit: float, seed: int, init_from: str | None,
+def train_refinenet_cmd(data_dir: str, val_data_dir: str | None, epochs: int, time_limit: float, seed: int, init_from: str | None,
                         out: Path) -> None:
     """RefineNet on perturbed synthetic grasps (refine back to the GT); float16 checkpoint + model card."""
     from service.training.train.refinenet import RefineNetTrainConfig, train_refinenet
 
     set_torch_threads()
-    cfg = RefineNetTrainConfig(data_dir=data_dir, epochs=epochs, time_limit_min=time_limit, seed=seed,
+    cfg = RefineNetTrainConfig(data_dir=data_dir, val_data_dir=val_data_dir, epochs=epochs, time_limit_min=time_limit, seed=seed,
                                init_from=init_from)
     res = train_refinenet(cfg, out, command=command_line())
     click.echo(f"wrote {res.checkpoint} and {res.card}: best epoch {res.best_epoch} of {res.epochs_run}, "

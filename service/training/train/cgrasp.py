@@ -46,6 +46,7 @@ class CGraspTrainConfig:
     """Hyper-parameters of a CGrasp training run (recorded on the model card)."""
 
     data_dir: str = "datasets/grasps"
+    val_data_dir: str | None = None  # the validation split's set (None: ``data_dir``'s own)
     direction: bool = True  # False: the non-controllable baseline
     epochs: int = 400
     time_limit_min: float | None = 20.0

@@ -105,7 +105,8 @@ def training_card(cfg: GraspNetConfig, path: Path, sha: str, train: GraspTensors
         "hand_asset": HAND_ASSET,
         "data": {"dir": cfg.data_dir, "train": {"grasps": len(train), "objects": len(train.object_ids),
                                                 "manifest_sha256": train.manifest_sha256},
-                 "val": {"grasps": len(val), "objects": len(val.object_ids), "manifest_sha256": val.manifest_sha256}},
+                 "val": {"dir": cfg.val_data_dir or cfg.data_dir, "grasps": len(val), "objects": len(val.object_ids),
+                         "manifest_sha256": val.manifest_sha256}},
         "command": command, "seed": cfg.seed, "config": asdict(cfg),
         "initialised_from": None if not cfg.init_from else {"path": cfg.init_from, "sha256": file_sha(cfg.init_from)},
         "epochs_run": epochs_run, "best_epoch": best_epoch, "wall_time_s": round(wall_s, 1),
@@ -126,8 +127,9 @@ def file_sha(path: str | Path) -> str:
 
 def grasp_training_data(cfg: GraspNetConfig, train_split: str, val_split: str, show_progress: bool
                         ) -> tuple[HandLayer, dict, GraspTensors, GraspTensors]:
-    """The hand layer, its annotations and the train / validation tensors of ``cfg.data_dir`` (rotation-augmented as
-    ``cfg`` says; cached)."""
+    """The hand layer, its annotations and the train / validation tensors of ``cfg.data_dir`` (the validation split
+    from ``cfg.val_data_dir`` when set: a set made in shards has no split of its own; rotation-augmented as ``cfg``
+    says; cached)."""
     from tqdm import tqdm
 
     hand, annotations = hand_and_annotations()
@@ -135,7 +137,8 @@ def grasp_training_data(cfg: GraspNetConfig, train_split: str, val_split: str, s
     kw = dict(n_rotations=cfg.n_rotations, rotation_mode=cfg.rotation_mode, seed=cfg.seed)
     with tqdm(desc="BPS under rotations", unit="object", disable=not show_progress) as bar:
         train = build_grasp_tensors(cfg.data_dir, train_split, layer, annotations, progress=bar.update, **kw)
-        val = build_grasp_tensors(cfg.data_dir, val_split, layer, annotations, progress=bar.update, **kw)
+        val = build_grasp_tensors(cfg.val_data_dir or cfg.data_dir, val_split, layer, annotations,
+                                  progress=bar.update, **kw)
     return layer, annotations, train, val
 
 

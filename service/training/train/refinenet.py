@@ -46,6 +46,7 @@ class RefineNetTrainConfig:
     """Hyper-parameters of a RefineNet training run (recorded on the model card)."""
 
     data_dir: str = "datasets/grasps"
+    val_data_dir: str | None = None  # the validation split's set (None: ``data_dir``'s own)
     epochs: int = 300
     time_limit_min: float | None = 12.0
     seed: int = 4815

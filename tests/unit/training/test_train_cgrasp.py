@@ -4,6 +4,7 @@ checkpoints reload strictly, and a trained CGrasp actually follows its direction
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -100,6 +101,30 @@ def test_tiny_cgrasp_run_reduces_the_loss_and_reloads_strictly(tmp_path):
     card = json.loads((tmp_path / "cgrasp.json").read_text())
     assert card["best_epoch"] == res.best_epoch and card["sha256"] and card["seed"] == cfg.seed
     assert card["data"]["train"]["manifest_sha256"] and card["licence"].startswith("Apache-2.0")
+
+
+def test_the_validation_split_may_come_from_another_set(tmp_path):
+    """A set made in shards has only a train split: ``val_data_dir`` takes the validation split from elsewhere."""
+    import shutil
+
+    shards = tmp_path / "sharded"
+    shards.mkdir()
+    shutil.copy(SAMPLE / "grasps_val_000.npz", shards / "grasps_train_000.npz")
+    manifest = json.loads((SAMPLE / "manifest_val.json").read_text())
+    manifest["split"] = "train"
+    manifest["shards"][0]["path"] = "grasps_train_000.npz"
+    (shards / "manifest_train.json").write_text(json.dumps(manifest))
+    cfg = CGraspTrainConfig(data_dir=str(shards), val_data_dir=str(SAMPLE), epochs=1, time_limit_min=None,
+                            batch_size=14, n_rotations=4, val_rotations=1, kl_warmup_epochs=1)
+    with pytest.raises(FileNotFoundError):
+        train_cgrasp(CGraspTrainConfig(data_dir=str(shards), epochs=1, n_rotations=4), tmp_path / "none.pt",
+                     show_progress=False)
+    res = train_cgrasp(cfg, tmp_path / "cgrasp.pt", show_progress=False)
+    card = json.loads((tmp_path / "cgrasp.json").read_text())
+    assert card["data"]["dir"] == str(shards) and card["data"]["val"]["dir"] == str(SAMPLE)
+    val_sha = hashlib.sha256((SAMPLE / "manifest_val.json").read_bytes()).hexdigest()
+    assert card["data"]["val"]["manifest_sha256"] == val_sha
+    assert card["data"]["train"]["manifest_sha256"] != val_sha and res.epochs_run == 1
 
 
 @pytest.mark.slow
