@@ -86,11 +86,15 @@ def vertex_masses_of(body: SmplxBody) -> torch.Tensor:
     return once_per(body, "vertex-masses", build)
 
 
+REDRAWS = 2  # new latent draws for a corrected body still unbalanced (docs/decisions/reach-stance.md)
+REDRAW_WRIST_SLACK_M = 0.02  # a balanced redraw may put the wrist this much farther off the target
+
+
 def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike, hand: str, *, gender: str = "neutral",
                     betas: ArrayLike | None = None,
                     num_samples: int = 1, seed: int = 0, correct: bool = True,
                     correction: CorrectionConfig | None = None,
-                    stance: StanceConfig | None = STANCE) -> ReachResult:
+                    stance: StanceConfig | None = STANCE, redraws: int = REDRAWS) -> ReachResult:
     """SMPL-X bodies whose ``hand`` ('right'|'left') wrist reaches each world target [N,3] with the arm along the
     matching approach direction [N,3] (unit wrist→elbow, pointing where the hand comes from), seeded.
 
@@ -99,6 +103,8 @@ def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike
     moves it to the world, then, with ``correct``, the lowest vertex is put on the floor, damped Gauss-Newton steps
     on the spine and the reaching arm (:func:`correct_reach`) put the wrist on the target and the arm along the
     direction, and the floor is snapped again (exactly, on the full mesh). ``betas`` [10] or [N,10] (default 0).
+    A corrected body still unbalanced is drawn again from another latent, up to ``redraws`` times, and the first
+    balanced draw replaces it (:func:`redraw_unbalanced`).
     """
     t0 = time.perf_counter()
     if hand not in WRIST:
@@ -178,8 +184,42 @@ def reaching_bodies(bundle: ModelBundle, targets: ArrayLike, approach: ArrayLike
     arm /= np.linalg.norm(arm, axis=1, keepdims=True) + 1e-12
     t4 = time.perf_counter()
     ms = 1000.0
-    return ReachResult(params=params, gender=gender, body_model=asset_id, hand=hand, arm_direction=arm,
+    result = ReachResult(params=params, gender=gender, body_model=asset_id, hand=hand, arm_direction=arm,
                        requested_direction=unit, targets=targets, wrist_error_m=np.linalg.norm(wrist - targets, axis=1),
                        lowest_z_m=verts_z, plausibility=plaus, z=out["z"].numpy(), corrected=correct,
                        timing_ms={"setup": (t1 - t0) * ms, "network": (t2 - t1) * ms, "correction": (t3 - t2) * ms,
                                   "measure": (t4 - t3) * ms, "total": (t4 - t0) * ms})
+    if correct and stance is not None and redraws > 0:
+        result = redraw_unbalanced(bundle, result, b, seed, redraws, correction, stance)
+        result.timing_ms["total"] = (time.perf_counter() - t0) * ms
+    return result
+
+
+def redraw_unbalanced(bundle: ModelBundle, result: ReachResult, betas: np.ndarray, seed: int, redraws: int,
+                      correction: CorrectionConfig | None, stance: StanceConfig) -> ReachResult:
+    """``result`` with each unbalanced body replaced by the first balanced one of up to ``redraws`` new latent
+    draws for the same target (seeded from ``seed`` and the attempt) whose wrist lies at most
+    ``REDRAW_WRIST_SLACK_M`` farther off it; bodies no draw balances stay as they were."""
+    rows = np.flatnonzero([not p["balanced"] for p in result.plausibility])
+    for attempt in range(1, redraws + 1):
+        if not len(rows):
+            break
+        again = reaching_bodies(bundle, result.targets[rows], result.requested_direction[rows], result.hand,
+                                gender=result.gender, betas=betas[rows], seed=redraw_seed(seed, attempt),
+                                correction=correction, stance=stance, redraws=0)
+        better = (np.array([p["balanced"] for p in again.plausibility])
+                  & (again.wrist_error_m <= result.wrist_error_m[rows] + REDRAW_WRIST_SLACK_M))
+        take, src = rows[better], np.flatnonzero(better)
+        for key, value in result.params.items():
+            value[take] = again.params[key][src]
+        for name in ("arm_direction", "wrist_error_m", "lowest_z_m", "z"):
+            getattr(result, name)[take] = getattr(again, name)[src]
+        for i, j in zip(take, src, strict=True):
+            result.plausibility[i] = again.plausibility[j]
+        rows = rows[~better]
+    return result
+
+
+def redraw_seed(seed: int, attempt: int) -> int:
+    """The latent seed of a body's ``attempt``-th redraw."""
+    return (int(seed) * 7919 + 104729 * attempt) % (2**31 - 1)

@@ -11,7 +11,7 @@ import torch
 
 from service.core.bodies.mass import JointMasses
 from service.core.plausibility import regions_of
-from service.core.reach.pipeline import body_skinner, reaching_bodies, vertex_masses_of
+from service.core.reach.pipeline import REDRAW_WRIST_SLACK_M, body_skinner, reaching_bodies, vertex_masses_of
 from service.core.reach.stance import STANCE, StanceProblem, sole_anchors, steady, support_edges
 from service.core.rotations import axis_angle_to_matrix
 from service.training.eval.creach import plausibility_columns
@@ -88,3 +88,24 @@ def test_steady_returns_balanced_bodies_unchanged(bundle):
                             torch.as_tensor(res.requested_direction, dtype=torch.float32), "right",
                             STANCE.__class__(margin_m=-1.0))  # every body counts as steady
     assert out_rot is rot and out_t is transl
+
+
+def test_bodies_still_unbalanced_are_drawn_again(bundle):
+    rng = np.random.default_rng(11)
+    n = 40
+    targets = np.stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(0.05, 0.35, n)], 1)
+    az = rng.uniform(0, 2 * np.pi, n)
+    el = np.radians(rng.uniform(20, 70, n))
+    approach = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    once = reaching_bodies(bundle, targets, approach, "left", seed=3, redraws=0)
+    again = reaching_bodies(bundle, targets, approach, "left", seed=3)
+    was, now = plausibility_columns(once.plausibility), plausibility_columns(again.plausibility)
+    assert (~was["balanced"]).sum() >= 3  # low targets: the network folds some bodies past what the stance mends
+    # balanced bodies are kept as drawn; an unbalanced one is replaced only by a balanced draw
+    kept = was["balanced"]
+    np.testing.assert_array_equal(again.params["body_pose"][kept], once.params["body_pose"][kept])
+    changed = np.flatnonzero(np.abs(again.params["body_pose"] - once.params["body_pose"]).max(1) > 0)
+    assert len(changed) >= 1 and now["balanced"][changed].all()
+    assert now["balanced"].sum() > was["balanced"].sum()
+    assert (again.wrist_error_m[changed] <= once.wrist_error_m[changed] + REDRAW_WRIST_SLACK_M).all()
+    assert np.abs(again.lowest_z_m).max() < 1e-6
