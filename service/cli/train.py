@@ -33,14 +33,14 @@ def train() -> None:
              help="Continue from this checkpoint (an earlier run's); the KL warm-up is skipped.")
 @path_option("--out", dir_okay=False,
              help="Checkpoint path (default models/checkpoints/cgrasp.pt or cgrasp_baseline.pt); card beside it.")
-def train_cgrasp_cmd(no_direction: bool, data_dir: str, val_data_dir: str | None, epochs: int, time_limit: float, seed: int, lr: float,
-                     pen_weight: float, init_from: str | None, out: Path | None) -> None:
+def train_cgrasp_cmd(no_direction: bool, data_dir: str, val_data_dir: str | None, epochs: int, time_limit: float,
+                     seed: int, lr: float, pen_weight: float, init_from: str | None, out: Path | None) -> None:
     """CGrasp (or its baseline) on the synthetic grasps, rotation-augmented; float16 checkpoint + model card."""
     from service.training.train.cgrasp import CGraspTrainConfig, train_cgrasp
 
     set_torch_threads()
-    cfg = CGraspTrainConfig(data_dir=data_dir, val_data_dir=val_data_dir, direction=not no_direction, epochs=epochs, time_limit_min=time_limit,
-                            seed=seed, lr=lr, pen_weight=pen_weight, init_from=init_from)
+    cfg = CGraspTrainConfig(data_dir=data_dir, val_data_dir=val_data_dir, direction=not no_direction, epochs=epochs,
+                            time_limit_min=time_limit, seed=seed, lr=lr, pen_weight=pen_weight, init_from=init_from)
     out = out or CHECKPOINT_DIR / ("cgrasp_baseline.pt" if no_direction else "cgrasp.pt")
     res = train_cgrasp(cfg, out, command=command_line())
     click.echo(f"wrote {res.checkpoint} and {res.card}: best epoch {res.best_epoch} of {res.epochs_run}, "
@@ -60,14 +60,14 @@ def train_cgrasp_cmd(no_direction: bool, data_dir: str, val_data_dir: str | None
              help="Continue from this checkpoint (an earlier run's).")
 @path_option("--out", default=CHECKPOINT_DIR / "refinenet.pt", dir_okay=False,
              help="Checkpoint path; the model card goes beside it.")
-def train_refinenet_cmd(data_dir: str, val_data_dir: str | None, epochs: int, time_limit: float, seed: int, init_from: str | None,
-                        out: Path) -> None:
+def train_refinenet_cmd(data_dir: str, val_data_dir: str | None, epochs: int, time_limit: float, seed: int,
+                        init_from: str | None, out: Path) -> None:
     """RefineNet on perturbed synthetic grasps (refine back to the GT); float16 checkpoint + model card."""
     from service.training.train.refinenet import RefineNetTrainConfig, train_refinenet
 
     set_torch_threads()
-    cfg = RefineNetTrainConfig(data_dir=data_dir, val_data_dir=val_data_dir, epochs=epochs, time_limit_min=time_limit, seed=seed,
-                               init_from=init_from)
+    cfg = RefineNetTrainConfig(data_dir=data_dir, val_data_dir=val_data_dir, epochs=epochs,
+                               time_limit_min=time_limit, seed=seed, init_from=init_from)
     res = train_refinenet(cfg, out, command=command_line())
     click.echo(f"wrote {res.checkpoint} and {res.card}: best epoch {res.best_epoch} of {res.epochs_run}, "
                f"{res.wall_s / 60:.1f} min; val vertex error {res.best_val['val_verr_before_mm']:.1f} mm perturbed → "
