@@ -328,6 +328,7 @@ def test_shards_are_disjoint_resumable_and_indexed(tmp_path):
     assert len(g["global_orient"]) == m["count"] and m["n_objects"] == len(a) + len(b)
     counts = np.bincount(g["object_index"], minlength=m["n_objects"])
     assert counts.tolist() == [o["accepted"] for o in m["objects"]]
+    assert m["n_objects_with_grasps"] == int((counts > 0).sum())
 
 
 def test_committed_shard_set_loads_and_its_objects_resolve():
@@ -341,6 +342,7 @@ def test_committed_shard_set_loads_and_its_objects_resolve():
     assert g["max_penetration_m"].max() <= gs.MAX_PENETRATION_M + 1e-6 and g["contact_fingers"][:, 4].all()
     counts = np.bincount(g["object_index"], minlength=manifest["n_objects"])
     assert counts.tolist() == [o["accepted"] for o in manifest["objects"]]
+    assert manifest["n_objects_with_grasps"] == int((counts > 0).sum())
     ids = [o["object_id"] for o in manifest["objects"]]
     assert len(set(ids)) == len(ids) and all(o["split"] == "train" for o in manifest["objects"])
     for i in np.random.default_rng(0).choice(len(ids), size=3, replace=False):

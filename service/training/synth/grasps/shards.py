@@ -169,6 +169,7 @@ def index_shards(out: str | Path, split: str = "train", command: str = "") -> di
         "seed": first["seed"],
         "object_seed": first["object_seed"],
         "n_objects": len(objects),
+        "n_objects_with_grasps": sum(1 for o in objects if o["accepted"] > 0),
         "complete": not unfinished,
         "per_object": first["per_object"],
         "count": total,
