@@ -123,8 +123,9 @@ def synth_grasp_index(out: Path, split: str) -> None:
     from service.training.synth.grasps.shards import index_shards
 
     m = index_shards(out, split, command=command_line())
-    click.echo(f"{out}/manifest_{split}.json: {m['count']} grasps on {m['n_objects']} objects from "
-               f"{len(m['shards'])} shards (unfinished: {m['made_in_shards']['unfinished'] or 'none'})")
+    click.echo(f"{out}/manifest_{split}.json: {m['count']} grasps on {m['n_objects_with_grasps']} objects (of "
+               f"{m['n_objects']} drawn) from {len(m['shards'])} shards (unfinished: "
+               f"{m['made_in_shards']['unfinished'] or 'none'})")
 
 
 @synth.command("objects")
