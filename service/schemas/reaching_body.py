@@ -36,7 +36,8 @@ class ReachingBodyRequest(BaseModel):
     correct: bool = Field(True, description="Refine the network's body: lowest vertex on the floor, spine and arm "
                                             "steps that put the wrist on the target along the direction, then a "
                                             "stance step that steadies a body whose centre of mass is not well "
-                                            "inside its base of support.")
+                                            "inside its base of support; a body still unbalanced is drawn again "
+                                            "from up to two new latents.")
 
 
 class ReachingBodyOut(BaseModel):
