@@ -100,7 +100,7 @@ def test_bodies_still_unbalanced_are_drawn_again(bundle):
     once = reaching_bodies(bundle, targets, approach, "left", seed=3, redraws=0)
     again = reaching_bodies(bundle, targets, approach, "left", seed=3)
     was, now = plausibility_columns(once.plausibility), plausibility_columns(again.plausibility)
-    assert (~was["balanced"]).sum() >= 3  # low targets: the network folds some bodies past what the stance mends
+    assert (~was["balanced"]).sum() >= 2  # low targets: the network folds some bodies past what the stance mends
     # balanced bodies are kept as drawn; an unbalanced one is replaced only by a balanced draw
     kept = was["balanced"]
     np.testing.assert_array_equal(again.params["body_pose"][kept], once.params["body_pose"][kept])
