@@ -67,7 +67,7 @@ class OptimisationResult:
     stage2_params: dict[str, np.ndarray] | None = None  # the stage-2 bodies, with ``keep_stage2`` (for evals)
 
 
-def stopper(profile: Profile):
+def stopper(profile: Profile) -> Callable[[int, torch.Tensor], bool]:
     """Returns check(iteration, per-sample loss) -> True when every sample has converged: its loss moved by less
     than ``rel_tol`` (either way) over the last ``check_every`` steps. A loss that rose is still moving."""
     state = {"last": None}
