@@ -92,7 +92,7 @@ def test_steady_returns_balanced_bodies_unchanged(bundle):
 
 def test_bodies_still_unbalanced_are_drawn_again(bundle):
     rng = np.random.default_rng(11)
-    n = 40
+    n = 160
     targets = np.stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(0.05, 0.35, n)], 1)
     az = rng.uniform(0, 2 * np.pi, n)
     el = np.radians(rng.uniform(20, 70, n))
@@ -100,7 +100,7 @@ def test_bodies_still_unbalanced_are_drawn_again(bundle):
     once = reaching_bodies(bundle, targets, approach, "left", seed=3, redraws=0)
     again = reaching_bodies(bundle, targets, approach, "left", seed=3)
     was, now = plausibility_columns(once.plausibility), plausibility_columns(again.plausibility)
-    assert (~was["balanced"]).sum() >= 2  # low targets: the network folds some bodies past what the stance mends
+    assert (~was["balanced"]).sum() >= 4  # low targets: the network folds some bodies past what the stance mends
     # balanced bodies are kept as drawn; an unbalanced one is replaced only by a balanced draw
     kept = was["balanced"]
     np.testing.assert_array_equal(again.params["body_pose"][kept], once.params["body_pose"][kept])
