@@ -137,7 +137,7 @@ def run_job(client: httpx.Client, body: bytes) -> dict:
 def job_figures(job: dict, t0: float, t_submit: float, t_end: float) -> dict:
     """A finished job's figures (ms) from its document and the client's clock (``t0`` submitted, ``t_submit`` the
     answer, ``t_end`` seen done): wall time, submission, queue (from the job's own times), the worker's time and its
-    stages, the rest (the way back), and the first sample's metrics."""
+    stages, the rest (the way back), the optimisation's iterations per stage and the first sample's metrics."""
     if job["status"] != "succeeded":
         raise RuntimeError(f"job {job['job_id']} {job['status']}: {job.get('error')}")
     timing = job["result"]["timing_ms"]
@@ -147,6 +147,7 @@ def job_figures(job: dict, t0: float, t_submit: float, t_end: float) -> dict:
            "worker_ms": 1000.0 * (finished - started),
            **{f"{k}_ms": float(timing.get(k, 0.0)) for k in STAGES}}
     out["rest_ms"] = out["wall_ms"] - out["submit_ms"] - out["queued_ms"] - out["worker_ms"]
+    out["iterations"] = dict(job["result"].get("iterations") or {})
     out["metrics"] = job["result"]["samples"][0]["metrics"]
     return out
 

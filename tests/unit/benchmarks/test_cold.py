@@ -58,13 +58,14 @@ def test_a_jobs_figures_split_its_wall_time_into_submission_queue_worker_and_the
     job = {"job_id": "j1", "status": "succeeded", "created_at": stamp(0.030), "started_at": stamp(0.130),
            "finished_at": stamp(1.330),
            "result": {"timing_ms": {"reaching_field": 400.0, "optimisation": 700.0, "total": 1190.0},
+                      "iterations": {"stage1": 300, "stage2": 90, "contact": 24},
                       "samples": [{"metrics": {"touching": True}}]}}
     out = job_figures(job, t0, t0 + 0.040, t0 + 1.400)
     assert out["wall_ms"] == pytest.approx(1400.0, abs=0.01) and out["submit_ms"] == pytest.approx(40.0, abs=0.01)
     assert out["queued_ms"] == pytest.approx(100.0, abs=0.01) and out["worker_ms"] == pytest.approx(1200.0, abs=0.01)
     assert out["rest_ms"] == pytest.approx(60.0, abs=0.01)
     assert out["reaching_field_ms"] == 400.0 and out["grasp_ms"] == 0.0  # a stage the job did not report: 0
-    assert out["metrics"] == {"touching": True}
+    assert out["metrics"] == {"touching": True} and out["iterations"] == {"stage1": 300, "stage2": 90, "contact": 24}
     with pytest.raises(RuntimeError, match="j1 failed"):
         job_figures(job | {"status": "failed", "error": {"code": "unreachable"}}, t0, t0, t0)
 
