@@ -10,10 +10,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.subset import SubsetSmplx
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle, unwrap_axis_angle
-from service.core.wholebody.hand_chain import HandChain
+from service.core.wholebody.hand_chain import HandChain, chain_theta, with_chain_theta
 from service.core.wholebody.hand_snap import (
     CONTACT_COARSE_SNAP,
     CONTACT_FINAL_SNAP,
@@ -86,9 +85,6 @@ class ContactStage:
                                                 batch=n)
         self.model = copy.deepcopy(model).to(CONTACT_DTYPE)
         self.chain = HandChain(self.model, side)
-        _, sh, el, wr = ARM_CHAIN[side]
-        self.arm_slots = [sh - 1, el - 1, wr - 1]  # their rows in the body pose
-        self.hand_key = f"{side}_hand_pose"
         c = self.config
         self.prior_weights = torch.cat([torch.full((3,), c.w_arm), torch.full((3,), c.w_arm),
                                         torch.full((3,), c.w_wrist), torch.full((45,), c.w_fingers)]
@@ -104,16 +100,11 @@ class ContactStage:
 
     def theta(self, p: dict[str, torch.Tensor]) -> torch.Tensor:
         """The optimised joints' rotations [N, K, 3] (shoulder, elbow, wrist, then the fingers)."""
-        n = self.batch
-        bp = p["body_pose"].reshape(n, 21, 3)
-        return torch.cat([bp[:, self.arm_slots], p[self.hand_key].reshape(n, 15, 3)], 1)
+        return chain_theta(p, self.side)
 
     def with_theta(self, p: dict[str, torch.Tensor], th: torch.Tensor) -> dict[str, torch.Tensor]:
         """``p`` with the optimised joints set to ``th``."""
-        n = self.batch
-        bp = p["body_pose"].reshape(n, 21, 3).clone()
-        bp[:, self.arm_slots] = th[:, :3]
-        return {**p, "body_pose": bp.reshape(n, 63), self.hand_key: th[:, 3:].reshape(n, 45)}
+        return with_chain_theta(p, th, self.side)
 
     def hold(self, theta0: torch.Tensor) -> None:
         """Make ``theta0`` [N, K, 3] the pose the prior holds the joints to (``run`` holds its start)."""

@@ -12,6 +12,24 @@ from service.core.bodies.subset import SubsetSmplx
 from service.core.rotations import axis_angle_to_matrix
 
 
+def chain_theta(p: dict[str, torch.Tensor], side: str) -> torch.Tensor:
+    """The rotations [N, 18, 3] of the joints a :class:`HandChain` moves, in its order (shoulder, elbow, wrist, then
+    the 15 finger joints), from SMPL-X parameters ``p``."""
+    n = p["transl"].shape[0]
+    _, sh, el, wr = ARM_CHAIN[side]
+    bp = p["body_pose"].reshape(n, 21, 3)
+    return torch.cat([bp[:, [sh - 1, el - 1, wr - 1]], p[f"{side}_hand_pose"].reshape(n, 15, 3)], 1)
+
+
+def with_chain_theta(p: dict[str, torch.Tensor], th: torch.Tensor, side: str) -> dict[str, torch.Tensor]:
+    """``p`` with the :class:`HandChain` joints set to ``th`` [N, 18, 3] (see :func:`chain_theta`)."""
+    n = th.shape[0]
+    _, sh, el, wr = ARM_CHAIN[side]
+    bp = p["body_pose"].reshape(n, 21, 3).clone()
+    bp[:, [sh - 1, el - 1, wr - 1]] = th[:, :3]
+    return {**p, "body_pose": bp.reshape(n, 63), f"{side}_hand_pose": th[:, 3:].reshape(n, 45)}
+
+
 class HandChain:
     """The grasping hand's vertices as a function of the arm (shoulder, elbow, wrist) and finger rotations, with
     their analytic Jacobian: a rotation δ (axis-angle, in joint k's frame) applied after joint k's own rotation

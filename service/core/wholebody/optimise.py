@@ -22,6 +22,7 @@ from service.core.bodies.layout import SMPLX_PARAMS
 from service.core.bodies.models import SmplxBody
 from service.core.wholebody.balance import StandingTerms
 from service.core.wholebody.contact import ContactStage
+from service.core.wholebody.hand_fit import hand_fit
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.objective import (
     HAND_FACTOR_STAGE1,
@@ -41,6 +42,7 @@ from service.core.wholebody.surface import Field
 Progress = Callable[[str, int, int], None]
 
 HAND_DONE_M = 0.0002  # stage 2 may stop once every sample's hand is this close (RMS) to its guide
+GAUSS_NEWTON_ITERATIONS = 20  # at most, for the Gauss–Newton stage 2 (it usually stops in a few)
 
 
 @dataclass
@@ -83,6 +85,48 @@ def stopper(profile: Profile) -> Callable[[int, torch.Tensor], bool]:
         return bool((rel.abs() < profile.rel_tol).all())
 
     return check
+
+
+def adam_stage2(poser: Poser, sets: BodyIndexSets, side: str, params: dict[str, torch.Tensor], guide: torch.Tensor,
+                profile: Profile, report: Callable[[str, int, int], None]) -> tuple[dict[str, torch.Tensor], int]:
+    """Stage 2 as published: Adam on the grasping arm's shoulder, elbow and wrist and that hand's fingers
+    → (params, iterations)."""
+    n = guide.shape[0]
+    emphasis = torch.as_tensor(sets.emphasis)
+    _, sh, el, wr = ARM_CHAIN[side]
+    hand_key = f"{side}_hand_pose"
+    bp = params["body_pose"].reshape(n, 21, 3)
+    old = {j: bp[:, j - 1].clone() for j in (sh, el, wr)}
+    arm = {j: bp[:, j - 1].clone().requires_grad_(True) for j in (sh, el, wr)}
+    fingers = params[hand_key].clone().requires_grad_(True)
+    opt = torch.optim.Adam([*arm.values(), fingers], lr=profile.lr)
+    stop = stopper(profile)
+    total = profile.stage2_iterations
+
+    def assemble() -> dict[str, torch.Tensor]:
+        cols = [arm[j + 1] if (j + 1) in arm else bp[:, j] for j in range(21)]
+        return {**params, "body_pose": torch.stack(cols, 1).reshape(n, 63), hand_key: fingers}
+
+    it = -1
+    for it in range(total):
+        hand_v = poser.hand(assemble())
+        loss = (WEIGHTS_STAGE2["hand"] * hand_match(hand_v, guide, emphasis, HAND_FACTOR_STAGE2)
+                + WEIGHTS_STAGE2["shoulder"] * ((arm[sh] - old[sh]) ** 2).mean(1)
+                + WEIGHTS_STAGE2["elbow"] * ((arm[el] - old[el]) ** 2).mean(1)
+                + WEIGHTS_STAGE2["wrist"] * ((arm[wr] - old[wr]) ** 2).mean(1))
+        opt.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        opt.step()
+        report("optimisation:stage2", it + 1, total)
+        if profile.early_stop and it + 1 >= profile.min_iterations and (it + 1) % profile.check_every == 0:
+            with torch.no_grad():
+                rms = ((hand_v - guide) ** 2).sum(-1).mean(1).sqrt()
+            if bool((rms < HAND_DONE_M).all()):
+                break
+        if stop(it, loss):
+            break
+    with torch.no_grad():
+        return {k: v.detach() for k, v in assemble().items()}, it + 1
 
 
 def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, receptacle_field: Field | None,
@@ -177,42 +221,16 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
 
     # ---- stage 2: the grasping arm (and its fingers)
     t0 = time.perf_counter()
-    _, sh, el, wr = ARM_CHAIN[side]
-    hand_key = f"{side}_hand_pose"
-    bp = params["body_pose"].reshape(n, 21, 3)
-    old = {j: bp[:, j - 1].clone() for j in (sh, el, wr)}
-    arm = {j: bp[:, j - 1].clone().requires_grad_(True) for j in (sh, el, wr)}
-    fingers = params[hand_key].clone().requires_grad_(True)
-    opt = torch.optim.Adam([*arm.values(), fingers], lr=profile.lr)
-    stop = stopper(profile)
-    total = profile.stage2_iterations
-    loss = torch.zeros(n)
-
-    def assemble() -> dict[str, torch.Tensor]:
-        cols = [arm[j + 1] if (j + 1) in arm else bp[:, j] for j in range(21)]
-        return {**params, "body_pose": torch.stack(cols, 1).reshape(n, 63), hand_key: fingers}
-
-    it = -1
-    for it in range(total):
-        hand_v = poser.hand(assemble())
-        loss = (WEIGHTS_STAGE2["hand"] * hand_match(hand_v, guide, emphasis, HAND_FACTOR_STAGE2)
-                + WEIGHTS_STAGE2["shoulder"] * ((arm[sh] - old[sh]) ** 2).mean(1)
-                + WEIGHTS_STAGE2["elbow"] * ((arm[el] - old[el]) ** 2).mean(1)
-                + WEIGHTS_STAGE2["wrist"] * ((arm[wr] - old[wr]) ** 2).mean(1))
-        opt.zero_grad(set_to_none=True)
-        loss.sum().backward()
-        opt.step()
-        report("optimisation:stage2", it + 1, total)
-        if profile.early_stop and it + 1 >= profile.min_iterations and (it + 1) % profile.check_every == 0:
-            with torch.no_grad():
-                rms = ((hand_v - guide) ** 2).sum(-1).mean(1).sqrt()
-            if bool((rms < HAND_DONE_M).all()):
-                break
-        if stop(it, loss):
-            break
-    iters["stage2"] = it + 1
+    if profile.stage2_solver == "gauss_newton" and poser.hand_model is not None:
+        params, iters["stage2"] = hand_fit(
+            poser.hand_model, side, params, guide, sets.emphasis, hand_weight=WEIGHTS_STAGE2["hand"],
+            emphasis_factor=HAND_FACTOR_STAGE2, arm_weights=(WEIGHTS_STAGE2["shoulder"], WEIGHTS_STAGE2["elbow"],
+                                                             WEIGHTS_STAGE2["wrist"]),
+            iterations=min(GAUSS_NEWTON_ITERATIONS, profile.stage2_iterations), done_m=HAND_DONE_M,
+            progress=report)
+    else:
+        params, iters["stage2"] = adam_stage2(poser, sets, side, params, guide, profile, report)
     with torch.no_grad():
-        params = {k: v.detach() for k, v in assemble().items()}
         objective = (WEIGHTS_STAGE2["hand"] * hand_match(poser.hand(params), guide, emphasis,
                                                          HAND_FACTOR_STAGE2)).numpy()
     timings["stage2"] = time.perf_counter() - t0

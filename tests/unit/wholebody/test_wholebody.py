@@ -3,6 +3,8 @@ candidate ranking, and (with checkpoints) the fast profile end to end."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -20,6 +22,7 @@ from service.core.wholebody.arm import arm_translation, translate_hand
 from service.core.wholebody.contact import CONTACT, ContactStage
 from service.core.wholebody.guides import rank_candidates
 from service.core.wholebody.hand_chain import HandChain
+from service.core.wholebody.hand_fit import hand_fit
 from service.core.wholebody.hand_snap import CONTACT_FINAL_SNAP, CONTACT_PRE_SNAP, snap_hand
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.objective import _graph, penetration_terms
@@ -286,6 +289,77 @@ def test_hand_chain_jacobian_matches_finite_differences(bundle, side):
             assert torch.allclose(num, jac[..., 3 * col + axis], atol=1e-5), (joint, axis)
 
 
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_hand_fit_reaches_a_guide_the_hand_can_take_in_a_few_iterations(bundle, side):
+    body = bundle.bodies.get(BODY)
+    sets = sets_for(bundle, side)
+    g = torch.Generator().manual_seed(5)
+    start = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in standing(bundle, 2).items()}
+    start.update(right_hand_pose=torch.zeros(2, 45), left_hand_pose=torch.zeros(2, 45))
+    target = {k: v.clone() for k, v in start.items()}
+    _, sh, el, wr = ARM_CHAIN[side]
+    bp = target["body_pose"].reshape(2, 21, 3)
+    for j in (sh, el, wr):
+        bp[:, j - 1] += 0.3 * torch.randn(2, 3, generator=g)
+    target[f"{side}_hand_pose"] = 0.4 * torch.rand(2, 45, generator=g)
+    model = SubsetSmplx(body, sets.hand, batch=2)
+    with torch.no_grad():
+        guide = model(**target)[0]
+        before = (model(**start)[0] - guide).norm(dim=-1).mean(1)
+    fitted, iterations = hand_fit(model, side, start, guide, sets.emphasis, hand_weight=2000.0, emphasis_factor=50.0,
+                                  arm_weights=(1e-6, 1e-6, 1e-6), iterations=20, done_m=0.0002)
+    with torch.no_grad():
+        rms = (model(**fitted)[0] - guide).pow(2).sum(-1).mean(1).sqrt()
+    assert bool((before > 0.03).all())
+    assert bool((rms < 0.0002).all()), f"RMS {rms.tolist()} m after {iterations} iterations"
+    assert iterations <= 15  # (Adam takes 100 or more for the same fit)
+    other = "left" if side == "right" else "right"
+    assert torch.equal(fitted[f"{other}_hand_pose"], start[f"{other}_hand_pose"])
+    untouched = [j for j in range(21) if j + 1 not in (sh, el, wr)]
+    assert torch.equal(fitted["body_pose"].reshape(2, 21, 3)[:, untouched],
+                       start["body_pose"].reshape(2, 21, 3)[:, untouched])
+
+
+def test_hand_fit_holds_the_arm_by_its_weights(bundle):
+    """With the guide where the hand already is, nothing moves; the arm weights hold the shoulder against a guide
+    that asks it to move (the stiffer, the less it turns)."""
+    body = bundle.bodies.get(BODY)
+    sets = sets_for(bundle, "right")
+    start = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in standing(bundle, 1).items()}
+    start["right_hand_pose"] = torch.zeros(1, 45)
+    model = SubsetSmplx(body, sets.hand, batch=1)
+    target = {k: v.clone() for k, v in start.items()}
+    target["body_pose"].reshape(1, 21, 3)[:, 16] += torch.tensor([0.0, 0.0, -0.4])  # the right shoulder
+    with torch.no_grad():
+        here, there = model(**start)[0], model(**target)[0]
+    kw = dict(hand_weight=2000.0, emphasis_factor=50.0, iterations=20, done_m=0.0002)
+    same, _ = hand_fit(model, "right", start, here, sets.emphasis, arm_weights=(1.0, 0.8, 0.6), **kw)
+    assert torch.allclose(same["body_pose"], start["body_pose"], atol=1e-6)
+    turned = []
+    for w in (1e-3, 1e6):
+        out, _ = hand_fit(model, "right", start, there, sets.emphasis, arm_weights=(w, w, w), **kw)
+        turned.append(float((out["body_pose"] - start["body_pose"]).reshape(1, 21, 3)[0, 16].norm()))
+    assert turned[1] < 0.5 * turned[0]
+
+
+@pytest.mark.parametrize("solver", ["gauss_newton", "adam"])
+def test_both_stage2_solvers_bring_the_hand_onto_its_guide(bundle, solver):
+    body = bundle.bodies.get(BODY)
+    start = standing(bundle)
+    target = {k: v.copy() for k, v in start.items()}
+    target["body_pose"][0, 3 * 18 + 2] = -0.4  # the right elbow, a little
+    guide = guide_from_pose(bundle, target, "right")
+    sets = sets_for(bundle, "right")
+    inp = OptimisationInput(params=start, prior_body_pose=start["body_pose"], guide_vertices=guide,
+                            object_centre=guide.mean(1), horizontal_directions=np.array([[0.0, -1.0, 0.0]]),
+                            side="right")
+    prof = replace(PROFILES["fast"], stage2_solver=solver, stage1_iterations=5, min_iterations=5)
+    res = optimise(body, sets, inp, None, prof)
+    after = np.linalg.norm(guide_from_pose(bundle, res.params, "right") - guide, axis=-1).mean()
+    assert after < 0.002, f"{solver}: hand {after * 1000:.1f} mm from the guide"
+    assert res.iterations["stage2"] <= (20 if solver == "gauss_newton" else 200)
+
+
 def _pressed_palm(bundle):
     """A standing body's right hand with four fingers pressed up to 5 mm into a box: (poser, sets, parameters,
     hand vertices, box)."""
@@ -535,6 +609,7 @@ def test_profiles():
     assert fast.subset and fast.early_stop and fast.stage1_iterations <= 300 and fast.stage2_iterations <= 200
     assert fast.capped(5).stage1_iterations == 5
     assert fast.floored and not paper.floored
+    assert (fast.stage2_solver, paper.stage2_solver) == ("gauss_newton", "adam")  # the published stage 2 stays
     with pytest.raises(Exception, match="profile"):
         get_profile("slowest")
     assert get_profile(fast) is fast
