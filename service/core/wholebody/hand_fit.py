@@ -28,7 +28,8 @@ def hand_fit(model: SubsetSmplx, side: str, params: dict[str, torch.Tensor], gui
 
     Minimises, per sample, ``hand_weight`` · (mean squared vertex error + ``emphasis_factor`` · the same over the
     ``emphasis`` vertices) + Σ ``arm_weights`` · mean squared rotation change of shoulder, elbow and wrist (their
-    axis-angle of R₀ᵀR). Stops when every sample's RMS vertex error is below ``done_m`` or no sample improves."""
+    axis-angle of R₀ᵀR). Stops when every sample's RMS vertex error is below ``done_m``, after ``iterations``, or
+    when no sample's step lowers its cost even at the largest damping."""
     chain = HandChain(model, side)
     n, h = guide.shape[:2]
     dtype = model.shaped.dtype
