@@ -10,7 +10,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from service.core.bodies.subset import SubsetSmplx
 from service.core.rotations import axis_angle_to_matrix, matrix_to_axis_angle, unwrap_axis_angle
 from service.core.wholebody.hand_chain import HandChain, chain_theta, with_chain_theta
 from service.core.wholebody.hand_snap import (
@@ -80,10 +79,8 @@ class ContactStage:
         self.config = config or CONTACT
         self.sets, self.side = sets, side
         self.object_field, self.receptacle_field = object_field, receptacle_field
-        n = self.batch = len(poser.betas)
-        model = poser.hand_model or SubsetSmplx(poser.body, sets.hand, betas=poser.betas, expression=poser.expression,
-                                                batch=n)
-        self.model = copy.deepcopy(model).to(CONTACT_DTYPE)
+        self.batch = len(poser.betas)
+        self.model = copy.deepcopy(poser.hand_subset()).to(CONTACT_DTYPE)
         self.chain = HandChain(self.model, side)
         c = self.config
         self.prior_weights = torch.cat([torch.full((3,), c.w_arm), torch.full((3,), c.w_arm),

@@ -88,7 +88,7 @@ def stopper(profile: Profile) -> Callable[[int, torch.Tensor], bool]:
 
 
 def adam_stage2(poser: Poser, sets: BodyIndexSets, side: str, params: dict[str, torch.Tensor], guide: torch.Tensor,
-                profile: Profile, report: Callable[[str, int, int], None]) -> tuple[dict[str, torch.Tensor], int]:
+                profile: Profile, report: Progress) -> tuple[dict[str, torch.Tensor], int]:
     """Stage 2 as published: Adam on the grasping arm's shoulder, elbow and wrist and that hand's fingers
     → (params, iterations)."""
     n = guide.shape[0]
@@ -221,9 +221,9 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
 
     # ---- stage 2: the grasping arm (and its fingers)
     t0 = time.perf_counter()
-    if profile.stage2_solver == "gauss_newton" and poser.hand_model is not None:
+    if profile.stage2_solver == "gauss_newton":
         params, iters["stage2"] = hand_fit(
-            poser.hand_model, side, params, guide, sets.emphasis, hand_weight=WEIGHTS_STAGE2["hand"],
+            poser.hand_subset(), side, params, guide, sets.emphasis, hand_weight=WEIGHTS_STAGE2["hand"],
             emphasis_factor=HAND_FACTOR_STAGE2, arm_weights=(WEIGHTS_STAGE2["shoulder"], WEIGHTS_STAGE2["elbow"],
                                                              WEIGHTS_STAGE2["wrist"]),
             iterations=min(GAUSS_NEWTON_ITERATIONS, profile.stage2_iterations), done_m=HAND_DONE_M,

@@ -33,8 +33,17 @@ class Poser:
             pos = {k: torch.as_tensor(g) for k, g in groups.items()}
             pos["floor"] = None  # every vertex
         self.pos = pos
+        self.sets = sets
         self.hand_model = (SubsetSmplx(body, sets.hand, betas=self.betas, expression=self.expression, batch=n)
                            if subset else None)
+
+    def hand_subset(self) -> SubsetSmplx:
+        """The subset model of the grasping hand's vertices (the fast profile's own; built here for the full model),
+        for the stages that pose only the hand."""
+        if self.hand_model is None:
+            return SubsetSmplx(self.body, self.sets.hand, betas=self.betas, expression=self.expression,
+                               batch=len(self.betas))
+        return self.hand_model
 
     def hand(self, p: dict[str, torch.Tensor]) -> torch.Tensor:
         """Only the grasping hand's vertices [N, H, 3] (stage 2 and the contact stage read nothing else)."""

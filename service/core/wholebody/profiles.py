@@ -23,8 +23,8 @@ class Profile:
     rel_tol: float = 1e-3  # stop when every sample's loss moved by less than this fraction over check_every steps
     subset: bool = False
     contact_iterations: int = 0
-    stage2_solver: str = "adam"  # or "gauss_newton" (needs ``subset``): the arm and fingers fitted to the guide in a
-    # few damped Gauss–Newton iterations (service/core/wholebody/hand_fit.py)
+    stage2_solver: str = "adam"  # or "gauss_newton": the arm and fingers fitted to the guide in a few damped
+    # Gauss–Newton iterations (service/core/wholebody/hand_fit.py)
     floored: bool = False  # stage 1 holds the lowest vertex on z = 0 instead of weighing |lowest z| by 1
     balance: bool = True  # stage 1 also keeps the body standing: balanced, legs and soles on the floor, the trunk
     # not folded, the head out of the receptacle (docs/decisions/wholebody-balance.md); off: the published objective
