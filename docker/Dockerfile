@@ -49,8 +49,9 @@ ENV PATH=/opt/venv/bin:$PATH \
     GRASP_HOST=0.0.0.0 GRASP_PORT=8000 GRASP_DATA_DIR=/var/lib/grasp GRASP_DEVICE=cpu
 WORKDIR /app
 USER grasp
-# Load the models once and compile the grasp kernels into the numba cache, so a container is ready in seconds.
-RUN python -c "from service.runtime import bundle_loader; bundle_loader('cpu', None, 32, 1)()" \
+# Load the models once and compile the grasp and whole-body kernels into the numba cache (a small whole-body run),
+# so a container is ready in seconds.
+RUN python -c "from service.runtime import bundle_loader; bundle_loader('cpu', None, 32, 1, wholebody=True)()" \
     && ls /var/cache/grasp/numba | head -1
 EXPOSE 8000
 VOLUME ["/var/lib/grasp"]

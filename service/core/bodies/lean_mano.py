@@ -9,7 +9,7 @@ products) and skins in a single matrix product, by writing linear-blend skinning
 — linear in the joints' global affine transforms (G_k, P_k), with coefficients w_ik (v_i − J_k) that depend only on
 the rest mesh and are precomputed. Pose blend shapes (zero for the stand-in hand) add Σ_k w_ik G_k Δv_i where an
 asset has them. Same vertices as the ``smplx`` MANO forward to float round-off (tested). The polish's gradient
-steps and the snap pose the hand with compiled loops instead (:mod:`service.core.bodies.hand_kernels`).
+steps and the snap pose the hand with compiled loops instead (:mod:`service.core.bodies.skinning_kernels`).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ holds the weights):
 
 Its gradient is written out: per vertex from the terms above (the plane distance's gradient is the plane's normal, the
 grid's the trilinear derivative), then back through skinning and the kinematic tree
-(:func:`~service.core.bodies.hand_kernels.params_backward`). Adam as ``torch.optim.Adam`` with per-column learning
+(:func:`~service.core.bodies.skinning_kernels.params_backward`). Adam as ``torch.optim.Adam`` with per-column learning
 rates decayed linearly over the steps. One grasp at a time in float64: at the service's batch sizes the compiled
 loops cost a fraction of the batched torch operations' dispatch.
 """
@@ -23,8 +23,9 @@ import numba
 import numpy as np
 import torch
 
-from service.core.bodies.hand_kernels import compiled_hand, params_backward, posed_vertices
+from service.core.bodies.hand_kernels import compiled_hand
 from service.core.bodies.lean_mano import SkinnedHand
+from service.core.bodies.skinning_kernels import params_backward, posed_vertices
 from service.core.geometry.distance_field import ForbiddenGrid, trilinear_gradient
 from service.core.geometry.plane_grid import PlaneGrid, plane_signed
 

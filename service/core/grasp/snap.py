@@ -8,7 +8,7 @@ its palm direction or out along the normal at its deepest vertex; then the **fin
 kinematic tree at a time, each joint's axis-angle scaled by each of ``scales`` (the fingers' subtrees are disjoint,
 so the choices are independent). Only vertices within ``reach_m`` of the surface are scored.
 
-Compiled with numba, posing with MANO's own skinning (:mod:`service.core.bodies.hand_kernels`): at the service's
+Compiled with numba, posing with MANO's own skinning (:mod:`service.core.bodies.skinning_kernels`): at the service's
 batch sizes torch operations cost more in dispatch than in arithmetic. Why a snap after the gradient steps, and the
 schedule: ``docs/decisions/grasp-polish.md``; the kernels' figures: ``docs/decisions/compiled-grasp-kernels.md``.
 """
@@ -22,9 +22,10 @@ import numba
 import numpy as np
 import torch
 
-from service.core.bodies.hand_kernels import compiled_hand, pose_joints, posed_vertices, skin_vertex
+from service.core.bodies.hand_kernels import compiled_hand
 from service.core.bodies.kinematics import depth_levels, subtrees
 from service.core.bodies.lean_mano import SkinnedHand
+from service.core.bodies.skinning_kernels import pose_joints, posed_vertices, skin_vertex
 from service.core.cache import once_per
 from service.core.geometry.distance_field import ForbiddenGrid, trilinear
 from service.core.geometry.plane_grid import PlaneGrid, plane_signed

@@ -9,10 +9,15 @@ the initial and current :func:`posture_vector`; stage 2's priors hold the arm to
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+
+from service.core.wholebody.balance import StandingTerms
+from service.core.wholebody.poser import Poser
 
 PEN_THRESHOLD = 0.005  # on the signed *squared* distance, m² (≈ 7 cm), as the reference
 WEIGHTS_STAGE1 = {"penetration": 1000.0, "floor": 1.0, "pose_prior": 20.0, "hand": 20.0, "gaze": 1.0,
@@ -100,3 +105,39 @@ def posture_vector(joints: torch.Tensor) -> torch.Tensor:
     """unit(pelvis − mean of the ankles) [N, 3]."""
     h = joints[:, 0] - 0.5 * (joints[:, 7] + joints[:, 8])
     return h / (h.norm(dim=-1, keepdim=True) + 1e-8)
+
+
+class Stage1Terms:
+    """Stage 1's terms per sample ({name: [N]}) of a batch's parameters, in torch: the reference objective (the
+    ``paper`` profile's, and the one :mod:`~service.core.wholebody.compiled_stage1` is checked against).
+    ``floored``: every vertex set (and the joints) moved down by the lowest floor vertex's height first."""
+
+    def __init__(self, poser: Poser, field: Callable[[torch.Tensor], torch.Tensor],
+                 edges: tuple[np.ndarray, np.ndarray], prior: torch.Tensor, guide: torch.Tensor,
+                 emphasis: torch.Tensor, target: torch.Tensor, h0: torch.Tensor, standing: StandingTerms | None,
+                 floored: bool) -> None:
+        self.poser, self.field, self.edges, self.prior, self.guide = poser, field, edges, prior, guide
+        self.emphasis, self.target, self.h0, self.standing, self.is_floored = emphasis, target, h0, standing, floored
+        self.cut_cache: dict = {}
+
+    @staticmethod
+    def floored(out: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Every vertex set moved down by the lowest floor vertex's height [N] (differentiably), and that height."""
+        lift = out["floor"][..., 2].min(1).values
+        drop = torch.zeros(len(lift), 1, 3, dtype=lift.dtype)
+        drop[:, 0, 2] = lift
+        return {k: v - drop for k, v in out.items()}, lift
+
+    def __call__(self, p: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        out = self.poser(p)
+        if self.is_floored:
+            out, _ = self.floored(out)
+        return {
+            "penetration": penetration_terms(self.field(out["simplified"]), self.edges, cache=self.cut_cache),
+            "floor": out["floor"][..., 2].min(1).values.abs(),
+            "pose_prior": ((p["body_pose"] - self.prior) ** 2).mean(1),
+            "hand": hand_match(out["hand"], self.guide, self.emphasis, HAND_FACTOR_STAGE1),
+            "gaze": gaze_angle(out["gaze"][:, 0], out["gaze"][:, 1], self.target),
+            "posture": -(self.h0 * posture_vector(out["joints"])).sum(1),
+            **(self.standing(out) if self.standing is not None else {}),
+        }

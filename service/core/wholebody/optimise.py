@@ -20,18 +20,18 @@ import torch
 from service.core.bodies.joints import ARM_CHAIN
 from service.core.bodies.layout import SMPLX_PARAMS
 from service.core.bodies.models import SmplxBody
+from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.wholebody.balance import StandingTerms
+from service.core.wholebody.compiled_stage1 import run_stage1, stage1_problem
 from service.core.wholebody.contact import ContactStage
 from service.core.wholebody.hand_fit import hand_fit
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.objective import (
-    HAND_FACTOR_STAGE1,
     HAND_FACTOR_STAGE2,
     WEIGHTS_STAGE2,
+    Stage1Terms,
     _graph,
-    gaze_angle,
     hand_match,
-    penetration_terms,
     posture_vector,
     stage1_weights,
 )
@@ -167,56 +167,41 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
         params["transl"] = params["transl"] + torch.as_tensor(
             np.asarray(inp.horizontal_directions, dtype=np.float64) * back[:, None], dtype=dtype)
 
-    cut_cache: dict = {}
-
-    def floored(out: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Every vertex set moved down by the lowest floor vertex's height [N] (differentiably), and that height."""
-        lift = out["floor"][..., 2].min(1).values
-        drop = torch.zeros(n, 1, 3, dtype=lift.dtype)
-        drop[:, 0, 2] = lift
-        return {k: v - drop for k, v in out.items()}, lift
-
-    def stage1_terms(p: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        out = poser(p)
-        if profile.floored:
-            out, _ = floored(out)
-        return {
-            "penetration": penetration_terms(field_fn(out["simplified"]), edges, cache=cut_cache),
-            "floor": out["floor"][..., 2].min(1).values.abs(),
-            "pose_prior": ((p["body_pose"] - prior) ** 2).mean(1),
-            "hand": hand_match(out["hand"], guide, emphasis, HAND_FACTOR_STAGE1),
-            "gaze": gaze_angle(out["gaze"][:, 0], out["gaze"][:, 1], target),
-            "posture": -(h0 * posture_vector(out["joints"])).sum(1),
-            **(standing(out) if standing is not None else {}),
-        }
-
     standing = StandingTerms(sets, target[:, 2], inp.receptacle_planes, dtype) if profile.balance else None
     weights1 = stage1_weights(profile.balance)
+    stage1_terms = Stage1Terms(poser, field_fn, edges, prior, guide, emphasis, target, h0, standing,
+                               profile.floored)
 
     # ---- stage 1
     free1 = ("body_pose", "global_orient", "transl")
-    for k in free1:
-        params[k].requires_grad_(True)
-    opt = torch.optim.Adam([params[k] for k in free1], lr=profile.lr)
     stop = stopper(profile)
     total = profile.stage1_iterations
-    it = 0
-    for it in range(total):
-        terms = stage1_terms(params)
-        loss = sum(weights1[k] * v for k, v in terms.items())
-        opt.zero_grad(set_to_none=True)
-        loss.sum().backward()
-        opt.step()
-        report("optimisation:stage1", it + 1, total)
-        if stop(it, loss):
-            break
-    iters["stage1"] = it + 1
-    for k in free1:
-        params[k] = params[k].detach()
+    if profile.compiled and poser.subset and isinstance(receptacle_field, ReceptacleDistanceField | None) \
+            and poser.model.shaped.device.type == "cpu":
+        problem = stage1_problem(poser.pos, edges, sets.emphasis, guide, target, prior, h0, weights1,
+                                 receptacle_field, standing, sets.support_leg, profile.floored)
+        params, iters["stage1"] = run_stage1(poser.model, problem, params, profile.lr, total, stop, report)
+    else:
+        for k in free1:
+            params[k].requires_grad_(True)
+        opt = torch.optim.Adam([params[k] for k in free1], lr=profile.lr)
+        it = 0
+        for it in range(total):
+            terms = stage1_terms(params)
+            loss = sum(weights1[k] * v for k, v in terms.items())
+            opt.zero_grad(set_to_none=True)
+            loss.sum().backward()
+            opt.step()
+            report("optimisation:stage1", it + 1, total)
+            if stop(it, loss):
+                break
+        iters["stage1"] = it + 1
+        for k in free1:
+            params[k] = params[k].detach()
     if profile.floored:  # the lift the losses took off, now in the parameters
         with torch.no_grad():
             params["transl"] = params["transl"].clone()
-            params["transl"][:, 2] -= floored(poser(params))[1]
+            params["transl"][:, 2] -= stage1_terms.floored(poser(params))[1]
     timings["stage1"] = time.perf_counter() - t0
 
     # ---- stage 2: the grasping arm (and its fingers)

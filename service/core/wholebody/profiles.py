@@ -25,6 +25,8 @@ class Profile:
     contact_iterations: int = 0
     stage2_solver: str = "adam"  # or "gauss_newton": the arm and fingers fitted to the guide in a few damped
     # Gauss–Newton iterations (service/core/wholebody/hand_fit.py)
+    compiled: bool = False  # stage 1 by the compiled objective and its written-out gradient
+    # (service/core/wholebody/compiled_stage1.py; needs ``subset`` and the CPU), the same terms as torch's
     floored: bool = False  # stage 1 holds the lowest vertex on z = 0 instead of weighing |lowest z| by 1
     balance: bool = True  # stage 1 also keeps the body standing: balanced, legs and soles on the floor, the trunk
     # not folded, the head out of the receptacle (docs/decisions/wholebody-balance.md); off: the published objective
@@ -44,7 +46,7 @@ class Profile:
 PROFILES: dict[str, Profile] = {
     "paper": Profile("paper", lr=0.01, stage1_iterations=800, stage2_iterations=700),
     "fast": Profile("fast", lr=0.02, stage1_iterations=300, stage2_iterations=200, early_stop=True, subset=True,
-                    contact_iterations=24, floored=True, stage2_solver="gauss_newton"),
+                    contact_iterations=24, floored=True, stage2_solver="gauss_newton", compiled=True),
 }
 
 

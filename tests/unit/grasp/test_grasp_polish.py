@@ -6,7 +6,8 @@ import pytest
 import torch
 import trimesh
 
-from service.core.bodies import hand_kernels as K
+from service.core.bodies import skinning_kernels as K
+from service.core.bodies.hand_kernels import compiled_hand
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
 from service.core.geometry.plane_grid import PlaneGrid
 from service.core.grasp.adam_steps import adam_polish, vertex_gradient
@@ -61,7 +62,7 @@ def test_compiled_gradient_is_the_autograd_gradient(spec, case):
     """Loss and its gradient in (go, hp, tr), from the vertex terms back through skinning and the kinematic tree,
     as torch's autograd gives them for the same loss."""
     _, lean = lean_hand(spec.right.model, correctives=case == "correctives", seed=1)
-    h = K.compiled_hand(lean)
+    h = compiled_hand(lean)
     surface = _sphere(spec, gap=-0.003)  # pressed 3 mm into the palm
     field, mirror, origin = None, case == "receptacle-mirrored", np.array([0.02, 0.01, -0.01])
     if case.startswith("receptacle"):  # a slab through the hand, in the world frame of the polish

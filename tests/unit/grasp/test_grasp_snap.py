@@ -6,7 +6,8 @@ import pytest
 import torch
 import trimesh
 
-from service.core.bodies import hand_kernels as K
+from service.core.bodies import skinning_kernels as K
+from service.core.bodies.hand_kernels import compiled_hand
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField, trilinear
 from service.core.geometry.plane_grid import PlaneGrid
 from service.core.grasp import snap as S
@@ -102,7 +103,7 @@ def test_compiled_posing_matches_the_lean_forward(spec, correctives):
     """The snap and the polish pose vertices themselves: the same vertices as the lean MANO forward, with pose blend
     shapes too (the stand-in has none: given random ones)."""
     _, lean = lean_hand(spec.right.model, correctives=correctives, seed=2)
-    h = K.compiled_hand(lean)
+    h = compiled_hand(lean)
     assert h.pose_dirs.shape[0] == (lean.rest_vertices.shape[0] if correctives else 0)
     g = torch.Generator().manual_seed(5)
     go, hp = torch.randn(4, 3, generator=g), 0.6 * torch.randn(4, 45, generator=g)
