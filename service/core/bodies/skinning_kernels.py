@@ -15,11 +15,13 @@ no cache).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numba
 import numpy as np
 
 
-def check_parents(parents) -> np.ndarray:
+def check_parents(parents: Sequence[int] | np.ndarray) -> np.ndarray:
     """The parents as int64, checked to come before their children (as the kernels' single pass needs)."""
     parents = np.asarray(parents, dtype=np.int64).copy()
     if any(p >= k for k, p in enumerate(parents) if k):
