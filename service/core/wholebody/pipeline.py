@@ -26,10 +26,11 @@ from service.core.bodies.models import SmplxBody
 from service.core.errors import CoreError
 from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.scene import ObstacleScene
+from service.core.geometry.sdf import MeshSDF
 from service.core.plausibility import plausibility, regions_of
 from service.core.standing.body_reach import reaching_field_for_body
 from service.core.standing.body_size import requested_size
-from service.core.wholebody.arm_crossing import arms_through
+from service.core.wholebody.arm_crossing import GRID_SURE_M, arms_through
 from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, Guides, candidate_grasps, choose_guides
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.optimise import OptimisationInput, OptimisationResult, optimise
@@ -49,7 +50,6 @@ if TYPE_CHECKING:
     from service.core.bundle import ModelBundle
 
 Progress = Callable[[str, int, int], None]
-NEAR_RECEPTACLE_M = 0.03  # metrics: vertices the grid puts farther out than this are not tested exactly
 HANDS = ("right", "left")
 
 
@@ -275,14 +275,35 @@ def initial_bodies(bundle: ModelBundle, reach_params: dict, body_model: str, sid
     return params
 
 
+def receptacle_signed_distance(points: np.ndarray, rec_sdf: MeshSDF,
+                               grid: ReceptacleDistanceField | None) -> np.ndarray:
+    """Signed distances [P] of points [P, 3] to the receptacle as the penetration figure reads them (≤ −1 mm
+    counts): the exact inside test (and, inside, the exact distance, capped at 1 cm) where ``grid`` puts a point within
+    ``GRID_SURE_M`` (or 1.5 cells of a coarser grid) of the surface; elsewhere the grid's value, whose sign is
+    certain there, as :func:`~service.core.wholebody.arm_crossing.arms_through` takes it. Without a grid every point
+    is exact."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if grid is None:
+        return rec_sdf.signed_distance(p, max_distance=0.01)
+    sd = np.asarray(grid.signed_distance(p), dtype=np.float64).reshape(-1)
+    band = np.flatnonzero(np.abs(sd) <= max(GRID_SURE_M, 1.5 * grid.resolution))
+    sd[band] = 0.01  # outside, unless the exact test says inside
+    if len(band):
+        inside = band[rec_sdf.contains(p[band])]
+        if len(inside):
+            sd[inside] = -rec_sdf.unsigned_distance(p[inside], max_distance=0.01)
+    return sd
+
+
 def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: BodyIndexSets, params: dict,
                    scene: ObstacleScene, object_mesh: trimesh.Trimesh, guide_v: np.ndarray, centre: np.ndarray,
                    hand: str, report: Progress, receptacle_hull: np.ndarray | None = None,
                    grid: ReceptacleDistanceField | None = None) -> tuple[list[dict], np.ndarray]:
     """DESIGN §7 figures of each body, from exact signed distances, with its plausibility (balance, support, trunk
     lean, head clearance: :func:`~service.core.plausibility.plausibility`) and whether each arm passes through
-    the receptacle (:func:`~service.core.wholebody.arm_crossing.arms_through`); also returns the body vertices. ``grid``
-    (the scene's by default) picks the vertices near the receptacle, which alone are measured exactly."""
+    the receptacle (:func:`~service.core.wholebody.arm_crossing.arms_through`); also returns the body vertices.
+    ``grid`` (the scene's by default) decides the receptacle's sign away from its surface
+    (:func:`receptacle_signed_distance`)."""
     from service.core.grasp.object import prepare_object
 
     with torch.no_grad():
@@ -298,11 +319,7 @@ def measure_bodies(bundle: ModelBundle, body: SmplxBody, body_model: str, sets: 
     near_grid = None if grid is None else grid.signed_distance
     through = {side: arms_through(joints, side, rec_sdf.contains, near_grid) for side in ("right", "left")}
     for i, v in enumerate(verts):
-        # exact distances where the grid says the surface is near; farther vertices are outside for certain
-        sd_rec = np.ones(len(v))
-        near = grid.signed_distance(v) < NEAR_RECEPTACLE_M if grid is not None else np.ones(len(v), bool)
-        if near.any():
-            sd_rec[near] = rec_sdf.signed_distance(v[near], max_distance=0.01)
+        sd_rec = receptacle_signed_distance(v, rec_sdf, grid)
         hv = v[corr]
         sd_obj = gobj.signed_distance(hv, max_distance=0.02)
         contact = metrics_mod.contact_ratio(sd_obj)

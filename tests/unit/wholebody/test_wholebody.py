@@ -655,3 +655,28 @@ def test_stopper_stops_on_a_plateau_not_on_a_rise():
     assert first_stop([10.0] * (checks_before - 1) + [1.2, 1.2325, 0.5, 0.5]) == (checks_before + 3) * every
     assert first_stop([10.0] * (checks_before - 1) + [1.0, 1.0 - 5e-4]) == (checks_before + 1) * every
     assert first_stop([10.0] * (checks_before - 1) + [1.0, 0.9, 0.8]) is None
+
+
+def test_receptacle_distance_of_the_metrics_counts_what_the_exact_one_counts():
+    """The penetration figure's signed distance takes the grid's sign away from the surface and the exact test in
+    the band: on points all over a non-watertight shelf unit it counts the same vertices as penetrating (≤ −1 mm) as
+    the exact signed distance, and inside the band it is the exact value."""
+    from service.core.metrics import PENETRATION_THRESHOLD_M
+    from service.core.wholebody.pipeline import receptacle_signed_distance
+
+    shelf = scenes.shelf_unit()
+    exact = MeshSDF(shelf.vertices, shelf.faces)
+    grid = ReceptacleDistanceField(shelf)
+    rng = np.random.default_rng(0)
+    lo, hi = shelf.bounds[0] - 0.1, shelf.bounds[1] + 0.1
+    pts = rng.uniform(lo, hi, size=(4000, 3))
+    near, _ = trimesh.sample.sample_surface(shelf, 2000, seed=1)
+    pts = np.concatenate([pts, near + rng.normal(scale=0.006, size=near.shape)])
+    ours = receptacle_signed_distance(pts, exact, grid)
+    ref = exact.signed_distance(pts, max_distance=0.01)
+    assert (ref <= -PENETRATION_THRESHOLD_M).sum() > 100  # the points do go into the panels
+    assert np.array_equal(ours <= -PENETRATION_THRESHOLD_M, ref <= -PENETRATION_THRESHOLD_M)
+    band = np.abs(grid.signed_distance(pts)) <= 0.015
+    assert band.sum() > 1000
+    inside = band & (ref < 0)
+    np.testing.assert_allclose(ours[inside], ref[inside], atol=1e-12)
