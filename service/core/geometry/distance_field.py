@@ -178,6 +178,15 @@ class ReceptacleDistanceField:
         contiguous float32 view)."""
         return self._volume[0, 0].numpy()
 
+    def value_and_gradient(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distances [P] of points [P, 3] and their gradients [P, 3], float64 (the same trilinear as
+        :meth:`__call__`, compiled: for callers that want both without autograd)."""
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        values, gradients = np.empty(len(p)), np.empty((len(p), 3))
+        trilinear_batch(p, self.values_zyx, np.asarray(self.lo, dtype=np.float64), 1.0 / self.resolution, values,
+                        gradients)
+        return values, gradients
+
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """NumPy convenience wrapper of :meth:`__call__`."""
         with torch.no_grad():
@@ -248,3 +257,12 @@ def trilinear_gradient(x: float, y: float, z: float, volume: np.ndarray, lo: np.
                 gy += wx * sy * wz * c
                 gz += wx * wy * sz * c
     return val, gx * inv_res * live[0], gy * inv_res * live[1], gz * inv_res * live[2]
+
+
+@numba.njit(cache=True)
+def trilinear_batch(points: np.ndarray, volume: np.ndarray, lo: np.ndarray, inv_res: float, values: np.ndarray,
+                    gradients: np.ndarray) -> None:
+    """:func:`trilinear_gradient` of each point [P, 3] into values [P] and gradients [P, 3]."""
+    for i in range(points.shape[0]):
+        values[i], gradients[i, 0], gradients[i, 1], gradients[i, 2] = trilinear_gradient(
+            points[i, 0], points[i, 1], points[i, 2], volume, lo, inv_res)

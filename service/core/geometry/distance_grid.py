@@ -24,7 +24,7 @@ import torch
 import trimesh
 from scipy import ndimage
 
-_EPS = 1e-20
+from service.core.geometry.triangles import triangle_offset
 
 
 @dataclass(frozen=True)
@@ -123,45 +123,11 @@ def _sample_point(tris, n1, n2, n3, f, code):
 
 
 @numba.njit(cache=True)
-def _safe(x: float) -> float:
-    return _EPS if abs(x) < _EPS else x
-
-
-@numba.njit(cache=True)
 def triangle_distance_squared(px: float, py: float, pz: float, tris: np.ndarray, f: int) -> float:
-    """Squared exact distance of a point to triangle ``f`` (Ericson §5.1.5, the operations of
-    :func:`service.core.geometry.triangles.closest_offsets` in its order; the square root is left to torch, whose
-    float64 ``sqrt`` is not always the correctly rounded one the compiled code would take)."""
-    ax, ay, az = tris[f, 0, 0], tris[f, 0, 1], tris[f, 0, 2]
-    abx, aby, abz = tris[f, 1, 0] - ax, tris[f, 1, 1] - ay, tris[f, 1, 2] - az
-    acx, acy, acz = tris[f, 2, 0] - ax, tris[f, 2, 1] - ay, tris[f, 2, 2] - az
-    abab = abx * abx + aby * aby + abz * abz
-    abac = abx * acx + aby * acy + abz * acz
-    acac = acx * acx + acy * acy + acz * acz
-    apx, apy, apz = px - ax, py - ay, pz - az
-    d1 = abx * apx + aby * apy + abz * apz
-    d2 = acx * apx + acy * apy + acz * apz
-    d3, d4 = d1 - abab, d2 - abac
-    d5, d6 = d1 - abac, d2 - acac
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    denom = _safe(va + vb + vc)
-    s, t = vb / denom, vc / denom
-    if va <= 0 and d4 - d3 >= 0 and d5 - d6 >= 0:  # edge BC
-        w = (d4 - d3) / _safe((d4 - d3) + (d5 - d6))
-        s, t = 1 - w, w
-    if vb <= 0 and d2 >= 0 and d6 <= 0:  # edge AC
-        s, t = 0.0, d2 / _safe(d2 - d6)
-    if d6 >= 0 and d5 <= d6:  # vertex C
-        s, t = 0.0, 1.0
-    if vc <= 0 and d1 >= 0 and d3 <= 0:  # edge AB
-        s, t = d1 / _safe(d1 - d3), 0.0
-    if d3 >= 0 and d4 <= d3:  # vertex B
-        s, t = 1.0, 0.0
-    if d1 <= 0 and d2 <= 0:  # vertex A
-        s, t = 0.0, 0.0
-    dx = apx - s * abx - t * acx
-    dy = apy - s * aby - t * acy
-    dz = apz - s * abz - t * acz
+    """Squared exact distance of a point to triangle ``f`` (:func:`~service.core.geometry.triangles.triangle_offset`;
+    the square root is left to torch, whose float64 ``sqrt`` is not always the correctly rounded one the compiled
+    code would take)."""
+    dx, dy, dz = triangle_offset(px, py, pz, tris, f)
     return dx * dx + dy * dy + dz * dz
 
 

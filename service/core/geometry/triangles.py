@@ -4,11 +4,14 @@ synthesiser's contact normals.
 
 Triangles are passed as their *region constants* — a (x, y, z), ab, ac, |ab|², ab·ac, |ac|² as twelve component
 tensors — so that only two dot products per (point, triangle) pair depend on the point; points as (x, y, z)
-component tensors that broadcast against them.
+component tensors that broadcast against them. :func:`triangle_offset` is the same routine compiled (numba), one
+point and one triangle at a time, the same operations in the same order, for the loops that query a few candidate
+triangles per point (the grid build, the contact stage's object surface).
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import torch
 
@@ -92,3 +95,42 @@ def distance_to_triangles(points: np.ndarray, triangles: np.ndarray) -> np.ndarr
     p = torch.as_tensor(np.asarray(points, dtype=np.float64))
     tri = region_constants(torch.as_tensor(np.asarray(triangles, dtype=np.float64))).unbind(0)
     return point_triangle_distance((p[:, 0], p[:, 1], p[:, 2]), tri).numpy()
+
+
+@numba.njit(cache=True)
+def _safe(x: float) -> float:
+    return _EPS if abs(x) < _EPS else x
+
+
+@numba.njit(cache=True)
+def triangle_offset(px: float, py: float, pz: float, tris: np.ndarray, f: int) -> tuple[float, float, float]:
+    """p − c for triangle ``f`` of tris [F, 3, 3] (corners a, b, c), c its point nearest to p: the operations of
+    :func:`closest_offsets` in its order, region by region (the later tests overriding the earlier)."""
+    ax, ay, az = tris[f, 0, 0], tris[f, 0, 1], tris[f, 0, 2]
+    abx, aby, abz = tris[f, 1, 0] - ax, tris[f, 1, 1] - ay, tris[f, 1, 2] - az
+    acx, acy, acz = tris[f, 2, 0] - ax, tris[f, 2, 1] - ay, tris[f, 2, 2] - az
+    abab = abx * abx + aby * aby + abz * abz
+    abac = abx * acx + aby * acy + abz * acz
+    acac = acx * acx + acy * acy + acz * acz
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    d3, d4 = d1 - abab, d2 - abac
+    d5, d6 = d1 - abac, d2 - acac
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    denom = _safe(va + vb + vc)
+    s, t = vb / denom, vc / denom
+    if va <= 0 and d4 - d3 >= 0 and d5 - d6 >= 0:  # edge BC
+        w = (d4 - d3) / _safe((d4 - d3) + (d5 - d6))
+        s, t = 1 - w, w
+    if vb <= 0 and d2 >= 0 and d6 <= 0:  # edge AC
+        s, t = 0.0, d2 / _safe(d2 - d6)
+    if d6 >= 0 and d5 <= d6:  # vertex C
+        s, t = 0.0, 1.0
+    if vc <= 0 and d1 >= 0 and d3 <= 0:  # edge AB
+        s, t = d1 / _safe(d1 - d3), 0.0
+    if d3 >= 0 and d4 <= d3:  # vertex B
+        s, t = 1.0, 0.0
+    if d1 <= 0 and d2 <= 0:  # vertex A
+        s, t = 0.0, 0.0
+    return apx - s * abx - t * acx, apy - s * aby - t * acy, apz - s * abz - t * acz

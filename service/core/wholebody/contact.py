@@ -63,6 +63,20 @@ class ContactConfig:
 CONTACT = ContactConfig()
 
 
+def _value_and_gradient(field_: Field, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A field's values [N, H] (m) at points v [N, H, 3] and their gradients [N, H, 3], in the stage's dtype: by the
+    field's own ``distance_gradient`` or ``value_and_gradient`` (compiled, numpy) where it has one, else autograd."""
+    fn = getattr(field_, "distance_gradient", None) or getattr(field_, "value_and_gradient", None)
+    if fn is not None:
+        d, g = fn(v.detach().reshape(-1, 3).double().numpy())
+        return (torch.as_tensor(d, dtype=CONTACT_DTYPE).reshape(v.shape[:-1]),
+                torch.as_tensor(g, dtype=CONTACT_DTYPE).reshape(v.shape))
+    x = v.detach().float().requires_grad_(True)
+    d = field_(x)
+    (g,) = torch.autograd.grad(d.sum(), x)
+    return d.detach().to(CONTACT_DTYPE), g.to(CONTACT_DTYPE)
+
+
 class ContactStage:
     """Settles the grasping hand of a batch on the object: a snap that frees locked fingers and a stuck hand
     (:func:`snap_hand`), Levenberg–Marquardt steps over the 15 finger joints, wrist, elbow and shoulder, then snaps
@@ -110,16 +124,11 @@ class ContactStage:
     def distances(self, v: torch.Tensor) -> dict[str, torch.Tensor]:
         """Signed distances (mm) of the hand vertices v [N, H, 3] to the object (``d``) and the receptacle (``r``),
         with their gradients in the points (``gd``, ``gr``)."""
-        dtype = CONTACT_DTYPE
-        x = v.detach().float().requires_grad_(True)
-        d = self.object_field(x)
-        (g,) = torch.autograd.grad(d.sum(), x)
-        out = {"d": 1000.0 * d.detach().to(dtype), "gd": g.to(dtype)}
+        d, g = _value_and_gradient(self.object_field, v)
+        out = {"d": 1000.0 * d, "gd": g}
         if self.receptacle_field is not None:
-            y = v.detach().float().requires_grad_(True)
-            r = self.receptacle_field(y)
-            (gr,) = torch.autograd.grad(r.sum(), y)
-            out.update(r=1000.0 * r.detach().to(dtype), gr=gr.to(dtype))
+            r, gr = _value_and_gradient(self.receptacle_field, v)
+            out.update(r=1000.0 * r, gr=gr)
         return out
 
     def residuals(self, dist: dict, pull: torch.Tensor, margin: float, th: torch.Tensor, w_pen: float

@@ -5,11 +5,12 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable
 
+import numba
 import numpy as np
 import torch
 import trimesh
 
-from service.core.geometry.triangles import closest_offsets, region_constants
+from service.core.geometry.triangles import triangle_offset
 
 # a signed distance (m) of points [..., 3], differentiable in them: an ObjectSurface or a ReceptacleDistanceField
 Field = Callable[[torch.Tensor], torch.Tensor]
@@ -26,7 +27,9 @@ class ObjectSurface:
     oriented closed mesh. The gradient is the unit vector from c to p (the nearest point's own motion does not
     change the distance to first order), so thin walls, rims and stems — where a grid of a few millimetres blurs
     both sides together — are as exact as flat faces. Points farther than ``near_m`` from every candidate use
-    ``grid`` (values that far out only steer attraction); without a grid they read ``near_m``."""
+    ``grid`` (values that far out only steer attraction); without a grid they read ``near_m``. The per-point work
+    is compiled (:func:`surface_distances`, float64); :meth:`distance_gradient` gives values and gradients without
+    autograd, calling the surface differentiates through them."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray,
                  grid: Field | None = None, *, k: int = 16, keep: int = 4,
@@ -41,17 +44,17 @@ class ObjectSurface:
         self._tree = cKDTree(tris.mean(1))
         # a centroid is at most the longest centroid-to-corner distance from any point of its triangle
         self._reach = float(np.linalg.norm(tris - tris.mean(1, keepdims=True), axis=-1).max())
-        self._tri_constants = region_constants(torch.as_tensor(tris, dtype=torch.float32))  # [12, T]
-        self._normals = torch.as_tensor(np.array(mesh.face_normals), dtype=torch.float32)
+        self._tris = np.ascontiguousarray(tris)
+        self._normals = np.ascontiguousarray(np.array(mesh.face_normals, dtype=np.float64))
         self.grid, self.k, self.near_m, self.requery_m = grid, min(int(k), len(tris)), float(near_m), float(requery_m)
         self.keep = min(int(keep), self.k)
         self.reference = reference
         self.metric = metric  # the metrics' signed distance within a few mm (numpy, m), for :func:`snap_hand`
-        self._offset: torch.Tensor | None = None
-        self._cand: torch.Tensor | None = None  # [P, k] candidate faces of each (flattened) point
-        self._ref: torch.Tensor | None = None  # [P, 3] where each point was looked up
-        self._near: torch.Tensor | None = None  # [P] bool: within reach of the surface there
-        self._tol2: torch.Tensor | None = None  # [P] squared distance a point may move before it is looked up again
+        self._offset: np.ndarray | None = None
+        self._cand: np.ndarray | None = None  # [P, keep] candidate faces of each (flattened) point
+        self._ref: np.ndarray | None = None  # [P, 3] where each point was looked up
+        self._near: np.ndarray | None = None  # [P] bool: within reach of the surface there
+        self._tol2: np.ndarray | None = None  # [P] squared distance a point may move before it is looked up again
         self.lookups = 0  # points looked up so far (for tests and figures)
 
     def fresh(self) -> ObjectSurface:
@@ -62,28 +65,24 @@ class ObjectSurface:
         out.lookups = 0
         return out
 
-    def _lookup(self, q: torch.Tensor, rows: torch.Tensor | None) -> None:
+    def _lookup(self, q: np.ndarray, rows: np.ndarray | None) -> None:
         pts = q if rows is None else q[rows]
-        p64 = pts.double().numpy()
-        d0, i0 = self._tree.query(p64, k=1)
-        d0 = torch.as_tensor(np.asarray(d0, dtype=np.float32).reshape(len(pts)))
-        slack = d0 - (self.near_m + self._reach)
+        d0, i0 = self._tree.query(pts, k=1)
+        slack = np.asarray(d0, dtype=np.float64).reshape(len(pts)) - (self.near_m + self._reach)
         near = slack <= 0
-        idx = torch.as_tensor(np.asarray(i0, dtype=np.int64).reshape(len(pts), 1)).repeat(1, self.k)
-        sel = torch.nonzero(near).reshape(-1)
+        idx = np.repeat(np.asarray(i0, dtype=np.int64).reshape(len(pts), 1), self.keep, 1)
+        sel = np.flatnonzero(near)
         if len(sel):
-            _, ik = self._tree.query(p64[sel.numpy()], k=self.k)
-            idx[sel] = torch.as_tensor(np.asarray(ik, dtype=np.int64).reshape(len(sel), self.k))
-        if self.keep < self.k and len(sel):  # of the near points' candidates, keep the ones truly nearest now
-            with torch.no_grad():
-                order = (self._offsets_to(pts[sel], idx[sel]) ** 2).sum(-1).argsort(1)[:, :self.keep]
-            idx[sel, :self.keep] = torch.gather(idx[sel], 1, order)
-        idx = idx[:, :self.keep].contiguous()
+            _, ik = self._tree.query(pts[sel], k=self.k)
+            ik = np.ascontiguousarray(np.asarray(ik, dtype=np.int64).reshape(len(sel), self.k))
+            if self.keep < self.k:  # of the near points' candidates, keep the ones truly nearest now
+                ik = nearest_candidates(np.ascontiguousarray(pts[sel]), ik, self._tris, self.keep)
+            idx[sel] = ik[:, :self.keep]
         # a far point need not be looked up until it may have come within reach
-        tol2 = torch.clamp_min(0.5 * slack, self.requery_m) ** 2
+        tol2 = np.maximum(0.5 * slack, self.requery_m) ** 2
         self.lookups += len(pts)
         if rows is None:
-            self._cand, self._ref, self._near, self._tol2 = idx, pts.clone(), near, tol2
+            self._cand, self._ref, self._near, self._tol2 = idx, pts.copy(), near, tol2
         else:
             self._cand[rows], self._ref[rows], self._near[rows], self._tol2[rows] = idx, pts, near, tol2
 
@@ -92,54 +91,107 @@ class ObjectSurface:
         each point's difference, reference − exact, is added to its value from now on (no-op without one)."""
         if self.reference is None:
             return
-        p = points.detach()
-        with torch.no_grad():
-            self._offset = None
-            own = self(p).reshape(-1)
-        ref = torch.as_tensor(self.reference(p.reshape(-1, 3).double().numpy()), dtype=own.dtype).reshape(-1)
-        self._offset = ref - own
+        p = points.detach().reshape(-1, 3).double().numpy()
+        self._offset = None
+        own, _ = self.distance_gradient(p)
+        self._offset = np.asarray(self.reference(p), dtype=np.float64).reshape(-1) - own
 
-    def __call__(self, points: torch.Tensor) -> torch.Tensor:
-        shape = points.shape[:-1]
-        flat = points.reshape(-1, 3)
-        q = flat.detach().float()
+    def distance_gradient(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distances [P] (m, float64) of points [P, 3] and their gradients [P, 3]."""
+        q = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
         if self._cand is None or self._cand.shape[0] != len(q):
             self._lookup(q, None)
         else:
-            moved = torch.nonzero(((q - self._ref) ** 2).sum(-1) > self._tol2).reshape(-1)
+            moved = np.flatnonzero(((q - self._ref) ** 2).sum(-1) > self._tol2)
             if len(moved):
                 self._lookup(q, moved)
-        rows = torch.nonzero(self._near).reshape(-1)
-        out = (self.grid(flat) if self.grid is not None
-               else torch.full((len(q),), self.near_m, dtype=points.dtype))
-        if len(rows) == 0:
-            return self._offsets(out).reshape(shape)
-        qn, cand = q[rows], self._cand[rows]
-        with torch.no_grad():
-            diff_k = self._offsets_to(qn, cand)  # [M, k, 3]: p − c, c the nearest point of each candidate
-            dist_k = diff_k.norm(dim=-1)
-            dot_k = (diff_k * self._normals[cand]).sum(-1)
-            # the nearest triangle; where several share the nearest point (an edge or a vertex), the one that
-            # faces the point most squarely decides the sign (a single face's normal can mislead at a vertex)
-            tie = dist_k <= dist_k.min(1, keepdim=True).values + 1e-7
-            j = torch.where(tie, dot_k.abs(), torch.full_like(dot_k, -1.0)).argmax(1)
-            r = torch.arange(len(qn))
-            c, n, dist = qn - diff_k[r, j], self._normals[cand[r, j]], dist_k[r, j]
-            sign = torch.where(dot_k[r, j] < 0, -1.0, 1.0)
-            # unit direction of growing signed distance: from c to p (outside) or p to c (inside); n on the face
-            u = torch.where((dist > 1e-7)[:, None], sign[:, None] * (qn - c) / dist.clamp_min(1e-12)[:, None], n)
-            inside_reach = dist <= self.near_m
-        d = ((flat[rows] - c.to(points.dtype)) * u.to(points.dtype)).sum(-1)  # = s·|p − c|, gradient u
-        keep = rows[inside_reach]
-        return self._offsets(out.index_put((keep,), d[inside_reach])).reshape(shape)
+        grid_fn = getattr(self.grid, "value_and_gradient", None)
+        if grid_fn is not None:
+            d, g = grid_fn(q)
+        elif self.grid is not None:
+            x = torch.as_tensor(q).requires_grad_(True)
+            with torch.enable_grad():
+                v = self.grid(x)
+                (gt,) = torch.autograd.grad(v.sum(), x)
+            d, g = v.detach().double().numpy().copy(), gt.double().numpy().copy()
+        else:
+            d, g = np.full(len(q), self.near_m), np.zeros((len(q), 3))
+        rows = np.flatnonzero(self._near)
+        if len(rows):
+            surface_distances(q, rows, self._cand, self._tris, self._normals, self.near_m, d, g)
+        if self._offset is not None and self._offset.shape == d.shape:
+            d = d + self._offset
+        return d, g
 
-    def _offsets_to(self, points: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-        """p − c [M, k, 3] for points [M, 3] and their candidate faces [M, k], c the nearest point on each."""
-        p = points[:, None]
-        dx, dy, dz, _ = closest_offsets((p[..., 0], p[..., 1], p[..., 2]), self._tri_constants[:, faces].unbind(0))
-        return torch.stack([dx, dy, dz], -1)
+    def __call__(self, points: torch.Tensor) -> torch.Tensor:
+        return _SurfaceDistance.apply(points, self)
 
-    def _offsets(self, d: torch.Tensor) -> torch.Tensor:
-        if self._offset is None or self._offset.shape != d.shape:
-            return d
-        return d + self._offset.to(d.dtype)
+
+class _SurfaceDistance(torch.autograd.Function):
+    """An :class:`ObjectSurface`'s distances of points [..., 3] → [...], differentiable through its gradients."""
+
+    @staticmethod
+    def forward(ctx, points: torch.Tensor, surface: ObjectSurface) -> torch.Tensor:
+        d, g = surface.distance_gradient(points.detach().reshape(-1, 3).double().cpu().numpy())
+        ctx.save_for_backward(torch.as_tensor(g, dtype=points.dtype).reshape(points.shape))
+        return torch.as_tensor(d, dtype=points.dtype).reshape(points.shape[:-1])
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (g,) = ctx.saved_tensors
+        return grad[..., None] * g, None
+
+
+@numba.njit(cache=True)
+def nearest_candidates(points: np.ndarray, candidates: np.ndarray, tris: np.ndarray, keep: int) -> np.ndarray:
+    """Of each point's candidate triangles [P, k], the ``keep`` nearest to it, nearest first → [P, keep]."""
+    k = candidates.shape[1]
+    out = np.empty((points.shape[0], keep), dtype=np.int64)
+    d2 = np.empty(k)
+    for i in range(points.shape[0]):
+        for j in range(k):
+            dx, dy, dz = triangle_offset(points[i, 0], points[i, 1], points[i, 2], tris, candidates[i, j])
+            d2[j] = dx * dx + dy * dy + dz * dz
+        order = np.argsort(d2, kind="mergesort")
+        for j in range(keep):
+            out[i, j] = candidates[i, order[j]]
+    return out
+
+
+@numba.njit(cache=True)
+def surface_distances(points: np.ndarray, rows: np.ndarray, candidates: np.ndarray, tris: np.ndarray,
+                      normals: np.ndarray, near_m: float, d: np.ndarray, g: np.ndarray) -> None:
+    """For each point in ``rows`` whose nearest candidate triangle lies within ``near_m``: its signed distance into
+    d and its gradient into g (see :class:`ObjectSurface`). Of candidates sharing the nearest point (within 1e-7 m),
+    the one whose normal the offset follows most squarely decides the sign."""
+    k = candidates.shape[1]
+    off = np.empty((k, 3))
+    dist = np.empty(k)
+    dots = np.empty(k)
+    for r in rows:
+        px, py, pz = points[r, 0], points[r, 1], points[r, 2]
+        best = np.inf
+        for j in range(k):
+            f = candidates[r, j]
+            dx, dy, dz = triangle_offset(px, py, pz, tris, f)
+            off[j, 0], off[j, 1], off[j, 2] = dx, dy, dz
+            dist[j] = np.sqrt(dx * dx + dy * dy + dz * dz)
+            dots[j] = dx * normals[f, 0] + dy * normals[f, 1] + dz * normals[f, 2]
+            best = min(best, dist[j])
+        pick, square = 0, -1.0
+        for j in range(k):
+            if dist[j] <= best + 1e-7 and abs(dots[j]) > square:
+                pick, square = j, abs(dots[j])
+        dj = dist[pick]
+        if dj > near_m:
+            continue
+        sign = -1.0 if dots[pick] < 0 else 1.0
+        f = candidates[r, pick]
+        if dj > 1e-7:
+            ux, uy, uz = sign * off[pick, 0] / dj, sign * off[pick, 1] / dj, sign * off[pick, 2] / dj
+        else:
+            ux, uy, uz = normals[f, 0], normals[f, 1], normals[f, 2]
+        d[r] = off[pick, 0] * ux + off[pick, 1] * uy + off[pick, 2] * uz
+        g[r, 0], g[r, 1], g[r, 2] = ux, uy, uz
+
+
