@@ -39,3 +39,15 @@ def test_distances_and_broadcasting():
     # a point on a triangle is its own nearest point
     on = tri.mean(1)
     assert distance_to_triangles(on, tri).max() < 1e-9  # (slivers: a little round-off)
+
+
+def test_the_compiled_offset_is_the_torch_routine_s():
+    from service.core.geometry.triangles import triangle_offset
+
+    p, tri = _cases(seed=3)
+    tri = np.ascontiguousarray(tri)
+    ours = np.array([triangle_offset(p[i, 0], p[i, 1], p[i, 2], tri, i) for i in range(len(p))])
+    nearest, _ = closest_points(torch.as_tensor(p), torch.as_tensor(tri))
+    np.testing.assert_allclose(ours, p - nearest.numpy(), atol=1e-12)
+    oracle = trimesh.triangles.closest_point(tri, p)
+    assert np.abs(np.linalg.norm(ours, axis=1) - np.linalg.norm(p - oracle, axis=1)).max() < 1e-9

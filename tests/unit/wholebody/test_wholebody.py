@@ -680,3 +680,25 @@ def test_receptacle_distance_of_the_metrics_counts_what_the_exact_one_counts():
     assert band.sum() > 1000
     inside = band & (ref < 0)
     np.testing.assert_allclose(ours[inside], ref[inside], atol=1e-12)
+
+
+def test_object_surface_gradient_is_autograd_s_and_the_distance_the_exact_one():
+    """The surface's compiled values and gradients: distances are the exact signed distance within its reach, the
+    gradient is what autograd of the surface gives, and it points along growing distance (finite differences)."""
+    torus = trimesh.creation.torus(0.05, 0.015)
+    surf = ObjectSurface(torus.vertices, torus.faces, ReceptacleDistanceField(torus, resolution=0.003, band=0.04))
+    rng = np.random.default_rng(2)
+    on, _ = trimesh.sample.sample_surface(torus, 500, seed=3)
+    pts = on + rng.normal(scale=0.002, size=on.shape)
+    d, g = surf.fresh().distance_gradient(pts)
+    exact = MeshSDF(torus.vertices, torus.faces, exact=True).signed_distance(pts)
+    near = np.abs(exact) < 0.005  # within its reach (farther points read the grid)
+    assert near.mean() > 0.9
+    err = np.abs(d - exact)[near]
+    assert err.max() < 1e-6 and np.mean(err < 1e-9) > 0.98  # a few candidate sets miss the nearest face by < 1 µm
+    x = torch.as_tensor(pts).requires_grad_(True)
+    (gt,) = torch.autograd.grad(surf.fresh()(x).sum(), x)
+    np.testing.assert_allclose(gt.numpy(), g, atol=1e-12)
+    step = 1e-5
+    fd = (surf.fresh().distance_gradient(pts + step * g)[0] - d) / step
+    assert np.median(np.abs(fd - 1.0)) < 1e-3
