@@ -17,6 +17,7 @@ import torch
 from service.core.bodies.kinematics import KinematicTree, blend_skin
 from service.core.bodies.layout import full_pose
 from service.core.bodies.models import SmplxBody
+from service.core.cache import once_per
 from service.core.bodies.skinning_kernels import batch_backward, blend_rows, check_parents, posed_batch, sparse_weights
 from service.core.rotations import axis_angle_to_matrix
 
@@ -49,6 +50,21 @@ class _CompiledSkin(torch.autograd.Function):
         return g[:, :3 * nj].reshape(b, nj, 3).to(dtype), g[:, 3 * nj:].to(dtype), None
 
 
+def _shape_blend(body: SmplxBody) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, bool]:
+    """Once per body model: the shape and expression directions [V, 3, L], the template's rest joints [J, 3] and their
+    directions [J, 3, L] (the joint regressor applied to the template and to each direction, so that a shape's rest
+    joints cost no pass over the mesh), and whether the model has pose correctives."""
+    m = body.model
+
+    def build() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, bool]:
+        with torch.no_grad():
+            dirs = torch.cat([m.shapedirs, m.expr_dirs], -1) if hasattr(m, "expr_dirs") else m.shapedirs
+            return (dirs, m.J_regressor @ m.v_template, torch.einsum("jv,vkl->jkl", m.J_regressor, dirs),
+                    bool(m.posedirs.abs().max() > 0))
+
+    return once_per(body, "subset-shape-blend", build)
+
+
 class SubsetSmplx(torch.nn.Module):
     """Poses a fixed-shape SMPL-X body and returns only the vertices ``indices`` (all 55 joints too).
 
@@ -65,7 +81,7 @@ class SubsetSmplx(torch.nn.Module):
             np.asarray(betas) if not isinstance(betas, torch.Tensor) else betas, dtype=dtype).reshape(-1, 10)
         batch = max(batch, betas.shape[0])
         betas = betas.expand(batch, -1)
-        dirs = torch.cat([m.shapedirs, m.expr_dirs], -1) if hasattr(m, "expr_dirs") else m.shapedirs
+        dirs, j_template, j_dirs, has_posedirs = _shape_blend(body)
         n_expr = dirs.shape[-1] - 10
         expression = torch.zeros(batch, n_expr, dtype=dtype) if expression is None else torch.as_tensor(
             np.asarray(expression) if not isinstance(expression, torch.Tensor) else expression,
@@ -73,13 +89,16 @@ class SubsetSmplx(torch.nn.Module):
         shape = torch.cat([betas, expression], 1)
         self.indices = torch.as_tensor(np.asarray(indices), dtype=torch.long)
         with torch.no_grad():
-            shaped = m.v_template[None] + torch.einsum("bl,vkl->bvk", shape, dirs)
-            self.register_buffer("rest_joints", torch.einsum("jv,bvk->bjk", m.J_regressor, shaped))
-            self.register_buffer("shaped", shaped[:, self.indices].contiguous())
+            self.register_buffer("rest_joints", j_template[None] + torch.einsum("bl,jkl->bjk", shape, j_dirs))
+            shaped = m.v_template[self.indices][None] + torch.einsum("bl,vkl->bvk", shape, dirs[self.indices])
+            self.register_buffer("shaped", shaped.contiguous())
             self.register_buffer("weights", m.lbs_weights[self.indices].contiguous())
-            posedirs = m.posedirs.reshape(m.posedirs.shape[0], -1, 3)[:, self.indices]  # [P, S, 3]
-            self.has_posedirs = bool(posedirs.abs().max() > 0)
-            self.register_buffer("posedirs", posedirs.reshape(posedirs.shape[0], -1).contiguous())
+            if has_posedirs:
+                posedirs = m.posedirs.reshape(m.posedirs.shape[0], -1, 3)[:, self.indices]  # [P, S, 3]
+                has_posedirs = bool(posedirs.abs().max() > 0)
+                posedirs = posedirs.reshape(posedirs.shape[0], -1).contiguous()
+            self.has_posedirs = has_posedirs
+            self.register_buffer("posedirs", posedirs if has_posedirs else torch.zeros(0, 0, dtype=dtype))
         self.parents = m.parents.clone()
         self.tree = KinematicTree(self.parents.tolist())
         self.batch = batch
