@@ -17,8 +17,8 @@ import torch
 from service.core.bodies.kinematics import KinematicTree, blend_skin
 from service.core.bodies.layout import full_pose
 from service.core.bodies.models import SmplxBody
-from service.core.cache import once_per
 from service.core.bodies.skinning_kernels import batch_backward, blend_rows, check_parents, posed_batch, sparse_weights
+from service.core.cache import once_per
 from service.core.rotations import axis_angle_to_matrix
 
 
