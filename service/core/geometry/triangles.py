@@ -134,3 +134,17 @@ def triangle_offset(px: float, py: float, pz: float, tris: np.ndarray, f: int) -
     if d1 <= 0 and d2 <= 0:  # vertex A
         s, t = 0.0, 0.0
     return apx - s * abx - t * acx, apy - s * aby - t * acy, apz - s * abz - t * acz
+
+
+@numba.njit(cache=True)
+def nearest_of_triangles(points: np.ndarray, faces: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Exact distance [M] from each point [M, 3] to the nearest of its candidate triangles faces [M, k] (indices
+    into tris [F, 3, 3])."""
+    out = np.empty(points.shape[0])
+    for i in range(points.shape[0]):
+        best = np.inf
+        for j in range(faces.shape[1]):
+            dx, dy, dz = triangle_offset(points[i, 0], points[i, 1], points[i, 2], tris, faces[i, j])
+            best = min(best, dx * dx + dy * dy + dz * dz)
+        out[i] = np.sqrt(best)
+    return out

@@ -20,7 +20,7 @@ from service.core import rotations
 from service.core.cache import DiskCache, mesh_key, on_disk, once_per
 from service.core.geometry.plane_grid import PlaneGrid
 from service.core.geometry.sdf import MeshSDF
-from service.core.geometry.triangles import distance_to_triangles
+from service.core.geometry.triangles import nearest_of_triangles
 from service.core.nets import bps as bps_mod
 
 if TYPE_CHECKING:
@@ -70,7 +70,7 @@ class GraspObject:
         self.sample_faces = np.asarray(face_idx, dtype=np.int64)
         self.sample_normals = np.asarray(self.mesh.face_normals)[self.sample_faces]
         self._sample_tree = KDTree(self.samples, leafsize=16)
-        self._triangles = np.asarray(self.mesh.triangles)
+        self._triangles = np.ascontiguousarray(self.mesh.triangles, dtype=np.float64)
 
     @property
     def sdf_report(self) -> dict:
@@ -137,9 +137,8 @@ class GraspObject:
         if close.any():
             pc, ic = p[close], ic[close]
             ic = np.where(ic < len(self.samples), ic, ic[:, :1])
-            tri = self._triangles[self.sample_faces[ic]]  # [M, k, 3, 3]
-            d = distance_to_triangles(np.repeat(pc, k, axis=0), tri.reshape(-1, 3, 3)).reshape(len(pc), k)
-            out[close] = d.min(1)
+            out[close] = nearest_of_triangles(np.ascontiguousarray(pc), np.ascontiguousarray(self.sample_faces[ic]),
+                                              self._triangles)
         return out if max_distance is None else np.minimum(out, max_distance)
 
     def signed_distance(self, world: np.ndarray, max_distance: float | None = None,

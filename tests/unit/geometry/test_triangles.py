@@ -51,3 +51,13 @@ def test_the_compiled_offset_is_the_torch_routine_s():
     np.testing.assert_allclose(ours, p - nearest.numpy(), atol=1e-12)
     oracle = trimesh.triangles.closest_point(tri, p)
     assert np.abs(np.linalg.norm(ours, axis=1) - np.linalg.norm(p - oracle, axis=1)).max() < 1e-9
+
+
+def test_nearest_of_triangles_is_the_least_exact_distance():
+    from service.core.geometry.triangles import nearest_of_triangles
+
+    p, tri = _cases(n=600, seed=5)
+    faces = np.random.default_rng(6).integers(0, len(tri), size=(len(p), 4))
+    want = distance_to_triangles(np.repeat(p, 4, axis=0), tri[faces.reshape(-1)]).reshape(-1, 4).min(1)
+    np.testing.assert_allclose(nearest_of_triangles(p, faces, np.ascontiguousarray(tri)), want, rtol=1e-12,
+                               atol=1e-15)
