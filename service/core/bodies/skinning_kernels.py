@@ -89,7 +89,7 @@ def pose_joints(go: np.ndarray, hp: np.ndarray, tr: np.ndarray, rest_joints: np.
 @numba.njit(cache=True, inline="always")
 def blended_rest(i: int, rest_vertices: np.ndarray, pose_dirs: np.ndarray,
                  rot: np.ndarray) -> tuple[float, float, float]:
-    """Rest vertex i plus its pose blend shapes (Σ_j (R_j − I)·P_ij; none when the hand has none)."""
+    """Rest vertex i plus its pose blend shapes (Σ_j (R_j − I)·P_ij; none when the model has none)."""
     vx, vy, vz = rest_vertices[i, 0], rest_vertices[i, 1], rest_vertices[i, 2]
     if pose_dirs.shape[0]:
         for k in range(1, rot.shape[0]):
@@ -107,7 +107,7 @@ def blended_rest(i: int, rest_vertices: np.ndarray, pose_dirs: np.ndarray,
 def skin_vertex(i: int, rest_vertices: np.ndarray, rest_joints: np.ndarray, weight_joints: np.ndarray,
                 weights: np.ndarray, pose_dirs: np.ndarray, rot: np.ndarray, glob: np.ndarray,
                 pos: np.ndarray) -> tuple[float, float, float]:
-    """Vertex i of the posed hand: LBS, with pose blend shapes where the hand has them."""
+    """Vertex i of the posed model: LBS, with pose blend shapes where the model has them."""
     vx, vy, vz = blended_rest(i, rest_vertices, pose_dirs, rot)
     ox, oy, oz = 0.0, 0.0, 0.0
     for m in range(weight_joints.shape[1]):
