@@ -51,8 +51,14 @@ COLUMNS = """
 """
 SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS jobs ({COLUMNS});
+CREATE TABLE IF NOT EXISTS requests (job_id TEXT PRIMARY KEY, request TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS durations (kind TEXT NOT NULL, seconds REAL NOT NULL, finished_ts REAL NOT NULL);
 """
+# A job's request lives in ``requests``, not in its ``jobs`` row (whose ``request`` is then ''): SQLite rewrites a
+# whole row on every update, and a whole-body request holds its meshes, so each progress write would copy them
+# (a 50k-face receptacle: 10 ms a write instead of 2). Rows of older files keep their request in ``jobs.request``.
+WITH_REQUEST = "jobs.*, COALESCE(requests.request, jobs.request) AS request_json FROM jobs LEFT JOIN requests USING " \
+               "(job_id)"
 # An Idempotency-Key is unique per owner (the API key's name; '' when keys are off).
 INDEXES = """
 CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs (status, seq);
@@ -136,7 +142,7 @@ class JobStore:
         """The record of a row (read without its request: ``with_request=False``, ``request`` is ``{}``)."""
         return JobRecord(
             job_id=row["job_id"], kind=row["kind"], status=JobStatus(row["status"]),
-            request=json.loads(row["request"]) if with_request else {},
+            request=json.loads(row["request_json"]) if with_request else {},
             progress=Progress(**json.loads(row["progress"])),
             result=json.loads(row["result"]) if row["result"] is not None else None,
             error=json.loads(row["error"]) if row["error"] is not None else None,
@@ -147,8 +153,8 @@ class JobStore:
     def get(self, job_id: str, *, owner: str | None = None, with_request: bool = True) -> JobRecord:
         """The job (without its request: ``with_request=False``); with ``owner``, only if that owner submitted it
         (else :class:`JobNotFound`, as if absent)."""
-        columns = "*" if with_request else LIST_COLUMNS
-        row = self._db().execute(f"SELECT {columns} FROM jobs WHERE job_id = ? AND (? IS NULL OR owner = ?)",
+        source = WITH_REQUEST if with_request else f"{LIST_COLUMNS} FROM jobs"
+        row = self._db().execute(f"SELECT {source} WHERE job_id = ? AND (? IS NULL OR owner = ?)",
                                  (job_id, owner, owner)).fetchone()
         if row is None:
             raise JobNotFound(job_id)
@@ -211,7 +217,7 @@ class JobStore:
         scope = owner or ""
         with self._tx() as db:
             if idempotency_key is not None:
-                row = db.execute("SELECT * FROM jobs WHERE owner = ? AND idempotency_key = ?",
+                row = db.execute(f"SELECT {WITH_REQUEST} WHERE owner = ? AND idempotency_key = ?",
                                  (scope, idempotency_key)).fetchone()
                 if row is not None:
                     if row["request_hash"] != digest:
@@ -231,9 +237,9 @@ class JobStore:
             db.execute(
                 "INSERT INTO jobs (job_id, kind, status, request, request_hash, idempotency_key, owner, progress, "
                 "created_at, seq) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?)",
-                (job_id, kind, json.dumps(request), digest, idempotency_key, scope, json.dumps(Progress().as_dict()),
-                 now_iso(), seq),
+                (job_id, kind, "", digest, idempotency_key, scope, json.dumps(Progress().as_dict()), now_iso(), seq),
             )
+            db.execute("INSERT INTO requests (job_id, request) VALUES (?, ?)", (job_id, json.dumps(request)))
         return self.get(job_id), True
 
     def claim(self, worker: str, kinds: list[str] | None = None) -> JobRecord | None:

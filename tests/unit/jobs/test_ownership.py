@@ -75,3 +75,19 @@ def test_a_file_from_before_owners_is_migrated_on_open(tmp_path):
     mine, created = store.submit("count", {"n": 2}, idempotency_key="k", owner="alice")  # the old UNIQUE is gone
     assert created and mine.job_id != "old"
     assert JobStore(path).get("old").owner == ""  # a second open finds it migrated
+
+
+def test_requests_are_kept_apart_from_the_rows_progress_rewrites(tmp_path):
+    """A job's row is rewritten on every progress write, so its request (a whole-body request holds its meshes)
+    lives in a table of its own; reads, claims and idempotent replays still return it whole."""
+    path = tmp_path / "jobs.sqlite3"
+    store = JobStore(path)
+    big = {"mesh": "x" * 200_000}
+    job, _ = store.submit("count", big, idempotency_key="k")
+    db = sqlite3.connect(path)
+    assert db.execute("SELECT length(request) FROM jobs WHERE job_id = ?", (job.job_id,)).fetchone() == (0,)
+    assert db.execute("SELECT length(request) FROM requests WHERE job_id = ?", (job.job_id,)).fetchone()[0] > 200_000
+    assert store.get(job.job_id).request == big and store.get(job.job_id, with_request=False).request == {}
+    assert store.submit("count", big, idempotency_key="k")[0].request == big
+    claimed = store.claim("w1")
+    assert claimed.job_id == job.job_id and claimed.request == big
