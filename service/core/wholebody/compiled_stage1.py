@@ -467,6 +467,27 @@ def objective(verts: np.ndarray, joints: np.ndarray, body_pose: np.ndarray, simp
 Progress = Callable[[str, int, int], None]
 
 
+def terms_and_gradient(model: SubsetSmplx, problem: Stage1Problem, pose: np.ndarray, transl: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 1's terms [N, len(TERMS)] of the bodies at full poses [N, J, 3] (axis-angle) and translations [N, 3],
+    and the gradient [N, 69] of each body's Σ weights·terms with respect to its free parameters (global orientation,
+    body pose, translation)."""
+    arrays = model.kernel_arrays()
+    n, nj, nv = pose.shape[0], pose.shape[1], arrays[0].shape[1]
+    rot, glob = np.empty((n, nj, 3, 3)), np.empty((n, nj, 3, 3))
+    jpos, verts = np.empty((n, nj, 3)), np.empty((n, nv, 3))
+    terms = np.empty((n, len(TERMS)))
+    g_v, g_j, g_bp = np.empty((n, nv, 3)), np.empty((n, nj, 3)), np.empty((n, 63))
+    g_out = np.empty((n, 3 * nj + 3))
+    posed_batch(pose, transl, *arrays, rot, glob, jpos, verts)
+    objective(verts, jpos, np.ascontiguousarray(pose[:, 1:22].reshape(n, 63)), *problem.arrays(), terms, g_v, g_j,
+              g_bp)
+    batch_backward(pose, *arrays, rot, glob, g_v, g_j, g_out)
+    grad = np.concatenate([g_out[:, :66], g_out[:, 3 * nj:]], 1)
+    grad[:, 3:66] += g_bp
+    return terms, grad
+
+
 def run_stage1(model: SubsetSmplx, problem: Stage1Problem, params: dict[str, torch.Tensor], lr: float,
                iterations: int, stop: Callable[[int, torch.Tensor], bool],
                report: Progress) -> tuple[dict[str, torch.Tensor], int]:
@@ -477,24 +498,12 @@ def run_stage1(model: SubsetSmplx, problem: Stage1Problem, params: dict[str, tor
     with torch.no_grad():
         pose = np.ascontiguousarray(full_pose(params, n, dtype).double().numpy())
     transl = np.ascontiguousarray(params["transl"].detach().double().numpy().reshape(n, 3))
-    arrays = model.kernel_arrays()
-    nj, nv = pose.shape[1], arrays[0].shape[1]
-    rot, glob = np.empty((n, nj, 3, 3)), np.empty((n, nj, 3, 3))
-    jpos, verts = np.empty((n, nj, 3)), np.empty((n, nv, 3))
-    terms = np.empty((n, len(TERMS)))
-    g_v, g_j, g_bp = np.empty((n, nv, 3)), np.empty((n, nj, 3)), np.empty((n, 63))
-    g_out = np.empty((n, 3 * nj + 3))
     x = np.concatenate([pose[:, :22].reshape(n, 66), transl], 1)  # global orient, body pose, transl
     m1, m2 = np.zeros_like(x), np.zeros_like(x)
     b1, b2 = ADAM_BETAS
-    problem_arrays = problem.arrays()
     it = -1
     for it in range(iterations):
-        posed_batch(pose, transl, *arrays, rot, glob, jpos, verts)
-        objective(verts, jpos, np.ascontiguousarray(x[:, 3:66]), *problem_arrays, terms, g_v, g_j, g_bp)
-        batch_backward(pose, *arrays, rot, glob, g_v, g_j, g_out)
-        grad = np.concatenate([g_out[:, :66], g_out[:, 3 * nj:]], 1)
-        grad[:, 3:66] += g_bp
+        terms, grad = terms_and_gradient(model, problem, pose, transl)
         step = it + 1
         m1 = b1 * m1 + (1.0 - b1) * grad
         m2 = b2 * m2 + (1.0 - b2) * grad * grad

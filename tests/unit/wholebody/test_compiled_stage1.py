@@ -12,11 +12,10 @@ import trimesh
 from scipy.spatial import ConvexHull
 
 from service.core.bodies.layout import full_pose
-from service.core.bodies.skinning_kernels import batch_backward, posed_batch
 from service.core.bodies.subset import SubsetSmplx
 from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.wholebody.balance import StandingTerms
-from service.core.wholebody.compiled_stage1 import TERMS, convex_hull, cut_off, objective, stage1_problem
+from service.core.wholebody.compiled_stage1 import TERMS, convex_hull, cut_off, stage1_problem, terms_and_gradient
 from service.core.wholebody.objective import Stage1Terms, _cut_off, _graph, posture_vector, stage1_weights
 from service.core.wholebody.optimise import OptimisationInput, optimise
 from service.core.wholebody.poser import Poser
@@ -141,23 +140,13 @@ def test_compiled_objective_and_gradient_equal_the_torch_terms(bundle, floored, 
 
     problem = stage1_problem(poser.pos, edges, sets.emphasis, guide_t, target, prior, h0, weights, field, stand,
                              sets.support_leg, floored)
-    model = poser.model
-    arrays = model.kernel_arrays()
     pose = np.ascontiguousarray(full_pose(p, n, torch.float32).detach().double().numpy())
     tr = np.ascontiguousarray(p["transl"].detach().double().numpy())
-    nj, nv = 55, arrays[0].shape[1]
-    rot, glob, jpos, verts = (np.empty((n, nj, 3, 3)), np.empty((n, nj, 3, 3)), np.empty((n, nj, 3)),
-                              np.empty((n, nv, 3)))
-    out_terms, gv, gj, gbp = np.empty((n, len(TERMS))), np.empty((n, nv, 3)), np.empty((n, nj, 3)), np.empty((n, 63))
-    g_out = np.empty((n, 3 * nj + 3))
-    posed_batch(pose, tr, *arrays, rot, glob, jpos, verts)
-    objective(verts, jpos, np.ascontiguousarray(pose[:, 1:22].reshape(n, 63)), *problem.arrays(), out_terms, gv, gj,
-              gbp)
-    batch_backward(pose, *arrays, rot, glob, gv, gj, g_out)
+    out_terms, grad = terms_and_gradient(poser.model, problem, pose, tr)
     for k, v in terms.items():
         np.testing.assert_allclose(out_terms[:, TERMS.index(k)], v.detach().numpy(), rtol=2e-4, atol=1e-7,
                                    err_msg=k)
-    grads = {"global_orient": g_out[:, :3], "body_pose": g_out[:, 3:66] + gbp, "transl": g_out[:, 3 * nj:]}
+    grads = {"global_orient": grad[:, :3], "body_pose": grad[:, 3:66], "transl": grad[:, 66:]}
     for k, g in grads.items():
         want = p[k].grad.numpy()
         assert np.abs(g - want).max() <= 1e-4 * np.abs(want).max() + 1e-6, k
