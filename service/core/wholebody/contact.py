@@ -21,7 +21,7 @@ from service.core.wholebody.hand_snap import (
 )
 from service.core.wholebody.index_sets import BodyIndexSets
 from service.core.wholebody.poser import Poser
-from service.core.wholebody.surface import Field
+from service.core.wholebody.surface import Field, field_value_and_gradient
 
 Progress = Callable[[str, int, int], None]
 CONTACT_DTYPE = torch.float32  # the contact stage solves in this precision
@@ -64,17 +64,12 @@ CONTACT = ContactConfig()
 
 
 def _value_and_gradient(field_: Field, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """A field's values [N, H] (m) at points v [N, H, 3] and their gradients [N, H, 3], in the stage's dtype: by the
-    field's own ``distance_gradient`` or ``value_and_gradient`` (compiled, numpy) where it has one, else autograd."""
-    fn = getattr(field_, "distance_gradient", None) or getattr(field_, "value_and_gradient", None)
-    if fn is not None:
-        d, g = fn(v.detach().reshape(-1, 3).double().numpy())
-        return (torch.as_tensor(d, dtype=CONTACT_DTYPE).reshape(v.shape[:-1]),
-                torch.as_tensor(g, dtype=CONTACT_DTYPE).reshape(v.shape))
-    x = v.detach().float().requires_grad_(True)
-    d = field_(x)
-    (g,) = torch.autograd.grad(d.sum(), x)
-    return d.detach().to(CONTACT_DTYPE), g.to(CONTACT_DTYPE)
+    """A field's values [N, H] (m) at points v [N, H, 3] and their gradients [N, H, 3], in the stage's dtype
+    (:func:`~service.core.wholebody.surface.field_value_and_gradient`; a field without its own is differentiated in
+    float32)."""
+    d, g = field_value_and_gradient(field_, v.detach().reshape(-1, 3).double().numpy(), dtype=torch.float32)
+    return (torch.as_tensor(d, dtype=CONTACT_DTYPE).reshape(v.shape[:-1]),
+            torch.as_tensor(g, dtype=CONTACT_DTYPE).reshape(v.shape))
 
 
 class ContactStage:

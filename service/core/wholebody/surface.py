@@ -16,6 +16,20 @@ from service.core.geometry.triangles import triangle_offset
 Field = Callable[[torch.Tensor], torch.Tensor]
 
 
+def field_value_and_gradient(field: Field, points: np.ndarray, dtype: torch.dtype = torch.float64
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """A field's values [P] and gradients [P, 3] at points [P, 3] (float64 arrays): by its own compiled
+    ``distance_gradient`` or ``value_and_gradient`` where it has one, else by autograd on points of ``dtype``."""
+    fn = getattr(field, "distance_gradient", None) or getattr(field, "value_and_gradient", None)
+    if fn is not None:
+        return fn(points)
+    x = torch.as_tensor(np.asarray(points), dtype=dtype).requires_grad_(True)
+    with torch.enable_grad():
+        v = field(x)
+        (g,) = torch.autograd.grad(v.sum(), x)
+    return v.detach().double().numpy().copy(), g.double().numpy().copy()
+
+
 class ObjectSurface:
     """Exact signed distance to the object near its surface, differentiable, for the contact stage.
 
@@ -105,15 +119,8 @@ class ObjectSurface:
             moved = np.flatnonzero(((q - self._ref) ** 2).sum(-1) > self._tol2)
             if len(moved):
                 self._lookup(q, moved)
-        grid_fn = getattr(self.grid, "value_and_gradient", None)
-        if grid_fn is not None:
-            d, g = grid_fn(q)
-        elif self.grid is not None:
-            x = torch.as_tensor(q).requires_grad_(True)
-            with torch.enable_grad():
-                v = self.grid(x)
-                (gt,) = torch.autograd.grad(v.sum(), x)
-            d, g = v.detach().double().numpy().copy(), gt.double().numpy().copy()
+        if self.grid is not None:
+            d, g = field_value_and_gradient(self.grid, q)
         else:
             d, g = np.full(len(q), self.near_m), np.zeros((len(q), 3))
         rows = np.flatnonzero(self._near)
