@@ -15,12 +15,13 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import numba
 import numpy as np
 import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-from service.core.geometry.triangles import Vec, dot, point_triangle_distance, sub
+from service.core.geometry.triangles import point_triangle_distance
 
 
 @dataclass(frozen=True)
@@ -40,17 +41,51 @@ class SDFReport:
         return d
 
 
-def _solid_angle(p_: Vec, tri: tuple[torch.Tensor, ...]) -> torch.Tensor:
-    """Signed solid angle of triangles seen from p (Van Oosterom–Strackee); same inputs as the distance."""
-    a_, ab, ac = tri[0:3], tri[3:6], tri[6:9]
-    x = sub(a_, p_)
-    y = (x[0] + ab[0], x[1] + ab[1], x[2] + ab[2])
-    z = (x[0] + ac[0], x[1] + ac[1], x[2] + ac[2])
-    lx, ly, lz = torch.sqrt(dot(x, x)), torch.sqrt(dot(y, y)), torch.sqrt(dot(z, z))
-    cross = (y[1] * z[2] - y[2] * z[1], y[2] * z[0] - y[0] * z[2], y[0] * z[1] - y[1] * z[0])
-    num = dot(x, cross)
-    den = lx * ly * lz + dot(x, y) * lz + dot(x, z) * ly + dot(y, z) * lx
-    return 2.0 * torch.atan2(num, den)
+@numba.njit(cache=True)
+def _solid_angle(px: float, py: float, pz: float, tc: np.ndarray, k: int, s: int) -> float:
+    """Signed solid angle of triangle ``(k, s)`` of the component-major constants ``tc`` [12, K, S] seen from p
+    (Van Oosterom–Strackee)."""
+    x0, x1, x2 = tc[0, k, s] - px, tc[1, k, s] - py, tc[2, k, s] - pz
+    y0, y1, y2 = x0 + tc[3, k, s], x1 + tc[4, k, s], x2 + tc[5, k, s]
+    z0, z1, z2 = x0 + tc[6, k, s], x1 + tc[7, k, s], x2 + tc[8, k, s]
+    lx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    ly = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+    lz = math.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+    num = x0 * (y1 * z2 - y2 * z1) + x1 * (y2 * z0 - y0 * z2) + x2 * (y0 * z1 - y1 * z0)
+    den = (lx * ly * lz + (x0 * y0 + x1 * y1 + x2 * y2) * lz + (x0 * z0 + x1 * z1 + x2 * z2) * ly
+           + (y0 * z0 + y1 * z1 + y2 * z2) * lx)
+    return 2.0 * math.atan2(num, den)
+
+
+@numba.njit(cache=True)
+def _winding_numbers(points: np.ndarray, g_center: np.ndarray, g_radius: np.ndarray, g_normal: np.ndarray,
+                     center: np.ndarray, radius: np.ndarray, normal_sum: np.ndarray, tc: np.ndarray,
+                     mask: np.ndarray, per_group: int, beta: float) -> np.ndarray:
+    """Fast winding numbers [N] of points [N, 3]: a group (or, inside a near group, a cluster) farther than ``beta`` ×
+    its radius adds its dipole term n·(c − p)/|c − p|³, a near cluster the exact solid angles of its triangles."""
+    four_pi = 4.0 * math.pi
+    n_clusters, size = mask.shape
+    out = np.empty(len(points))
+    for q in range(len(points)):
+        px, py, pz = points[q, 0], points[q, 1], points[q, 2]
+        w = 0.0
+        for g in range(len(g_radius)):
+            cx, cy, cz = g_center[g, 0] - px, g_center[g, 1] - py, g_center[g, 2] - pz
+            dist = math.sqrt(cx * cx + cy * cy + cz * cz)
+            if dist > beta * g_radius[g]:
+                w += (g_normal[g, 0] * cx + g_normal[g, 1] * cy + g_normal[g, 2] * cz) / max(dist, 1e-12) ** 3
+                continue
+            for k in range(g * per_group, min((g + 1) * per_group, n_clusters)):
+                cx, cy, cz = center[k, 0] - px, center[k, 1] - py, center[k, 2] - pz
+                dist = math.sqrt(cx * cx + cy * cy + cz * cz)
+                if dist > beta * radius[k]:
+                    w += (normal_sum[k, 0] * cx + normal_sum[k, 1] * cy + normal_sum[k, 2] * cz) / max(dist, 1e-12) ** 3
+                    continue
+                for s in range(size):
+                    if mask[k, s]:
+                        w += _solid_angle(px, py, pz, tc, k, s)
+        out[q] = w / four_pi
+    return out
 
 
 def _kd_leaves(points: np.ndarray, size: int) -> np.ndarray:
@@ -165,9 +200,7 @@ class MeshSDF:
         self._g_center = torch.from_numpy(g_center)
         self._g_radius = torch.from_numpy(g_radius)
         self._g_normal = torch.from_numpy(g_normal)
-        self._g_nc = (self._g_normal * self._g_center).sum(1)
         self._c3 = self._center.T.contiguous()
-        self._n3 = self._normal_sum.T.contiguous()
         use_ray = inside == "ray" or (inside == "auto" and not exact and watertight)  # parity ignores orientation
         winding = "winding_number" if exact or k == 1 else "fast_winding_number"
         method = "ray_parity" if use_ray else winding
@@ -198,9 +231,7 @@ class MeshSDF:
         sdf._vertex_tree = cKDTree(sdf.mesh.vertices)
         for name in cls.STATE:
             setattr(sdf, name, torch.from_numpy(np.ascontiguousarray(arrays[name])))
-        sdf._g_nc = (sdf._g_normal * sdf._g_center).sum(1)
         sdf._c3 = sdf._center.T.contiguous()
-        sdf._n3 = sdf._normal_sum.T.contiguous()
         repairs = tuple(r for r in str(arrays["repairs"]).split(",") if r)
         sdf.report = SDFReport(method=str(arrays["method"]), watertight=bool(watertight),
                                winding_consistent=bool(consistent), repairs=repairs, n_faces=int(n_faces))
@@ -249,35 +280,11 @@ class MeshSDF:
     # -- queries ------------------------------------------------------------------------------------------------
 
     def winding_number(self, points: np.ndarray) -> np.ndarray:
-        """Generalised winding number of each point [N, 3] → [N] (≈1 inside, ≈0 outside)."""
-        p_all = torch.as_tensor(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-        out = torch.zeros(len(p_all), dtype=torch.float64)
-        four_pi = 4 * math.pi
-        for start in range(0, len(p_all), self.chunk):
-            p = p_all[start:start + self.chunk]
-            # groups: dense, as matrix products; n·(c − p) = n·c − p·n
-            dist = torch.cdist(p, self._g_center, compute_mode="donot_use_mm_for_euclid_dist")
-            far = dist > self.beta * self._g_radius[None]
-            dip = (self._g_nc[None] - p @ self._g_normal.T) / dist.clamp_min(1e-12) ** 3
-            w = torch.where(far, dip, torch.zeros_like(dip)).sum(1) / four_pi
-            # clusters of the near groups: dipoles for the far ones
-            qi, ki = self._expand(*torch.nonzero(~far, as_tuple=True))
-            px, py, pz = p[qi, 0], p[qi, 1], p[qi, 2]
-            cx, cy, cz = self._c3[0, ki] - px, self._c3[1, ki] - py, self._c3[2, ki] - pz
-            dist = torch.sqrt(cx * cx + cy * cy + cz * cz)
-            cfar = dist > self.beta * self._radius[ki]
-            nd = self._n3[0, ki] * cx + self._n3[1, ki] * cy + self._n3[2, ki] * cz
-            dip = torch.where(cfar, nd / dist.clamp_min(1e-12) ** 3, torch.zeros_like(nd)) / four_pi
-            w.index_add_(0, qi, dip)
-            qi, ki = qi[~cfar], ki[~cfar]
-            step = self._pair_step()
-            for s in range(0, len(qi), step):
-                q, k = qi[s:s + step], ki[s:s + step]
-                pq = p[q]
-                om = _solid_angle((pq[:, 0:1], pq[:, 1:2], pq[:, 2:3]), self._gather(k))
-                w.index_add_(0, q, (om * self._mask[k]).sum(1) / four_pi)
-            out[start:start + len(p)] = w
-        return out.numpy()
+        """Generalised winding number of each point [N, 3] → [N] (≈1 inside, ≈0 outside), in compiled code."""
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        return _winding_numbers(p, self._g_center.numpy(), self._g_radius.numpy(), self._g_normal.numpy(),
+                                self._center.numpy(), self._radius.numpy(), self._normal_sum.numpy(),
+                                self._tc.numpy(), self._mask.numpy(), self._g, self.beta)
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Inside test → bool [N]: ray parity for watertight meshes, winding number > 0.5 otherwise (see report)."""

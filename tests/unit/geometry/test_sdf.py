@@ -50,6 +50,31 @@ def test_fine_mesh_fast_winding_matches_exact(points):
     assert np.abs(d_fast - np.abs(r - 0.06)).max() < 0.004  # icosphere facets sit inside the true sphere
 
 
+def brute_force_winding(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
+    """Σ over every face of its signed solid angle / 4π (the oracle: numpy, no hierarchy)."""
+    x = mesh.triangles[None] - points[:, None, None]  # [N, F, 3 corners, 3]
+    a, b, c = x[:, :, 0], x[:, :, 1], x[:, :, 2]
+    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+    num = np.einsum("nfi,nfi->nf", a, np.cross(b, c))
+    den = (la * lb * lc + np.einsum("nfi,nfi->nf", a, b) * lc + np.einsum("nfi,nfi->nf", a, c) * lb
+           + np.einsum("nfi,nfi->nf", b, c) * la)
+    return (2.0 * np.arctan2(num, den)).sum(1) / (4 * np.pi)
+
+
+def test_fast_winding_number_of_an_open_mesh_matches_the_brute_force_sum():
+    cup = trimesh.creation.cylinder(radius=0.04, height=0.1, sections=48).subdivide().subdivide()
+    top = np.flatnonzero(cup.triangles_center[:, 2] > 0.05 - 1e-9)
+    cup = trimesh.Trimesh(cup.vertices, np.delete(cup.faces, top, axis=0))  # no lid
+    pts = np.random.default_rng(3).uniform(-0.07, 0.07, (400, 3))
+    fast, exact = MeshSDF(cup.vertices, cup.faces), MeshSDF(cup.vertices, cup.faces, exact=True)
+    assert fast.report.method == "fast_winding_number"
+    oracle = brute_force_winding(pts, fast.mesh)
+    np.testing.assert_allclose(exact.winding_number(pts), oracle, atol=1e-9)  # one cluster, near every point
+    assert np.abs(fast.winding_number(pts) - oracle).max() < 0.05
+    sure = np.abs(oracle - 0.5) > 0.1
+    assert np.array_equal(fast.contains(pts)[sure], oracle[sure] > 0.5)
+
+
 def test_points_on_vertices_edges_and_faces(box):
     sdf = MeshSDF(box.vertices, box.faces)
     on = np.array([[0.05, 0.03, 0.02], [0.05, 0.0, 0.02], [0.0, 0.0, 0.02], [0.05, 0.01, 0.0]])
