@@ -29,7 +29,7 @@ import torch
 import trimesh
 
 from service.core.geometry.distance_grid import build_grid
-from service.core.geometry.mesh import part_labels
+from service.core.geometry.mesh import part_labels, watertight_parts
 
 
 @dataclass(frozen=True)
@@ -83,11 +83,7 @@ def closed_faces(mesh: trimesh.Trimesh, max_thickness: float = 1.0, labels: np.n
     (Counting entries and exits along the ray would be exact for clean meshes, but overlapping parts share
     coplanar faces that a ray engine reports once, which breaks the count.)"""
     labels = part_labels(mesh) if labels is None else labels
-    out = np.zeros(len(mesh.faces), dtype=bool)
-    for label in np.unique(labels):
-        idx = np.flatnonzero(labels == label)
-        if mesh.submesh([idx], append=True).is_watertight:
-            out[idx] = True
+    out = watertight_parts(mesh.faces, labels)[labels]
     rest = np.flatnonzero(~out)
     if len(rest):
         n = mesh.face_normals[rest]

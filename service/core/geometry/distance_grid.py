@@ -25,6 +25,7 @@ import trimesh
 from scipy import ndimage
 
 from service.core.geometry.triangles import triangle_offset
+from service.core.parallel import run_chunks
 
 
 @dataclass(frozen=True)
@@ -135,7 +136,7 @@ BEHIND, SOLID, SURFACE = 1, 2, 4  # node flags
 SLAB_NODES = 1 << 19  # nodes per square-root call
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _slabs_squared(i0, i1, feature, best_face, best_code, tris, n1, n2, n3, normals, solid_faces, lo, res, d2,
                    flags_zyx):
     """Nodes ``(i0..i1−1, ·, ·)``: squared distance to the kept sample's triangle of the nearest occupied node (into
@@ -174,6 +175,37 @@ def _slabs_values(i0, i1, dist, flags_zyx, res, band, shell, out_zyx):
                     flags_zyx[k, j, i] = flag
                 v = min(d, band) if flag & SOLID else min(max(d - shell, -band), band)
                 out_zyx[k, j, i] = np.float32(v)
+
+
+@numba.njit(cache=True)
+def _enclosed(flags_zyx):
+    """The nodes no 6-connected path of non-surface nodes joins to the grid's border: the surface shell and what it
+    encloses (``scipy.ndimage.binary_fill_holes`` of the SURFACE flags, as a flood fill from the border)."""
+    nz, ny, nx = flags_zyx.shape
+    reached = np.zeros((nz, ny, nx), dtype=np.bool_)
+    stack = np.empty(nz * ny * nx, dtype=np.int64)
+    top = 0
+    for k in range(nz):
+        for j in range(ny):
+            for i in range(nx):
+                border = k == 0 or k == nz - 1 or j == 0 or j == ny - 1 or i == 0 or i == nx - 1
+                if border and not flags_zyx[k, j, i] & SURFACE:
+                    reached[k, j, i] = True
+                    stack[top] = (k * ny + j) * nx + i
+                    top += 1
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        k, rest = node // (ny * nx), node % (ny * nx)
+        j, i = rest // nx, rest % nx
+        for dk, dj, di in ((-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1)):
+            kk, jj, ii = k + dk, j + dj, i + di
+            if 0 <= kk < nz and 0 <= jj < ny and 0 <= ii < nx and not reached[kk, jj, ii] \
+                    and not flags_zyx[kk, jj, ii] & SURFACE:
+                reached[kk, jj, ii] = True
+                stack[top] = (kk * ny + jj) * nx + ii
+                top += 1
+    return ~reached
 
 
 @numba.njit(cache=True)
@@ -228,13 +260,18 @@ def build_grid(mesh: trimesh.Trimesh, solid_faces: np.ndarray, lo: np.ndarray, s
     out = np.empty((sz, sy, sx), dtype=np.float32)
     step = max(1, SLAB_NODES // (sy * sz))
     d2 = np.empty(step * sy * sz)
+    nodes = (feature, best_face, best_code, tris, plan.n1, plan.n2, plan.n3, normals, solid, lo, float(resolution))
+    del feature, best_face, best_code
     for i0 in range(0, sx, step):  # slabs of x, so that torch takes the square roots (as the arrays did)
         i1 = min(sx, i0 + step)
-        _slabs_squared(i0, i1, feature, best_face, best_code, tris, plan.n1, plan.n2, plan.n3, normals, solid, lo,
-                       float(resolution), d2, flags)
+
+        def chunk(a: int, b: int, i0: int = i0, nodes: tuple = nodes) -> None:  # x = i0 + a .. i0 + b − 1, into d2
+            _slabs_squared(i0 + a, i0 + b, *nodes, d2[a * sy * sz:], flags)
+
+        run_chunks(chunk, i1 - i0)
         torch.sqrt_(torch.from_numpy(d2))
         _slabs_values(i0, i1, d2, flags, float(resolution), float(band), float(shell_half_thickness), out)
-    del feature, best_face, best_code
-    filled = ndimage.binary_fill_holes((flags & SURFACE) != 0)
+    del nodes
+    filled = _enclosed(flags)
     n_inside = _signs(flags, filled, out)
     return GridBuild(out, int(samples), int(n_inside))

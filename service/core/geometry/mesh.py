@@ -212,3 +212,17 @@ def pose_mesh(mesh: trimesh.Trimesh, rotation: np.ndarray | None, translation: n
 def part_labels(mesh: trimesh.Trimesh) -> np.ndarray:
     """Connected-part label of every face."""
     return trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+
+
+def watertight_parts(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Per part label: True where every edge of the part's faces is shared by exactly two of them (trimesh's
+    ``is_watertight`` of the part's submesh, all parts at once). Parts are edge-connected, so an edge's faces all
+    belong to one part."""
+    f = np.asarray(faces, dtype=np.int64)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, edge_of, counts = np.unique(edges[:, 0] * (int(f.max()) + 1) + edges[:, 1], return_inverse=True,
+                                   return_counts=True)
+    open_face = (counts[edge_of] != 2).reshape(3, -1).any(0)
+    out = np.ones(int(labels.max()) + 1, dtype=bool)
+    out[np.asarray(labels)[open_face]] = False
+    return out

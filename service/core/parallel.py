@@ -1,0 +1,37 @@
+"""Compiled kernels on a machine's cores: a kernel compiled with ``nogil`` runs on contiguous chunks of its range in
+a few Python threads. (numba's own parallel loops need a threading layer that is both thread-safe — the API serves
+requests from a thread pool — and present: OpenMP is not in every image, and its workqueue fallback aborts on
+concurrent launches.)"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # (not on Linux)
+        return max(1, os.cpu_count() or 1)
+
+
+def run_chunks(kernel: Callable[[int, int], object], n: int, *, min_chunk: int = 1) -> None:
+    """``kernel(lo, hi)`` over ``[0, n)`` in one contiguous chunk per core (none smaller than ``min_chunk``); the
+    chunks must write disjoint outputs. Small ranges, and one core, run in the calling thread."""
+    global _POOL
+    k = min(cores(), max(1, n // max(1, min_chunk)))
+    if k <= 1:
+        kernel(0, n)
+        return
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=cores(), thread_name_prefix="kernels")
+    bounds = [round(n * i / k) for i in range(k + 1)]
+    futures = [_POOL.submit(kernel, lo, hi) for lo, hi in itertools.pairwise(bounds)]
+    for f in futures:
+        f.result()
