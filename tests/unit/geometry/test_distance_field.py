@@ -132,6 +132,38 @@ def test_the_grid_near_a_region_keeps_whole_parts_that_reach_into_it():
     assert scene.nbytes() > near.values_zyx.nbytes
 
 
+def test_watertight_parts_agree_with_trimesh_part_by_part():
+    from service.core.geometry.mesh import part_labels, watertight_parts
+
+    pod = scenes.storage_pod(levels=2, columns=2, rows=2, height=0.7, free=(1, 1)).receptacle
+    sheet = trimesh.creation.box((0.3, 0.3, 0.3))
+    sheet = trimesh.Trimesh(sheet.vertices + np.array([2.0, 0, 0]), sheet.faces[2:], process=False)  # an open box
+    mesh = trimesh.util.concatenate([pod, sheet])
+    labels = part_labels(mesh)
+    expected = [mesh.submesh([np.flatnonzero(labels == k)], append=True).is_watertight for k in range(labels.max() + 1)]
+    assert watertight_parts(mesh.faces, labels).tolist() == expected
+    assert not all(expected) and any(expected)
+
+
+def test_part_bounds_are_each_parts_box_and_a_second_process_reads_them_from_disk(tmp_path):
+    from service.core.cache import DiskCache
+    from service.core.geometry.scene import part_bounds
+
+    pod = scenes.storage_pod(levels=2, columns=2, rows=2, height=0.7, free=(1, 1)).receptacle
+    parts = part_bounds(pod)
+    for label in range(len(parts["lo"])):
+        tris = pod.triangles[parts["labels"] == label]
+        assert np.array_equal(parts["lo"][label], tris.min((0, 1))) and np.array_equal(parts["hi"][label],
+                                                                                      tris.max((0, 1)))
+    assert len(parts["lo"]) == len(pod.split(only_watertight=False))
+    store = DiskCache(tmp_path)
+    region = (pod.bounds[0] - 0.01, pod.bounds[0] + 0.05)  # one corner: a few parts
+    first = ObstacleScene.from_meshes([pod], store=store).faces_near(region)
+    second = ObstacleScene.from_meshes([pod.copy()], store=store).faces_near(region)
+    assert 0 < len(first) < len(pod.faces) and np.array_equal(first, second)
+    assert (store.misses, store.hits) == (1, 1)
+
+
 def test_a_scene_forgets_trimeshs_caches_and_its_exact_distances_go_with_it(bundle):
     from service.core.wholebody.scene_data import exact_scene_sdf
 
