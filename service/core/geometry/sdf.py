@@ -22,6 +22,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from service.core.geometry.triangles import point_triangle_distance
+from service.core.parallel import run_chunks
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,7 @@ class SDFReport:
         return d
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _solid_angle(px: float, py: float, pz: float, tc: np.ndarray, k: int, s: int) -> float:
     """Signed solid angle of triangle ``(k, s)`` of the component-major constants ``tc`` [12, K, S] seen from p
     (Van Oosterom–Strackee)."""
@@ -57,7 +58,7 @@ def _solid_angle(px: float, py: float, pz: float, tc: np.ndarray, k: int, s: int
     return 2.0 * math.atan2(num, den)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _winding_numbers(points: np.ndarray, g_center: np.ndarray, g_radius: np.ndarray, g_normal: np.ndarray,
                      center: np.ndarray, radius: np.ndarray, normal_sum: np.ndarray, tc: np.ndarray,
                      mask: np.ndarray, per_group: int, beta: float) -> np.ndarray:
@@ -282,9 +283,16 @@ class MeshSDF:
     def winding_number(self, points: np.ndarray) -> np.ndarray:
         """Generalised winding number of each point [N, 3] → [N] (≈1 inside, ≈0 outside), in compiled code."""
         p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
-        return _winding_numbers(p, self._g_center.numpy(), self._g_radius.numpy(), self._g_normal.numpy(),
-                                self._center.numpy(), self._radius.numpy(), self._normal_sum.numpy(),
-                                self._tc.numpy(), self._mask.numpy(), self._g, self.beta)
+        out = np.empty(len(p))
+        arrays = (self._g_center.numpy(), self._g_radius.numpy(), self._g_normal.numpy(), self._center.numpy(),
+                  self._radius.numpy(), self._normal_sum.numpy(), self._tc.numpy(), self._mask.numpy(), self._g,
+                  self.beta)
+
+        def chunk(lo: int, hi: int) -> None:
+            out[lo:hi] = _winding_numbers(p[lo:hi], *arrays)
+
+        run_chunks(chunk, len(p), min_chunk=64)
+        return out
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Inside test → bool [N]: ray parity for watertight meshes, winding number > 0.5 otherwise (see report)."""
