@@ -30,6 +30,19 @@ EMBREE_BYTES_PER_FACE = 200  # resident bytes of a ray scene, measured (docs/dec
 FCL_BYTES_PER_FACE = 550  # and of an fcl collision structure
 
 
+PARTS_VERSION = 1  # of :func:`part_bounds`; part of stored parts' keys
+
+
+def part_bounds(mesh: trimesh.Trimesh) -> dict[str, np.ndarray]:
+    """The connected part of every face (``labels`` [F]) and each part's bounding box (``lo``, ``hi`` [P, 3])."""
+    labels = part_labels(mesh)
+    tris = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    order = np.argsort(labels, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(labels[order]) != 0])
+    return {"labels": labels, "lo": np.minimum.reduceat(tris.min(1)[order], starts),
+            "hi": np.maximum.reduceat(tris.max(1)[order], starts)}
+
+
 @dataclass
 class ObstacleScene:
     """Everything that blocks an arm or a body: one concatenated mesh, its Embree caster and (lazily) fcl BVH."""
@@ -96,13 +109,9 @@ class ObstacleScene:
         if region is None or self.mesh is None:
             return None
         if self._parts is None:
-            labels = part_labels(self.mesh)
-            tris = self.mesh.triangles
-            lo = np.full((int(labels.max()) + 1, 3), np.inf)
-            hi = np.full_like(lo, -np.inf)
-            np.minimum.at(lo, labels, tris.min(1))
-            np.maximum.at(hi, labels, tris.max(1))
-            self._parts = labels, lo, hi
+            parts = on_disk(self.store, "scene-parts", f"scene-parts:v{PARTS_VERSION}:{mesh_key('mesh', self.mesh)}",
+                            lambda: part_bounds(self.mesh), lambda a: a, lambda a: a)
+            self._parts = parts["labels"], parts["lo"], parts["hi"]
         labels, lo, hi = self._parts
         near = np.all((lo <= region[1]) & (hi >= region[0]), axis=1)
         if near.all():

@@ -1,5 +1,5 @@
 """A second worker (or a restarted one) finds a whole-body run's structures in the disk cache: the receptacle grid
-near the object, the scene's exact distances, the object's contact grid and plane grids; loaded, they are the same
+near the object, the scene's parts and its exact distances, the object's contact grid and plane grids; loaded, they are the same
 arrays and answer the same as what the first worker built."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from service.procedural import scenes
 def structures(bundle, cup, shelf):
     sd = scene_data(bundle, cup, shelf, [])
     obj, _ = prepare_object(bundle, cup)
-    return {"receptacle grid": sd.field, "exact": exact_scene_sdf(bundle, sd.scene),
+    return {"receptacle grid": sd.field, "exact": exact_scene_sdf(bundle, sd.scene), "parts": sd.scene._parts,
             "object grid": object_grid(bundle, cup), "plane grid": obj.plane_distance("right")}
 
 
@@ -31,10 +31,11 @@ def test_a_second_worker_loads_what_the_first_built(bundle, tmp_path):
     cup = scenes.place(scenes.cup(radius=0.031), 0.0, -0.05, 0.9)  # a mesh no other test uses
     shelf = scenes.shelf_unit(width=0.7)
     first = structures(worker(), cup, shelf)
-    assert store.misses == 4 and store.hits == 0
-    assert len(list(tmp_path.rglob("*.npz"))) == 4
+    assert store.misses == 5 and store.hits == 0
+    assert len(list(tmp_path.rglob("*.npz"))) == 5
     second = structures(worker(), cup, shelf)
-    assert store.misses == 4 and store.hits == 4 and store.failures == 0
+    assert store.misses == 5 and store.hits == 5 and store.failures == 0
+    assert all(np.array_equal(a, b) for a, b in zip(first["parts"], second["parts"], strict=True))
 
     rng = np.random.default_rng(0)
     pts = rng.uniform([-0.5, -0.4, 0.0], [0.5, 0.4, 1.9], (2000, 3))
