@@ -17,6 +17,7 @@ import numpy as np
 import trimesh
 
 from service.core.bundle import ModelBundle, network_path
+from service.core.cache import DiskCache, on_disk
 from service.core.errors import CoreError, ModelUnavailable
 from service.core.export import scene_glb, scene_png
 from service.core.geometry import mesh as meshes
@@ -122,30 +123,40 @@ def _arrays(mesh: dict, field: str, limits: MeshLimits) -> Arrays:
     return meshes.decode_mesh_bytes(mesh["data"], mesh["format"], field=field, limits=limits)
 
 
-def _scene_mesh(mesh: dict, field: str, limits: MeshLimits,
-                repaired: MutableMapping[str, trimesh.Trimesh] | None) -> trimesh.Trimesh:
-    """A stored receptacle or obstacle mesh repaired, or as ``repaired`` (by content) kept it."""
+REPAIRED_VERSION = 1  # of the stored repaired meshes (:func:`_scene_mesh`): part of their keys
+
+
+def _scene_mesh(mesh: dict, field: str, limits: MeshLimits, repaired: MutableMapping[str, trimesh.Trimesh] | None,
+                store: DiskCache | None = None) -> trimesh.Trimesh:
+    """A stored receptacle or obstacle mesh repaired, or as ``repaired`` (by content) or the disk cache ``store``
+    kept it."""
     v, f = _arrays(mesh, field, limits)
-    key = meshes.content_hash(v, f) if repaired is not None else ""
+    key = meshes.content_hash(v, f) if repaired is not None or store is not None else ""
     found = repaired.get(key) if repaired is not None else None
     if found is None:
-        found, _ = prepared_scene_mesh(v, f, field=field)
+        found = on_disk(store, "repaired-mesh", f"repaired-mesh:v{REPAIRED_VERSION}:{key}",
+                        lambda: prepared_scene_mesh(v, f, field=field)[0],
+                        lambda m: {"vertices": np.asarray(m.vertices), "faces": np.asarray(m.faces)},
+                        lambda a: trimesh.Trimesh(a["vertices"], a["faces"], process=False))
         if repaired is not None:
             repaired[key] = found
     return found
 
 
 def wholebody_scene(request: dict, limits: MeshLimits = STORED,
-                    repaired: MutableMapping[str, trimesh.Trimesh] | None = None) -> WholeBodyScene:
+                    repaired: MutableMapping[str, trimesh.Trimesh] | None = None,
+                    store: DiskCache | None = None) -> WholeBodyScene:
     """Rebuild the meshes of a stored whole-body request (in the worker, and for its scene files); ``repaired``
-    (a bundle's ``scene_meshes``) gives back receptacle meshes repaired before, and keeps the new ones."""
+    (a bundle's ``scene_meshes``) gives back receptacle meshes repaired before, and keeps the new ones, and so does
+    the disk cache ``store`` across processes."""
     if request.get("stored_format") != STORED_FORMAT:
         request = _as_stored(request, limits)
     obj = request["object"]
     pose = (obj["pose"]["rotation"], obj["pose"]["translation"]) if obj.get("pose") else None
     prepared = prepared_object(*_arrays(obj["mesh"], "object.mesh", limits), pose)
-    receptacle = _scene_mesh(request["receptacle"]["mesh"], "receptacle.mesh", limits, repaired)
-    obstacles = [_scene_mesh(m, f"obstacles[{i}]", limits, repaired) for i, m in enumerate(request["obstacles"])]
+    receptacle = _scene_mesh(request["receptacle"]["mesh"], "receptacle.mesh", limits, repaired, store)
+    obstacles = [_scene_mesh(m, f"obstacles[{i}]", limits, repaired, store)
+                 for i, m in enumerate(request["obstacles"])]
     return WholeBodyScene(request, prepared.mesh, receptacle, obstacles)
 
 
@@ -157,7 +168,7 @@ def wholebody(request: dict, bundle: ModelBundle, *, job_id: str,
 
     t0 = time.perf_counter()
     progress("preparing", 0, 1)
-    scene = wholebody_scene(request, repaired=bundle.scene_meshes)
+    scene = wholebody_scene(request, repaired=bundle.scene_meshes, store=bundle.disk_cache)
     req = scene.request
     seed = job_seed(req.get("seed"), job_id)
     t1 = time.perf_counter()

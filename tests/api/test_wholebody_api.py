@@ -187,6 +187,24 @@ def test_a_worker_repairs_a_receptacle_once_while_something_holds_it(client):
     assert len(kept) == 0  # nothing holds it any more: it went
 
 
+def test_a_restarted_worker_loads_the_repaired_receptacle_from_the_disk_cache(client, tmp_path):
+    from service.core.cache import DiskCache
+
+    r = client.post("/v1/wholebody", json={**REQUEST, "seed": 23})
+    stored = client.app.state.jobs.get(r.json()["job_id"]).request
+    client.delete(r.headers["location"])
+    store = DiskCache(tmp_path)
+    built = wholebody_scene(stored, repaired={}, store=store).receptacle
+    assert (store.hits, store.misses) == (0, 1)
+    other = DiskCache(tmp_path)  # another process: its own memory, the same folder
+    loaded = wholebody_scene(stored, repaired={}, store=other).receptacle
+    assert (other.hits, other.misses) == (1, 0)
+    fresh = wholebody_scene(stored).receptacle
+    assert loaded is not built
+    for mesh in (loaded, built):
+        assert np.array_equal(mesh.vertices, fresh.vertices) and np.array_equal(mesh.faces, fresh.faces)
+
+
 def test_wait_s_on_a_job_that_cannot_finish_returns_202_after_waiting(client):
     r = client.post("/v1/wholebody", json={**REQUEST, "seed": 11, "wait_s": 0.5})
     assert r.status_code == 202 and r.json()["status"] == "queued"
