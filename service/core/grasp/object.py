@@ -72,6 +72,36 @@ class GraspObject:
         self._sample_tree = KDTree(self.samples, leafsize=16)
         self._triangles = np.ascontiguousarray(self.mesh.triangles, dtype=np.float64)
 
+    VERSION = 1  # of the build: part of stored objects' keys (with the sample spacing and the BPS basis)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The prepared object as named arrays (for :class:`~service.core.cache.DiskCache`): its exact-distance
+        structure, network-frame points and BPS codes, surface samples; :meth:`from_arrays` inverts it."""
+        out = {f"sdf.{k}": v for k, v in self.sdf.to_arrays().items()}
+        out.update(origin=self.origin, rotation=self.rotation, samples=self.samples, sample_faces=self.sample_faces,
+                   sample_normals=self.sample_normals)
+        for side in ("right", "left"):
+            out[f"points.{side}"], out[f"bps.{side}"] = self.points[side], self.bps[side]
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], *, store: DiskCache | None = None,
+                    key: str = "") -> GraspObject:
+        obj = cls.__new__(cls)
+        obj.store, obj.key = store, key
+        obj.sdf = MeshSDF.from_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("sdf.")})
+        obj.mesh = obj.sdf.mesh
+        obj.origin, obj.rotation = np.asarray(arrays["origin"]), np.asarray(arrays["rotation"])
+        obj.points = {s: np.asarray(arrays[f"points.{s}"]) for s in ("right", "left")}
+        obj.bps = {s: np.asarray(arrays[f"bps.{s}"]) for s in ("right", "left")}
+        obj._point_trees = {s: KDTree(p, leafsize=16) for s, p in obj.points.items()}
+        obj.samples = np.ascontiguousarray(arrays["samples"])
+        obj.sample_faces = np.asarray(arrays["sample_faces"])
+        obj.sample_normals = np.asarray(arrays["sample_normals"])
+        obj._sample_tree = KDTree(obj.samples, leafsize=16)
+        obj._triangles = np.ascontiguousarray(obj.mesh.triangles, dtype=np.float64)
+        return obj
+
     @property
     def sdf_report(self) -> dict:
         """How signed distances are computed (method, watertight, repairs) for API responses."""
@@ -171,9 +201,11 @@ def prepare_object(bundle: ModelBundle, object_mesh: trimesh.Trimesh,
     """The cached :class:`GraspObject` of a world-frame mesh (and its pose, if the mesh came posed); → (obj, hit)."""
     r, t = (None, None) if object_pose is None else object_pose
     key = object_key(object_mesh, r, t)
-    return bundle.derived.get_or_build(key, lambda: GraspObject(
-        object_mesh, bundle_basis(bundle), rotation=r, translation=t, store=bundle.disk_cache,
-        key=f"{key}:{basis_key(bundle)}"))
+    store, full_key = bundle.disk_cache, f"{key}:{basis_key(bundle)}"
+    return bundle.derived.get_or_build(key, lambda: on_disk(
+        store, "grasp-object", f"grasp-object:v{GraspObject.VERSION}:{MeshSDF.VERSION}:{SAMPLE_SPACING_M}:{full_key}",
+        lambda: GraspObject(object_mesh, bundle_basis(bundle), rotation=r, translation=t, store=store, key=full_key),
+        GraspObject.to_arrays, lambda a: GraspObject.from_arrays(a, store=store, key=full_key)))
 
 
 def basis_key(bundle: ModelBundle) -> str:
