@@ -113,6 +113,10 @@ def warm_up_wholebody(bundle: ModelBundle, iterations: int = 3) -> float | None:
     """One small whole-body run (a cup on a stool, ``iterations`` per stage) so that a worker's first job finds the
     networks and body models loaded and every kernel compiled; the seconds, or None when it failed (logged: then
     the first job pays for it, and reports what is missing)."""
+    import numpy as np
+    import trimesh
+
+    from service.core.geometry.sdf import MeshSDF
     from service.core.wholebody.pipeline import synthesize_wholebody
     from service.procedural import scenes
 
@@ -120,6 +124,8 @@ def warm_up_wholebody(bundle: ModelBundle, iterations: int = 3) -> float | None:
     try:
         synthesize_wholebody(bundle, scenes.place(scenes.cup(), 0.0, 0.0, 0.25), scenes.stool(), "right",
                              max_iterations=iterations)
+        open_box = trimesh.creation.box()  # the winding numbers of open receptacles (the stool takes ray parity)
+        MeshSDF(open_box.vertices, open_box.faces[1:]).winding_number(np.zeros((1, 3)))
     except Exception:
         log.exception("warming the whole-body path failed")
         return None
