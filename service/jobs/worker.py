@@ -74,19 +74,24 @@ class JobContext:
     store: ProgressStore
     worker: str
     min_interval_s: float = 0.2
+    cancel_check_s: float = 0.05  # between writes, look for a cancellation at most this often
     _last_write: float = field(default=0.0, repr=False)
+    _last_check: float = field(default=0.0, repr=False)
     _last_stage: str = field(default="", repr=False)
 
     def progress(self, stage: str, iteration: int, total: int) -> None:
         """Report progress (written at most every ``min_interval_s`` unless the stage changes); raises
-        :class:`JobCancelled` when the job was cancelled."""
+        :class:`JobCancelled` when the job was cancelled (noticed within ``cancel_check_s``: an optimiser reports
+        every iteration, and each look is a read of the store)."""
         now = time.monotonic()
+        cancelled = False
         if stage != self._last_stage or iteration >= total or now - self._last_write >= self.min_interval_s:
             fraction = min(1.0, iteration / total) if total else 0.0
             cancelled = self.store.progress(self.job_id, Progress(stage, iteration, total, fraction), self.worker)
-            self._last_write, self._last_stage = now, stage
-        else:
+            self._last_write, self._last_check, self._last_stage = now, now, stage
+        elif now - self._last_check >= self.cancel_check_s:
             cancelled = self.store.cancel_requested(self.job_id)
+            self._last_check = now
         if cancelled:
             raise JobCancelled(self.job_id)
 

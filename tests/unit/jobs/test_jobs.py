@@ -200,3 +200,34 @@ def test_an_idle_workers_poll_never_waits_for_a_writer(tmp_path):
     assert claimed is not None and claimed.job_id == job.job_id and claimed.status is JobStatus.RUNNING
     assert store.claim("w1") is None
     writer.close()
+
+
+def test_progress_between_writes_reads_the_store_for_a_cancellation_only_now_and_then():
+    from service.jobs.worker import JobCancelled, JobContext
+
+    class Store:  # counts the reads and writes a context makes
+        def __init__(self) -> None:
+            self.writes = self.reads = 0
+            self.cancelled = False
+
+        def progress(self, job_id, progress, worker) -> bool:
+            self.writes += 1
+            return self.cancelled
+
+        def cancel_requested(self, job_id) -> bool:
+            self.reads += 1
+            return self.cancelled
+
+    store = Store()
+    ctx = JobContext("j", "count", 1, None, store, "w", min_interval_s=10.0, cancel_check_s=0.05)
+    t0 = time.monotonic()
+    for i in range(20000):  # an optimiser's iterations, far faster than the checks
+        ctx.progress("optimisation", i, 10**9)
+    elapsed = time.monotonic() - t0
+    assert store.writes == 1 and store.reads <= elapsed / 0.05 + 1
+    store.cancelled = True
+    t0 = time.monotonic()
+    with pytest.raises(JobCancelled):
+        while time.monotonic() - t0 < 1.0:
+            ctx.progress("optimisation", 1, 10**9)
+    assert time.monotonic() - t0 < 0.5
