@@ -1,7 +1,7 @@
-"""Compiled kernels on a machine's cores: a kernel compiled with ``nogil`` runs on contiguous chunks of its range in
-a few Python threads. (numba's own parallel loops need a threading layer that is both thread-safe — the API serves
-requests from a thread pool — and present: OpenMP is not in every image, and its workqueue fallback aborts on
-concurrent launches.)"""
+"""Work on a machine's cores: a kernel compiled with ``nogil``, or a kd-tree query that releases the GIL, runs on
+contiguous chunks of its range in a few Python threads. (numba's own parallel loops need a threading layer that is
+both thread-safe — the API serves requests from a thread pool — and present: OpenMP is not in every image, and its
+workqueue fallback aborts on concurrent launches.)"""
 
 from __future__ import annotations
 
@@ -9,6 +9,9 @@ import itertools
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
 
 _POOL: ThreadPoolExecutor | None = None
 
@@ -35,3 +38,22 @@ def run_chunks(kernel: Callable[[int, int], object], n: int, *, min_chunk: int =
     futures = [_POOL.submit(kernel, lo, hi) for lo, hi in itertools.pairwise(bounds)]
     for f in futures:
         f.result()
+
+
+def query_chunks(tree: Any, points: np.ndarray, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``tree.query(points, **kwargs)`` of a kd-tree that releases the GIL (pykdtree), on chunks of the points in
+    threads: the same answers. (pykdtree's own OpenMP threads follow torch's thread count, one in the service.)"""
+    points = np.ascontiguousarray(points)
+    if len(points) < 2 * QUERY_CHUNK or cores() == 1:
+        return tree.query(points, **kwargs)
+    parts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def chunk(lo: int, hi: int) -> None:
+        parts[lo] = tree.query(points[lo:hi], **kwargs)
+
+    run_chunks(chunk, len(points), min_chunk=QUERY_CHUNK)
+    order = sorted(parts)
+    return (np.concatenate([parts[k][0] for k in order]), np.concatenate([parts[k][1] for k in order]))
+
+
+QUERY_CHUNK = 2048  # points per thread at least: smaller queries run in the calling thread

@@ -19,6 +19,8 @@ import numba
 import numpy as np
 import torch
 
+from service.core.parallel import query_chunks
+
 if TYPE_CHECKING:
     from pykdtree.kdtree import KDTree
 
@@ -50,7 +52,7 @@ class PlaneGrid:
         shape = np.ceil((s.max(0) + band - lo) / resolution).astype(np.int64) + 1
         axes = [lo[i] + resolution * np.arange(shape[i]) for i in range(3)]
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        _, nearest = tree.query(nodes, k=1)
+        _, nearest = query_chunks(tree, nodes, k=1)
         grid = np.pad(nearest.astype(np.int32).reshape(shape), 1, constant_values=len(s)).reshape(-1)
         n = np.vstack([np.asarray(normals, dtype=np.float32), np.zeros((1, 3), np.float32)])
         offsets = np.append((s.astype(np.float32) * n[:-1]).sum(-1), np.float32(-1.0)).astype(np.float32)

@@ -22,6 +22,7 @@ from service.core.geometry.plane_grid import PlaneGrid
 from service.core.geometry.sdf import MeshSDF
 from service.core.geometry.triangles import nearest_of_triangles
 from service.core.nets import bps as bps_mod
+from service.core.parallel import query_chunks
 
 if TYPE_CHECKING:
     from service.core.bundle import ModelBundle
@@ -141,7 +142,7 @@ class GraspObject:
     def point_distance(self, net_points: np.ndarray, side: str) -> np.ndarray:
         """Unsigned distance of network-frame points [..., 3] to the nearest of the 2048 object points (h2o)."""
         p = np.ascontiguousarray(np.asarray(net_points).reshape(-1, 3), dtype=np.float32)
-        d, _ = self._point_trees[side].query(p, k=1)
+        d, _ = query_chunks(self._point_trees[side], p, k=1)
         return d.reshape(np.shape(net_points)[:-1])
 
     # -- signed distance ----------------------------------------------------------------------------------------
@@ -154,7 +155,7 @@ class GraspObject:
         less than the true distance, and within the sample spacing of it: deep points' depths err on the deep
         side). ``max_distance`` caps the result, and the search for far points stops there (much cheaper)."""
         p = np.ascontiguousarray(np.asarray(world, dtype=np.float64).reshape(-1, 3))
-        dk, ic = self._sample_tree.query(p, k=k, distance_upper_bound=near)
+        dk, ic = query_chunks(self._sample_tree, p, k=k, distance_upper_bound=near)
         dk, ic = dk.reshape(len(p), k), ic.reshape(len(p), k)
         out = np.empty(len(p))
         close = np.isfinite(dk[:, 0])
@@ -163,7 +164,7 @@ class GraspObject:
                 out[~close] = max_distance
             else:  # beyond a cap the query answers inf, capped below
                 bound = None if max_distance is None else max_distance
-                out[~close], _ = self._sample_tree.query(p[~close], k=1, distance_upper_bound=bound)
+                out[~close], _ = query_chunks(self._sample_tree, p[~close], k=1, distance_upper_bound=bound)
         if close.any():
             pc, ic = p[close], ic[close]
             ic = np.where(ic < len(self.samples), ic, ic[:, :1])
