@@ -1,6 +1,6 @@
 """A second worker (or a restarted one) finds a whole-body run's structures in the disk cache: the receptacle grid
-near the object, the scene's parts and its exact distances, the prepared object, its contact grid and plane grids; loaded, they are the same
-arrays and answer the same as what the first worker built."""
+near the object, the scene's parts and its exact distances, the prepared object, its contact grid and plane grids;
+loaded, they are the same arrays and answer the same as what the first worker built."""
 
 from __future__ import annotations
 
