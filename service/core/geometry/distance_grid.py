@@ -3,11 +3,12 @@
 
 1. **votes**: every deterministic surface sample (see :func:`sample_plan`) votes for its nearest grid node; per node
    the sample nearest to it is kept (ties: the first sample in the samples' order);
-2. **nearest occupied node** of every node: scipy's Euclidean feature transform of the voted nodes;
-3. slab by slab (x = const) the exact distance of each node to the kept sample's triangle, whether the node lies
-   behind that triangle and whether the triangle bounds a solid, and the clamped value; then the surface shell's
-   enclosed interior (``binary_fill_holes``) and the signs. About 26 bytes a node at the peak (the feature transform's
-   indices are half of it), where the arrays took several hundred.
+2. **nearest occupied node** of every node: the exact Euclidean feature transform of the voted nodes
+   (:func:`feature_transform`: scipy's algorithm and answers, on every core);
+3. slab by slab (x = const, on every core) the exact distance of each node to the kept sample's triangle, whether the
+   node lies behind that triangle and whether the triangle bounds a solid, and the clamped value; then the surface
+   shell's enclosed interior (a flood fill: ``binary_fill_holes``' answer) and the signs. About 26 bytes a node at the
+   peak (the feature transform's indices are half of it), where the arrays took several hundred.
 
 Every float operation is the one the array formulation did, in the same order (sums left to right; the outward
 test's dot product as ``numpy.einsum`` sums three products here: x, z, then y), so the values are the same bit for
@@ -22,7 +23,6 @@ import numba
 import numpy as np
 import torch
 import trimesh
-from scipy import ndimage
 
 from service.core.geometry.triangles import triangle_offset
 from service.core.parallel import run_chunks
@@ -105,6 +105,97 @@ def _vote(tris, n1, n2, n3, lattice_faces, edge_faces, lo, res, shape, best_d2, 
                         best_face[node] = f
                         best_code[node] = code
     return count
+
+
+@numba.njit(cache=True, nogil=True)
+def _feature_lines(feat, axis, b0, b1):
+    """One pass of the exact Euclidean feature transform (Maurer et al. 2003) along ``axis``, on the lines whose
+    first other coordinate is in ``b0..b1−1``: each node takes the nearest of the features its line's nodes hold
+    (the lower envelope of their parabolas; a feature that no node of the line has nearest is removed as Maurer's
+    test says, and ties keep the earlier one). ``feat`` [3, X, Y, Z] int32 holds each node's feature (−1: none)."""
+    shape = feat.shape[1:]
+    n = shape[axis]
+    ob = 1 if axis == 0 else 0
+    oc = 1 if axis == 2 else 2
+    kept = np.empty((n, 3), np.int64)
+    node = np.empty(3, np.int64)
+    for ib in range(b0, b1):
+        for ic in range(shape[oc]):
+            node[ob], node[oc] = ib, ic
+            last = -1
+            for ii in range(n):
+                node[axis] = ii
+                x, y, z = node[0], node[1], node[2]
+                if feat[0, x, y, z] < 0:
+                    continue
+                fx, fy, fz = feat[0, x, y, z], feat[1, x, y, z], feat[2, x, y, z]
+                w_r = 0.0  # squared distance of the new feature from the line
+                for jj in range(3):
+                    if jj != axis:
+                        t = (fx if jj == 0 else fy if jj == 1 else fz) - node[jj]
+                        w_r += t * t
+                while last >= 1:
+                    a = kept[last, axis] - kept[last - 1, axis]
+                    b = ii - kept[last, axis]
+                    c = a + b
+                    u_r = 0.0
+                    v_r = 0.0
+                    for jj in range(3):
+                        if jj != axis:
+                            tu = kept[last - 1, jj] - node[jj]
+                            tv = kept[last, jj] - node[jj]
+                            u_r += tu * tu
+                            v_r += tv * tv
+                    if c * v_r - b * u_r - a * w_r - a * b * c <= 0.0:
+                        break
+                    last -= 1
+                last += 1
+                kept[last, 0], kept[last, 1], kept[last, 2] = fx, fy, fz
+            if last == -1:
+                continue
+            top, last = last, 0
+            for ii in range(n):
+                node[axis] = ii
+                d1 = 0.0
+                for jj in range(3):
+                    t = kept[last, jj] - node[jj]
+                    d1 += t * t
+                while last < top:
+                    d2 = 0.0
+                    for jj in range(3):
+                        t = kept[last + 1, jj] - node[jj]
+                        d2 += t * t
+                    if d1 <= d2:
+                        break
+                    d1 = d2
+                    last += 1
+                x, y, z = node[0], node[1], node[2]
+                feat[0, x, y, z], feat[1, x, y, z], feat[2, x, y, z] = kept[last, 0], kept[last, 1], kept[last, 2]
+
+
+@numba.njit(cache=True)
+def _own_features(occupied, feat):
+    """Occupied nodes are their own features; the others have none yet."""
+    sx, sy, sz = occupied.shape
+    for i in range(sx):
+        for j in range(sy):
+            for k in range(sz):
+                if occupied[i, j, k]:
+                    feat[0, i, j, k], feat[1, i, j, k], feat[2, i, j, k] = i, j, k
+                else:
+                    feat[0, i, j, k] = feat[1, i, j, k] = feat[2, i, j, k] = -1
+
+
+def feature_transform(occupied: np.ndarray) -> np.ndarray:
+    """The nearest occupied node of every node of a 3-D grid: indices [3, X, Y, Z] int32, the same as
+    ``scipy.ndimage.distance_transform_edt(~occupied, return_distances=False, return_indices=True)`` (its
+    algorithm, ties included), with each pass's lines on every core."""
+    occupied = np.ascontiguousarray(occupied, dtype=np.bool_)
+    feat = np.empty((3, *occupied.shape), dtype=np.int32)
+    _own_features(occupied, feat)
+    for axis in range(3):
+        run_chunks(lambda lo, hi, axis=axis: _feature_lines(feat, axis, lo, hi), occupied.shape[1 if axis == 0 else 0])
+    return feat
 
 
 @numba.njit(cache=True)
@@ -250,9 +341,7 @@ def build_grid(mesh: trimesh.Trimesh, solid_faces: np.ndarray, lo: np.ndarray, s
     samples = _vote(tris, plan.n1, plan.n2, plan.n3, plan.lattice_faces, plan.edge_faces, lo, float(resolution),
                     shape, best_d2, best_face, best_code)
     del best_d2
-    free = (best_face < 0).reshape(tuple(shape))
-    feature = ndimage.distance_transform_edt(free, return_distances=False, return_indices=True)
-    del free
+    feature = feature_transform((best_face >= 0).reshape(tuple(shape)))
     normals = np.ascontiguousarray(mesh.face_normals, dtype=np.float64)
     solid = np.asarray(solid_faces, dtype=np.bool_)
     sx, sy, sz = (int(v) for v in shape)

@@ -12,7 +12,7 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from service.core.geometry.distance_field import ReceptacleDistanceField, closed_faces, surface_points
-from service.core.geometry.distance_grid import triangle_distance_squared
+from service.core.geometry.distance_grid import feature_transform, triangle_distance_squared
 from service.core.geometry.mesh import part_labels
 from service.core.geometry.triangles import distance_to_triangles
 from service.procedural import scenes
@@ -88,3 +88,26 @@ def test_triangle_distance_squared_is_the_torch_routines_square():
     expected = distance_to_triangles(pts, tris)
     squared = np.array([triangle_distance_squared(p[0], p[1], p[2], tris, f) for f, p in enumerate(pts)])
     assert np.array_equal(torch.sqrt(torch.from_numpy(squared)).numpy(), expected)
+
+
+def feature_cases() -> list[np.ndarray]:
+    """Random grids of every density, and lattices, planes and lines of features (many equidistant ones)."""
+    rng = np.random.default_rng(7)
+    cases = []
+    for density in (0.001, 0.01, 0.05, 0.3):
+        for _ in range(4):
+            occ = rng.random(tuple(rng.integers(2, 33, 3))) < density
+            occ[tuple(int(rng.integers(0, n)) for n in occ.shape)] = True
+            cases.append(occ)
+    for step in (3, 4, 7):
+        for cut in (np.s_[::step, ::step, ::step], np.s_[::step, :, :], np.s_[:, ::step, 3], np.s_[5, 6, ::step]):
+            occ = np.zeros((23, 26, 29), dtype=bool)
+            occ[cut] = True
+            cases.append(occ)
+    return cases
+
+
+def test_feature_transform_is_scipys_to_the_index_ties_included():
+    for occ in feature_cases():
+        expected = ndimage.distance_transform_edt(~occ, return_distances=False, return_indices=True)
+        assert np.array_equal(feature_transform(occ), expected), occ.shape
