@@ -56,4 +56,4 @@ def query_chunks(tree: Any, points: np.ndarray, **kwargs: Any) -> tuple[np.ndarr
     return (np.concatenate([parts[k][0] for k in order]), np.concatenate([parts[k][1] for k in order]))
 
 
-QUERY_CHUNK = 2048  # points per thread at least: smaller queries run in the calling thread
+QUERY_CHUNK = 16384  # points per thread at least: smaller queries run in the calling thread (the split costs more)
