@@ -29,6 +29,7 @@ from service.core.bodies.skinning_kernels import pose_joints, posed_vertices, sk
 from service.core.cache import once_per
 from service.core.geometry.distance_field import ForbiddenGrid, trilinear
 from service.core.geometry.plane_grid import PlaneGrid, plane_signed
+from service.core.parallel import run_chunks
 
 CAP_SCORE = -1000.0  # added to the score of a vertex past ``cap_m``: finds them again among the scores
 CAP_PENALTY = 1e6
@@ -123,10 +124,13 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int], surface: PlaneGri
     f = forbidden or ForbiddenGrid.none()
     edges, table = score_bins(band=c.band_m, deeper=c.deeper_m, cap=c.cap_m, w_deep=c.w_deep, w_deeper=c.w_deeper,
                               reward_out=c.reward_out_m)
-    _snap(go.detach().double().numpy(), hp_out, tr_out, *compiled_hand(hand).arrays(), lv.level_cols, lv.finger_of,
-          lv.depth, int(palm_pair[0]), int(palm_pair[1]), *surface.arrays(), np.asarray(c.scales, dtype=np.float64),
-          np.asarray(c.shifts_mm, dtype=np.float64) * 1e-3, np.asarray(c.normal_mm, dtype=np.float64) * 1e-3,
-          edges, table, 1.0 + c.w_deep, c.reach_m, int(c.rounds), *f.arrays())
+    go_in = np.ascontiguousarray(go.detach().double().numpy())
+    rest = (*compiled_hand(hand).arrays(), lv.level_cols, lv.finger_of, lv.depth, int(palm_pair[0]),
+            int(palm_pair[1]), *surface.arrays(), np.asarray(c.scales, dtype=np.float64),
+            np.asarray(c.shifts_mm, dtype=np.float64) * 1e-3, np.asarray(c.normal_mm, dtype=np.float64) * 1e-3,
+            edges, table, 1.0 + c.w_deep, c.reach_m, int(c.rounds), *f.arrays())
+    # each grasp settles on its own: chunks of them on every core (service/core/parallel.py)
+    run_chunks(lambda lo, hi: _snap(go_in[lo:hi], hp_out[lo:hi], tr_out[lo:hi], *rest), len(go_in))
     return (go.clone(), torch.from_numpy(hp_out.reshape(-1, 45)).to(hp.dtype),
             torch.from_numpy(tr_out).to(tr.dtype))
 
@@ -157,7 +161,7 @@ def _best(totals, capped) -> int:
     return best
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _snap(go, hp, tr, rest_vertices, rest_joints, parents, weight_joints, weights, pose_dirs, level_cols, finger_of,
           depth, palm_a, palm_b, grid, planes, shift, hi, strides, inv_res, scales, shifts, normal_steps, edges,
           table, forbid_w, reach, rounds, volume, vol_lo, vol_inv_res, mirror_x, origin) -> None:
