@@ -63,13 +63,17 @@ class GraspObject:
                                                      sampling="surface")
             self.points[side] = prep.points.astype(np.float32)
             self.bps[side] = bps_mod.encode(prep.points, basis).astype(np.float32)
-        # pykdtree: the same nearest neighbours as scipy's cKDTree, about twice as fast on these queries
-        self._point_trees = {s: KDTree(p, leafsize=16) for s, p in self.points.items()}
         n = int(np.clip(float(self.mesh.area) / spacing ** 2, 4000, 60000))
         samples, face_idx = trimesh.sample.sample_surface(self.mesh, n, seed=0)
         self.samples = np.asarray(samples, dtype=np.float64)
         self.sample_faces = np.asarray(face_idx, dtype=np.int64)
         self.sample_normals = np.asarray(self.mesh.face_normals)[self.sample_faces]
+        self._index()
+
+    def _index(self) -> None:
+        """The lookup structures of the points and samples (built, or rebuilt after :meth:`from_arrays`)."""
+        # pykdtree: the same nearest neighbours as scipy's cKDTree, about twice as fast on these queries
+        self._point_trees = {s: KDTree(p, leafsize=16) for s, p in self.points.items()}
         self._sample_tree = KDTree(self.samples, leafsize=16)
         self._triangles = np.ascontiguousarray(self.mesh.triangles, dtype=np.float64)
 
@@ -95,12 +99,10 @@ class GraspObject:
         obj.origin, obj.rotation = np.asarray(arrays["origin"]), np.asarray(arrays["rotation"])
         obj.points = {s: np.asarray(arrays[f"points.{s}"]) for s in ("right", "left")}
         obj.bps = {s: np.asarray(arrays[f"bps.{s}"]) for s in ("right", "left")}
-        obj._point_trees = {s: KDTree(p, leafsize=16) for s, p in obj.points.items()}
         obj.samples = np.ascontiguousarray(arrays["samples"])
         obj.sample_faces = np.asarray(arrays["sample_faces"])
         obj.sample_normals = np.asarray(arrays["sample_normals"])
-        obj._sample_tree = KDTree(obj.samples, leafsize=16)
-        obj._triangles = np.ascontiguousarray(obj.mesh.triangles, dtype=np.float64)
+        obj._index()
         return obj
 
     @property
