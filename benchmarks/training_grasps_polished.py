@@ -20,7 +20,8 @@ import torch
 
 from service.core import metrics as metrics_mod
 from service.core import rotations
-from service.core.grasp.hand import hand_spec
+from service.core.bundle import ModelBundle
+from service.core.grasp.hand import HandSpec, hand_spec
 from service.core.grasp.object import GraspObject, bundle_basis
 from service.core.grasp.polish import polish_grasps
 from service.core.paths import REPO_ROOT
@@ -38,7 +39,7 @@ def figures(obj: GraspObject, vertices: np.ndarray) -> tuple[float, float, float
             metrics_mod.max_penetration_depth_mm(sd))
 
 
-def shard_rows(bundle, spec, shard: int) -> list[dict]:
+def shard_rows(bundle: ModelBundle, spec: HandSpec, shard: int) -> list[dict]:
     """Per grasp of shard ``shard``: its family, the stored contact ratio, and the figures before and after."""
     grasps = np.load(SHARDS / f"train_{shard:04d}.npz")
     manifest = json.loads((SHARDS / f"train_{shard:04d}.json").read_text())
