@@ -1,7 +1,7 @@
 """Work on a machine's cores: a kernel compiled with ``nogil``, or a kd-tree query that releases the GIL, runs on
 contiguous chunks of its range in a few Python threads. (numba's own parallel loops need a threading layer that is
-both thread-safe — the API serves requests from a thread pool — and present: OpenMP is not in every image, and its
-workqueue fallback aborts on concurrent launches.)"""
+both thread-safe — the API serves requests from a thread pool — and present: OpenMP's needs the system's libgomp,
+and the workqueue fallback aborts on concurrent launches.)"""
 
 from __future__ import annotations
 
