@@ -1,6 +1,7 @@
 """The test-time polish of generated grasps: hands sunk into the object backed out along their palm direction, a
 few compiled Adam steps (:mod:`~service.core.grasp.adam_steps`), the palm turned exactly onto the requested
-direction, then the discrete snap (:mod:`~service.core.grasp.snap`).
+direction, then the discrete snap (:mod:`~service.core.grasp.snap`); a hand that still touches nothing by the exact
+distance is last moved straight onto the object (:func:`touch_in`).
 
 The Adam steps push penetrating vertices out, pull palmar vertices within reach onto the surface, hold the palm
 direction and stay near the network's output (optionally out of the receptacle); the snap then settles fingers and
@@ -63,6 +64,7 @@ class PolishConfig:
     align_direction: bool = True  # turn each hand so that its palm direction is the requested one, then snap
     coarse: tuple[SnapConfig, ...] = GRASP_COARSE_SNAP  # wide snap rounds before ``snap``: far fingers and the palm in
     snap: SnapConfig | None = GRASP_FINE_SNAP  # the discrete settle afterwards (None: off, and no ``coarse`` either)
+    touch_gap_m: float | None = 0.0005  # a hand that touches nothing at the end moves in to this gap (None: off)
 
     def adam_arguments(self) -> dict:
         """The schedule and loss of the Adam steps as :func:`~service.core.grasp.adam_steps.adam_polish` takes them
@@ -97,7 +99,44 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     if c.snap is not None:
         for snap in (*c.coarse, c.snap):
             go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap, forbidden=forbidden)
+    if c.touch_gap_m is not None:
+        tr = touch_in(hand, obj, side, go, hp, tr, c.touch_gap_m)
     return go, hp, tr
+
+
+def touch_in(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
+             gap_m: float, rounds: int = 3) -> torch.Tensor:
+    """Move each hand that touches nothing (no vertex within the metrics' 1 mm, by the exact distance) straight
+    towards the object, from its nearest vertex to the nearest surface sample, until that vertex is about ``gap_m``
+    off → translation [B,3]. Each move is shorter than every vertex's distance, so it pushes none inside."""
+    with torch.no_grad():
+        posed = hand.skinned(go, hp, tr)
+        plane, _ = obj.plane_distance(side)(posed)
+        v = posed.double().numpy()
+        maybe = plane.numpy() <= 2 * CONTACT_M  # the planes are exact near the surface, so only these can touch
+        hand_of = np.nonzero(maybe)[0]
+        touching = np.zeros(len(v), dtype=bool)
+        # within 1 mm of the surface either side touches: the unsigned distance settles most hands, and only the
+        # others need the (costlier) inside test, for vertices deep in the object
+        touching[hand_of[obj.unsigned_distance(obj.to_world(v[maybe], side)) <= CONTACT_M]] = True
+        unsure = maybe & ~touching[:, None]
+        if unsure.any():
+            touching[np.nonzero(unsure)[0][obj.signed_distance(obj.to_world(v[unsure], side)) <= CONTACT_M]] = True
+        out = tr.detach().double().numpy().copy()
+        samples, _, tree = obj.samples_net(side)
+        for b in np.flatnonzero(~touching):
+            vb = v[b]
+            for _ in range(rounds):
+                sd = obj.signed_distance(obj.to_world(vb, side), outside_max=0.2)
+                i = int(sd.argmin())
+                if sd[i] <= CONTACT_M:
+                    break
+                _, j = tree.query(vb[i:i + 1], k=1)
+                d = samples[int(j[0])] - vb[i]
+                move = d / max(float(np.linalg.norm(d)), 1e-12) * (sd[i] - gap_m)
+                out[b] += move
+                vb = vb + move
+    return torch.from_numpy(out).to(tr.dtype)
 
 
 def back_out(hand: HandSpec, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, target: torch.Tensor,

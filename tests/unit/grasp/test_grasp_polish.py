@@ -192,3 +192,31 @@ def test_back_out_leaves_a_shallow_hand_and_never_lifts_one_off_the_object():
     tr = back_out(hand, None, None, torch.zeros(1, 3, dtype=torch.float64), palm_down, signed, steps, 0.003)
     lifted = float(tr[0, 2])
     assert -0.030 + lifted <= 0.001 and lifted == pytest.approx(0.030, abs=1e-9)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_touch_in_brings_a_hand_that_touches_nothing_onto_the_object_without_pushing_it_in(bundle, spec, side):
+    from service.core.grasp.object import GraspObject, bundle_basis
+    from service.core.grasp.polish import touch_in
+
+    box = trimesh.creation.box(extents=(0.08, 0.06, 0.10))
+    box.apply_translation((0.3, -0.1, 0.8))
+    obj = GraspObject(box, bundle_basis(bundle))
+    go, hp = torch.zeros(1, 3), torch.zeros(1, 45)
+    with torch.no_grad():
+        rest = spec.skinned(go, hp, torch.zeros(1, 3))[0].double().numpy()
+    d = rest[spec.palm_pair[1]] - rest[spec.palm_pair[0]]
+    d /= np.linalg.norm(d)
+    # the palm faces the box's centre from 10 cm
+    tr = torch.as_tensor(obj.to_net(box.bounds.mean(0), side) - 0.1 * d - rest[spec.palm_pair[1]],
+                         dtype=torch.float32)[None]
+
+    def world_sd(t: torch.Tensor) -> np.ndarray:  # the oracle: trimesh's own signed distance (positive inside)
+        with torch.no_grad():
+            v = spec.skinned(go, hp, t)[0].double().numpy()
+        return -trimesh.proximity.signed_distance(box, obj.to_world(v, side))
+
+    assert world_sd(tr).min() > 0.01
+    moved = touch_in(spec, obj, side, go, hp, tr, gap_m=0.0005)
+    assert 0.0 <= world_sd(moved).min() <= 0.001  # touching now, nothing inside
+    np.testing.assert_array_equal(touch_in(spec, obj, side, go, hp, moved, gap_m=0.0005).numpy(), moved.numpy())
