@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -14,6 +15,7 @@ from typing import Any
 import numpy as np
 
 _POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
 
 
 def cores() -> int:
@@ -27,17 +29,24 @@ def cores() -> int:
 def run_chunks(kernel: Callable[[int, int], object], n: int, *, min_chunk: int = 1) -> None:
     """``kernel(lo, hi)`` over ``[0, n)`` in one contiguous chunk per core (none smaller than ``min_chunk``); the
     chunks must write disjoint outputs. Small ranges, and one core, run in the calling thread."""
-    global _POOL
     k = min(cores(), max(1, n // max(1, min_chunk)))
     if k <= 1:
         kernel(0, n)
         return
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=cores(), thread_name_prefix="kernels")
+    pool = _pool()
     bounds = [round(n * i / k) for i in range(k + 1)]
-    futures = [_POOL.submit(kernel, lo, hi) for lo, hi in itertools.pairwise(bounds)]
+    futures = [pool.submit(kernel, lo, hi) for lo, hi in itertools.pairwise(bounds)]
     for f in futures:
         f.result()
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The process's kernel threads, made once (two first users at once get the same pool)."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=cores(), thread_name_prefix="kernels")
+        return _POOL
 
 
 def query_chunks(tree: Any, points: np.ndarray, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 from pykdtree.kdtree import KDTree
@@ -34,3 +35,31 @@ def test_query_chunks_answers_as_one_query():
         d, i = query_chunks(tree, pts, **kwargs)
         d0, i0 = tree.query(pts, **kwargs)
         assert np.array_equal(d, d0) and np.array_equal(i, i0)
+
+
+def test_first_users_at_once_share_one_pool(monkeypatch):
+    from service.core import parallel
+
+    monkeypatch.setattr(parallel, "_POOL", None)
+    made, start = [], threading.Barrier(8)
+    real = parallel.ThreadPoolExecutor
+
+    def counting(*args, **kwargs):  # slow to make: without the lock every waiting thread would make its own
+        made.append(1)
+        time.sleep(0.05)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(parallel, "ThreadPoolExecutor", counting)
+    pools = []
+
+    def first_use() -> None:
+        start.wait()
+        pools.append(parallel._pool())
+
+    threads = [threading.Thread(target=first_use) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(made) == 1 and len({id(p) for p in pools}) == 1
+    parallel._POOL.shutdown()
