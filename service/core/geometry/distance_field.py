@@ -104,7 +104,8 @@ class ReceptacleDistanceField:
 
     def __init__(self, mesh: trimesh.Trimesh, *, resolution: float = 0.01, band: float = 0.10,
                  shell_half_thickness: float = 0.01, region: tuple[np.ndarray, np.ndarray] | None = None,
-                 max_cells: int = 12_000_000) -> None:
+                 max_cells: int = 12_000_000, labels: np.ndarray | None = None) -> None:
+        """``labels``: the connected part of every face of ``mesh`` when the caller has them (else computed)."""
         t0 = time.perf_counter()
         lo = np.asarray(mesh.bounds[0], dtype=np.float64) - band
         hi = np.asarray(mesh.bounds[1], dtype=np.float64) + band
@@ -119,7 +120,7 @@ class ReceptacleDistanceField:
         hi = lo + (shape - 1) * resolution
         self.lo, self.hi, self.resolution, self.band = lo, hi, resolution, band
 
-        labels = part_labels(mesh)
+        labels = part_labels(mesh) if labels is None else labels
         solid_faces = closed_faces(mesh, labels=labels)
         built = build_grid(mesh, solid_faces, lo, shape, resolution, band, shell_half_thickness)
         parts = len(np.unique(labels))

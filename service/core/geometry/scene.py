@@ -97,9 +97,11 @@ class ObstacleScene:
                 from service.core.geometry.distance_field import FIELD_VERSION, ReceptacleDistanceField
 
                 mesh = self.mesh if faces is None else self.mesh.submesh([faces], append=True)
+                # the whole mesh's part labels, when faces_near has them (a submesh's parts are its own)
+                labels = self._parts[0] if faces is None and self._parts is not None else None
                 key = f"receptacle-field:v{FIELD_VERSION}:{mesh_key('mesh', mesh)}"
                 self._fields[name] = on_disk(self.store, "receptacle-field", key,
-                                             lambda: ReceptacleDistanceField(mesh),
+                                             lambda: ReceptacleDistanceField(mesh, labels=labels),
                                              ReceptacleDistanceField.to_arrays, ReceptacleDistanceField.from_arrays)
                 self._forget_mesh_cache()
             return self._fields[name]

@@ -132,6 +132,20 @@ def test_the_grid_near_a_region_keeps_whole_parts_that_reach_into_it():
     assert scene.nbytes() > near.values_zyx.nbytes
 
 
+def test_a_grid_of_every_part_takes_the_part_labels_the_scene_already_has(monkeypatch):
+    from service.core.geometry import distance_field as df
+
+    near_box, other_box = scenes.box((0.4, 0.4, 0.4), (0, 0, 0.2)), scenes.box((0.3, 0.3, 0.3), (0.9, 0, 0.15))
+    scene = ObstacleScene.from_meshes([near_box, other_box])
+    region = (np.array([-1.0, -1.0, -1.0]), np.array([2.0, 1.0, 3.0]))  # both boxes reach in
+    assert scene.faces_near(region) is None  # (the scene's part labels are now known)
+    calls, original = [], df.part_labels
+    monkeypatch.setattr(df, "part_labels", lambda mesh: calls.append(mesh) or original(mesh))
+    built = scene.distance_field_near(region, cell_key="both")
+    assert calls == []
+    assert np.array_equal(built.values_zyx, ReceptacleDistanceField(scene.mesh).values_zyx) and len(calls) == 1
+
+
 def test_watertight_parts_agree_with_trimesh_part_by_part():
     from service.core.geometry.mesh import part_labels, watertight_parts
 
