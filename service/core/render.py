@@ -1,8 +1,8 @@
-"""Headless preview rendering: meshes to a shaded PNG from a few fixed views, on the CPU, with numpy only.
+"""Headless preview rendering: meshes to a shaded PNG from a few fixed views, on the CPU.
 
-No GPU, no display, no OpenGL and no system packages: a z-buffer rasteriser written with vectorised numpy. Each
-triangle's pixel bounding box is enumerated in one batch, barycentric coordinates decide coverage, and the nearest
-fragment per pixel wins. Shading is two-sided Lambert with a head light plus a key light, using vertex normals
+No GPU, no display, no OpenGL and no system packages: a z-buffer rasteriser compiled with numba
+(:mod:`~service.core.raster`) finds the nearest triangle at each pixel and its barycentric coordinates; the rest is
+numpy. Shading is two-sided Lambert with a head light plus a key light, using vertex normals
 interpolated across each triangle, so bodies look smooth at a few hundred pixels.
 
 Views are orthographic and share one scale and centre, so the sizes in one picture compare. ``up`` names the world's
@@ -104,68 +104,6 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return vn / np.maximum(n, 1e-12)
 
 
-def _rasterise(p: np.ndarray, f: np.ndarray, width: int, height: int, chunk: int = 2_000_000):
-    """Nearest-fragment rasterisation. p: [V,3] pixel x, pixel y (down), depth (larger = nearer).
-
-    Returns (face id per pixel or -1, barycentrics [H*W,3])."""
-    npix = width * height
-    best_depth = np.full(npix, -np.inf)
-    best_face = np.full(npix, -1, dtype=np.int64)
-    best_bary = np.zeros((npix, 3))
-    if len(f) == 0:
-        return best_face, best_bary
-    a, b, c = p[f[:, 0]], p[f[:, 1]], p[f[:, 2]]
-    xs = np.stack([a[:, 0], b[:, 0], c[:, 0]], 1)
-    ys = np.stack([a[:, 1], b[:, 1], c[:, 1]], 1)
-    x0 = np.clip(np.floor(xs.min(1)).astype(np.int64), 0, width - 1)
-    x1 = np.clip(np.ceil(xs.max(1)).astype(np.int64), 0, width - 1)
-    y0 = np.clip(np.floor(ys.min(1)).astype(np.int64), 0, height - 1)
-    y1 = np.clip(np.ceil(ys.max(1)).astype(np.int64), 0, height - 1)
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    keep = (np.abs(area) > 1e-12) & (xs.max(1) >= 0) & (xs.min(1) <= width) & (ys.max(1) >= 0) & (ys.min(1) <= height)
-    fids = np.nonzero(keep)[0]
-    bw = x1 - x0 + 1
-    bh = y1 - y0 + 1
-    counts = bw * bh
-    start = 0
-    while start < len(fids):
-        # take faces until the candidate count reaches the chunk size (at least one face)
-        cum = np.cumsum(counts[fids[start:]])
-        stop = start + max(1, int(np.searchsorted(cum, chunk, side="right")))
-        ids = fids[start:stop]
-        start = stop
-        n = counts[ids]
-        face = np.repeat(ids, n)
-        offs = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-        px = x0[face] + offs % bw[face]
-        py = y0[face] + offs // bw[face]
-        cx = px + 0.5
-        cy = py + 0.5
-        fa, fb, fc = a[face], b[face], c[face]
-        inv = 1.0 / area[face]
-        w0 = ((fb[:, 0] - cx) * (fc[:, 1] - cy) - (fb[:, 1] - cy) * (fc[:, 0] - cx)) * inv
-        w1 = ((fc[:, 0] - cx) * (fa[:, 1] - cy) - (fc[:, 1] - cy) * (fa[:, 0] - cx)) * inv
-        w2 = 1.0 - w0 - w1
-        inside = (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
-        if not inside.any():
-            continue
-        face, px, py = face[inside], px[inside], py[inside]
-        bary = np.stack([w0[inside], w1[inside], w2[inside]], 1)
-        depth = bary[:, 0] * a[face, 2] + bary[:, 1] * b[face, 2] + bary[:, 2] * c[face, 2]
-        pix = py * width + px
-        order = np.lexsort((-depth, pix))
-        pix, depth, face, bary = pix[order], depth[order], face[order], bary[order]
-        first = np.ones(len(pix), dtype=bool)
-        first[1:] = pix[1:] != pix[:-1]
-        pix, depth, face, bary = pix[first], depth[first], face[first], bary[first]
-        better = depth > best_depth[pix]
-        pix = pix[better]
-        best_depth[pix] = depth[better]
-        best_face[pix] = face[better]
-        best_bary[pix] = bary[better]
-    return best_face, best_bary
-
-
 def render_views(
     meshes: Sequence,
     views: Sequence[str | Sequence[float]] = DEFAULT_VIEWS,
@@ -177,6 +115,8 @@ def render_views(
     """Render meshes from each view; returns one uint8 RGB image [size, size*len(views), 3] (views side by side).
 
     ``meshes``: MeshItem, objects with ``.vertices``/``.faces`` (trimesh) or tuples (vertices, faces[, rgb])."""
+    from service.core.raster import rasterise  # (numba, on the first render only)
+
     items = [it for it in _as_items(meshes) if len(it.faces)]
     if not items:
         raise ValueError("nothing to render")
@@ -196,7 +136,7 @@ def render_views(
         basis = _camera_basis(view, up)
         q = (v - centre) @ basis.T  # camera coordinates: right, up, towards camera
         p = np.stack([size / 2 + q[:, 0] * scale, size / 2 - q[:, 1] * scale, q[:, 2]], 1)
-        face_id, bary = _rasterise(p, f, size, size)
+        face_id, bary = rasterise(p, f, size, size)
         img = np.tile(np.asarray(background, float), (size * size, 1))
         hit = face_id >= 0
         fid = face_id[hit]

@@ -1,4 +1,4 @@
-"""The headless numpy renderer: PNG encoding, framing, z-buffer order, views, determinism."""
+"""The headless renderer: PNG encoding, framing, z-buffer order, views, determinism."""
 
 from __future__ import annotations
 
@@ -86,3 +86,34 @@ def test_scene_items_colours():
     assert [it.color for it in items] == [PALETTE["receptacle"], PALETTE["object"], PALETTE["hand"]]
     img = render_views(items, views=("top",), size=64, up="z")
     assert img.shape == (64, 64, 3)
+
+
+def test_rasterise_finds_the_nearest_covering_triangle_at_every_pixel_centre():
+    """Against a brute-force oracle: every pixel centre tested against every triangle (pixels within a hair of an
+    edge, where either answer is right, are left out)."""
+    from service.core.raster import rasterise
+
+    rng = np.random.default_rng(3)
+    w, h, n = 40, 30, 60
+    p = np.concatenate([rng.uniform(-8, 48, (3 * n, 2)), np.repeat(rng.permutation(n)[:, None] * 0.1, 3, 0)], 1)
+    f = np.arange(3 * n).reshape(n, 3)  # flat triangles, each at its own depth
+    face, bary = rasterise(p, f, w, h)
+    qx, qy = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    q = np.stack([qx.ravel(), qy.ravel()], 1)
+    a, b, c = p[f[:, 0], :2], p[f[:, 1], :2], p[f[:, 2], :2]
+
+    def cross(u, v):
+        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+    area = cross(b - a, c - a)
+    w0 = cross(b[None] - q[:, None], c[None] - q[:, None]) / area
+    w1 = cross(c[None] - q[:, None], a[None] - q[:, None]) / area
+    bc = np.stack([w0, w1, 1 - w0 - w1], -1)  # [pixels, triangles, 3]
+    covered = (bc >= 0).all(-1)
+    depth = np.where(covered, p[f[:, 0], 2][None], -np.inf)
+    expected = np.where(covered.any(1), depth.argmax(1), -1)
+    clear = (np.abs(bc) > 1e-6).all(-1).all(1)  # no edge through the pixel centre
+    assert clear.mean() > 0.9 and (expected[clear] >= 0).mean() > 0.5
+    assert np.array_equal(face[clear], expected[clear])
+    hit = clear & (expected >= 0)
+    np.testing.assert_allclose(bary[hit], bc[hit, expected[hit]], atol=1e-9)
