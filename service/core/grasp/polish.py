@@ -113,7 +113,9 @@ def touch_in(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: 
         posed = hand.skinned(go, hp, tr)
         plane, _ = obj.plane_distance(side)(posed)
         v = posed.double().numpy()
-        maybe = plane.numpy() <= 2 * CONTACT_M  # the planes are exact near the surface, so only these can touch
+        # the planes are exact near the surface, so only these vertices can touch (a hand taken here as touching
+        # nothing is measured exactly again before it moves)
+        maybe = plane.numpy() <= 2 * CONTACT_M
         hand_of = np.nonzero(maybe)[0]
         touching = np.zeros(len(v), dtype=bool)
         # within 1 mm of the surface either side touches: the unsigned distance settles most hands, and only the
