@@ -129,7 +129,7 @@ def touch_in(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: 
         for b in np.flatnonzero(~touching):
             vb = v[b]
             for _ in range(rounds):
-                sd = obj.signed_distance(obj.to_world(vb, side), outside_max=0.2)
+                sd = obj.sdf.signed_distance(obj.to_world(vb, side))  # exact: the step must not overshoot
                 i = int(sd.argmin())
                 if sd[i] <= CONTACT_M:
                     break
