@@ -5,8 +5,9 @@ Magnitude: the exact distance to the nearest point of the surface (:mod:`service
 degrades gracefully on holes, cracks and duplicated sheets, where ray parity does not. Negative inside (DESIGN §7).
 Triangles are grouped in a two-level hierarchy of compact clusters: far clusters contribute their dipole term (Barill
 et al.'s fast winding numbers) and are skipped by the distance search. Watertight meshes default to Embree ray
-parity (exact there, far cheaper). Orientation is repaired when cheap (inconsistent winding fixed, inverted meshes
-flipped); repairs and watertightness are reported in :class:`SDFReport`. Why: ``docs/decisions/sdf-sign.md``.
+parity (exact there, far cheaper), the winding number deciding where the ray's two directions disagree. Orientation
+is repaired when cheap (inconsistent winding fixed, inverted meshes flipped); repairs and watertightness are
+reported in :class:`SDFReport`. Why: ``docs/decisions/sdf-sign.md``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from scipy.spatial import cKDTree
 
 from service.core.geometry.triangles import point_triangle_distance
 from service.core.parallel import run_chunks
+
+RAY_DIRECTION = np.array([0.4395064455, 0.617598629942, 0.652231566745])  # trimesh's: along no axis or diagonal
 
 
 @dataclass(frozen=True)
@@ -298,8 +301,31 @@ class MeshSDF:
         """Inside test → bool [N]: ray parity for watertight meshes, winding number > 0.5 otherwise (see report)."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if self._use_ray:
-            return np.asarray(self.mesh.ray.contains_points(pts), dtype=bool)
+            return self._ray_parity(pts)
         return self.winding_number(pts) > 0.5
+
+    def _ray_parity(self, pts: np.ndarray) -> np.ndarray:
+        """Ray parity along one fixed direction, forwards and backwards. Where the two disagree (a ray through an
+        edge or a vertex counts one crossing twice, or none) and neither leaves the mesh without a hit, the winding
+        number decides. (trimesh's ``contains_points`` casts those again in a direction drawn from numpy's global
+        random state, so one point could come out inside on one call and outside on the next.)"""
+        out = np.zeros(len(pts), dtype=bool)
+        lo, hi = self.mesh.bounds
+        box = np.all((pts >= lo) & (pts <= hi), axis=1)
+        if not box.any():
+            return out
+        q = pts[box]
+        d = np.broadcast_to(RAY_DIRECTION, q.shape)
+        _, ray, _ = self.mesh.ray.intersects_location(np.vstack((q, q)), np.vstack((d, -d)), multiple_hits=True)
+        hits = np.bincount(ray, minlength=2 * len(q)).reshape(2, -1)
+        odd = hits % 2 == 1
+        agree = odd[0] == odd[1]
+        inside = agree & odd[0]
+        broken = ~agree & (hits > 0).all(0)  # (a ray that leaves without a hit: outside)
+        if broken.any():
+            inside[broken] = self.winding_number(q[broken]) > 0.5
+        out[box] = inside
+        return out
 
     def unsigned_distance(self, points: np.ndarray, max_distance: float | None = None) -> np.ndarray:
         """Exact distance of each point [N, 3] to the nearest point of the surface → [N].

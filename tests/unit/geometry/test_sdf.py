@@ -181,3 +181,26 @@ def test_the_structure_survives_its_arrays_and_answers_the_same(box, points, cas
     assert np.array_equal(loaded.winding_number(pts), built.winding_number(pts))
     assert np.array_equal(loaded.contains(pts), built.contains(pts))
     assert loaded.nbytes() > 0
+
+
+
+def test_where_the_two_parity_rays_disagree_the_winding_number_decides(monkeypatch):
+    """A ray test that counts one crossing too many on every forward ray (as repeated casts can at an edge or a
+    vertex): forwards and backwards disagree everywhere, and the winding number must decide. (trimesh's own test
+    casts such points again in a random direction, and calls those that disagree again outside.)"""
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    sdf = MeshSDF(mesh.vertices, mesh.faces)
+    assert sdf.report.method == "ray_parity"
+    pts = np.random.default_rng(5).uniform(-0.06, 0.06, (400, 3))
+    pts = pts[np.abs(np.linalg.norm(pts, axis=1) - 0.05) > 0.002]  # none on the surface
+    honest = sdf.contains(pts)
+    assert np.array_equal(honest, np.linalg.norm(pts, axis=1) < 0.05)
+    cast = mesh.ray.intersects_location
+
+    def one_too_many(origins, directions, **kwargs):
+        loc, ray, tri = cast(origins, directions, **kwargs)
+        forward = np.arange(len(origins) // 2)  # the first half of the rays are the forward ones
+        return np.vstack([loc, origins[forward]]), np.concatenate([ray, forward]), np.concatenate([tri, forward])
+
+    monkeypatch.setattr(mesh.ray, "intersects_location", one_too_many)
+    assert np.array_equal(sdf.contains(pts), honest)
