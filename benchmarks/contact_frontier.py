@@ -28,14 +28,13 @@ from tqdm import tqdm
 from service.core import metrics
 from service.core.geometry.sdf import MeshSDF
 from service.core.paths import REPO_ROOT
-from service.procedural.catalogue import resolve_spec
-from service.procedural.objects import generate
-from service.training.synth.grasps.frames import transform_mano
+from service.training.synth.grasps.frames import in_object_frame
 from service.training.synth.grasps.hand_kit import HandKit
 from service.training.synth.grasps.object_fields import SDFGrid
+from service.training.synth.grasps.shards import shard_objects
 from service.training.synth.grasps.synthesizer import _self_collision
 
-SHARDS = REPO_ROOT / "datasets" / "grasps_v2" / "shards"
+DATASET = REPO_ROOT / "datasets" / "grasps_v2"
 PEN_MARGIN_M = 0.001  # penetration is pushed back from here (the metrics' threshold)
 ATTRACT_RADIUS_M = 0.02
 ATTRACT_TARGET_M = -0.0003
@@ -83,22 +82,12 @@ def shard_figures(kit: HandKit, shard: int, attraction: list[float], iterations:
                   ) -> tuple[list[str], np.ndarray, list[tuple]]:
     """Per grasp: its family and [rows, 3] figures (row 0: as synthesised, then one per attraction weight); per
     object, its mesh, its first grasp's approach direction and that grasp's hand vertices in every row."""
-    g = np.load(SHARDS / f"train_{shard:04d}.npz")
-    manifest = json.loads((SHARDS / f"train_{shard:04d}.json").read_text())
     to_params = np.linalg.pinv(kit.fingers.matrix.double().numpy())  # the finger map is linear and injective
-    j0 = kit.rest_joints[0]
     families, rows, firsts = [], [], []
-    for o in tqdm(np.unique(g["object_index"])[:objects], desc=f"shard {shard}"):
-        sel = np.flatnonzero(g["object_index"] == o)
-        entry = manifest["objects"][o]
-        mesh = generate(resolve_spec(entry["object_id"], manifest["object_seed"])).mesh
+    for entry, mesh, sel, g in tqdm(shard_objects(DATASET, shard, objects=objects), desc=f"shard {shard}"):
         exact = MeshSDF(mesh.vertices, mesh.faces)
         grid = SDFGrid(mesh, max_cells=90, exact=exact if mesh.is_watertight else None)
-        # the synthesiser posed the object by R (world = R·local): undo it on the hand
-        local = [transform_mano(g["global_orient"][i], g["transl"][i], g["object_rotation"][i].T, np.zeros(3), j0)
-                 for i in sel]
-        go = torch.tensor(np.array([a for a, _ in local]), dtype=torch.float32)
-        tr = torch.tensor(np.array([b for _, b in local]), dtype=torch.float32)
+        go, tr, _ = (torch.tensor(a, dtype=torch.float32) for a in in_object_frame(g, sel, kit.rest_joints[0]))
         params = torch.tensor(g["hand_pose"][sel] @ to_params.T, dtype=torch.float32)
         hands = [(go, tr, params)] + [wrap(kit, grid, go, tr, params, w, iterations) for w in attraction]
         with torch.no_grad():

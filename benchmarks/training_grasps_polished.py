@@ -19,17 +19,16 @@ import numpy as np
 import torch
 
 from service.core import metrics as metrics_mod
-from service.core import rotations
 from service.core.bundle import ModelBundle
 from service.core.grasp.hand import HandSpec, hand_spec
 from service.core.grasp.object import GraspObject, bundle_basis
 from service.core.grasp.polish import polish_grasps
 from service.core.paths import REPO_ROOT
-from service.procedural.catalogue import resolve_spec
-from service.procedural.objects import generate
 from service.runtime import bundle_loader
+from service.training.synth.grasps.frames import in_object_frame
+from service.training.synth.grasps.shards import shard_objects
 
-SHARDS = REPO_ROOT / "datasets" / "grasps_v2" / "shards"
+DATASET = REPO_ROOT / "datasets" / "grasps_v2"
 
 
 def figures(obj: GraspObject, vertices: np.ndarray) -> tuple[float, float, float]:
@@ -41,24 +40,13 @@ def figures(obj: GraspObject, vertices: np.ndarray) -> tuple[float, float, float
 
 def shard_rows(bundle: ModelBundle, spec: HandSpec, shard: int) -> list[dict]:
     """Per grasp of shard ``shard``: its family, the stored contact ratio, and the figures before and after."""
-    grasps = np.load(SHARDS / f"train_{shard:04d}.npz")
-    manifest = json.loads((SHARDS / f"train_{shard:04d}.json").read_text())
-    j0 = torch.as_tensor(spec.j0["right"], dtype=torch.float64)
+    j0 = spec.j0["right"]
     rows = []
-    for o in np.unique(grasps["object_index"]):
-        sel = np.flatnonzero(grasps["object_index"] == o)
-        entry = manifest["objects"][o]
-        obj = GraspObject(generate(resolve_spec(entry["object_id"], manifest["object_seed"])).mesh,
-                          bundle_basis(bundle))
-        rt = torch.as_tensor(grasps["object_rotation"][sel], dtype=torch.float64).transpose(1, 2)
-        t = torch.as_tensor(grasps["object_translation"][sel], dtype=torch.float64)
-        go, hp, tr = (torch.as_tensor(grasps[k][sel], dtype=torch.float64)
-                      for k in ("global_orient", "hand_pose", "transl"))
-        # world = R·local + t and MANO's v = G·(x − j0) + j0 + tr: locally G' = Rᵀ·G, j0 + tr' = Rᵀ(j0 + tr − t)
-        go = rotations.matrix_to_axis_angle(rt @ rotations.axis_angle_to_matrix(go))
-        tr = (rt @ (j0 + tr - t)[..., None])[..., 0] - j0 - torch.as_tensor(obj.origin)
-        target = (rt @ torch.as_tensor(grasps["palm_direction"][sel], dtype=torch.float64)[..., None])[..., 0]
-        go, hp, tr, target = go.float(), hp.float(), tr.float(), target.float()
+    for entry, mesh, sel, grasps in shard_objects(DATASET, shard):
+        obj = GraspObject(mesh, bundle_basis(bundle))
+        go, tr, target = in_object_frame(grasps, sel, j0)
+        go, hp, tr, target = (torch.as_tensor(a, dtype=torch.float32)
+                              for a in (go, grasps["hand_pose"][sel], tr - obj.origin, target))
         with torch.no_grad():
             before = spec.skinned(go, hp, tr).double().numpy() + obj.origin
             after = spec.skinned(*polish_grasps(spec, obj, "right", go, hp, tr, target)).double().numpy() + obj.origin

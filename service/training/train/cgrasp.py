@@ -234,9 +234,8 @@ def render_cgrasp_preview(cgrasp_path: str | Path, out_png: str | Path, *, refin
     from service.core.nets.bps import encode, load_basis, prepare_object_points
     from service.core.nets.refinenet import hand_to_object_distance
     from service.core.render import PALETTE, MeshItem, encode_png, render_views, tile_grid
-    from service.procedural.catalogue import resolve_spec
-    from service.procedural.objects import generate
     from service.training.synth.grasps import load_grasps
+    from service.training.synth.grasps.dataset import object_mesh
 
     hand, ann = hand_and_annotations()
     layer = HandLayer(hand)
@@ -262,7 +261,7 @@ def render_cgrasp_preview(cgrasp_path: str | Path, out_png: str | Path, *, refin
     gen = torch.Generator().manual_seed(seed)
     for oi in picks[:n_objects]:
         entry = manifest["objects"][oi]
-        mesh = generate(resolve_spec(entry["object_id"], manifest["object_seed"])).mesh
+        mesh = object_mesh(manifest, oi)
         rows = np.nonzero(g["object_index"] == oi)[0]
         i = int(rng.choice(rows))
         r = g["object_rotation"][i].astype(np.float64)

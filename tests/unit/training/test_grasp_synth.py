@@ -257,6 +257,28 @@ def test_transform_mano_moves_the_hand_rigidly(hands):
     assert np.abs(v[0] @ rot.T + t - v2[0]).max() < 1e-5
 
 
+def test_in_object_frame_undoes_the_recorded_pose_of_the_object(hands):
+    from service.training.synth.grasps.frames import in_object_frame
+
+    right, _, _ = hands
+    rng = np.random.default_rng(1)
+    n = 3
+    rot = np.stack([axis_angle_to_matrix(rng.normal(size=3)) for _ in range(n)])
+    grasps = {"global_orient": rng.normal(size=(n, 3)) * 0.5, "transl": rng.normal(size=(n, 3)) * 0.1,
+              "object_rotation": rot, "object_translation": rng.normal(size=(n, 3)) * 0.1,
+              "palm_direction": rng.normal(size=(n, 3))}
+    hp = rng.normal(size=(n, 45)) * 0.2
+    j0 = right(betas=torch.zeros(1, 10)).joints[0, 0].double().numpy()
+    go, tr, palm = in_object_frame(grasps, np.arange(n), j0)
+    world = _pose(right, {"global_orient": grasps["global_orient"], "hand_pose": hp, "transl": grasps["transl"],
+                          "betas": np.zeros((n, 10))})
+    local = _pose(right, {"global_orient": go, "hand_pose": hp, "transl": tr, "betas": np.zeros((n, 10))})
+    t = grasps["object_translation"]
+    # world = R·local + t, for the hand and for its palm direction
+    assert np.abs(np.einsum("nij,nvj->nvi", rot, local) + t[:, None] - world).max() < 1e-5
+    assert np.abs(np.einsum("nij,nj->ni", rot, palm) - grasps["palm_direction"]).max() < 1e-9
+
+
 # -- live synthesis: determinism, the writer, the CLI ------------------------------------------------------------
 
 TINY = gs.GraspSynthConfig(candidates=16, max_rounds=1, iterations=45, close_steps=12, grid_cells=36)

@@ -205,3 +205,12 @@ def load_grasps(directory: str | Path, split: str) -> tuple[dict[str, np.ndarray
     if not parts:
         return {}, manifest
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}, manifest
+
+
+def object_mesh(manifest: dict, object_index: int):
+    """The mesh of the manifest's object ``object_index`` as the synthesiser generated it (bbox-centred, before the
+    random yaw each grasp records in ``object_rotation``)."""
+    from service.procedural.catalogue import resolve_spec
+    from service.procedural.objects import generate
+
+    return generate(resolve_spec(manifest["objects"][object_index]["object_id"], manifest["object_seed"])).mesh

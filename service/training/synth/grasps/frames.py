@@ -20,6 +20,18 @@ def transform_mano(global_orient: np.ndarray, transl: np.ndarray, rot: np.ndarra
     return go, tr
 
 
+def in_object_frame(grasps: dict[str, np.ndarray], rows: np.ndarray, j0: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(global_orient, transl, palm_direction) [n, 3] of the recorded grasps ``rows`` in their object's own frame: the
+    synthesiser's world = R·local + t undone (R, t: each grasp's ``object_rotation``, ``object_translation``)."""
+    rt = np.asarray(grasps["object_rotation"][rows], dtype=np.float64).transpose(0, 2, 1)
+    t = np.asarray(grasps["object_translation"][rows], dtype=np.float64)
+    out = [(*transform_mano(grasps["global_orient"][i], grasps["transl"][i], r, -r @ tt, j0),
+            r @ np.asarray(grasps["palm_direction"][i], dtype=np.float64))
+           for i, r, tt in zip(rows, rt, t, strict=True)]
+    return tuple(np.array([o[k] for o in out]) for k in range(3))
+
+
 def mirror_grasp(global_orient: np.ndarray, hand_pose: np.ndarray, transl: np.ndarray) -> dict[str, np.ndarray]:
     """Left-hand MANO parameters of the x-mirrored right grasp (DESIGN §3): rotations (x, y, z) → (x, −y, −z),
     translation x → −x. Posing MANO_LEFT with them gives M·(right vertices) when MANO_LEFT is the mirror of

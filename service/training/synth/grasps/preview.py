@@ -9,7 +9,7 @@ import torch
 import trimesh
 
 from service.core.vectors import unit
-from service.training.synth.grasps.dataset import load_grasps
+from service.training.synth.grasps.dataset import load_grasps, object_mesh
 from service.training.synth.grasps.hand_kit import HAND_ASSET
 
 
@@ -20,8 +20,6 @@ def render_preview(directory: str | Path, split: str, path: str | Path, n: int =
     contact between hand and object is in sight)."""
     from service.core.bodies.registry import BodyModels
     from service.core.render import PALETTE, MeshItem, encode_png, render_views, tile_grid
-    from service.procedural.catalogue import resolve_spec
-    from service.procedural.objects import generate
 
     g, manifest = load_grasps(directory, split)
     hand = BodyModels().get(HAND_ASSET)
@@ -40,8 +38,7 @@ def render_preview(directory: str | Path, split: str, path: str | Path, n: int =
     for i in picks:
         oi = int(g["object_index"][i])
         if oi not in meshes:
-            entry = manifest["objects"][oi]
-            meshes[oi] = generate(resolve_spec(entry["object_id"], manifest["object_seed"])).mesh
+            meshes[oi] = object_mesh(manifest, oi)
         mesh = meshes[oi]
         r, t = g["object_rotation"][i], g["object_translation"][i]
         with torch.no_grad():

@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
+
+import numpy as np
 
 from service.core.checksums import sha256_file
 from service.training.synth.grasps.config import GraspSynthConfig
-from service.training.synth.grasps.dataset import dataset_fields, synthesize_objects, write_shard
+from service.training.synth.grasps.dataset import dataset_fields, object_mesh, synthesize_objects, write_shard
 from service.training.synth.grasps.records import ObjectResult
 from service.training.synth.grasps.synthesizer import GraspSynthesizer
 
@@ -56,6 +58,19 @@ def finished_shard(out: Path, split: str, shard: int) -> dict | None:
     if manifest["count"] == 0:
         return manifest
     return manifest if npz.is_file() and sha256_file(npz) == manifest["sha256"] else None
+
+
+def shard_objects(out: str | Path, shard: int, split: str = "train", objects: int | None = None
+                  ) -> Iterator[tuple[dict, object, np.ndarray, dict[str, np.ndarray]]]:
+    """Per object of a shard that has grasps (the first ``objects`` only, if given): its manifest entry, its mesh
+    (:func:`~service.training.synth.grasps.dataset.object_mesh`), the rows of its grasps and the shard's arrays."""
+    npz, meta = shard_paths(Path(out), split, shard)
+    manifest = json.loads(meta.read_text())
+    with np.load(npz, allow_pickle=False) as z:
+        arrays = {key: z[key] for key in z.files}
+    for o in np.unique(arrays["object_index"])[:objects]:
+        yield manifest["objects"][o], object_mesh(manifest, int(o)), np.flatnonzero(arrays["object_index"] == o), \
+            arrays
 
 
 def synthesize_shard(out: str | Path, shard: int, per_family: int, per_object: int, split: str = "train",
