@@ -9,6 +9,7 @@ import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +21,9 @@ from service.training.synth.grasps.hand_kit import HAND_ASSET
 from service.training.synth.grasps.records import GraspRecord, ObjectResult, stack_records
 from service.training.synth.grasps.shapes import SHAPE_NAMES
 from service.training.synth.grasps.synthesizer import GraspSynthesizer
+
+if TYPE_CHECKING:
+    import trimesh
 
 
 def select_objects(n: int, split: str, object_seed: int = 0, families: Sequence[str] | None = None) -> list:
@@ -207,7 +211,7 @@ def load_grasps(directory: str | Path, split: str) -> tuple[dict[str, np.ndarray
     return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}, manifest
 
 
-def object_mesh(manifest: dict, object_index: int):
+def object_mesh(manifest: dict, object_index: int) -> trimesh.Trimesh:
     """The mesh of the manifest's object ``object_index`` as the synthesiser generated it (bbox-centred, before the
     random yaw each grasp records in ``object_rotation``)."""
     from service.procedural.catalogue import resolve_spec

@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from service.core.checksums import sha256_file
 from service.training.synth.grasps.config import GraspSynthConfig
@@ -61,7 +62,7 @@ def finished_shard(out: Path, split: str, shard: int) -> dict | None:
 
 
 def shard_objects(out: str | Path, shard: int, split: str = "train", objects: int | None = None
-                  ) -> Iterator[tuple[dict, object, np.ndarray, dict[str, np.ndarray]]]:
+                  ) -> Iterator[tuple[dict, trimesh.Trimesh, np.ndarray, dict[str, np.ndarray]]]:
     """Per object of a shard that has grasps (the first ``objects`` only, if given): its manifest entry, its mesh
     (:func:`~service.training.synth.grasps.dataset.object_mesh`), the rows of its grasps and the shard's arrays."""
     npz, meta = shard_paths(Path(out), split, shard)
