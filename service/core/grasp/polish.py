@@ -100,15 +100,17 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
         for snap in (*c.coarse, c.snap):
             go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap, forbidden=forbidden)
     if c.touch_gap_m is not None:
-        tr = touch_in(hand, obj, side, go, hp, tr, c.touch_gap_m)
+        tr = touch_in(hand, obj, side, go, hp, tr, c.touch_gap_m, receptacle_sdf=receptacle_sdf)
     return go, hp, tr
 
 
 def touch_in(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
-             gap_m: float, rounds: int = 3) -> torch.Tensor:
+             gap_m: float, rounds: int = 3, *, receptacle_sdf: ReceptacleDistanceField | None = None) -> torch.Tensor:
     """Move each hand that touches nothing (no vertex within the metrics' 1 mm, by the exact distance) straight
     towards the object, from its nearest vertex to the nearest surface sample, until that vertex is about ``gap_m``
-    off → translation [B,3]. Each move is shorter than every vertex's distance, so it pushes none inside."""
+    off → translation [B,3]. Each move is shorter than every vertex's distance, so it pushes none inside. With
+    ``receptacle_sdf`` (world points → signed distance) a move is halved, up to twice, until it puts no more
+    vertices inside the receptacle than were there, else not made."""
     with torch.no_grad():
         posed = hand.skinned(go, hp, tr)
         plane, _ = obj.plane_distance(side)(posed)
@@ -136,9 +138,25 @@ def touch_in(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: 
                 _, j = tree.query(vb[i:i + 1], k=1)
                 d = samples[int(j[0])] - vb[i]
                 move = d / max(float(np.linalg.norm(d)), 1e-12) * (sd[i] - gap_m)
+                move = _outside_receptacle(receptacle_sdf, obj, side, vb, move)
+                if move is None:
+                    break
                 out[b] += move
                 vb = vb + move
     return torch.from_numpy(out).to(tr.dtype)
+
+
+def _outside_receptacle(receptacle_sdf: ReceptacleDistanceField | None, obj: GraspObject, side: str,
+                        vertices: np.ndarray, move: np.ndarray) -> np.ndarray | None:
+    """``move``, or the first of its half and quarter that puts no more of ``vertices`` (network frame) inside the
+    receptacle than are there already; None when each does."""
+    if receptacle_sdf is None:
+        return move
+    inside = int((receptacle_sdf.signed_distance(obj.to_world(vertices, side)) < 0.0).sum())
+    for scale in (1.0, 0.5, 0.25):
+        if int((receptacle_sdf.signed_distance(obj.to_world(vertices + scale * move, side)) < 0.0).sum()) <= inside:
+            return scale * move
+    return None
 
 
 def back_out(hand: HandSpec, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor, target: torch.Tensor,

@@ -194,19 +194,25 @@ def test_back_out_leaves_a_shallow_hand_and_never_lifts_one_off_the_object():
     assert -0.030 + lifted <= 0.001 and lifted == pytest.approx(0.030, abs=1e-9)
 
 
-@pytest.mark.parametrize("side", ["right", "left"])
-def test_touch_in_brings_a_hand_that_touches_nothing_onto_the_object_without_pushing_it_in(bundle, spec, side):
+def _box_and_rest_hand(bundle, spec):
+    """A 8 × 6 × 10 cm box at (0.3, −0.1, 0.8) m as a grasp object, the rest hand's vertices (network frame) and its
+    palm direction."""
     from service.core.grasp.object import GraspObject, bundle_basis
-    from service.core.grasp.polish import touch_in
 
     box = trimesh.creation.box(extents=(0.08, 0.06, 0.10))
     box.apply_translation((0.3, -0.1, 0.8))
-    obj = GraspObject(box, bundle_basis(bundle))
-    go, hp = torch.zeros(1, 3), torch.zeros(1, 45)
     with torch.no_grad():
-        rest = spec.skinned(go, hp, torch.zeros(1, 3))[0].double().numpy()
+        rest = spec.skinned(torch.zeros(1, 3), torch.zeros(1, 45), torch.zeros(1, 3))[0].double().numpy()
     d = rest[spec.palm_pair[1]] - rest[spec.palm_pair[0]]
-    d /= np.linalg.norm(d)
+    return box, GraspObject(box, bundle_basis(bundle)), rest, d / np.linalg.norm(d)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_touch_in_brings_a_hand_that_touches_nothing_onto_the_object_without_pushing_it_in(bundle, spec, side):
+    from service.core.grasp.polish import touch_in
+
+    box, obj, rest, d = _box_and_rest_hand(bundle, spec)
+    go, hp = torch.zeros(1, 3), torch.zeros(1, 45)
     # the palm faces the box's centre from 10 cm
     tr = torch.as_tensor(obj.to_net(box.bounds.mean(0), side) - 0.1 * d - rest[spec.palm_pair[1]],
                          dtype=torch.float32)[None]
@@ -220,3 +226,33 @@ def test_touch_in_brings_a_hand_that_touches_nothing_onto_the_object_without_pus
     moved = touch_in(spec, obj, side, go, hp, tr, gap_m=0.0005)
     assert 0.0 <= world_sd(moved).min() <= 0.001  # touching now, nothing inside
     np.testing.assert_array_equal(touch_in(spec, obj, side, go, hp, moved, gap_m=0.0005).numpy(), moved.numpy())
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_touch_in_does_not_move_a_hand_into_the_receptacle(bundle, spec, side):
+    from service.core import rotations
+    from service.core.grasp.polish import touch_in
+
+    box, obj, _, d = _box_and_rest_hand(bundle, spec)  # its bottom at 0.75 m
+    slab = trimesh.creation.box(extents=(0.6, 0.6, 0.04))
+    slab.apply_translation((0.3, -0.1, 0.73))  # the shelf it stands on, 0.71–0.75 m
+    field = ReceptacleDistanceField(slab, resolution=0.005)
+    hp = torch.zeros(1, 45)
+    # the palm turned up, facing the box's bottom from under the shelf
+    up = np.array([0.0, 0.0, 1.0])  # the network frame's z is the world's, for either hand
+    turn = rotations.matrix_to_axis_angle(rotations.shortest_arc(torch.as_tensor(d)[None],
+                                                                 torch.as_tensor(up)[None])).float()
+    with torch.no_grad():
+        turned = spec.skinned(turn, hp, torch.zeros(1, 3))[0].double().numpy()
+    below = obj.to_net(box.bounds.mean(0) - [0.0, 0.0, 0.14], side)
+    tr = torch.as_tensor(below - turned[spec.palm_pair[1]], dtype=torch.float32)[None]
+
+    def inside_shelf(t: torch.Tensor) -> int:  # the oracle: trimesh's own inside test of the shelf
+        with torch.no_grad():
+            v = spec.skinned(turn, hp, t)[0].double().numpy()
+        return int(slab.contains(obj.to_world(v, side)).sum())
+
+    assert inside_shelf(tr) == 0
+    assert inside_shelf(touch_in(spec, obj, side, turn, hp, tr, gap_m=0.0005)) > 0  # straight up: into the shelf
+    kept = touch_in(spec, obj, side, turn, hp, tr, gap_m=0.0005, receptacle_sdf=field)
+    assert inside_shelf(kept) == 0
