@@ -42,6 +42,8 @@ from service.core.wholebody.surface import Field
 Progress = Callable[[str, int, int], None]
 
 HAND_DONE_M = 0.0002  # stage 2 may stop once every sample's hand is this close (RMS) to its guide
+STEP_OUT_INSIDE = 0.05  # a body starting with more of its simplified vertices inside the receptacle steps out
+STEP_OUT_M = (0.1, 0.2, 0.3, 0.4, 0.5)  # ... along its horizontal direction, by the least of these that frees it
 GAUSS_NEWTON_ITERATIONS = 20  # at most, for the Gauss–Newton stage 2 (it usually stops in a few)
 
 
@@ -129,6 +131,25 @@ def adam_stage2(poser: Poser, sets: BodyIndexSets, side: str, params: dict[str, 
         return {k: v.detach() for k, v in assemble().items()}, it + 1
 
 
+def step_out(poser: Poser, field_fn: Field, params: dict[str, torch.Tensor], horizontal: torch.Tensor,
+             stuck: np.ndarray) -> torch.Tensor:
+    """Translations [N, 3] with each ``stuck`` body moved along its horizontal direction (object → body) by the
+    least of :data:`STEP_OUT_M` that leaves at most :data:`STEP_OUT_INSIDE` of its simplified vertices inside the
+    receptacle, else by the one that leaves fewest; the others stay. Stage 1 brings the hand back to its guide
+    from there: from deep inside, its local steps often leave the legs in the furniture."""
+    transl = params["transl"]
+    shares = []
+    with torch.no_grad():
+        for s in STEP_OUT_M:
+            moved = {**params, "transl": transl + s * horizontal}
+            shares.append((field_fn(poser(moved)["simplified"]) < 0).double().mean(1).numpy())
+    shares = np.stack(shares, 1)  # [N, K]
+    ok = shares <= STEP_OUT_INSIDE
+    pick = np.where(ok.any(1), ok.argmax(1), shares.argmin(1))
+    shift = torch.as_tensor(np.where(stuck, np.asarray(STEP_OUT_M)[pick], 0.0), dtype=transl.dtype)
+    return transl + shift[:, None] * horizontal
+
+
 def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, receptacle_field: Field | None,
              profile: Profile, *, object_field: Field | None = None, progress: Progress | None = None,
              keep_stage2: bool = False) -> OptimisationResult:
@@ -163,9 +184,12 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
         h0 = posture_vector(out["joints"])
         inside = (field_fn(out["simplified"]) < 0).double().mean(1).numpy()
     back = (inside > 0.1) & (np.asarray(inp.object_centre).reshape(n, 3)[:, 2] < 0.25)
+    horizontal = torch.as_tensor(np.asarray(inp.horizontal_directions, dtype=np.float64).reshape(n, 3), dtype=dtype)
     if back.any():
-        params["transl"] = params["transl"] + torch.as_tensor(
-            np.asarray(inp.horizontal_directions, dtype=np.float64) * back[:, None], dtype=dtype)
+        params["transl"] = params["transl"] + horizontal * torch.as_tensor(back, dtype=dtype)[:, None]
+    stuck = (inside > STEP_OUT_INSIDE) & ~back
+    if stuck.any():
+        params["transl"] = step_out(poser, field_fn, params, horizontal, stuck)
 
     standing = StandingTerms(sets, target[:, 2], inp.receptacle_planes, dtype) if profile.balance else None
     weights1 = stage1_weights(profile.balance)
