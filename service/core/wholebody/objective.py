@@ -24,7 +24,7 @@ WEIGHTS_STAGE1 = {"penetration": 1000.0, "floor": 1.0, "pose_prior": 20.0, "hand
                   "posture": 1.0}
 # with the standing terms (Profile.balance; docs/decisions/wholebody-balance.md), which also raise the hand's weight
 # so that the guide still wins
-WEIGHTS_STANDING = {"balance": 300.0, "legs": 300.0, "lean": 40.0, "head": 1000.0, "hand": 60.0}
+WEIGHTS_STANDING = {"balance": 300.0, "legs": 1000.0, "lean": 40.0, "head": 1000.0, "hand": 60.0}
 
 
 def stage1_weights(balance: bool) -> dict[str, float]:

@@ -168,6 +168,37 @@ def test_translate_back_is_decided_per_sample(bundle):
     assert moved[0] < -0.9 and abs(moved[1]) < 0.1
 
 
+def test_a_body_starting_inside_furniture_steps_out_by_the_least_that_frees_it(bundle):
+    from service.core.wholebody.optimise import STEP_OUT_INSIDE, STEP_OUT_M, step_out
+
+    body = bundle.bodies.get(BODY)
+    start = standing(bundle, 2)
+    start["transl"][1, 0] += 3.0  # sample 1 stands far to the side
+    sets = sets_for(bundle, "right")
+    poser = Poser(body, sets, np.zeros((2, 10)), np.zeros((2, 10)), True)
+    params = {k: torch.as_tensor(v, dtype=body.dtype) for k, v in start.items()}
+    with torch.no_grad():
+        y = poser(params)["simplified"][0, :, 1].numpy()
+    # a 20 cm wall, 1 m high, through sample 0's trunk and legs
+    wall = scenes.box((1.0, 0.2, 1.0), (0.0, float(y.min() + y.max()) / 2, 0.5))
+    grid = ReceptacleDistanceField(wall, resolution=0.02)
+    hor = torch.tensor([[0.0, -1.0, 0.0], [0.0, -1.0, 0.0]], dtype=body.dtype)
+
+    def inside_share(transl: torch.Tensor) -> np.ndarray:  # the oracle: trimesh's inside test of the wall
+        with torch.no_grad():
+            v = poser({**params, "transl": transl})["simplified"].double().numpy()
+        return np.array([wall.contains(x).mean() for x in v])
+
+    assert inside_share(params["transl"])[0] > 0.2
+    moved = step_out(poser, grid, params, hor, np.array([True, False]))
+    shift = (params["transl"] - moved)[:, 1].numpy()
+    assert shift[1] == 0.0 and np.abs(np.asarray(STEP_OUT_M) - shift[0]).min() < 1e-6
+    assert inside_share(moved)[0] <= STEP_OUT_INSIDE
+    less = torch.as_tensor(params["transl"])
+    less[0, 1] -= max(s for s in STEP_OUT_M if s < shift[0] - 1e-6)
+    assert inside_share(less)[0] > STEP_OUT_INSIDE  # the next shorter step would have left it in the wall
+
+
 def test_keep_stage2_returns_the_contact_stages_input(bundle):
     """``keep_stage2`` returns the bodies stages 1 and 2 end with (those of the same run without the contact stage);
     the contact stage then moves only the grasping arm's shoulder, elbow and wrist and that hand's fingers."""
@@ -355,8 +386,11 @@ def test_both_stage2_solvers_bring_the_hand_onto_its_guide(bundle, solver):
                             side="right")
     prof = replace(PROFILES["fast"], stage2_solver=solver, stage1_iterations=5, min_iterations=5)
     res = optimise(body, sets, inp, None, prof)
+    before = np.linalg.norm(guide_from_pose(bundle, start, "right") - guide, axis=-1).mean()
     after = np.linalg.norm(guide_from_pose(bundle, res.params, "right") - guide, axis=-1).mean()
-    assert after < 0.002, f"{solver}: hand {after * 1000:.1f} mm from the guide"
+    # Adam's few steps of the fast profile end within millimetres, by their own stop; Gauss–Newton converges
+    assert before > 0.03 and after < (0.0005 if solver == "gauss_newton" else 0.003), \
+        f"{solver}: hand {before * 1000:.1f} -> {after * 1000:.1f} mm from the guide"
     assert res.iterations["stage2"] <= (20 if solver == "gauss_newton" else 200)
 
 
