@@ -19,8 +19,8 @@ def evaluate() -> None:
 @evaluate.command("cgrasp")
 @click.option("--set", "which", type=click.Choice(["procedural", "real"]), default="procedural", show_default=True,
               help="procedural: CGrasp and the baseline, with and without the polish, on the held-out families. "
-                   "real: the default request on the real-object set (`eval fetch-real`) beside those families, "
-                   "both hands.")
+                   "real: the default request on the real-object set (`eval fetch-real`) beside those families and "
+                   "the training families' unseen test instances, both hands.")
 @click.option("--directions", default=24, show_default=True, help="--set real: approach directions per object.")
 @click.option("--per-family", default=2, show_default=True, help="Held-out test objects per family.")
 @click.option("--centres", default=200, show_default=True, help="k-means centres of the train palm directions.")

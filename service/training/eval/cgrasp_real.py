@@ -1,6 +1,8 @@
 """``grasp-service eval cgrasp --set real``: the default grasp request (CGrasp + RefineNet + polish) on the
 real-object set (:mod:`~service.training.eval.real_objects`), per object and overall, beside the procedural held-out
-families under the same protocol, with both hands.
+families and the training families' unseen test instances under the same protocol, with both hands. The third set
+says whether a figure of the real set is the shape class's (solid or thin-walled) or the generalisation's: the
+held-out families are all thin-walled.
 
 Protocol: every object upright at the origin as shipped; approach directions: the negated centres of a spherical
 k-means (``directions`` of them) of the train grasps' palm directions, as ``eval cgrasp``; one grasp per direction,
@@ -27,6 +29,7 @@ from service.core.grasp.hand import hand_spec
 from service.core.grasp.object import prepare_object
 from service.core.grasp.pipeline import generate_grasps, grasp_metrics
 from service.core.grasp.polish import PolishConfig
+from service.procedural.objects import DEFAULT_TEST_FAMILIES, ProceduralObject, generate, list_objects
 from service.training.eval.cgrasp import checkpoint_shas, palm_direction_centres, test_objects, wrist_and_rotation
 from service.training.eval.real_objects import DEFAULT_DIR, load_real_objects
 
@@ -36,6 +39,9 @@ if TYPE_CHECKING:
     from service.core.bundle import ModelBundle
 
 HANDS = ("right", "left")
+SETS = ("real", "procedural", "training_families")
+SET_TITLES = {"real": "real objects", "procedural": "procedural held-out",
+              "training_families": "training families, unseen instances"}
 FIGURES = ("direction_error_deg", "contact_ratio", "penetration_pct", "max_depth_mm", "touching")
 
 
@@ -95,19 +101,21 @@ def evaluate_object(bundle: ModelBundle, name: str, category: str, mesh: trimesh
 def run_real_eval(bundle: ModelBundle, *, directions: int = 24, seed: int = 0, per_family: int = 2,
                   real_dir: Path = DEFAULT_DIR, grasp_dir: str | Path = "datasets/grasps",
                   preview: str | Path | None = None, progress: bool = True,
-                  polish_config: PolishConfig | None = None, sets_to_run: tuple[str, ...] = ("real", "procedural")
-                  ) -> dict:
-    """The report: per object and overall on the real set and on the procedural held-out families (``sets_to_run``),
-    with the default polish or ``polish_config``."""
+                  polish_config: PolishConfig | None = None, sets_to_run: tuple[str, ...] = SETS) -> dict:
+    """The report: per object and overall on the real set, the procedural held-out families and the training
+    families' test instances (``sets_to_run``, each ``per_family`` per family), with the default polish or
+    ``polish_config``."""
     t_start = time.perf_counter()
     real = load_real_objects(real_dir) if "real" in sets_to_run else []
     approach = -palm_direction_centres(grasp_dir, directions, seed)
     procedural = test_objects(per_family) if "procedural" in sets_to_run else []
+    seen = training_family_objects(per_family) if "training_families" in sets_to_run else []
     # each object's seed follows its place in its own set, so a run of one set gives that set's figures
     jobs: list[tuple[str, int, str, str, trimesh.Trimesh]] = \
         [("real", i, o.name, o.category, o.mesh) for i, o in enumerate(real)] + \
-        [("procedural", 1000 + i, o.spec.object_id, o.spec.family, o.mesh) for i, o in enumerate(procedural)]
-    sets: dict[str, list[ObjectResult]] = {"real": [], "procedural": []}
+        [("procedural", 1000 + i, o.spec.object_id, o.spec.family, o.mesh) for i, o in enumerate(procedural)] + \
+        [("training_families", 2000 + i, o.spec.object_id, o.spec.family, o.mesh) for i, o in enumerate(seen)]
+    sets: dict[str, list[ObjectResult]] = {k: [] for k in SETS}
     t_grasps = 0.0
     for which, place, name, category, mesh in tqdm(jobs, desc="eval cgrasp --set real", disable=not progress):
         t0 = time.perf_counter()
@@ -115,8 +123,9 @@ def run_real_eval(bundle: ModelBundle, *, directions: int = 24, seed: int = 0, p
                                            polish_config))
         t_grasps += time.perf_counter() - t0
     report = {
-        "what": "the default grasp request (CGrasp + RefineNet + polish) on the real-object set and the procedural "
-                "held-out families, both hands, one grasp per direction",
+        "what": "the default grasp request (CGrasp + RefineNet + polish) on the real-object set, the procedural "
+                "held-out families and the training families' unseen test instances, both hands, one grasp per "
+                "direction",
         "directions": len(approach), "hands": list(HANDS), "seed": seed, "checkpoints": checkpoint_shas(bundle),
         "real_set": [o.entry for o in real], "torch_threads": torch.get_num_threads(),
         "sets": {k: {"overall": overall(v), "objects": {r.name: r.summary() for r in v}}
@@ -129,6 +138,18 @@ def run_real_eval(bundle: ModelBundle, *, directions: int = 24, seed: int = 0, p
     return report
 
 
+def training_family_objects(per_family: int = 2) -> list[ProceduralObject]:
+    """The first ``per_family`` test instances of each family CGrasp was trained on (the held-out families left out):
+    shapes of a kind it has seen, instances it has not."""
+    specs = [s for s in list_objects(40, seed=0) if s.split == "test" and s.family not in DEFAULT_TEST_FAMILIES]
+    out, taken = [], {}
+    for s in specs:
+        if taken.get(s.family, 0) < per_family:
+            taken[s.family] = taken.get(s.family, 0) + 1
+            out.append(generate(s))
+    return out
+
+
 def write_preview_grid(items: list, names: list[str], path: str | Path, size: int = 200, ncol: int = 6) -> None:
     """One tile per object: its right-hand grasp of median contact, seen from the front right and from the side."""
     tiles = [render_mod.render_views(render_mod.scene_items(object=mesh, hands=[(v, f)]), up="z", size=size,
@@ -139,13 +160,14 @@ def write_preview_grid(items: list, names: list[str], path: str | Path, size: in
 
 
 def format_real_tables(report: dict) -> str:
-    """The overall table (real beside procedural) and the per-object table."""
+    """The overall table (the sets side by side) and the per-object table."""
     sets = report["sets"]
-    lines = ["| | real objects | procedural held-out |", "|---|---|---|"]
-    o = {k: v["overall"] for k, v in sets.items()}
+    shown = [k for k in SETS if k in sets]
+    lines = ["| | " + " | ".join(SET_TITLES[k] for k in shown) + " |", "|---|" + "---|" * len(shown)]
+    o = {k: sets[k]["overall"] for k in shown}
 
     def row(label: str, fn: Callable[[dict], str]) -> None:
-        lines.append(f"| {label} | {fn(o['real'])} | {fn(o['procedural'])} |")
+        lines.append(f"| {label} | " + " | ".join(fn(o[k]) for k in shown) + " |")
 
     row("objects / grasps", lambda c: f"{c['objects']} / {c['grasps']}")
     row("direction error ° mean / median / p90", lambda c: "{:.2f} / {:.2f} / {:.2f}".format(
@@ -155,11 +177,11 @@ def format_real_tables(report: dict) -> str:
     row("max depth mm", lambda c: f"{c['max_depth_mm']:.2f}")
     row("grasps touching the object", lambda c: f"{100 * c['touching']:.1f} %")
     row("diversity cm", lambda c: f"{c['diversity_cm']:.2f}")
-    lines += ["", "| object | category | contact | penetration % | max depth mm | direction ° | touching | "
-                  "diversity cm |", "|---|---|---|---|---|---|---|---|"]
-    for which in ("real", "procedural"):
+    lines += ["", "| set | object | category | contact | penetration % | max depth mm | direction ° | touching | "
+                  "diversity cm |", "|---|---|---|---|---|---|---|---|---|"]
+    for which in shown:
         for name, r in sets[which]["objects"].items():
-            lines.append(f"| {name} | {r['category']} | {r['contact_ratio']:.3f} | {r['penetration_pct']:.2f} | "
-                         f"{r['max_depth_mm']:.2f} | {r['direction_error_deg']:.2f} | {100 * r['touching']:.0f} % | "
-                         f"{r['diversity_cm']:.2f} |")
+            lines.append(f"| {which} | {name} | {r['category']} | {r['contact_ratio']:.3f} | "
+                         f"{r['penetration_pct']:.2f} | {r['max_depth_mm']:.2f} | {r['direction_error_deg']:.2f} | "
+                         f"{100 * r['touching']:.0f} % | {r['diversity_cm']:.2f} |")
     return "\n".join(lines)

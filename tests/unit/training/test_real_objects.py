@@ -122,14 +122,19 @@ def test_tiny_real_eval_reports_both_sets_per_object(tmp_path, local_wheel, rand
                                    ro.RealObject("ball", "toy", "pkg", (STL_MEMBER,), 0.08)))
     rep = cgrasp_real.run_real_eval(random_bundle, directions=2, per_family=1, real_dir=tmp_path / "set",
                                     preview=tmp_path / "grid.png", progress=False)
-    real, procedural = rep["sets"]["real"], rep["sets"]["procedural"]
+    real, procedural, seen = (rep["sets"][k] for k in ("real", "procedural", "training_families"))
     assert list(real["objects"]) == ["long_box", "ball"] and len(procedural["objects"]) == 3
     assert real["overall"]["grasps"] == 2 * 2 * 2 and procedural["overall"]["grasps"] == 3 * 2 * 2
-    for s in (real, procedural):
+    # one unseen instance of every family CGrasp was trained on, none of the held-out ones
+    from service.procedural.objects import DEFAULT_TEST_FAMILIES, list_objects
+    trained = {s.family for s in list_objects(40, seed=0)} - set(DEFAULT_TEST_FAMILIES)
+    categories = [r["category"] for r in seen["objects"].values()]
+    assert sorted(categories) == sorted(trained) and seen["overall"]["grasps"] == len(trained) * 2 * 2
+    for s in (real, procedural, seen):
         o = s["overall"]
         assert 0.0 <= o["contact_ratio"] <= 1.0 and 0.0 <= o["touching"] <= 1.0 and o["diversity_cm"] > 0
         assert o["direction_error"]["n"] == o["grasps"]
     assert real["objects"]["ball"]["grasps"] == 4
     table = cgrasp_real.format_real_tables(rep)
-    assert "| long_box | box |" in table and "real objects" in table
+    assert "| real | long_box | box |" in table and "training families, unseen instances" in table
     assert (tmp_path / "grid.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
