@@ -65,6 +65,8 @@ class WholeBodySample(BaseModel):
     timings: dict[str, float] = Field(description="Milliseconds per stage (a batch's stages shared by its samples).")
     objective: float = Field(description="Final value of the optimisation objective.")
     translated_back: bool = Field(description="Whether the body was restarted 1 m back from the receptacle.")
+    stepped_out_m: float = Field(0.0, description="How far the start body, found inside the receptacle, was first "
+                                                  "moved out along its horizontal direction (metres; 0: not moved).")
 
 
 class WholeBodyResult(BaseModel):

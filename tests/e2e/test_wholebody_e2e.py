@@ -23,6 +23,7 @@ import trimesh
 from service.core.bundle import network_path
 from service.core.export import load_glb_parts
 from service.core.render import decode_png
+from service.core.wholebody.optimise import STEP_OUT_M
 from service.schemas.wholebody import WholeBodyResult
 from service.settings import Settings
 from service.usecases.wholebody import NETWORKS_USED
@@ -129,6 +130,7 @@ def test_job_streams_progress_and_succeeds(finished):
     WholeBodyResult.model_validate(result)  # the documented shape
     assert len(result["samples"]) == 1 and result["seed"] == 1
     assert "metrics_before_contact" not in result["samples"][0]  # evals measure stage 2, jobs measure once
+    assert result["samples"][0]["stepped_out_m"] in (0.0, *STEP_OUT_M)  # how far the start body was moved out
     assert {m["kind"] for m in result["models"]} >= {"network"}
 
 

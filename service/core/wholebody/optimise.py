@@ -69,6 +69,7 @@ class OptimisationResult:
     iterations: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     stage2_params: dict[str, np.ndarray] | None = None  # the stage-2 bodies, with ``keep_stage2`` (for evals)
+    stepped_out_m: np.ndarray | None = None  # [N] how far :func:`step_out` moved each body (0: not)
 
 
 def stopper(profile: Profile) -> Callable[[int, torch.Tensor], bool]:
@@ -132,11 +133,11 @@ def adam_stage2(poser: Poser, sets: BodyIndexSets, side: str, params: dict[str, 
 
 
 def step_out(poser: Poser, field_fn: Field, params: dict[str, torch.Tensor], horizontal: torch.Tensor,
-             stuck: np.ndarray) -> torch.Tensor:
+             stuck: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
     """Translations [N, 3] with each ``stuck`` body moved along its horizontal direction (object → body) by the
     least of :data:`STEP_OUT_M` that leaves at most :data:`STEP_OUT_INSIDE` of its simplified vertices inside the
-    receptacle, else by the one that leaves fewest; the others stay. Stage 1 brings the hand back to its guide
-    from there: from deep inside, its local steps often leave the legs in the furniture."""
+    receptacle, else by the one that leaves fewest (the others stay), and each body's move [N] (m). Stage 1 brings
+    the hand back to its guide from there: from deep inside, its local steps often leave the legs in the furniture."""
     transl = params["transl"]
     shares = []
     with torch.no_grad():
@@ -146,8 +147,8 @@ def step_out(poser: Poser, field_fn: Field, params: dict[str, torch.Tensor], hor
     shares = np.stack(shares, 1)  # [N, K]
     ok = shares <= STEP_OUT_INSIDE
     pick = np.where(ok.any(1), ok.argmax(1), shares.argmin(1))
-    shift = torch.as_tensor(np.where(stuck, np.asarray(STEP_OUT_M)[pick], 0.0), dtype=transl.dtype)
-    return transl + shift[:, None] * horizontal
+    shift = np.where(stuck, np.asarray(STEP_OUT_M)[pick], 0.0)
+    return transl + torch.as_tensor(shift, dtype=transl.dtype)[:, None] * horizontal, shift
 
 
 def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, receptacle_field: Field | None,
@@ -188,8 +189,9 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
     if back.any():
         params["transl"] = params["transl"] + horizontal * torch.as_tensor(back, dtype=dtype)[:, None]
     stuck = (inside > STEP_OUT_INSIDE) & ~back
+    stepped = np.zeros(n)
     if stuck.any():
-        params["transl"] = step_out(poser, field_fn, params, horizontal, stuck)
+        params["transl"], stepped = step_out(poser, field_fn, params, horizontal, stuck)
 
     standing = StandingTerms(sets, target[:, 2], inp.receptacle_planes, dtype) if profile.balance else None
     weights1 = stage1_weights(profile.balance)
@@ -264,5 +266,5 @@ def optimise(body: SmplxBody, sets: BodyIndexSets, inp: OptimisationInput, recep
                                                             HAND_FACTOR_STAGE2)).numpy()
     return OptimisationResult(params=as_arrays(params), objective=objective.astype(np.float64),
                               final_loss=final_loss.astype(np.float64), stage2_params=stage2,
-                              translated_back=back, iterations=iters, timings_s=timings)
+                              translated_back=back, iterations=iters, timings_s=timings, stepped_out_m=stepped)
 

@@ -64,6 +64,7 @@ class WholeBodySample:
     timings: dict  # ms per stage; batched stages are shared equally by the batch's samples
     objective: float
     translated_back: bool
+    stepped_out_m: float  # how far the body was first moved out of the receptacle (``optimise.step_out``)
     body_vertices: np.ndarray  # [V, 3] world
     body_faces: np.ndarray
     hand_vertices: np.ndarray  # [H, 3] the guiding hand, world
@@ -73,7 +74,7 @@ class WholeBodySample:
     def as_dict(self) -> dict:
         return {"smplx": self.smplx, "mano": self.mano, "approach_direction": self.approach_direction.tolist(),
                 "metrics": self.metrics, "timings": self.timings, "objective": self.objective,
-                "translated_back": self.translated_back, "guide": self.guide}
+                "translated_back": self.translated_back, "stepped_out_m": self.stepped_out_m, "guide": self.guide}
 
 
 @dataclass
@@ -244,6 +245,7 @@ class WholeBodyRun:
                 smplx=smplx_dict(params, i, bodies.gender, bodies.body_model), mano=dict(guides.mano[i]),
                 approach_direction=guides.directions[i], metrics=mets[i], timings=per_sample,
                 objective=float(res.objective[i]), translated_back=bool(res.translated_back[i]),
+                stepped_out_m=0.0 if res.stepped_out_m is None else float(res.stepped_out_m[i]),
                 body_vertices=verts[i], body_faces=bodies.body.faces, hand_vertices=guides.vertices[i],
                 hand_faces=guides.faces, guide=guides.info[i]))
         return WholeBodyResult(samples=out, profile=profile, seed=seed, hand=self.hand, timings=ms,

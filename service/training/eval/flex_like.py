@@ -77,5 +77,6 @@ def best_of(bodies: OptimisedBodies, keep: np.ndarray) -> OptimisedBodies:
     guides = replace(g, mano=[g.mano[j] for j in keep], vertices=g.vertices[keep], directions=g.directions[keep],
                      horizontal=g.horizontal[keep], info=[g.info[j] for j in keep])
     res = replace(res, params={k: v[keep] for k, v in res.params.items()}, objective=res.objective[keep],
-                  translated_back=res.translated_back[keep], final_loss=res.final_loss[keep])
+                  translated_back=res.translated_back[keep], final_loss=res.final_loss[keep],
+                  stepped_out_m=None if res.stepped_out_m is None else res.stepped_out_m[keep])
     return replace(bodies, guides=guides, optimisation=res)

@@ -219,7 +219,7 @@ def run(profiles: Sequence[str] = PROFILES, n_configs: int = 12, samples: int = 
                 base = {"spot": spot.name, "hand": spot.hand, "family": spot.family, "time_s": per_sample_s,
                         "cpu_s": cpu_s,
                         "object_height_m": float(spot.object.bounds[:, 2].mean()),
-                        "translated_back": s.translated_back}
+                        "translated_back": s.translated_back, "stepped_out_m": s.stepped_out_m}
                 if prof == "paper":  # the published result is the run's stage 2; its time leaves the contact out
                     records.append({**base, "profile": "paper", "time_s": per_sample_s - contact_s,
                                     "cpu_s": cpu_s - contact_s, **stage2[j][0]})

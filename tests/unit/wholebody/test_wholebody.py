@@ -190,8 +190,9 @@ def test_a_body_starting_inside_furniture_steps_out_by_the_least_that_frees_it(b
         return np.array([wall.contains(x).mean() for x in v])
 
     assert inside_share(params["transl"])[0] > 0.2
-    moved = step_out(poser, grid, params, hor, np.array([True, False]))
+    moved, reported = step_out(poser, grid, params, hor, np.array([True, False]))
     shift = (params["transl"] - moved)[:, 1].numpy()
+    np.testing.assert_allclose(reported, shift, atol=1e-6)
     assert shift[1] == 0.0 and np.abs(np.asarray(STEP_OUT_M) - shift[0]).min() < 1e-6
     assert inside_share(moved)[0] <= STEP_OUT_INSIDE
     less = torch.as_tensor(params["transl"])
