@@ -22,7 +22,8 @@ def evaluate() -> None:
                    "real: the default request on the real-object set (`eval fetch-real`) beside those families and "
                    "the training families' unseen test instances, both hands.")
 @click.option("--directions", default=24, show_default=True, help="--set real: approach directions per object.")
-@click.option("--per-family", default=2, show_default=True, help="Held-out test objects per family.")
+@click.option("--per-family", default=2, show_default=True,
+              help="Test objects per held-out family (and, with --set real, per training family).")
 @click.option("--centres", default=200, show_default=True, help="k-means centres of the train palm directions.")
 @click.option("--samples", default=2, show_default=True, help="Samples per centre per object.")
 @click.option("--batch", default=50, show_default=True)

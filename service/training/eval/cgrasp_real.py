@@ -42,6 +42,7 @@ HANDS = ("right", "left")
 SETS = ("real", "procedural", "training_families")
 SET_TITLES = {"real": "real objects", "procedural": "procedural held-out",
               "training_families": "training families, unseen instances"}
+FAMILY_POOL = 40  # objects listed per training family: about 10 % are test instances (two of most, one cone)
 FIGURES = ("direction_error_deg", "contact_ratio", "penetration_pct", "max_depth_mm", "touching")
 
 
@@ -141,7 +142,8 @@ def run_real_eval(bundle: ModelBundle, *, directions: int = 24, seed: int = 0, p
 def training_family_objects(per_family: int = 2) -> list[ProceduralObject]:
     """The first ``per_family`` test instances of each family CGrasp was trained on (the held-out families left out):
     shapes of a kind it has seen, instances it has not."""
-    specs = [s for s in list_objects(40, seed=0) if s.split == "test" and s.family not in DEFAULT_TEST_FAMILIES]
+    specs = [s for s in list_objects(FAMILY_POOL, seed=0)
+             if s.split == "test" and s.family not in DEFAULT_TEST_FAMILIES]
     out, taken = [], {}
     for s in specs:
         if taken.get(s.family, 0) < per_family:
