@@ -179,8 +179,8 @@ def test_a_body_starting_inside_furniture_steps_out_by_the_least_that_frees_it(b
     params = {k: torch.as_tensor(v, dtype=body.dtype) for k, v in start.items()}
     with torch.no_grad():
         y = poser(params)["simplified"][0, :, 1].numpy()
-    # a 20 cm wall, 1 m high, through sample 0's trunk and legs
-    wall = scenes.box((1.0, 0.2, 1.0), (0.0, float(y.min() + y.max()) / 2, 0.5))
+    # a 10 cm wall, 1 m high, through sample 0's trunk and legs
+    wall = scenes.box((1.0, 0.1, 1.0), (0.0, float(y.min() + y.max()) / 2, 0.5))
     grid = ReceptacleDistanceField(wall, resolution=0.02)
     hor = torch.tensor([[0.0, -1.0, 0.0], [0.0, -1.0, 0.0]], dtype=body.dtype)
 
@@ -189,7 +189,7 @@ def test_a_body_starting_inside_furniture_steps_out_by_the_least_that_frees_it(b
             v = poser({**params, "transl": transl})["simplified"].double().numpy()
         return np.array([wall.contains(x).mean() for x in v])
 
-    assert inside_share(params["transl"])[0] > 0.2
+    assert inside_share(params["transl"])[0] > 2 * STEP_OUT_INSIDE  # it starts well inside
     moved, reported = step_out(poser, grid, params, hor, np.array([True, False]))
     shift = (params["transl"] - moved)[:, 1].numpy()
     np.testing.assert_allclose(reported, shift, atol=1e-6)
