@@ -1,7 +1,8 @@
 """The test-time polish of generated grasps: hands sunk into the object backed out along their palm direction, a
 few compiled Adam steps (:mod:`~service.core.grasp.adam_steps`), the palm turned exactly onto the requested
-direction, then the discrete snap (:mod:`~service.core.grasp.snap`); a hand that still touches nothing by the exact
-distance is last moved straight onto the object (:func:`touch_in`).
+direction, then the discrete snap (:mod:`~service.core.grasp.snap`); hands still sunk more than 6 mm (a finger or
+the palm through a handle, a ring, a stick) are freed by a last round that counts nothing else (:func:`release_sunk`);
+a hand that still touches nothing by the exact distance is last moved straight onto the object (:func:`touch_in`).
 
 The Adam steps push penetrating vertices out, pull palmar vertices within reach onto the surface, hold the palm
 direction and stay near the network's output (optionally out of the receptacle); the snap then settles fingers and
@@ -20,6 +21,7 @@ import torch
 
 from service.core import rotations
 from service.core.geometry.distance_field import ForbiddenGrid, ReceptacleDistanceField
+from service.core.geometry.plane_grid import PlaneGrid
 from service.core.grasp.adam_steps import adam_polish
 from service.core.grasp.hand import HandSpec
 from service.core.grasp.object import GraspObject
@@ -36,6 +38,14 @@ GRASP_COARSE_SNAP = (SnapConfig(rounds=1, reward_out_m=0.01, scales=(0.7, 0.85, 
 
 GRASP_FINE_SNAP = SnapConfig(rounds=3, reach_m=0.012, scales=(0.85, 0.91, 0.96, 1.0, 1.04, 1.09, 1.16), w_deep=0.8,
                        shifts_mm=(-0.5, 0.0, 0.5), normal_mm=(0.5, 1.0))
+
+
+# the last round: only hands with a vertex deeper than its cap (a finger or the palm through a thin part: a handle,
+# a ring, a stick) move, their fingers opened and the hand moved out along the deepest vertex's normal until none
+# is; no other vertex counts, so every other hand stays as it is
+GRASP_RELEASE_SNAP = SnapConfig(rounds=2, scales=(1.0, 0.9, 0.8, 0.65, 0.5, 0.3), shifts_mm=(0.0,),
+                                normal_mm=(1.0, 2.0, 3.0, 5.0, 8.0, 12.0), w_band=0.0, w_deep=0.0, w_deeper=0.0,
+                                cap_m=0.006, reach_m=0.05)
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,7 @@ class PolishConfig:
     align_direction: bool = True  # turn each hand so that its palm direction is the requested one, then snap
     coarse: tuple[SnapConfig, ...] = GRASP_COARSE_SNAP  # wide snap rounds before ``snap``: far fingers and the palm in
     snap: SnapConfig | None = GRASP_FINE_SNAP  # the discrete settle afterwards (None: off, and no ``coarse`` either)
+    release: SnapConfig | None = GRASP_RELEASE_SNAP  # after ``snap``: hands still sunk past its cap freed (None: off)
     touch_gap_m: float | None = 0.0005  # a hand that touches nothing at the end moves in to this gap (None: off)
 
     def adam_arguments(self) -> dict:
@@ -99,8 +110,26 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     if c.snap is not None:
         for snap in (*c.coarse, c.snap):
             go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap, forbidden=forbidden)
+    if c.release is not None:
+        go, hp, tr = release_sunk(hand, signed, go, hp, tr, c.release, forbidden)
     if c.touch_gap_m is not None:
         tr = touch_in(hand, obj, side, go, hp, tr, c.touch_gap_m, receptacle_sdf=receptacle_sdf)
+    return go, hp, tr
+
+
+def release_sunk(hand: HandSpec, signed: PlaneGrid, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
+                 config: SnapConfig, forbidden: ForbiddenGrid) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Snap (``config``) only the hands with a vertex deeper than ``config.cap_m`` → (go, hp, tr); the others are
+    returned as they are."""
+    with torch.no_grad():
+        sd, _ = signed(hand.skinned(go, hp, tr))
+    sunk = torch.nonzero(sd.amin(1) < -config.cap_m).flatten()
+    if not len(sunk):
+        return go, hp, tr
+    g, h, t = snap_grasps(hand.skinned, hand.palm_pair, signed, go[sunk], hp[sunk], tr[sunk], config,
+                          forbidden=forbidden)
+    go, hp, tr = go.clone(), hp.clone(), tr.clone()
+    go[sunk], hp[sunk], tr[sunk] = g.to(go.dtype), h.to(hp.dtype), t.to(tr.dtype)
     return go, hp, tr
 
 

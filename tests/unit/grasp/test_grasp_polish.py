@@ -256,3 +256,29 @@ def test_touch_in_does_not_move_a_hand_into_the_receptacle(bundle, spec, side):
     assert inside_shelf(touch_in(spec, obj, side, turn, hp, tr, gap_m=0.0005)) > 0  # straight up: into the shelf
     kept = touch_in(spec, obj, side, turn, hp, tr, gap_m=0.0005, receptacle_sdf=field)
     assert inside_shelf(kept) == 0
+
+
+def test_release_frees_only_the_hands_sunk_past_its_cap(bundle, spec):
+    from service.core.grasp.polish import GRASP_RELEASE_SNAP, release_sunk
+
+    box, obj, rest, d = _box_and_rest_hand(bundle, spec)
+    signed = obj.plane_distance("right")
+    go, hp = torch.zeros(2, 3), torch.zeros(2, 45)
+    face = obj.to_net(box.bounds.mean(0), "right") - 0.03 * d  # 3 cm in front of the box's centre, along the palm
+    # hand 0: its palm centre 5 mm past the box's face, so the palm and fingers lie about 15 mm inside;
+    # hand 1: the same hand 25 mm back, sunk nowhere
+    tr = torch.as_tensor(np.stack([face + 0.005 * d - rest[spec.palm_pair[1]],
+                                   face - 0.02 * d - rest[spec.palm_pair[1]]]), dtype=torch.float32)
+
+    def depth_mm(t: torch.Tensor, h: torch.Tensor) -> np.ndarray:  # the oracle: trimesh's signed distance
+        with torch.no_grad():
+            v = spec.skinned(go, h, t).double().numpy()
+        return np.array([1000 * max(0.0, trimesh.proximity.signed_distance(box, obj.to_world(x, "right")).max())
+                         for x in v])
+
+    before = depth_mm(tr, hp)
+    assert before[0] > 2 * GRASP_RELEASE_SNAP.cap_m * 1000 and before[1] == 0.0
+    g2, h2, t2 = release_sunk(spec, signed, go, hp, tr, GRASP_RELEASE_SNAP, ForbiddenGrid.none())
+    after = depth_mm(t2, h2)
+    assert after[0] <= GRASP_RELEASE_SNAP.cap_m * 1000 + 0.5  # freed (the snap judges depth by the plane grid)
+    assert torch.equal(t2[1], tr[1]) and torch.equal(h2[1], hp[1]) and torch.equal(g2, go)  # the other untouched
