@@ -1,7 +1,7 @@
 """The test-time polish of generated grasps: hands sunk into the object backed out along their palm direction, a
 few compiled Adam steps (:mod:`~service.core.grasp.adam_steps`), the palm turned exactly onto the requested
 direction, then the discrete snap (:mod:`~service.core.grasp.snap`); hands still sunk more than 6 mm (a finger or
-the palm through a handle, a ring, a stick) are freed by a last round that counts nothing else (:func:`release_sunk`);
+the palm through a handle, a ring, a stick) are freed by a last round of their own (:func:`release_sunk`);
 a hand that still touches nothing by the exact distance is last moved straight onto the object (:func:`touch_in`).
 
 The Adam steps push penetrating vertices out, pull palmar vertices within reach onto the surface, hold the palm
@@ -40,12 +40,11 @@ GRASP_FINE_SNAP = SnapConfig(rounds=3, reach_m=0.012, scales=(0.85, 0.91, 0.96, 
                        shifts_mm=(-0.5, 0.0, 0.5), normal_mm=(0.5, 1.0))
 
 
-# the last round: only hands with a vertex deeper than its cap (a finger or the palm through a thin part: a handle,
-# a ring, a stick) move, their fingers opened and the hand moved out along the deepest vertex's normal until none
-# is; no other vertex counts, so every other hand stays as it is
+# the last round, only for hands with a vertex deeper than its cap (a finger or the palm through a thin part: a
+# handle, a ring, a stick): their fingers opened and the hand moved out along the deepest vertex's normal until none
+# is, scored as the snap scores (no extra weight past 2.5 mm: the cap rules there)
 GRASP_RELEASE_SNAP = SnapConfig(rounds=2, scales=(1.0, 0.9, 0.8, 0.65, 0.5, 0.3), shifts_mm=(0.0,),
-                                normal_mm=(1.0, 2.0, 3.0, 5.0, 8.0, 12.0), w_band=0.0, w_deep=0.0, w_deeper=0.0,
-                                cap_m=0.006, reach_m=0.05)
+                                normal_mm=(1.0, 2.0, 3.0, 5.0, 8.0, 12.0), w_deeper=0.0, cap_m=0.006, reach_m=0.05)
 
 
 @dataclass(frozen=True)

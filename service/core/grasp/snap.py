@@ -50,7 +50,6 @@ class SnapConfig:
     w_deeper: float = 12.0
     cap_m: float = 0.003  # a candidate that leaves a vertex deeper than this loses to every one that does not
     reach_m: float = 0.025  # a round scores only the vertices this close to the surface at its start
-    w_band: float = 1.0  # what a vertex in the band scores (0 with w_deep = w_deeper = 0: only the cap counts)
 
 
 def joint_levels(parents: Sequence[int]) -> tuple[list[list[int]], list[np.ndarray]]:
@@ -59,21 +58,21 @@ def joint_levels(parents: Sequence[int]) -> tuple[list[list[int]], list[np.ndarr
 
 
 def score_bins(*, band: float, deeper: float, cap: float, w_deep: float, w_deeper: float,
-               reward_out: float | None = None, w_band: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+               reward_out: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The snap's scoring rule as bins: a signed distance past i of the four ``edges`` scores ``table[i]`` (see
     :func:`vertex_scores`)."""
     deep = -w_deep - w_deeper
     return (np.array([-cap, -deeper, -band, band if reward_out is None else reward_out]),
-            np.array([CAP_SCORE + deep, deep, -w_deep, w_band, 0.0]))
+            np.array([CAP_SCORE + deep, deep, -w_deep, 1.0, 0.0]))
 
 
 def vertex_scores(sd: torch.Tensor, *, band: float, deeper: float, cap: float, w_deep: float, w_deeper: float,
-                  reward_out: float | None = None, w_band: float = 1.0) -> torch.Tensor:
-    """Each vertex's snap score from its signed distance (any unit, the thresholds' own): ``w_band`` (1) in (−band,
+                  reward_out: float | None = None) -> torch.Tensor:
+    """Each vertex's snap score from its signed distance (any unit, the thresholds' own): +1 in (−band,
     reward_out] (default: band), −w_deep at −band or deeper, a further −w_deeper at −deeper, and ``CAP_SCORE``
     more past −cap, which finds such vertices again among the scores."""
     edges, values = score_bins(band=band, deeper=deeper, cap=cap, w_deep=w_deep, w_deeper=w_deeper,
-                               reward_out=reward_out, w_band=w_band)
+                               reward_out=reward_out)
     table = torch.as_tensor(values, dtype=sd.dtype)
     bucket = (sd > edges[0]).to(torch.uint8)  # edges[i − 1] < sd ≤ edges[i] → bucket i (faster than bucketize)
     for e in edges[1:]:
@@ -124,7 +123,7 @@ def snap_grasps(hand: SkinnedHand, palm_pair: tuple[int, int], surface: PlaneGri
     tr_out = tr.detach().double().numpy().copy()
     f = forbidden or ForbiddenGrid.none()
     edges, table = score_bins(band=c.band_m, deeper=c.deeper_m, cap=c.cap_m, w_deep=c.w_deep, w_deeper=c.w_deeper,
-                              reward_out=c.reward_out_m, w_band=c.w_band)
+                              reward_out=c.reward_out_m)
     go_in = np.ascontiguousarray(go.detach().double().numpy())
     rest = (*compiled_hand(hand).arrays(), lv.level_cols, lv.finger_of, lv.depth, int(palm_pair[0]),
             int(palm_pair[1]), *surface.arrays(), np.asarray(c.scales, dtype=np.float64),

@@ -73,9 +73,6 @@ def test_vertex_scores_count_like_the_metrics():
     deep = -c.w_deep - c.w_deeper
     want = torch.tensor([0.0, 1.0, 1.0, 1.0, -c.w_deep, -c.w_deep, deep, deep, CAP_SCORE + deep])
     torch.testing.assert_close(got, want)
-    # the release's rule: nothing counts but a vertex past the cap
-    only_cap = vertex_scores(sd, band=c.band_m, deeper=c.deeper_m, cap=c.cap_m, w_deep=0.0, w_deeper=0.0, w_band=0.0)
-    torch.testing.assert_close(only_cap, torch.tensor([0.0] * 8 + [CAP_SCORE]))
 
 
 def test_a_wide_reward_band_brings_a_far_hand_in(spec):
