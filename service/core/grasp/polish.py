@@ -125,10 +125,10 @@ def release_sunk(hand: HandSpec, signed: PlaneGrid, go: torch.Tensor, hp: torch.
     sunk = torch.nonzero(sd.amin(1) < -config.cap_m).flatten()
     if not len(sunk):
         return go, hp, tr
-    g, h, t = snap_grasps(hand.skinned, hand.palm_pair, signed, go[sunk], hp[sunk], tr[sunk], config,
-                          forbidden=forbidden)
-    go, hp, tr = go.clone(), hp.clone(), tr.clone()
-    go[sunk], hp[sunk], tr[sunk] = g.to(go.dtype), h.to(hp.dtype), t.to(tr.dtype)
+    _, h, t = snap_grasps(hand.skinned, hand.palm_pair, signed, go[sunk], hp[sunk], tr[sunk], config,
+                          forbidden=forbidden)  # (the snap moves fingers and translation, never the root)
+    hp, tr = hp.clone(), tr.clone()
+    hp[sunk], tr[sunk] = h, t
     return go, hp, tr
 
 

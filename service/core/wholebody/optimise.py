@@ -66,10 +66,10 @@ class OptimisationResult:
     objective: np.ndarray  # [N] final stage-2 objective per sample
     translated_back: np.ndarray  # [N] bool
     final_loss: np.ndarray  # [N] stage-1 objective + stage-2 hand term of the final bodies
+    stepped_out_m: np.ndarray  # [N] how far :func:`step_out` moved each body (0: not)
     iterations: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     stage2_params: dict[str, np.ndarray] | None = None  # the stage-2 bodies, with ``keep_stage2`` (for evals)
-    stepped_out_m: np.ndarray | None = None  # [N] how far :func:`step_out` moved each body (0: not)
 
 
 def stopper(profile: Profile) -> Callable[[int, torch.Tensor], bool]:

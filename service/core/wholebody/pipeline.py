@@ -245,7 +245,7 @@ class WholeBodyRun:
                 smplx=smplx_dict(params, i, bodies.gender, bodies.body_model), mano=dict(guides.mano[i]),
                 approach_direction=guides.directions[i], metrics=mets[i], timings=per_sample,
                 objective=float(res.objective[i]), translated_back=bool(res.translated_back[i]),
-                stepped_out_m=0.0 if res.stepped_out_m is None else float(res.stepped_out_m[i]),
+                stepped_out_m=float(res.stepped_out_m[i]),
                 body_vertices=verts[i], body_faces=bodies.body.faces, hand_vertices=guides.vertices[i],
                 hand_faces=guides.faces, guide=guides.info[i]))
         return WholeBodyResult(samples=out, profile=profile, seed=seed, hand=self.hand, timings=ms,

@@ -84,9 +84,12 @@ def palm_direction_centres(grasp_dir: str | Path = "datasets/grasps", k: int = 2
     return spherical_kmeans(d, k, seed)
 
 
-def test_objects(per_family: int = 2, families: Sequence[str] = DEFAULT_TEST_FAMILIES) -> list[ProceduralObject]:
-    """The first ``per_family`` test instances of each held-out family."""
-    specs = [s for s in list_objects(max(per_family, 1) * 4, seed=0) if s.split == "test" and s.family in families]
+def test_objects(per_family: int = 2, families: Sequence[str] = DEFAULT_TEST_FAMILIES,
+                 pool: int | None = None) -> list[ProceduralObject]:
+    """The first ``per_family`` test instances of each of ``families`` (the held-out ones by default), among the
+    first ``pool`` listed per family (default 4 × ``per_family``: every held-out instance is a test one)."""
+    n = pool if pool is not None else max(per_family, 1) * 4
+    specs = [s for s in list_objects(n, seed=0) if s.split == "test" and s.family in families]
     out = []
     for fam in families:
         out += [generate(s) for s in [s for s in specs if s.family == fam][:per_family]]

@@ -29,7 +29,7 @@ from service.core.grasp.hand import hand_spec
 from service.core.grasp.object import prepare_object
 from service.core.grasp.pipeline import generate_grasps, grasp_metrics
 from service.core.grasp.polish import PolishConfig
-from service.procedural.objects import DEFAULT_TEST_FAMILIES, ProceduralObject, generate, list_objects
+from service.procedural.objects import CATALOGUES, DEFAULT_TEST_FAMILIES, LISTING_CATALOGUE, ProceduralObject
 from service.training.eval.cgrasp import checkpoint_shas, palm_direction_centres, test_objects, wrist_and_rotation
 from service.training.eval.real_objects import DEFAULT_DIR, load_real_objects
 
@@ -142,14 +142,8 @@ def run_real_eval(bundle: ModelBundle, *, directions: int = 24, seed: int = 0, p
 def training_family_objects(per_family: int = 2) -> list[ProceduralObject]:
     """The first ``per_family`` test instances of each family CGrasp was trained on (the held-out families left out):
     shapes of a kind it has seen, instances it has not."""
-    specs = [s for s in list_objects(FAMILY_POOL, seed=0)
-             if s.split == "test" and s.family not in DEFAULT_TEST_FAMILIES]
-    out, taken = [], {}
-    for s in specs:
-        if taken.get(s.family, 0) < per_family:
-            taken[s.family] = taken.get(s.family, 0) + 1
-            out.append(generate(s))
-    return out
+    trained = [f for f in CATALOGUES[LISTING_CATALOGUE] if f not in DEFAULT_TEST_FAMILIES]
+    return test_objects(per_family, trained, pool=FAMILY_POOL)
 
 
 def write_preview_grid(items: list, names: list[str], path: str | Path, size: int = 200, ncol: int = 6) -> None:

@@ -78,5 +78,5 @@ def best_of(bodies: OptimisedBodies, keep: np.ndarray) -> OptimisedBodies:
                      horizontal=g.horizontal[keep], info=[g.info[j] for j in keep])
     res = replace(res, params={k: v[keep] for k, v in res.params.items()}, objective=res.objective[keep],
                   translated_back=res.translated_back[keep], final_loss=res.final_loss[keep],
-                  stepped_out_m=None if res.stepped_out_m is None else res.stepped_out_m[keep])
+                  stepped_out_m=res.stepped_out_m[keep])
     return replace(bodies, guides=guides, optimisation=res)
