@@ -59,7 +59,9 @@ class GraspResponse(BaseModel):
     direction_source: Literal["given", "reaching_field", "uniform"]
     models: dict = Field(description="Ids of the networks and hand model used.")
     sdf: dict = Field(description="How the object's signed distance was computed: `method` (ray_parity for "
-                                  "watertight meshes, (fast_)winding_number otherwise), `watertight`, repairs.")
+                                  "watertight meshes, with winding numbers where closed parts overlap; "
+                                  "(fast_)winding_number otherwise), `watertight`, repairs. Distances are to the "
+                                  "faces that bound the solid: faces buried inside overlapping parts are left out.")
     stats: dict = Field(default_factory=dict, description="Seed used, object repairs and cache use.")
     timing_ms: TimingMs
 

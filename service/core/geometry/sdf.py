@@ -5,7 +5,8 @@ Magnitude: the exact distance to the nearest point of the surface (:mod:`service
 degrades gracefully on holes, cracks and duplicated sheets, where ray parity does not. Negative inside (DESIGN §7).
 Triangles are grouped in a two-level hierarchy of compact clusters: far clusters contribute their dipole term (Barill
 et al.'s fast winding numbers) and are skipped by the distance search. Watertight meshes default to Embree ray
-parity (exact there, far cheaper), the winding number deciding where the ray's two directions disagree. Orientation
+parity (exact there, far cheaper), the winding number deciding where the ray's two directions disagree and where
+closed parts overlap. :func:`boundary_sides` tells which surface samples bound the solid this test defines. Orientation
 is repaired when cheap (inconsistent winding fixed, inverted meshes flipped); repairs and watertightness are
 reported in :class:`SDFReport`. Why: ``docs/decisions/sdf-sign.md``.
 """
@@ -134,11 +135,40 @@ def _cluster_triangles(tris: np.ndarray, size: int) -> tuple[np.ndarray, np.ndar
     return tris[leaf], mask
 
 
+MAX_PARITY_PARTS = 64  # closed parts whose boxes overlap: past this many, winding numbers throughout
+
+
+def overlapping_parts(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Bounding boxes [P, 2, 3] (min, max) of the mesh's connected parts whose box overlaps another part's."""
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    if labels.max(initial=0) == 0:
+        return np.zeros((0, 2, 3))
+    tris = np.asarray(mesh.triangles)
+    lo = np.full((labels.max() + 1, 3), np.inf)
+    hi = np.full((labels.max() + 1, 3), -np.inf)
+    np.minimum.at(lo, labels, tris.min(1))
+    np.maximum.at(hi, labels, tris.max(1))
+    meet = np.all((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None]), axis=-1)
+    np.fill_diagonal(meet, False)
+    keep = meet.any(1)
+    return np.stack([lo[keep], hi[keep]], 1)
+
+
+def in_two_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Whether each point [N, 3] lies inside at least two of ``boxes`` [P, 2, 3] → bool [N]."""
+    count = np.zeros(len(points), dtype=np.int64)
+    for lo, hi in boxes:
+        count += np.all((points >= lo) & (points <= hi), axis=1)
+    return count >= 2
+
+
 class MeshSDF:
     """Signed distances, winding numbers and inside tests against one mesh; build once, query many times.
 
     ``inside``: "auto" (default) uses Embree ray parity when the mesh is watertight and consistently wound (exact
-    there, far cheaper) and the fast winding number otherwise; "winding" always uses winding numbers;
+    there, far cheaper; the winding number decides for points inside the boxes of two overlapping closed parts,
+    which parity counts as outside, and throughout past ``MAX_PARITY_PARTS`` such parts) and the fast winding number
+    otherwise; "winding" always uses winding numbers;
     "ray" forces ray parity. ``exact=True`` sums every triangle exactly (slow; for tests and references).
     Clusters hold ``cluster_size`` triangles, groups ``group_size`` clusters; one farther than ``beta`` × its radius
     contributes its dipole term.
@@ -206,6 +236,10 @@ class MeshSDF:
         self._g_normal = torch.from_numpy(g_normal)
         self._c3 = self._center.T.contiguous()
         use_ray = inside == "ray" or (inside == "auto" and not exact and watertight)  # parity ignores orientation
+        # parity counts a point inside two overlapping closed parts as outside: there the winding number decides
+        self._parts = overlapping_parts(mesh) if use_ray and inside == "auto" else np.zeros((0, 2, 3))
+        if len(self._parts) > MAX_PARITY_PARTS:
+            use_ray, self._parts = False, np.zeros((0, 2, 3))
         winding = "winding_number" if exact or k == 1 else "fast_winding_number"
         method = "ray_parity" if use_ray else winding
         self._use_ray = use_ray
@@ -213,7 +247,7 @@ class MeshSDF:
                                 repairs=tuple(repairs), n_faces=n_faces)
 
     STATE = ("_tc", "_mask", "_center", "_radius", "_normal_sum", "_g_center", "_g_radius", "_g_normal")
-    VERSION = 1  # of the build: part of stored structures' keys
+    VERSION = 2  # of the build: part of stored structures' keys
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The structure as named arrays (for :class:`~service.core.cache.DiskCache`); :meth:`from_arrays` inverts
@@ -223,7 +257,7 @@ class MeshSDF:
                 "vertices": np.asarray(self.mesh.vertices), "faces": np.asarray(self.mesh.faces),
                 "scalars": np.array([self.beta, self.chunk, self._g, self._cluster_size, self._max_edge,
                                      self._use_ray, r.watertight, r.winding_consistent, r.n_faces], dtype=np.float64),
-                "method": np.array(r.method), "repairs": np.array(",".join(r.repairs))}
+                "method": np.array(r.method), "repairs": np.array(",".join(r.repairs)), "parts": self._parts}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> MeshSDF:
@@ -232,6 +266,7 @@ class MeshSDF:
         beta, chunk, g, size, max_edge, use_ray, watertight, consistent, n_faces = arrays["scalars"].tolist()
         sdf.beta, sdf.chunk, sdf._g, sdf._cluster_size, sdf._max_edge = beta, int(chunk), int(g), int(size), max_edge
         sdf._use_ray = bool(use_ray)
+        sdf._parts = np.asarray(arrays["parts"], dtype=np.float64).reshape(-1, 2, 3)
         sdf._vertex_tree = cKDTree(sdf.mesh.vertices)
         for name in cls.STATE:
             setattr(sdf, name, torch.from_numpy(np.ascontiguousarray(arrays[name])))
@@ -322,6 +357,8 @@ class MeshSDF:
         agree = odd[0] == odd[1]
         inside = agree & odd[0]
         broken = ~agree & (hits > 0).all(0)  # (a ray that leaves without a hit: outside)
+        if len(self._parts):
+            broken |= in_two_boxes(q, self._parts)
         if broken.any():
             inside[broken] = self.winding_number(q[broken]) > 0.5
         out[box] = inside
@@ -374,6 +411,26 @@ class MeshSDF:
         capped at ``max_distance`` when given (see :meth:`unsigned_distance`)."""
         d = self.unsigned_distance(points, max_distance)
         return np.where(self.contains(points), -d, d)
+
+
+def boundary_sides(sdf: MeshSDF, points: np.ndarray, normals: np.ndarray, offset: float = 3e-4
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Surface samples as the inside test sees the solid → (outward normals [S, 3], on the boundary [S] bool).
+
+    A face may not bound the solid the inside test defines: one buried where parts overlap, or one inside a pocket
+    that the winding number fills, has the solid on both sides (off the boundary); one wound the wrong way has it in
+    front (its normal turned). A sheet with the solid on neither side keeps its normal. ``offset``: how far either
+    side of a sample the test looks (m)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    front = sdf.contains(p + offset * n)
+    on = np.ones(len(p), dtype=bool)
+    turned = np.zeros(len(p), dtype=bool)
+    if front.any():
+        back = sdf.contains(p[front] - offset * n[front])
+        on[front] = ~back
+        turned[front] = ~back
+    return np.where(turned[:, None], -n, n), on
 
 
 def signed_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,

@@ -4,7 +4,8 @@ points and their BPS code per hand side, dense surface samples, and exact signed
 The network frame is centred at the object's bounding-box centre in its world orientation (the object pose's
 rotation applied, as CWGrasp passes the object's real rotation); 2048 sampled vertices are BPS-encoded. Reported
 signed distances take the sign from :class:`~service.core.geometry.sdf.MeshSDF`'s inside test (ray parity for
-watertight meshes, winding numbers otherwise) and the exact distance to the triangles of the nearest samples.
+watertight meshes, winding numbers otherwise) and the exact distance to the triangles of the nearest samples on the
+solid's boundary; the polish's planes come from the same samples, so that both see one solid where parts overlap.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pykdtree.kdtree import KDTree
 from service.core import rotations
 from service.core.cache import DiskCache, mesh_key, on_disk, once_per
 from service.core.geometry.plane_grid import PlaneGrid
-from service.core.geometry.sdf import MeshSDF
+from service.core.geometry.sdf import MeshSDF, boundary_sides
 from service.core.geometry.triangles import nearest_of_triangles
 from service.core.nets import bps as bps_mod
 from service.core.parallel import query_chunks
@@ -29,7 +30,7 @@ if TYPE_CHECKING:
 
 MIRROR = np.array([-1.0, 1.0, 1.0])  # x-mirror: a left hand is solved as the mirrored right-hand problem
 SAMPLE_SPACING_M = 0.0015  # dense surface samples for distances
-PLANE_GRID_VERSION = "plane-grid:v1"  # part of stored plane grids' keys: bump it when their build changes
+PLANE_GRID_VERSION = "plane-grid:v2"  # part of stored plane grids' keys: bump it when their build changes
 
 
 class GraspObject:
@@ -67,24 +68,29 @@ class GraspObject:
         samples, face_idx = trimesh.sample.sample_surface(self.mesh, n, seed=0)
         self.samples = np.asarray(samples, dtype=np.float64)
         self.sample_faces = np.asarray(face_idx, dtype=np.int64)
-        self.sample_normals = np.asarray(self.mesh.face_normals)[self.sample_faces]
+        # the polish's planes and the metrics must agree on which side is inside: as the inside test sees it
+        self.sample_normals, self.sample_bounds = boundary_sides(self.sdf, self.samples,
+                                                                 np.asarray(self.mesh.face_normals)[self.sample_faces])
         self._index()
 
     def _index(self) -> None:
         """The lookup structures of the points and samples (built, or rebuilt after :meth:`from_arrays`)."""
         # pykdtree: the same nearest neighbours as scipy's cKDTree, about twice as fast on these queries
         self._point_trees = {s: KDTree(p, leafsize=16) for s, p in self.points.items()}
-        self._sample_tree = KDTree(self.samples, leafsize=16)
+        # distances are to the solid's boundary: faces buried where parts overlap are not part of it
+        self._on = self.sample_bounds if self.sample_bounds.any() else np.ones(len(self.samples), dtype=bool)
+        self._boundary_faces = self.sample_faces[self._on]
+        self._sample_tree = KDTree(np.ascontiguousarray(self.samples[self._on]), leafsize=16)
         self._triangles = np.ascontiguousarray(self.mesh.triangles, dtype=np.float64)
 
-    VERSION = 1  # of the build: part of stored objects' keys (with the sample spacing and the BPS basis)
+    VERSION = 2  # of the build: part of stored objects' keys (with the sample spacing and the BPS basis)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The prepared object as named arrays (for :class:`~service.core.cache.DiskCache`): its exact-distance
         structure, network-frame points and BPS codes, surface samples; :meth:`from_arrays` inverts it."""
         out = {f"sdf.{k}": v for k, v in self.sdf.to_arrays().items()}
         out.update(origin=self.origin, rotation=self.rotation, samples=self.samples, sample_faces=self.sample_faces,
-                   sample_normals=self.sample_normals)
+                   sample_normals=self.sample_normals, sample_bounds=self.sample_bounds)
         for side in ("right", "left"):
             out[f"points.{side}"], out[f"bps.{side}"] = self.points[side], self.bps[side]
         return out
@@ -102,6 +108,7 @@ class GraspObject:
         obj.samples = np.ascontiguousarray(arrays["samples"])
         obj.sample_faces = np.asarray(arrays["sample_faces"])
         obj.sample_normals = np.asarray(arrays["sample_normals"])
+        obj.sample_bounds = np.asarray(arrays["sample_bounds"], dtype=bool)
         obj._index()
         return obj
 
@@ -121,17 +128,18 @@ class GraspObject:
         return (p * MIRROR if side == "left" else p) + self.origin
 
     def samples_net(self, side: str) -> tuple[np.ndarray, np.ndarray, KDTree]:
-        """Surface samples, their outward normals and a kd-tree in the network frame of ``side``."""
+        """The surface samples that bound the solid (buried faces left out), their outward normals and a kd-tree,
+        in the network frame of ``side``."""
         def build() -> tuple[np.ndarray, np.ndarray, KDTree]:
-            s = self.to_net(self.samples, side)
-            n = self.sample_normals * MIRROR if side == "left" else self.sample_normals
+            s = self.to_net(self.samples[self._on], side)
+            n = self.sample_normals[self._on] * (MIRROR if side == "left" else 1.0)
             return s, n, KDTree(np.ascontiguousarray(s), leafsize=16)
 
         return once_per(self, f"samples:{side}", build)
 
     def plane_distance(self, side: str, resolution: float = 0.0025, band: float = 0.04) -> PlaneGrid:
         """The polish's signed distance of network-frame points (:class:`PlaneGrid`: the tangent plane of the
-        surface sample nearest their voxel's centre, ``band`` around the surface), built once per object and side."""
+        boundary sample nearest their voxel's centre, ``band`` around the surface), built once per object and side."""
         def build() -> PlaneGrid:
             s, n_s, tree = self.samples_net(side)
             return PlaneGrid.from_samples(s, n_s, resolution, band, tree=tree)
@@ -151,7 +159,8 @@ class GraspObject:
 
     def unsigned_distance(self, world: np.ndarray, k: int = 4, near: float = 0.005,
                           max_distance: float | None = None) -> np.ndarray:
-        """Distance of world points [N, 3] to the surface. Points within ``near`` of a surface sample — where the
+        """Distance of world points [N, 3] to the solid's boundary (the faces that bound it: see
+        :func:`~service.core.geometry.sdf.boundary_sides`). Points within ``near`` of a surface sample — where the
         contact and penetration thresholds (±1 mm) lie — get the exact distance to the triangles of their ``k``
         nearest samples (the true distance in practice); farther points the distance to the nearest sample (never
         less than the true distance, and within the sample spacing of it: deep points' depths err on the deep
@@ -169,9 +178,9 @@ class GraspObject:
                 out[~close], _ = query_chunks(self._sample_tree, p[~close], k=1, distance_upper_bound=bound)
         if close.any():
             pc, ic = p[close], ic[close]
-            ic = np.where(ic < len(self.samples), ic, ic[:, :1])
-            out[close] = nearest_of_triangles(np.ascontiguousarray(pc), np.ascontiguousarray(self.sample_faces[ic]),
-                                              self._triangles)
+            ic = np.where(ic < len(self._boundary_faces), ic, ic[:, :1])
+            out[close] = nearest_of_triangles(np.ascontiguousarray(pc),
+                                              np.ascontiguousarray(self._boundary_faces[ic]), self._triangles)
         return out if max_distance is None else np.minimum(out, max_distance)
 
     def signed_distance(self, world: np.ndarray, max_distance: float | None = None,

@@ -208,6 +208,22 @@ def _box_and_rest_hand(bundle, spec):
 
 
 @pytest.mark.parametrize("side", ["right", "left"])
+def test_the_polish_sees_overlapping_parts_as_one_solid(bundle, side):
+    from service.core.grasp.object import GraspObject, bundle_basis
+
+    a = trimesh.creation.box((0.04, 0.04, 0.04))
+    b = trimesh.creation.box((0.04, 0.04, 0.04))
+    b.apply_translation([0.02, 0.0, 0.0])  # a's +x face (x = 0.02) lies inside b
+    obj = GraspObject(trimesh.util.concatenate([a, b]), bundle_basis(bundle))
+    world = np.array([[0.025, 0.0, 0.0], [0.015, 0.0, 0.0], [-0.025, 0.0, 0.0]])
+    union = [-0.015, -0.02, 0.005]  # the oracle: the union is a 6 × 4 × 4 cm box from x = −0.02 to 0.04
+    plane, _ = obj.plane_distance(side)(torch.as_tensor(obj.to_net(world, side), dtype=torch.float32))
+    # (the buried face 5 mm away would put the first point outside, the second 5 mm in)
+    np.testing.assert_allclose(plane.numpy(), union, atol=0.003)
+    np.testing.assert_allclose(obj.signed_distance(world), union, atol=2e-4)  # and so do the metrics (samples)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
 def test_touch_in_brings_a_hand_that_touches_nothing_onto_the_object_without_pushing_it_in(bundle, spec, side):
     from service.core.grasp.polish import touch_in
 
@@ -282,3 +298,4 @@ def test_release_frees_only_the_hands_sunk_past_its_cap(bundle, spec):
     after = depth_mm(t2, h2)
     assert after[0] <= GRASP_RELEASE_SNAP.cap_m * 1000 + 0.5  # freed (the snap judges depth by the plane grid)
     assert torch.equal(t2[1], tr[1]) and torch.equal(h2[1], hp[1]) and torch.equal(g2, go)  # the other untouched
+
