@@ -1,8 +1,9 @@
 """The test-time polish of generated grasps: hands sunk into the object backed out along their palm direction, a
 few compiled Adam steps (:mod:`~service.core.grasp.adam_steps`), the palm turned exactly onto the requested
 direction, then the discrete snap (:mod:`~service.core.grasp.snap`); hands still sunk more than 6 mm (a finger or
-the palm through a handle, a ring, a stick) are freed by a last round of their own (:func:`release_sunk`);
-a hand that still touches nothing by the exact distance is last moved straight onto the object (:func:`touch_in`).
+the palm through a handle, a ring, a stick) are freed by a last round of their own (:func:`release_sunk`), and
+those still deeper than 5 mm are backed out and snapped again (:func:`clear_sunk`); a hand that still touches
+nothing by the exact distance is last moved straight onto the object (:func:`touch_in`).
 
 The Adam steps push penetrating vertices out, pull palmar vertices within reach onto the surface, hold the palm
 direction and stay near the network's output (optionally out of the receptacle); the snap then settles fingers and
@@ -74,6 +75,9 @@ class PolishConfig:
     coarse: tuple[SnapConfig, ...] = GRASP_COARSE_SNAP  # wide snap rounds before ``snap``: far fingers and the palm in
     snap: SnapConfig | None = GRASP_FINE_SNAP  # the discrete settle afterwards (None: off, and no ``coarse`` either)
     release: SnapConfig | None = GRASP_RELEASE_SNAP  # after ``snap``: hands still sunk past its cap freed (None: off)
+    # after ``release``: hands still deeper than this backed out (by the offsets of ``backout_max_m`` and
+    # ``backout_step_m``) and snapped again, ``coarse`` then ``snap`` (None: off)
+    clear_depth_m: float | None = 0.005
     touch_gap_m: float | None = 0.0005  # a hand that touches nothing at the end moves in to this gap (None: off)
 
     def adam_arguments(self) -> dict:
@@ -98,8 +102,8 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
     signed = obj.plane_distance(side)
 
     forbidden = ForbiddenGrid.of(receptacle_sdf, mirror_x=side == "left", origin=obj.origin)
+    steps = np.arange(0.0, c.backout_max_m + 1e-9, c.backout_step_m)
     if c.backout_depth_m is not None:
-        steps = np.arange(0.0, c.backout_max_m + 1e-9, c.backout_step_m)
         tr = back_out(hand, go, hp, tr, target_dir, signed, steps, c.backout_depth_m)
     go, hp, tr = adam_polish(hand.skinned, hand.palm_pair, hand.inner, signed, go, hp, tr, target_dir,
                              **c.adam_arguments(), forbidden=forbidden)
@@ -111,6 +115,9 @@ def polish_grasps(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor,
             go, hp, tr = snap_grasps(hand.skinned, hand.palm_pair, signed, go, hp, tr, snap, forbidden=forbidden)
     if c.release is not None:
         go, hp, tr = release_sunk(hand, signed, go, hp, tr, c.release, forbidden)
+    if c.clear_depth_m is not None:
+        hp, tr = clear_sunk(hand, signed, go, hp, tr, target, steps, c.clear_depth_m,
+                            () if c.snap is None else (*c.coarse, c.snap), forbidden)
     if c.touch_gap_m is not None:
         tr = touch_in(hand, obj, side, go, hp, tr, c.touch_gap_m, receptacle_sdf=receptacle_sdf)
     return go, hp, tr
@@ -130,6 +137,24 @@ def release_sunk(hand: HandSpec, signed: PlaneGrid, go: torch.Tensor, hp: torch.
     hp, tr = hp.clone(), tr.clone()
     hp[sunk], tr[sunk] = h, t
     return go, hp, tr
+
+
+def clear_sunk(hand: HandSpec, signed: PlaneGrid, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
+               target: torch.Tensor, offsets_m: np.ndarray, depth_m: float, snaps: tuple[SnapConfig, ...],
+               forbidden: ForbiddenGrid) -> tuple[torch.Tensor, torch.Tensor]:
+    """Back the hands with a vertex deeper than ``depth_m`` out along their palm direction (:func:`back_out`),
+    then settle them again with ``snaps`` → (hp, tr); the others are returned as they are."""
+    with torch.no_grad():
+        sd, _ = signed(hand.skinned(go, hp, tr))
+    sunk = torch.nonzero(sd.amin(1) < -depth_m).flatten()
+    if not len(sunk):
+        return hp, tr
+    h, t = hp[sunk], back_out(hand, go[sunk], hp[sunk], tr[sunk], target[sunk], signed, offsets_m, depth_m)
+    for snap in snaps:
+        _, h, t = snap_grasps(hand.skinned, hand.palm_pair, signed, go[sunk], h, t, snap, forbidden=forbidden)
+    hp, tr = hp.clone(), tr.clone()
+    hp[sunk], tr[sunk] = h, t
+    return hp, tr
 
 
 def touch_in(hand: HandSpec, obj: GraspObject, side: str, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,

@@ -299,3 +299,29 @@ def test_release_frees_only_the_hands_sunk_past_its_cap(bundle, spec):
     assert after[0] <= GRASP_RELEASE_SNAP.cap_m * 1000 + 0.5  # freed (the snap judges depth by the plane grid)
     assert torch.equal(t2[1], tr[1]) and torch.equal(h2[1], hp[1]) and torch.equal(g2, go)  # the other untouched
 
+
+def test_clear_backs_out_only_the_hands_sunk_past_its_depth_and_leaves_them_touching(bundle, spec):
+    from service.core.grasp.polish import GRASP_COARSE_SNAP, GRASP_FINE_SNAP, PolishConfig, clear_sunk
+
+    box, obj, rest, d = _box_and_rest_hand(bundle, spec)
+    signed = obj.plane_distance("right")
+    go, hp = torch.zeros(2, 3), torch.zeros(2, 45)
+    face = obj.to_net(box.bounds.mean(0), "right") - 0.03 * d
+    # hand 0 about 15 mm inside the box's face, hand 1 resting on it with its palm centre 1 mm in
+    tr = torch.as_tensor(np.stack([face + 0.005 * d - rest[spec.palm_pair[1]],
+                                   face - 0.009 * d - rest[spec.palm_pair[1]]]), dtype=torch.float32)
+
+    def signed_mm(t: torch.Tensor, h: torch.Tensor) -> np.ndarray:  # the oracle: trimesh's signed distance
+        with torch.no_grad():
+            v = spec.skinned(go, h, t).double().numpy()
+        return np.stack([-1000 * trimesh.proximity.signed_distance(box, obj.to_world(x, "right")) for x in v])
+
+    c = PolishConfig()
+    before = signed_mm(tr, hp)
+    assert before[0].min() < -10.0 and -c.clear_depth_m * 1000 < before[1].min() < 0.0
+    steps = np.arange(0.0, c.backout_max_m + 1e-9, c.backout_step_m)
+    h2, t2 = clear_sunk(spec, signed, go, hp, tr, torch.as_tensor(d, dtype=torch.float32).expand(2, 3), steps,
+                        c.clear_depth_m, (*GRASP_COARSE_SNAP, GRASP_FINE_SNAP), ForbiddenGrid.none())
+    after = signed_mm(t2, h2)
+    assert -c.clear_depth_m * 1000 - 0.5 <= after[0].min() <= 1.0  # out of the box, and still touching it
+    assert torch.equal(t2[1], tr[1]) and torch.equal(h2[1], hp[1])  # the shallow hand untouched
