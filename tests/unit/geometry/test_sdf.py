@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 from service.core.geometry.sdf import MeshSDF, signed_distance
+from tests.helpers.meshes import two_boxes
 
 HALF = np.array([0.05, 0.03, 0.02])
 
@@ -112,10 +113,7 @@ def test_inverted_and_inconsistent_meshes_are_repaired_and_reported(box):
 
 
 def test_duplicate_sheets_and_two_components():
-    a = trimesh.creation.box((0.04, 0.04, 0.04))
-    b = trimesh.creation.box((0.04, 0.04, 0.04))
-    b.apply_translation([0.1, 0, 0])
-    both = trimesh.util.concatenate([a, b])
+    both = two_boxes(0.1)
     sdf = MeshSDF(both.vertices, both.faces)
     sd = sdf.signed_distance(np.array([[0.0, 0, 0], [0.1, 0, 0], [0.05, 0, 0]]))
     np.testing.assert_allclose(sd, [-0.02, -0.02, 0.03], atol=1e-12)
@@ -209,27 +207,23 @@ def test_where_the_two_parity_rays_disagree_the_winding_number_decides(monkeypat
 def test_boundary_sides_leave_out_buried_faces_and_turn_inverted_normals():
     from service.core.geometry.sdf import boundary_sides
 
-    a = trimesh.creation.box((0.04, 0.04, 0.04))
-    b = trimesh.creation.box((0.04, 0.04, 0.04))
-    b.apply_translation([0.02, 0.0, 0.0])  # overlapping: a's +x face lies inside b, b's −x face inside a
-    sdf = MeshSDF(*(lambda m: (m.vertices, m.faces))(trimesh.util.concatenate([a, b])))
+    both = two_boxes(0.02)  # overlapping: the first's +x face lies inside the second, the second's −x face inside it
+    sdf = MeshSDF(both.vertices, both.faces)
     points = np.array([[0.02, 0.0, 0.0], [0.0, 0.0, 0.0], [-0.02, 0.0, 0.0], [-0.02, 0.0, 0.0], [0.03, 0.0, 0.02]])
     normals = np.array([[1.0, 0, 0], [-1.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0], [0.0, 0, 1]])
     turned, on = boundary_sides(sdf, points, normals)
-    # buried: a's +x face and b's −x face; on the boundary: a's −x face (either way round) and b's top
+    # buried: the first's +x face and the second's −x face; on the boundary: the first's −x face (either way
+    # round) and the second's top
     np.testing.assert_array_equal(on, [False, False, True, True, True])
     np.testing.assert_array_equal(turned[2:], [[-1.0, 0, 0], [-1.0, 0, 0], [0.0, 0, 1]])
 
 
 def test_ray_parity_counts_where_closed_parts_overlap_as_inside():
-    a = trimesh.creation.box((0.04, 0.04, 0.04))
-    b = trimesh.creation.box((0.04, 0.04, 0.04))
-    b.apply_translation([0.02, 0.0, 0.0])
-    both = trimesh.util.concatenate([a, b])
+    both = two_boxes(0.02)
     sdf = MeshSDF(both.vertices, both.faces)
     assert sdf.report.method == "ray_parity"  # closed: parity, with the winding number where the parts overlap
     q = np.array([[0.01, 0.0, 0.0], [0.01, 0.015, -0.015], [-0.01, 0.0, 0.0], [0.03, 0.0, 0.0], [0.05, 0.0, 0.0]])
     np.testing.assert_array_equal(sdf.contains(q), [True, True, True, True, False])  # (parity: two crossings)
     np.testing.assert_array_equal(MeshSDF.from_arrays(sdf.to_arrays()).contains(q), sdf.contains(q))
-    apart = trimesh.util.concatenate([a, b.copy().apply_translation([0.1, 0.0, 0.0])])
+    apart = two_boxes(0.1)
     assert len(MeshSDF(apart.vertices, apart.faces)._parts) == 0  # parts apart: parity alone

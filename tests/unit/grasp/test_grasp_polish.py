@@ -210,11 +210,9 @@ def _box_and_rest_hand(bundle, spec):
 @pytest.mark.parametrize("side", ["right", "left"])
 def test_the_polish_sees_overlapping_parts_as_one_solid(bundle, side):
     from service.core.grasp.object import GraspObject, bundle_basis
+    from tests.helpers.meshes import two_boxes
 
-    a = trimesh.creation.box((0.04, 0.04, 0.04))
-    b = trimesh.creation.box((0.04, 0.04, 0.04))
-    b.apply_translation([0.02, 0.0, 0.0])  # a's +x face (x = 0.02) lies inside b
-    obj = GraspObject(trimesh.util.concatenate([a, b]), bundle_basis(bundle))
+    obj = GraspObject(two_boxes(0.02), bundle_basis(bundle))  # the first cube's +x face (x = 0.02) lies in the second
     world = np.array([[0.025, 0.0, 0.0], [0.015, 0.0, 0.0], [-0.025, 0.0, 0.0]])
     union = [-0.015, -0.02, 0.005]  # the oracle: the union is a 6 × 4 × 4 cm box from x = −0.02 to 0.04
     plane, _ = obj.plane_distance(side)(torch.as_tensor(obj.to_net(world, side), dtype=torch.float32))
