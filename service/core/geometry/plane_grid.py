@@ -12,6 +12,7 @@ steps) and as a scalar numba function (:func:`plane_signed`, for the compiled sn
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -60,6 +61,26 @@ class PlaneGrid:
                    hi=(shape + 1).astype(np.float32),
                    strides=np.array([(shape[1] + 2) * (shape[2] + 2), shape[2] + 2, 1], dtype=np.int64),
                    resolution=float(resolution))
+
+    def outside_where(self, outside: Callable[[np.ndarray], np.ndarray], margin: float = 0.001) -> PlaneGrid:
+        """This grid with the nodes its planes put more than ``margin`` inside, but that ``outside`` (points [N, 3] →
+        bool [N]) calls outside, given their plane turned around. Beyond an open mesh's edge a wall's plane goes on
+        through open space; the inside test knows better."""
+        n_samples = len(self.normals) - 1  # (the last plane is the far one)
+        cell = np.arange(len(self.grid))
+        padded = self.hi.astype(np.int64) + 1
+        ijk = np.stack([cell // self.strides[0], (cell // self.strides[1]) % padded[1], cell % self.strides[1]], 1)
+        nodes = (ijk - self.shift.astype(np.float64)) * self.resolution
+        f = self.grid
+        live = np.flatnonzero(f < n_samples)
+        plane = (nodes[live] * self.normals[f[live]]).sum(1) - self.offsets[f[live]]
+        claimed = live[plane < -margin]
+        turned = claimed[np.asarray(outside(nodes[claimed]), dtype=bool)]
+        grid = self.grid.copy()
+        grid[turned] += n_samples + 1  # the turned copies follow the far plane
+        return PlaneGrid(grid=grid, normals=np.vstack([self.normals, -self.normals[:n_samples]]),
+                         offsets=np.concatenate([self.offsets, -self.offsets[:n_samples]]), shift=self.shift,
+                         hi=self.hi, strides=self.strides, resolution=self.resolution)
 
     @classmethod
     def half_space(cls, normal: np.ndarray, offset: float) -> PlaneGrid:

@@ -30,7 +30,7 @@ if TYPE_CHECKING:
 
 MIRROR = np.array([-1.0, 1.0, 1.0])  # x-mirror: a left hand is solved as the mirrored right-hand problem
 SAMPLE_SPACING_M = 0.0015  # dense surface samples for distances
-PLANE_GRID_VERSION = "plane-grid:v2"  # part of stored plane grids' keys: bump it when their build changes
+PLANE_GRID_VERSION = "plane-grid:v3"  # part of stored plane grids' keys: bump it when their build changes
 
 
 class GraspObject:
@@ -139,10 +139,15 @@ class GraspObject:
 
     def plane_distance(self, side: str, resolution: float = 0.0025, band: float = 0.04) -> PlaneGrid:
         """The polish's signed distance of network-frame points (:class:`PlaneGrid`: the tangent plane of the
-        boundary sample nearest their voxel's centre, ``band`` around the surface), built once per object and side."""
+        boundary sample nearest their voxel's centre, ``band`` around the surface; for an open mesh, turned around
+        where the inside test calls the voxel's centre outside), built once per object and side."""
         def build() -> PlaneGrid:
             s, n_s, tree = self.samples_net(side)
-            return PlaneGrid.from_samples(s, n_s, resolution, band, tree=tree)
+            grid = PlaneGrid.from_samples(s, n_s, resolution, band, tree=tree)
+            if self.sdf.report.watertight:
+                return grid
+            # an open mesh's walls extend past its edges as planes: there the inside test decides
+            return grid.outside_where(lambda p: ~self.sdf.contains(self.to_world(p, side)))
 
         name = f"plane-distance:{side}:{resolution}:{band}"
         return once_per(self, name, lambda: on_disk(

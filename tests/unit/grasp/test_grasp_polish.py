@@ -222,6 +222,22 @@ def test_the_polish_sees_overlapping_parts_as_one_solid(bundle, side):
 
 
 @pytest.mark.parametrize("side", ["right", "left"])
+def test_the_polish_does_not_extend_an_open_mesh_past_its_edge(bundle, side):
+    from service.core.grasp.object import GraspObject, bundle_basis
+
+    box = trimesh.creation.box((0.06, 0.06, 0.06))
+    open_back = trimesh.Trimesh(box.vertices, box.faces[box.face_normals[:, 1] > -0.5])  # the −y face removed
+    obj = GraspObject(open_back, bundle_basis(bundle))
+    assert not obj.sdf.report.watertight
+    # 1 cm behind the open back, 5 mm within the +x wall's plane; and a point in the closed end of the box
+    world = np.array([[0.025, -0.04, 0.0], [0.0, 0.02, 0.0]])
+    exact = obj.signed_distance(world)
+    assert exact[0] > 0.005 and exact[1] < -0.005  # the oracle: the winding number's inside test
+    plane, _ = obj.plane_distance(side)(torch.as_tensor(obj.to_net(world, side), dtype=torch.float32))
+    assert plane[0] > 0.0 and plane[1] < -0.005  # (the wall's plane alone puts the first point 5 mm inside)
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
 def test_touch_in_brings_a_hand_that_touches_nothing_onto_the_object_without_pushing_it_in(bundle, spec, side):
     from service.core.grasp.polish import touch_in
 
