@@ -23,6 +23,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
+from service.core.geometry.mesh import part_labels
 from service.core.geometry.triangles import point_triangle_distance
 from service.core.parallel import run_chunks
 
@@ -140,7 +141,7 @@ MAX_PARITY_PARTS = 64  # closed parts whose boxes overlap: past this many, windi
 
 def overlapping_parts(mesh: trimesh.Trimesh) -> np.ndarray:
     """Bounding boxes [P, 2, 3] (min, max) of the mesh's connected parts whose box overlaps another part's."""
-    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    labels = part_labels(mesh)
     if labels.max(initial=0) == 0:
         return np.zeros((0, 2, 3))
     tris = np.asarray(mesh.triangles)
