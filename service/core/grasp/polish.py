@@ -127,16 +127,12 @@ def release_sunk(hand: HandSpec, signed: PlaneGrid, go: torch.Tensor, hp: torch.
                  config: SnapConfig, forbidden: ForbiddenGrid) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Snap (``config``) only the hands with a vertex deeper than ``config.cap_m`` → (go, hp, tr); the others are
     returned as they are."""
-    with torch.no_grad():
-        sd, _ = signed(hand.skinned(go, hp, tr))
-    sunk = torch.nonzero(sd.amin(1) < -config.cap_m).flatten()
+    sunk = sunk_past(hand, signed, go, hp, tr, config.cap_m)
     if not len(sunk):
         return go, hp, tr
     _, h, t = snap_grasps(hand.skinned, hand.palm_pair, signed, go[sunk], hp[sunk], tr[sunk], config,
                           forbidden=forbidden)  # (the snap moves fingers and translation, never the root)
-    hp, tr = hp.clone(), tr.clone()
-    hp[sunk], tr[sunk] = h, t
-    return go, hp, tr
+    return (go, *_replaced(hp, tr, sunk, h, t))
 
 
 def clear_sunk(hand: HandSpec, signed: PlaneGrid, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
@@ -144,16 +140,28 @@ def clear_sunk(hand: HandSpec, signed: PlaneGrid, go: torch.Tensor, hp: torch.Te
                forbidden: ForbiddenGrid) -> tuple[torch.Tensor, torch.Tensor]:
     """Back the hands with a vertex deeper than ``depth_m`` out along their palm direction (:func:`back_out`),
     then settle them again with ``snaps`` → (hp, tr); the others are returned as they are."""
-    with torch.no_grad():
-        sd, _ = signed(hand.skinned(go, hp, tr))
-    sunk = torch.nonzero(sd.amin(1) < -depth_m).flatten()
+    sunk = sunk_past(hand, signed, go, hp, tr, depth_m)
     if not len(sunk):
         return hp, tr
     h, t = hp[sunk], back_out(hand, go[sunk], hp[sunk], tr[sunk], target[sunk], signed, offsets_m, depth_m)
     for snap in snaps:
         _, h, t = snap_grasps(hand.skinned, hand.palm_pair, signed, go[sunk], h, t, snap, forbidden=forbidden)
+    return _replaced(hp, tr, sunk, h, t)
+
+
+def sunk_past(hand: HandSpec, signed: PlaneGrid, go: torch.Tensor, hp: torch.Tensor, tr: torch.Tensor,
+              depth_m: float) -> torch.Tensor:
+    """Indices of the hands with a vertex more than ``depth_m`` inside the object by ``signed``."""
+    with torch.no_grad():
+        sd, _ = signed(hand.skinned(go, hp, tr))
+    return torch.nonzero(sd.amin(1) < -depth_m).flatten()
+
+
+def _replaced(hp: torch.Tensor, tr: torch.Tensor, rows: torch.Tensor, h: torch.Tensor,
+              t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Copies of hp and tr with ``rows`` set to h and t."""
     hp, tr = hp.clone(), tr.clone()
-    hp[sunk], tr[sunk] = h, t
+    hp[rows], tr[rows] = h, t
     return hp, tr
 
 
