@@ -78,7 +78,12 @@ class WholeBodyResult(BaseModel):
     seed: int = Field(description="The seed used (the request's, or the one the job id picked).")
     profile: str
     iterations: dict[str, Any] = Field(description="Optimisation iterations run per stage.")
-    reaching_field: dict[str, Any] = Field(description="Statistics of the ReachingField the directions came from.")
+    reaching_field: dict[str, Any] = Field(description="Statistics of the ReachingField the directions came from, "
+                                                       "and how many samples took another direction because their "
+                                                       "grasping arm passed through the receptacle: at the start "
+                                                       "(`arm_through_redrawn`; `arm_through_kept`: no clear spare "
+                                                       "found) and at the end (`arm_through_optimised_again`, "
+                                                       "`arm_through_freed`).")
     models: list[dict[str, Any]] = Field(description="The networks and body assets used, with provenance.")
     timing_ms: dict[str, float]
 

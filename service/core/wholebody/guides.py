@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -37,6 +38,29 @@ class Guides:
         """The candidates ``chosen`` of a GraspSet as guides."""
         return cls(mano=[grasps.mano[j] for j in chosen], vertices=np.asarray(grasps.vertices)[chosen],
                    faces=np.asarray(grasps.faces), directions=directions, horizontal=horizontal, info=info)
+
+    def take(self, idx: np.ndarray) -> Guides:
+        """The guides ``idx``."""
+        return Guides(mano=[self.mano[j] for j in idx], vertices=self.vertices[idx], faces=self.faces,
+                      directions=self.directions[idx], horizontal=self.horizontal[idx],
+                      info=[self.info[j] for j in idx])
+
+    @staticmethod
+    def concat(parts: Sequence[Guides]) -> Guides:
+        """The guides of ``parts`` (of one hand) in order."""
+        return Guides(mano=[m for p in parts for m in p.mano], vertices=np.concatenate([p.vertices for p in parts]),
+                      faces=parts[0].faces, directions=np.concatenate([p.directions for p in parts]),
+                      horizontal=np.concatenate([p.horizontal for p in parts]), info=[i for p in parts for i in p.info])
+
+    def replaced(self, rows: np.ndarray, other: Guides, src: np.ndarray) -> Guides:
+        """A copy with guides ``rows`` taken from ``other``'s ``src``, their info marked ``redrawn``."""
+        mano, info = list(self.mano), list(self.info)
+        vertices, directions, horizontal = self.vertices.copy(), self.directions.copy(), self.horizontal.copy()
+        for i, j in zip(rows, src, strict=True):
+            mano[i], info[i] = other.mano[j], {**other.info[j], "redrawn": True}
+            vertices[i], directions[i], horizontal[i] = other.vertices[j], other.directions[j], other.horizontal[j]
+        return Guides(mano=mano, vertices=vertices, faces=self.faces, directions=directions, horizontal=horizontal,
+                      info=info)
 
 
 def candidate_grasps(bundle: ModelBundle, object_mesh: trimesh.Trimesh, dirs: np.ndarray, hand: str, seed: int,

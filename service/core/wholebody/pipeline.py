@@ -4,8 +4,10 @@ For each result one reaching direction is drawn from the object's ReachingField.
 ``CANDIDATES_PER_SAMPLE`` guiding hands for that direction and the best-ranked one guides
 (:mod:`service.core.wholebody.guides`). CReach then places a body whose grasping wrist is at the guide's wrist with
 the arm along the same direction; the guide's finger pose is transplanted onto the body's hand and its wrist turned
-to the guide's orientation, and :mod:`service.core.wholebody.optimise` refines the body. Metrics are exact (mesh
-signed distances), never the optimiser's grid. The gaze target is the object's bounding-box centre (the network
+to the guide's orientation, and :mod:`service.core.wholebody.optimise` refines the body. A sample whose grasping arm
+passes through the receptacle, in the start body or the optimised one, takes another direction of the field
+(:meth:`WholeBodyRun.arm_clear_guides`, :meth:`WholeBodyRun.arm_clear_bodies`). Metrics are exact (mesh signed
+distances), never the optimiser's grid. The gaze target is the object's bounding-box centre (the network
 frame's origin; docs/decisions/wholebody-reference-fixes.md).
 """
 
@@ -13,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -28,6 +30,8 @@ from service.core.geometry.distance_field import ReceptacleDistanceField
 from service.core.geometry.scene import ObstacleScene
 from service.core.geometry.sdf import MeshSDF
 from service.core.plausibility import plausibility, regions_of
+from service.core.reach.pipeline import reaching_bodies, redraw_seed
+from service.core.reaching_field import ReachingField
 from service.core.standing.body_reach import reaching_field_for_body
 from service.core.standing.body_size import requested_size
 from service.core.wholebody.arm_crossing import GRID_SURE_M, arms_through
@@ -51,6 +55,7 @@ if TYPE_CHECKING:
 
 Progress = Callable[[str, int, int], None]
 HANDS = ("right", "left")
+SPARE_ROUNDS, SPARES_PER_SAMPLE = 3, 2  # spare directions drawn a round for each sample whose arm crosses
 
 
 @dataclass
@@ -94,6 +99,35 @@ class WholeBodyResult:
 
 
 @dataclass
+class StartBodies:
+    """CReach's bodies set onto their guides, the optimisation's start, one per guide."""
+
+    params: dict[str, np.ndarray]  # world SMPL-X arrays [N, ...]
+    body_model: str
+    gender: str
+    arm_through: np.ndarray  # [N] bool: the grasping arm's bones pass inside the receptacle
+
+    def replaced(self, rows: np.ndarray, other: StartBodies, src: np.ndarray) -> StartBodies:
+        """A copy with bodies ``rows`` taken from ``other``'s ``src``."""
+        params = {k: v.copy() for k, v in self.params.items()}
+        for k, v in params.items():
+            v[rows] = other.params[k][src]
+        through = self.arm_through.copy()
+        through[rows] = other.arm_through[src]
+        return StartBodies(params=params, body_model=self.body_model, gender=self.gender, arm_through=through)
+
+    def take(self, idx: np.ndarray) -> StartBodies:
+        """The bodies ``idx``."""
+        return replace(self, params={k: v[idx] for k, v in self.params.items()}, arm_through=self.arm_through[idx])
+
+    @staticmethod
+    def concat(parts: Sequence[StartBodies]) -> StartBodies:
+        """The bodies of ``parts`` (of one body model) in order."""
+        return replace(parts[0], params={k: np.concatenate([p.params[k] for p in parts]) for k in parts[0].params},
+                       arm_through=np.concatenate([p.arm_through for p in parts]))
+
+
+@dataclass
 class OptimisedBodies:
     """The optimised bodies of a run, one per guide, before they are measured."""
 
@@ -103,6 +137,36 @@ class OptimisedBodies:
     optimisation: OptimisationResult
     body: SmplxBody  # the SMPL-X model that poses them
     sets: BodyIndexSets
+
+    def take(self, keep: np.ndarray) -> OptimisedBodies:
+        """The bodies ``keep`` (with their guides)."""
+        res = self.optimisation
+        res = replace(res, params={k: v[keep] for k, v in res.params.items()}, objective=res.objective[keep],
+                      translated_back=res.translated_back[keep], final_loss=res.final_loss[keep],
+                      stepped_out_m=res.stepped_out_m[keep],
+                      stage2_params=None if res.stage2_params is None else
+                      {k: v[keep] for k, v in res.stage2_params.items()})
+        return replace(self, guides=self.guides.take(keep), optimisation=res)
+
+    def replaced(self, rows: np.ndarray, other: OptimisedBodies, src: np.ndarray) -> OptimisedBodies:
+        """A copy with bodies ``rows`` taken from ``other``'s ``src`` (with their guides)."""
+        res, theirs = self.optimisation, other.optimisation
+
+        def spliced(mine: np.ndarray, other_rows: np.ndarray) -> np.ndarray:
+            out = np.array(mine, copy=True)
+            out[rows] = other_rows[src]
+            return out
+
+        def spliced_params(mine: dict | None, other_params: dict | None) -> dict | None:
+            return None if mine is None else {k: spliced(v, other_params[k]) for k, v in mine.items()}
+
+        res = replace(res, params=spliced_params(res.params, theirs.params),
+                      objective=spliced(res.objective, theirs.objective),
+                      translated_back=spliced(res.translated_back, theirs.translated_back),
+                      final_loss=spliced(res.final_loss, theirs.final_loss),
+                      stepped_out_m=spliced(res.stepped_out_m, theirs.stepped_out_m),
+                      stage2_params=spliced_params(res.stage2_params, theirs.stage2_params))
+        return replace(self, guides=self.guides.replaced(rows, other.guides, src), optimisation=res)
 
 
 def check_request(hand: str, num_samples: int) -> None:
@@ -129,9 +193,10 @@ def synthesize_wholebody(bundle: ModelBundle, object_mesh: trimesh.Trimesh, rece
     prof = get_profile(profile).capped(max_iterations)
     run = WholeBodyRun(bundle, object_mesh, hand, progress)
     dirs, hor, rf_stats = run.reaching_field(receptacle_mesh, obstacles, num_samples, seed, gender=gender, betas=betas)
-    guides = run.ranked_guides(dirs, hor, seed, candidates, refine)
-    bodies = run.reach_and_optimise(guides, gender, betas, prof, seed)
-    return run.result(bodies, prof.name, seed, rf_stats)
+    guides, start = run.arm_clear_guides(dirs, hor, seed, candidates, refine, gender, betas)
+    bodies = run.reach_and_optimise(guides, gender, betas, prof, seed, start=start)
+    bodies = run.arm_clear_bodies(bodies, gender, betas, prof, seed, candidates, refine)
+    return run.result(bodies, prof.name, seed, rf_stats | run.redraw_stats)
 
 
 class WholeBodyRun:
@@ -145,6 +210,10 @@ class WholeBodyRun:
         self.timings: dict[str, float] = {}  # seconds per stage
         self.started = (time.perf_counter(), time.process_time())
         self.scene: SceneData | None = None
+        self.field: ReachingField | None = None  # the field the directions were drawn from, and their indices in it
+        self.drawn: np.ndarray = np.zeros(0, dtype=np.int64)
+        self.untried = np.zeros(0)  # the field's weights, less the directions tried already
+        self.redraw_stats: dict = {}  # what :meth:`arm_clear_guides` and :meth:`arm_clear_bodies` replaced
 
     def load_scene(self, receptacle_mesh: trimesh.Trimesh, obstacles: Sequence[trimesh.Trimesh] = ()) -> SceneData:
         """The receptacle and obstacles as the run's (cached) scene."""
@@ -164,6 +233,7 @@ class WholeBodyRun:
         rf = reaching_field_for_body(self.bundle, np.asarray(self.object_mesh.vertices, dtype=np.float64), sc.scene,
                                      self.hand, size)
         idx, _ = rf.sample(num_samples, seed)
+        self.field, self.drawn = rf, np.asarray(idx)
         dirs, hor = rf.directions[idx], rf.horizontal_directions[idx]
         rf_stats = {"counts": rf.stats.get("counts", {}), "height_band": rf.stats.get("height_band"),
                     "directions": len(rf.directions)}
@@ -180,18 +250,14 @@ class WholeBodyRun:
         grasps = candidate_grasps(self.bundle, self.object_mesh, np.repeat(dirs, candidates, axis=0), self.hand, seed,
                                   "cgrasp", refine, field_)
         chosen, info = choose_guides(grasps, field_, len(dirs), candidates)
-        self.timings["grasp"] = time.perf_counter() - t0
+        self.timings["grasp"] = self.timings.get("grasp", 0.0) + time.perf_counter() - t0
         self.report("grasp", 1, 1)
         return Guides.of(grasps, chosen, dirs, hor, info)
 
-    def reach_and_optimise(self, guides: Guides, gender: str, betas: ArrayLike | None, prof: Profile, seed: int, *,
-                           keep_stage2: bool = False) -> OptimisedBodies:
-        """CReach bodies for the guides, set onto them and optimised (``keep_stage2``: see :func:`optimise`)."""
-        from service.core.reach.pipeline import reaching_bodies
-
-        bundle, hand, sc, report = self.bundle, self.hand, self.scene, self.report
-        n = len(guides.mano)
-        report("reach", 0, 1)
+    def start_bodies(self, guides: Guides, gender: str, betas: ArrayLike | None, seed: int) -> StartBodies:
+        """CReach bodies for the guides, set onto them (:func:`initial_bodies`): the optimisation's start."""
+        bundle, hand = self.bundle, self.hand
+        self.report("reach", 0, 1)
         t0 = time.perf_counter()
         mano_model = bundle.bodies.get(guides.mano[0]["body_model"])
         with torch.no_grad():
@@ -200,10 +266,91 @@ class WholeBodyRun:
             wrists = mano_model(**mp).joints[:, 0].double().numpy()
         reach = reaching_bodies(bundle, wrists, guides.directions, hand, gender=gender, betas=betas, num_samples=1,
                                 seed=seed)
-        body_model = reach.body_model
-        params0 = initial_bodies(bundle, reach.params, body_model, hand, guides.mano)
-        self.timings["reach"] = time.perf_counter() - t0
-        report("reach", 1, 1)
+        params = initial_bodies(bundle, reach.params, reach.body_model, hand, guides.mano)
+        start = StartBodies(params=params, body_model=reach.body_model, gender=reach.gender,
+                            arm_through=self.arm_through(params, reach.body_model))
+        self.timings["reach"] = self.timings.get("reach", 0.0) + time.perf_counter() - t0
+        self.report("reach", 1, 1)
+        return start
+
+    def arm_through(self, params: dict, body_model: str) -> np.ndarray:
+        """[N] bool: the grasping arm's bones of the bodies ``params`` pass inside the receptacle
+        (:func:`~service.core.wholebody.arm_crossing.arms_through`)."""
+        with torch.no_grad():
+            joints = self.bundle.bodies.get(body_model)(**_tensor_params(params)).joints[:, :55].double().numpy()
+        grid = self.scene.field  # as the metrics read it (:func:`measure_bodies`)
+        return arms_through(joints, self.hand, exact_scene_sdf(self.bundle, self.scene.scene).contains,
+                            None if grid is None else grid.signed_distance)
+
+    def arm_clear_guides(self, dirs: np.ndarray, hor: np.ndarray, seed: int, candidates: int, refine: bool,
+                         gender: str, betas: ArrayLike | None) -> tuple[Guides, StartBodies]:
+        """The ranked guides for the directions and their start bodies; a sample whose start body's grasping arm
+        passes through the receptacle takes instead a spare direction whose start arm does not
+        (:meth:`clear_spares`; the optimisation keeps such an arm where it crosses: docs/decisions/arm-crossing.md).
+        ``redraw_stats`` counts the samples redrawn and those left crossing."""
+        guides = self.ranked_guides(dirs, hor, seed, candidates, refine)
+        start = self.start_bodies(guides, gender, betas, seed)
+        crossing = np.flatnonzero(start.arm_through)
+        self.untried = np.zeros(0) if self.field is None else np.asarray(self.field.probabilities, dtype=float).copy()
+        if len(self.untried):
+            self.untried[self.drawn[crossing]] = 0.0  # never a direction already found crossing
+        spares = self.clear_spares(len(crossing), seed, candidates, refine, gender, betas) if len(crossing) else None
+        m = 0 if spares is None else len(spares[0].mano)
+        self.redraw_stats = {"arm_through_redrawn": m, "arm_through_kept": len(crossing) - m}
+        if m == 0:
+            return guides, start
+        rows, src = crossing[:m], np.arange(m)
+        return guides.replaced(rows, spares[0], src), start.replaced(rows, spares[1], src)
+
+    def clear_spares(self, count: int, seed: int, candidates: int, refine: bool, gender: str,
+                     betas: ArrayLike | None) -> tuple[Guides, StartBodies] | None:
+        """Guides and start bodies for up to ``count`` field directions not tried yet whose start arm is clear:
+        up to ``SPARE_ROUNDS`` rounds of ``SPARES_PER_SAMPLE`` directions for each one still wanted, drawn as the
+        field weights them (seeded); None when none was found."""
+        found: list[tuple[Guides, StartBodies]] = []
+        for attempt in range(1, SPARE_ROUNDS + 1):
+            wanted = count - sum(len(g.mano) for g, _ in found)
+            k = min(SPARES_PER_SAMPLE * wanted, int((self.untried > 0).sum()))
+            if wanted <= 0 or k == 0:
+                break
+            round_seed = redraw_seed(seed, attempt)
+            idx = np.random.default_rng(round_seed).choice(len(self.untried), size=k, replace=False,
+                                                           p=self.untried / self.untried.sum())
+            self.untried[idx] = 0.0
+            spare = self.ranked_guides(self.field.directions[idx], self.field.horizontal_directions[idx], round_seed,
+                                       candidates, refine)
+            spare_start = self.start_bodies(spare, gender, betas, round_seed)
+            clear = np.flatnonzero(~spare_start.arm_through)[:wanted]
+            if len(clear):
+                found.append((spare.take(clear), spare_start.take(clear)))
+        if not found:
+            return None
+        return Guides.concat([g for g, _ in found]), StartBodies.concat([b for _, b in found])
+
+    def arm_clear_bodies(self, bodies: OptimisedBodies, gender: str, betas: ArrayLike | None, prof: Profile,
+                         seed: int, candidates: int, refine: bool, *, keep_stage2: bool = False) -> OptimisedBodies:
+        """``bodies`` with each one whose grasping arm went through the receptacle during the optimisation replaced
+        by a body optimised from a spare direction (:meth:`clear_spares`) when that one's arm ends clear."""
+        rows = np.flatnonzero(self.arm_through(bodies.optimisation.params, bodies.body_model))
+        self.redraw_stats.update(arm_through_optimised_again=0, arm_through_freed=0)
+        spares = None if not len(rows) else self.clear_spares(len(rows), redraw_seed(seed, SPARE_ROUNDS + 1),
+                                                               candidates, refine, gender, betas)
+        if spares is None:
+            return bodies
+        spare, spare_start = spares
+        again = self.reach_and_optimise(spare, gender, betas, prof, seed, keep_stage2=keep_stage2, start=spare_start)
+        freed = np.flatnonzero(~self.arm_through(again.optimisation.params, again.body_model))
+        self.redraw_stats.update(arm_through_optimised_again=len(spare.mano), arm_through_freed=len(freed))
+        return bodies.replaced(rows[freed], again, freed)
+
+    def reach_and_optimise(self, guides: Guides, gender: str, betas: ArrayLike | None, prof: Profile, seed: int, *,
+                           keep_stage2: bool = False, start: StartBodies | None = None) -> OptimisedBodies:
+        """The guides' bodies (``start``, else CReach's: :meth:`start_bodies`) optimised (``keep_stage2``: see
+        :func:`optimise`)."""
+        bundle, hand, sc, report = self.bundle, self.hand, self.scene, self.report
+        n = len(guides.mano)
+        start = start or self.start_bodies(guides, gender, betas, seed)
+        body_model, params0 = start.body_model, start.params
 
         t0 = time.perf_counter()
         body = bundle.bodies.get(body_model)
@@ -213,9 +360,10 @@ class WholeBodyRun:
                                 side=hand, receptacle_planes=sc.receptacle_planes)
         contact = object_surface(bundle, self.object_mesh).fresh() if prof.contact_iterations > 0 else None
         res = optimise(body, sets, inp, sc.field, prof, object_field=contact, progress=report, keep_stage2=keep_stage2)
-        self.timings["optimisation"] = time.perf_counter() - t0
-        self.timings.update({f"optimisation_{stage}": t for stage, t in res.timings_s.items()})
-        return OptimisedBodies(guides=guides, body_model=body_model, gender=reach.gender, optimisation=res, body=body,
+        self.timings["optimisation"] = self.timings.get("optimisation", 0.0) + time.perf_counter() - t0
+        for stage, t in res.timings_s.items():
+            self.timings[f"optimisation_{stage}"] = self.timings.get(f"optimisation_{stage}", 0.0) + t
+        return OptimisedBodies(guides=guides, body_model=body_model, gender=start.gender, optimisation=res, body=body,
                                sets=sets)
 
     def measure(self, bodies: OptimisedBodies, params: dict, report: Progress | None = None

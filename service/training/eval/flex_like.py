@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -13,7 +12,6 @@ import trimesh
 
 from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, Guides, candidate_grasps
 from service.core.wholebody.pipeline import (
-    OptimisedBodies,
     Progress,
     WholeBodyResult,
     WholeBodyRun,
@@ -68,15 +66,4 @@ def synthesize_flex_like(bundle: ModelBundle, object_mesh: trimesh.Trimesh, rece
     loss = bodies.optimisation.final_loss
     keep = np.array([g * initialisations + int(np.argmin(loss[g * initialisations:(g + 1) * initialisations]))
                      for g in range(num_samples)])
-    return run.result(best_of(bodies, keep), prof.name, seed, {"initialisations": initialisations})
-
-
-def best_of(bodies: OptimisedBodies, keep: np.ndarray) -> OptimisedBodies:
-    """The bodies ``keep`` of ``bodies`` (with their guides)."""
-    g, res = bodies.guides, bodies.optimisation
-    guides = replace(g, mano=[g.mano[j] for j in keep], vertices=g.vertices[keep], directions=g.directions[keep],
-                     horizontal=g.horizontal[keep], info=[g.info[j] for j in keep])
-    res = replace(res, params={k: v[keep] for k, v in res.params.items()}, objective=res.objective[keep],
-                  translated_back=res.translated_back[keep], final_loss=res.final_loss[keep],
-                  stepped_out_m=res.stepped_out_m[keep])
-    return replace(bodies, guides=guides, optimisation=res)
+    return run.result(bodies.take(keep), prof.name, seed, {"initialisations": initialisations})

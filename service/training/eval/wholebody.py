@@ -132,9 +132,11 @@ def staged_run(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mes
     profile = get_profile(profile)
     run = WholeBodyRun(bundle, object_mesh, hand)
     dirs, hor, rf_stats = run.reaching_field(receptacle_mesh, (), num_samples, seed)
-    guides = run.ranked_guides(dirs, hor, seed, CANDIDATES_PER_SAMPLE, refine)
-    bodies = run.reach_and_optimise(guides, "neutral", None, profile, seed, keep_stage2=True)
-    res = run.result(bodies, profile.name, seed, rf_stats)
+    guides, start = run.arm_clear_guides(dirs, hor, seed, CANDIDATES_PER_SAMPLE, refine, "neutral", None)
+    bodies = run.reach_and_optimise(guides, "neutral", None, profile, seed, keep_stage2=True, start=start)
+    bodies = run.arm_clear_bodies(bodies, "neutral", None, profile, seed, CANDIDATES_PER_SAMPLE, refine,
+                                  keep_stage2=True)
+    res = run.result(bodies, profile.name, seed, rf_stats | run.redraw_stats)
     stage2 = bodies.optimisation.stage2_params
     metrics, _ = run.measure(bodies, stage2)
     return res, [(m, smplx_dict(stage2, i, bodies.gender, bodies.body_model)) for i, m in enumerate(metrics)]
@@ -235,7 +237,8 @@ def run(profiles: Sequence[str] = PROFILES, n_configs: int = 12, samples: int = 
             per_spot.append({"spot": spot.name, "profile": prof,
                              "diversity_cm": staged_div if prof == "paper" else final,
                              "time_s": per_sample_s, "cache_build_ms": cold_ms,
-                             "timings_ms": res.timings, "iterations": res.iterations})
+                             "timings_ms": res.timings, "iterations": res.iterations,
+                             "reaching_field": res.reaching_field})
             if derived:  # the other row of the same run
                 per_spot.append({"spot": spot.name, "profile": derived,
                                  "diversity_cm": final if prof == "paper" else staged_div})
