@@ -293,7 +293,7 @@ class WholeBodyRun:
         crossing = np.flatnonzero(start.arm_through)
         self.untried = np.zeros(0) if self.field is None else np.asarray(self.field.probabilities, dtype=float).copy()
         if len(self.untried):
-            self.untried[self.drawn[crossing]] = 0.0  # never a direction already found crossing
+            self.untried[self.drawn] = 0.0  # a spare is a direction no sample has
         spares = self.clear_spares(len(crossing), seed, candidates, refine, gender, betas) if len(crossing) else None
         m = 0 if spares is None else len(spares[0].mano)
         self.redraw_stats = {"arm_through_redrawn": m, "arm_through_kept": len(crossing) - m}
