@@ -193,10 +193,8 @@ def synthesize_wholebody(bundle: ModelBundle, object_mesh: trimesh.Trimesh, rece
     prof = get_profile(profile).capped(max_iterations)
     run = WholeBodyRun(bundle, object_mesh, hand, progress)
     dirs, hor, rf_stats = run.reaching_field(receptacle_mesh, obstacles, num_samples, seed, gender=gender, betas=betas)
-    guides, start = run.arm_clear_guides(dirs, hor, seed, candidates, refine, gender, betas)
-    bodies = run.reach_and_optimise(guides, gender, betas, prof, seed, start=start)
-    bodies = run.arm_clear_bodies(bodies, gender, betas, prof, seed, candidates, refine)
-    return run.result(bodies, prof.name, seed, rf_stats | run.redraw_stats)
+    bodies = run.arm_clear_run(dirs, hor, seed, candidates, refine, gender, betas, prof)
+    return run.result(bodies, prof.name, seed, rf_stats)
 
 
 class WholeBodyRun:
@@ -281,6 +279,14 @@ class WholeBodyRun:
         grid = self.scene.field  # as the metrics read it (:func:`measure_bodies`)
         return arms_through(joints, self.hand, exact_scene_sdf(self.bundle, self.scene.scene).contains,
                             None if grid is None else grid.signed_distance)
+
+    def arm_clear_run(self, dirs: np.ndarray, hor: np.ndarray, seed: int, candidates: int, refine: bool, gender: str,
+                      betas: ArrayLike | None, prof: Profile, *, keep_stage2: bool = False) -> OptimisedBodies:
+        """Guides, start bodies and optimised bodies for the directions, with the arm checks before and after the
+        optimisation (:meth:`arm_clear_guides`, :meth:`arm_clear_bodies`)."""
+        guides, start = self.arm_clear_guides(dirs, hor, seed, candidates, refine, gender, betas)
+        bodies = self.reach_and_optimise(guides, gender, betas, prof, seed, keep_stage2=keep_stage2, start=start)
+        return self.arm_clear_bodies(bodies, gender, betas, prof, seed, candidates, refine, keep_stage2=keep_stage2)
 
     def arm_clear_guides(self, dirs: np.ndarray, hor: np.ndarray, seed: int, candidates: int, refine: bool,
                          gender: str, betas: ArrayLike | None) -> tuple[Guides, StartBodies]:
@@ -374,7 +380,8 @@ class WholeBodyRun:
                               report or (lambda *a: None), self.scene.receptacle_hull, grid=self.scene.field)
 
     def result(self, bodies: OptimisedBodies, profile: str, seed: int, rf_stats: dict) -> WholeBodyResult:
-        """Measure the bodies and close the run's timings: the result."""
+        """Measure the bodies and close the run's timings: the result (its ``reaching_field``: ``rf_stats`` and what
+        the arm checks replaced)."""
         res, guides = bodies.optimisation, bodies.guides
         k = len(guides.mano)
         self.report("metrics", 0, k)
@@ -397,7 +404,7 @@ class WholeBodyRun:
                 body_vertices=verts[i], body_faces=bodies.body.faces, hand_vertices=guides.vertices[i],
                 hand_faces=guides.faces, guide=guides.info[i]))
         return WholeBodyResult(samples=out, profile=profile, seed=seed, hand=self.hand, timings=ms,
-                               reaching_field=rf_stats, iterations=res.iterations)
+                               reaching_field=rf_stats | self.redraw_stats, iterations=res.iterations)
 
 
 def smplx_dict(params: dict, i: int, gender: str, body_model: str) -> dict:

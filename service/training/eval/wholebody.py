@@ -132,11 +132,9 @@ def staged_run(bundle: ModelBundle, object_mesh: trimesh.Trimesh, receptacle_mes
     profile = get_profile(profile)
     run = WholeBodyRun(bundle, object_mesh, hand)
     dirs, hor, rf_stats = run.reaching_field(receptacle_mesh, (), num_samples, seed)
-    guides, start = run.arm_clear_guides(dirs, hor, seed, CANDIDATES_PER_SAMPLE, refine, "neutral", None)
-    bodies = run.reach_and_optimise(guides, "neutral", None, profile, seed, keep_stage2=True, start=start)
-    bodies = run.arm_clear_bodies(bodies, "neutral", None, profile, seed, CANDIDATES_PER_SAMPLE, refine,
-                                  keep_stage2=True)
-    res = run.result(bodies, profile.name, seed, rf_stats | run.redraw_stats)
+    bodies = run.arm_clear_run(dirs, hor, seed, CANDIDATES_PER_SAMPLE, refine, "neutral", None, profile,
+                               keep_stage2=True)
+    res = run.result(bodies, profile.name, seed, rf_stats)
     stage2 = bodies.optimisation.stage2_params
     metrics, _ = run.measure(bodies, stage2)
     return res, [(m, smplx_dict(stage2, i, bodies.gender, bodies.body_model)) for i, m in enumerate(metrics)]

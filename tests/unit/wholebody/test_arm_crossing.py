@@ -1,5 +1,6 @@
 """Arms through the furniture: a T-posed body's arm through a thin panel is found, the other arm and a body away
-from the panel are clear, and the grid spares the exact test far from it."""
+from the panel are clear, and the grid spares the exact test far from it; at the shelf unit, samples whose arm
+crosses, at the start or after the optimisation, take spare directions whose arms are clear."""
 
 from __future__ import annotations
 
