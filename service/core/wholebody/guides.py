@@ -54,13 +54,17 @@ class Guides:
 
     def replaced(self, rows: np.ndarray, other: Guides, src: np.ndarray) -> Guides:
         """A copy with guides ``rows`` taken from ``other``'s ``src``, their info marked ``redrawn``."""
-        mano, info = list(self.mano), list(self.info)
-        vertices, directions, horizontal = self.vertices.copy(), self.directions.copy(), self.horizontal.copy()
-        for i, j in zip(rows, src, strict=True):
-            mano[i], info[i] = other.mano[j], {**other.info[j], "redrawn": True}
-            vertices[i], directions[i], horizontal[i] = other.vertices[j], other.directions[j], other.horizontal[j]
-        return Guides(mano=mano, vertices=vertices, faces=self.faces, directions=directions, horizontal=horizontal,
-                      info=info)
+        out = Guides.concat([self, other]).take(replacement_order(len(self.mano), rows, src))
+        for i in rows:
+            out.info[i] = {**out.info[i], "redrawn": True}
+        return out
+
+
+def replacement_order(n: int, rows: np.ndarray, src: np.ndarray) -> np.ndarray:
+    """Indices into ``n`` rows followed by another set's: row i itself, except ``rows[j]`` → n + ``src[j]``."""
+    order = np.arange(n)
+    order[np.asarray(rows, dtype=np.int64)] = n + np.asarray(src, dtype=np.int64)
+    return order
 
 
 def candidate_grasps(bundle: ModelBundle, object_mesh: trimesh.Trimesh, dirs: np.ndarray, hand: str, seed: int,

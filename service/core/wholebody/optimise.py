@@ -72,6 +72,10 @@ class OptimisationResult:
     stage2_params: dict[str, np.ndarray] | None = None  # the stage-2 bodies, with ``keep_stage2`` (for evals)
 
 
+# the fields of an OptimisationResult with one row per sample (arrays, or dicts of them; None stays None)
+PER_SAMPLE_FIELDS = ("params", "stage2_params", "objective", "translated_back", "final_loss", "stepped_out_m")
+
+
 def stopper(profile: Profile) -> Callable[[int, torch.Tensor], bool]:
     """Returns check(iteration, per-sample loss) -> True when every sample has converged: its loss moved by less
     than ``rel_tol`` (either way) over the last ``check_every`` steps. A loss that rose is still moving."""

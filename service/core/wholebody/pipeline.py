@@ -35,9 +35,15 @@ from service.core.reaching_field import ReachingField
 from service.core.standing.body_reach import reaching_field_for_body
 from service.core.standing.body_size import requested_size
 from service.core.wholebody.arm_crossing import GRID_SURE_M, arms_through
-from service.core.wholebody.guides import CANDIDATES_PER_SAMPLE, Guides, candidate_grasps, choose_guides
+from service.core.wholebody.guides import (
+    CANDIDATES_PER_SAMPLE,
+    Guides,
+    candidate_grasps,
+    choose_guides,
+    replacement_order,
+)
 from service.core.wholebody.index_sets import BodyIndexSets
-from service.core.wholebody.optimise import OptimisationInput, OptimisationResult, optimise
+from service.core.wholebody.optimise import PER_SAMPLE_FIELDS, OptimisationInput, OptimisationResult, optimise
 from service.core.wholebody.profiles import Profile, get_profile
 from service.core.wholebody.scene_data import (
     SceneData,
@@ -109,12 +115,7 @@ class StartBodies:
 
     def replaced(self, rows: np.ndarray, other: StartBodies, src: np.ndarray) -> StartBodies:
         """A copy with bodies ``rows`` taken from ``other``'s ``src``."""
-        params = {k: v.copy() for k, v in self.params.items()}
-        for k, v in params.items():
-            v[rows] = other.params[k][src]
-        through = self.arm_through.copy()
-        through[rows] = other.arm_through[src]
-        return StartBodies(params=params, body_model=self.body_model, gender=self.gender, arm_through=through)
+        return StartBodies.concat([self, other]).take(replacement_order(len(self.arm_through), rows, src))
 
     def take(self, idx: np.ndarray) -> StartBodies:
         """The bodies ``idx``."""
@@ -141,32 +142,32 @@ class OptimisedBodies:
     def take(self, keep: np.ndarray) -> OptimisedBodies:
         """The bodies ``keep`` (with their guides)."""
         res = self.optimisation
-        res = replace(res, params={k: v[keep] for k, v in res.params.items()}, objective=res.objective[keep],
-                      translated_back=res.translated_back[keep], final_loss=res.final_loss[keep],
-                      stepped_out_m=res.stepped_out_m[keep],
-                      stage2_params=None if res.stage2_params is None else
-                      {k: v[keep] for k, v in res.stage2_params.items()})
+        res = replace(res, **{f: _rows(getattr(res, f), keep) for f in PER_SAMPLE_FIELDS})
         return replace(self, guides=self.guides.take(keep), optimisation=res)
 
     def replaced(self, rows: np.ndarray, other: OptimisedBodies, src: np.ndarray) -> OptimisedBodies:
         """A copy with bodies ``rows`` taken from ``other``'s ``src`` (with their guides)."""
         res, theirs = self.optimisation, other.optimisation
-
-        def spliced(mine: np.ndarray, other_rows: np.ndarray) -> np.ndarray:
-            out = np.array(mine, copy=True)
-            out[rows] = other_rows[src]
-            return out
-
-        def spliced_params(mine: dict | None, other_params: dict | None) -> dict | None:
-            return None if mine is None else {k: spliced(v, other_params[k]) for k, v in mine.items()}
-
-        res = replace(res, params=spliced_params(res.params, theirs.params),
-                      objective=spliced(res.objective, theirs.objective),
-                      translated_back=spliced(res.translated_back, theirs.translated_back),
-                      final_loss=spliced(res.final_loss, theirs.final_loss),
-                      stepped_out_m=spliced(res.stepped_out_m, theirs.stepped_out_m),
-                      stage2_params=spliced_params(res.stage2_params, theirs.stage2_params))
+        order = replacement_order(len(res.objective), rows, src)
+        res = replace(res, **{f: _rows(_joined(getattr(res, f), getattr(theirs, f)), order)
+                              for f in PER_SAMPLE_FIELDS})
         return replace(self, guides=self.guides.replaced(rows, other.guides, src), optimisation=res)
+
+
+def _rows(value: np.ndarray | dict | None, idx: np.ndarray) -> np.ndarray | dict | None:
+    """Rows ``idx`` of a per-sample array, or of each array of a dict (None stays None)."""
+    if value is None:
+        return None
+    return {k: v[idx] for k, v in value.items()} if isinstance(value, dict) else value[idx]
+
+
+def _joined(mine: np.ndarray | dict | None, theirs: np.ndarray | dict | None) -> np.ndarray | dict | None:
+    """Two per-sample arrays (or dicts of them) one after the other (None stays None)."""
+    if mine is None:
+        return None
+    if isinstance(mine, dict):
+        return {k: np.concatenate([v, theirs[k]]) for k, v in mine.items()}
+    return np.concatenate([mine, theirs])
 
 
 def check_request(hand: str, num_samples: int) -> None:
@@ -208,9 +209,8 @@ class WholeBodyRun:
         self.timings: dict[str, float] = {}  # seconds per stage
         self.started = (time.perf_counter(), time.process_time())
         self.scene: SceneData | None = None
-        self.field: ReachingField | None = None  # the field the directions were drawn from, and their indices in it
-        self.drawn: np.ndarray = np.zeros(0, dtype=np.int64)
-        self.untried = np.zeros(0)  # the field's weights, less the directions tried already
+        self.field: ReachingField | None = None  # the field the directions were drawn from
+        self.untried = np.zeros(0)  # its weights, less the directions drawn or tried as spares already
         self.redraw_stats: dict = {}  # what :meth:`arm_clear_guides` and :meth:`arm_clear_bodies` replaced
 
     def load_scene(self, receptacle_mesh: trimesh.Trimesh, obstacles: Sequence[trimesh.Trimesh] = ()) -> SceneData:
@@ -231,7 +231,8 @@ class WholeBodyRun:
         rf = reaching_field_for_body(self.bundle, np.asarray(self.object_mesh.vertices, dtype=np.float64), sc.scene,
                                      self.hand, size)
         idx, _ = rf.sample(num_samples, seed)
-        self.field, self.drawn = rf, np.asarray(idx)
+        self.field, self.untried = rf, np.asarray(rf.probabilities, dtype=float).copy()
+        self.untried[idx] = 0.0  # a spare is a direction no sample has
         dirs, hor = rf.directions[idx], rf.horizontal_directions[idx]
         rf_stats = {"counts": rf.stats.get("counts", {}), "height_band": rf.stats.get("height_band"),
                     "directions": len(rf.directions)}
@@ -297,9 +298,6 @@ class WholeBodyRun:
         guides = self.ranked_guides(dirs, hor, seed, candidates, refine)
         start = self.start_bodies(guides, gender, betas, seed)
         crossing = np.flatnonzero(start.arm_through)
-        self.untried = np.zeros(0) if self.field is None else np.asarray(self.field.probabilities, dtype=float).copy()
-        if len(self.untried):
-            self.untried[self.drawn] = 0.0  # a spare is a direction no sample has
         spares = self.clear_spares(len(crossing), seed, candidates, refine, gender, betas) if len(crossing) else None
         m = 0 if spares is None else len(spares[0].mano)
         self.redraw_stats = {"arm_through_redrawn": m, "arm_through_kept": len(crossing) - m}

@@ -152,7 +152,6 @@ def test_a_body_whose_arm_ends_through_the_shelf_is_optimised_again_from_a_clear
     dirs, hor, _ = run.reaching_field(spot.receptacle, (), 4, 0)
     guides = run.ranked_guides(dirs, hor, 0, CANDIDATES_PER_SAMPLE, True)
     start = run.start_bodies(guides, "neutral", None, 0)
-    run.untried = run.field.probabilities.copy()
     n = len(guides.mano)
     res = OptimisationResult(params=start.params, objective=np.zeros(n), translated_back=np.zeros(n, dtype=bool),
                              final_loss=np.zeros(n), stepped_out_m=np.zeros(n))
